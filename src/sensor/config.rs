@@ -1,0 +1,159 @@
+//! Sensor files (TOML): parsing and physical validation, each failure one line naming file and key.
+
+use super::Sensor;
+use std::path::Path;
+use thiserror::Error;
+
+/// Why a sensor file was rejected.
+#[derive(Debug, Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{file}: cannot read: {source}")]
+    Io { file: String, source: std::io::Error },
+    /// TOML syntax error, unknown key, missing key or wrong type.
+    #[error("{file}:{line}: {message}")]
+    Parse { file: String, line: usize, message: String },
+    /// A value outside its physical range.
+    #[error("{file}: key `{key}`: {message}")]
+    Invalid { file: String, key: String, message: String },
+}
+
+/// Read and validate a sensor file.
+pub fn load_sensor(path: &Path) -> Result<Sensor, ConfigError> {
+    let file = path.display().to_string();
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { file: file.clone(), source })?;
+    parse_sensor(&text, &file)
+}
+
+/// Parse and validate sensor TOML text; `file` names it in errors.
+pub fn parse_sensor(text: &str, file: &str) -> Result<Sensor, ConfigError> {
+    let sensor: Sensor = toml::from_str(text).map_err(|e| {
+        let line = e.span().map(|s| text[..s.start.min(text.len())].matches('\n').count() + 1).unwrap_or(0);
+        ConfigError::Parse { file: file.to_string(), line, message: one_line(e.message()) }
+    })?;
+    validate(&sensor).map_err(|(key, message)| ConfigError::Invalid { file: file.to_string(), key, message })?;
+    Ok(sensor)
+}
+
+fn one_line(s: &str) -> String {
+    s.split_whitespace().collect::<Vec<_>>().join(" ")
+}
+
+type Check = Result<(), (String, String)>;
+
+fn require(ok: bool, key: &str, value: f64, rule: &str) -> Check {
+    if ok && value.is_finite() {
+        Ok(())
+    } else {
+        Err((key.to_string(), format!("{value} is not physical: must be {rule}")))
+    }
+}
+
+/// Physical ranges of every parameter. Returns (key, reason) of the first violation.
+pub fn validate(s: &Sensor) -> Check {
+    use std::f64::consts::{FRAC_PI_2, PI};
+    require(s.phi.abs() <= PI, "phi", s.phi, "finite, in [-pi, pi]")?;
+    require(s.psi > 0.0 && s.psi < FRAC_PI_2, "psi", s.psi, "in (0, pi/2)")?;
+    require(s.rho_x.abs() < 1.0, "rho_x", s.rho_x, "finite, |rho_x| < 1 m")?;
+    require(s.rho_y.abs() < 1.0, "rho_y", s.rho_y, "finite, |rho_y| < 1 m")?;
+    require(s.h > 0.0 && s.h < 1.0, "h", s.h, "in (0, 1) m")?;
+    require(s.d_x > 0.0 && s.d_x < 1.0, "d_x", s.d_x, "in (0, 1) m")?;
+    require(s.d_y > 0.0 && s.d_y < 1.0, "d_y", s.d_y, "in (0, 1) m")?;
+    require(s.n_glass >= 1.0 && s.n_glass < 5.0, "n_glass", s.n_glass, "in [1, 5)")?;
+    require(s.pixel_pitch > 0.0 && s.pixel_pitch < 1e-2, "pixel_pitch", s.pixel_pitch, "in (0, 1 cm)")?;
+    if s.pixels < 2 || s.pixels % 2 != 0 {
+        return Err(("pixels".into(), format!("{} is not physical: must be an even count >= 2 (two chips)", s.pixels)));
+    }
+    let g = s.gap_long / s.pixel_pitch;
+    require(g > -1.0 && g < s.pixels as f64, "gap_long", s.gap_long, "finite, > -pixel_pitch")?;
+    let gt = s.gap_trans / s.pixel_pitch;
+    require(gt.abs() < s.pixels as f64, "gap_trans", s.gap_trans, "finite, |gap_trans| < array length")?;
+    let f = &s.field;
+    require(
+        f.fov_half_angle_deg > 0.0 && f.fov_half_angle_deg < 90.0,
+        "field.fov_half_angle_deg",
+        f.fov_half_angle_deg,
+        "in (0, 90) deg",
+    )?;
+    require(f.overlap_px >= 0.0, "field.overlap_px", f.overlap_px, ">= 0 px")?;
+    require(s.slits.width > 0.0, "slits.width", s.slits.width, "> 0 m")?;
+    require(s.slits.width < 2.0 * s.d_y.min(s.d_x), "slits.width", s.slits.width, "narrower than the slit spacing")?;
+    require(s.slits.length > 0.0, "slits.length", s.slits.length, "> 0 m")?;
+    let p = &s.pixel;
+    require(
+        p.active_length > 0.0 && p.active_length <= s.pixel_pitch,
+        "pixel.active_length",
+        p.active_length,
+        "in (0, pixel_pitch]",
+    )?;
+    require(p.active_height > 0.0, "pixel.active_height", p.active_height, "> 0 m")?;
+    crate::mounting::validate(&s.mounting)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const TWELVE: &str = "phi = 0.0\npsi = 0.7853981633974483\nrho_x = -5.7e-3\nrho_y = -5.7e-3\nh = 4.0e-3\n\
+        d_x = 7.5e-4\nd_y = 2.5e-4\nn_glass = 1.51\npixel_pitch = 63.5e-6\npixels = 256\ngap_long = 0.0\ngap_trans = 0.0\n";
+
+    #[test]
+    fn twelve_keys_make_a_complete_sensor() {
+        let s = parse_sensor(TWELVE, "t.toml").unwrap();
+        assert_eq!(s.field.fov_half_angle_deg, 70.0);
+        assert_eq!(s.chip_pixels(), 128);
+    }
+
+    #[test]
+    fn embedded_default_parses() {
+        let s = Sensor::ss411();
+        assert_eq!(s.pixels, 256);
+        assert_eq!(s.n_glass, 1.51);
+    }
+
+    fn err(text: &str) -> String {
+        let e = parse_sensor(text, "bad.toml").unwrap_err().to_string();
+        assert!(!e.contains('\n'), "multi-line error: {e}");
+        assert!(e.starts_with("bad.toml"), "error does not name the file: {e}");
+        e
+    }
+
+    #[test]
+    fn missing_key_is_named() {
+        let e = err(&TWELVE.replace("h = 4.0e-3\n", ""));
+        assert!(e.contains("missing field `h`"), "{e}");
+    }
+
+    #[test]
+    fn unknown_key_is_named_with_line() {
+        let e = err(&format!("{TWELVE}hh = 1.0\n"));
+        assert!(e.contains("unknown field `hh`") && e.contains(":13:"), "{e}");
+        let e = err(&format!("{TWELVE}[slits]\nwidht = 1e-4\n"));
+        assert!(e.contains("unknown field `widht`"), "{e}");
+    }
+
+    #[test]
+    fn non_physical_values_are_named() {
+        for (from, to, key) in [
+            ("h = 4.0e-3", "h = 0.0", "`h`"),
+            ("h = 4.0e-3", "h = -1e-3", "`h`"),
+            ("n_glass = 1.51", "n_glass = 0.9", "`n_glass`"),
+            ("pixel_pitch = 63.5e-6", "pixel_pitch = 0.0", "`pixel_pitch`"),
+            ("psi = 0.7853981633974483", "psi = 1.6", "`psi`"),
+            ("psi = 0.7853981633974483", "psi = 0.0", "`psi`"),
+            ("psi = 0.7853981633974483", "psi = -0.5", "`psi`"),
+            ("pixels = 256", "pixels = 255", "`pixels`"),
+            ("d_x = 7.5e-4", "d_x = nan", "`d_x`"),
+            ("rho_x = -5.7e-3", "rho_x = inf", "`rho_x`"),
+        ] {
+            let e = err(&TWELVE.replace(from, to));
+            assert!(e.contains(key), "{to}: {e}");
+        }
+    }
+
+    #[test]
+    fn wrong_type_is_an_error() {
+        let e = err(&TWELVE.replace("h = 4.0e-3", "h = \"four\""));
+        assert!(e.contains(":5:"), "{e}");
+    }
+}

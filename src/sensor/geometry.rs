@@ -1,0 +1,241 @@
+//! Forward and inverse sensor models in f64 (thesis §2.1, §3.3). Derivations in `docs/geometry.md`.
+
+use super::Sensor;
+use thiserror::Error;
+
+/// Logical peak order used everywhere: x1, x2 (slits at x = -d_x, +d_x), y1, y2 (y = -d_y, +d_y).
+pub const PEAK_NAMES: [&str; 4] = ["m_x1", "m_x2", "m_y1", "m_y2"];
+
+/// Why a sun vector has no peak set, or a peak set no sun vector. Each maps to a CSV status.
+#[derive(Debug, Clone, Copy, PartialEq, Error)]
+pub enum GeometryError {
+    /// An input component is NaN or infinite.
+    #[error("input is not finite")]
+    NotFinite,
+    /// The sun vector has zero length.
+    #[error("sun vector has zero length")]
+    ZeroVector,
+    /// The sun is behind the sensor's mask plane (`s0z <= 0`).
+    #[error("sun is behind the sensor (s0z <= 0)")]
+    BehindSensor,
+    /// The sun is further off boresight than the field-of-view half angle.
+    #[error("sun is {zeta_deg:.3} deg off boresight, outside the {limit_deg} deg field of view")]
+    OutOfFov { zeta_deg: f64, limit_deg: f64 },
+    /// A strip misses both chips.
+    #[error("peak {} at pixel {m:.3} falls off the array", PEAK_NAMES[*.peak])]
+    OffArray { peak: usize, m: f64 },
+    /// A strip crosses neither chip's line within the chip: it falls into the gap between them.
+    #[error("peak {} falls into the chip gap", PEAK_NAMES[*.peak])]
+    InGap { peak: usize },
+    /// The peaks imply a ray that cannot have come through the glass (total internal reflection).
+    #[error("peak positions imply no refracted ray (tangential component >= 1 outside the glass)")]
+    NoRefraction,
+}
+
+impl GeometryError {
+    /// The short status word written in CSV outputs.
+    pub fn status(&self) -> &'static str {
+        match self {
+            GeometryError::NotFinite | GeometryError::ZeroVector => "invalid_input",
+            GeometryError::BehindSensor => "behind_sensor",
+            GeometryError::OutOfFov { .. } => "out_of_fov",
+            GeometryError::OffArray { .. } => "off_array",
+            GeometryError::InGap { .. } => "in_gap",
+            GeometryError::NoRefraction => "no_solution",
+        }
+    }
+}
+
+/// One logical peak: continuous pixel coordinate and the chip (1 or 2) it lies on.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Peak {
+    pub m: f64,
+    pub chip: u8,
+}
+
+/// The four logical peaks of one sun vector.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PeakSet {
+    /// In [`PEAK_NAMES`] order.
+    pub peaks: [Peak; 4],
+    /// x/y logical-peak pairs `(x index, y index)` closer than `field.overlap_px`:
+    /// each such pair reads out as one physical peak (the 3-peak case).
+    pub overlaps: [Option<(usize, usize)>; 2],
+}
+
+impl PeakSet {
+    /// Pixel coordinates in [`PEAK_NAMES`] order.
+    pub fn positions(&self) -> [f64; 4] {
+        self.peaks.map(|p| p.m)
+    }
+    /// Physical peaks the array shows: 4, or 3 when two logical peaks overlap.
+    pub fn physical_count(&self) -> usize {
+        4 - self.overlaps.iter().filter(|o| o.is_some()).count()
+    }
+}
+
+impl Sensor {
+    /// Normalise `s0` and check that the sun is in front and inside the field of view.
+    pub fn check_sun(&self, s0: [f64; 3]) -> Result<[f64; 3], GeometryError> {
+        if s0.iter().any(|c| !c.is_finite()) {
+            return Err(GeometryError::NotFinite);
+        }
+        let norm = (s0[0] * s0[0] + s0[1] * s0[1] + s0[2] * s0[2]).sqrt();
+        if norm == 0.0 || !norm.is_finite() {
+            return Err(GeometryError::ZeroVector);
+        }
+        let s = s0.map(|c| c / norm);
+        if s[2] <= 0.0 {
+            return Err(GeometryError::BehindSensor);
+        }
+        let zeta = s[0].hypot(s[1]).atan2(s[2]);
+        if zeta > self.fov_half_angle() {
+            let limit_deg = self.field.fov_half_angle_deg;
+            return Err(GeometryError::OutOfFov { zeta_deg: zeta.to_degrees(), limit_deg });
+        }
+        Ok(s)
+    }
+
+    /// Eq 2.2 (rotate by phi about +z, Snell's law on the tangential part) followed by the ray's
+    /// slope inside the glass: returns `(s_x / s_z, s_y / s_z)` of the refracted direction.
+    /// `s0` must be a unit vector with `s0z > 0`.
+    pub fn glass_slopes(&self, s0: [f64; 3]) -> [f64; 2] {
+        let (sp, cp) = self.phi.sin_cos();
+        let sx = (s0[0] * cp + s0[1] * sp) / self.n_glass;
+        let sy = (-s0[0] * sp + s0[1] * cp) / self.n_glass;
+        let sz = (1.0 - sx * sx - sy * sy).sqrt();
+        [sx / sz, sy / sz]
+    }
+
+    /// Where the four strips' centre lines lie on the array plane: `[X1, X2, Y1, Y2]` [m].
+    /// Eq 2.3/2.4 before division by the pixel pitch: a ray through the slit at x = ∓d_x
+    /// travels along -s and lands at `x = ∓d_x - h s_x / s_z` (eq 2.4 with its s_y fix for y).
+    pub fn strip_lines(&self, s0: [f64; 3]) -> [f64; 4] {
+        let [tx, ty] = self.glass_slopes(s0);
+        let (ax, ay) = (-self.h * tx, -self.h * ty);
+        [ax - self.d_x, ax + self.d_x, ay - self.d_y, ay + self.d_y]
+    }
+
+    /// Pixel coordinate where strip line `c` (an x strip if `peak < 2`, else a y strip) crosses
+    /// chip `chip`'s line, ignoring the chip's extent. Chip 2's line is offset by `gap_trans * v`
+    /// and its pixel m sits `gap_long` further along u (docs/geometry.md, "transverse gap").
+    pub fn crossing(&self, peak: usize, c: f64, chip: u8) -> f64 {
+        let (s, co) = self.psi.sin_cos();
+        let (rho, along, shift) = if peak < 2 {
+            (self.rho_x, co, -self.gap_trans * s)
+        } else {
+            (self.rho_y, s, self.gap_trans * co)
+        };
+        if chip == 1 {
+            (c - rho) / (self.pixel_pitch * along)
+        } else {
+            ((c - rho - shift) / along - self.gap_long) / self.pixel_pitch
+        }
+    }
+
+    /// Locate one strip on the split array (the chip rule of docs/geometry.md).
+    pub fn locate(&self, peak: usize, c: f64) -> Result<Peak, GeometryError> {
+        let edge = self.chip_pixels() as f64 - 0.5;
+        let m1 = self.crossing(peak, c, 1);
+        if m1 < -0.5 {
+            return Err(GeometryError::OffArray { peak, m: m1 });
+        }
+        if m1 < edge {
+            return Ok(Peak { m: m1, chip: 1 });
+        }
+        let m2 = self.crossing(peak, c, 2);
+        if m2 < edge {
+            return Err(GeometryError::InGap { peak });
+        }
+        if m2 > self.pixels as f64 - 0.5 {
+            return Err(GeometryError::OffArray { peak, m: m2 });
+        }
+        Ok(Peak { m: m2, chip: 2 })
+    }
+
+    /// Forward model: sun vector (mounting frame, need not be unit) → the four logical peaks.
+    pub fn forward(&self, s0: [f64; 3]) -> Result<PeakSet, GeometryError> {
+        let s = self.check_sun(s0)?;
+        let lines = self.strip_lines(s);
+        let mut peaks = [Peak { m: 0.0, chip: 1 }; 4];
+        for (k, &c) in lines.iter().enumerate() {
+            peaks[k] = self.locate(k, c)?;
+        }
+        Ok(PeakSet { peaks, overlaps: self.overlaps(&peaks.map(|p| p.m)) })
+    }
+
+    /// x/y pairs closer than `field.overlap_px` (x–x and y–y pairs are held apart by the mask).
+    pub fn overlaps(&self, m: &[f64; 4]) -> [Option<(usize, usize)>; 2] {
+        let mut out = [None; 2];
+        let mut n = 0;
+        for i in 0..2 {
+            for j in 2..4 {
+                if (m[i] - m[j]).abs() < self.field.overlap_px && n < 2 {
+                    out[n] = Some((i, j));
+                    n += 1;
+                }
+            }
+        }
+        out
+    }
+
+    /// Array-plane coordinate (x for x peaks, y for y peaks) of the pixel position `m`:
+    /// the inverse of [`Sensor::crossing`], with the chip taken from `m` itself.
+    pub fn pixel_to_plane(&self, peak: usize, m: f64) -> f64 {
+        let (s, c) = self.psi.sin_cos();
+        let chip2 = m >= self.chip_pixels() as f64 - 0.5;
+        let tau = m * self.pixel_pitch + if chip2 { self.gap_long } else { 0.0 }; // eq 3.9
+        let g = if chip2 { self.gap_trans } else { 0.0 }; // eq 3.10, f(G, G_T) made explicit
+        if peak < 2 {
+            self.rho_x + tau * c - g * s
+        } else {
+            self.rho_y + tau * s + g * c
+        }
+    }
+
+    /// Inverse model (eq 2.5–2.9, then eq 2.2 inverted): peak positions `[m_x1, m_x2, m_y1, m_y2]`
+    /// → unit sun vector in the mounting frame.
+    pub fn inverse(&self, m: [f64; 4]) -> Result<[f64; 3], GeometryError> {
+        if m.iter().any(|v| !v.is_finite()) {
+            return Err(GeometryError::NotFinite);
+        }
+        let hi = self.pixels as f64 - 0.5;
+        if let Some(k) = (0..4).find(|&k| m[k] < -0.5 || m[k] > hi) {
+            return Err(GeometryError::OffArray { peak: k, m: m[k] });
+        }
+        // Eq 2.5/2.6 generalised to the split array: A = -h s_x/s_z, B = -h s_y/s_z.
+        let a = 0.5 * (self.pixel_to_plane(0, m[0]) + self.pixel_to_plane(1, m[1]));
+        let b = 0.5 * (self.pixel_to_plane(2, m[2]) + self.pixel_to_plane(3, m[3]));
+        self.sun_from_slopes([-a / self.h, -b / self.h])
+    }
+
+    /// Eq 2.7–2.9 and inverse refraction: glass slopes `(s_x/s_z, s_y/s_z)` → unit `s0`.
+    pub fn sun_from_slopes(&self, t: [f64; 2]) -> Result<[f64; 3], GeometryError> {
+        let sz = 1.0 / (1.0 + t[0] * t[0] + t[1] * t[1]).sqrt(); // eq 2.7, s_z > 0 convention
+        let (sx, sy) = (t[0] * sz, t[1] * sz); // eq 2.8, 2.9
+        let (sp, cp) = self.phi.sin_cos();
+        let x = self.n_glass * (sx * cp - sy * sp);
+        let y = self.n_glass * (sx * sp + sy * cp);
+        let tan2 = x * x + y * y;
+        if tan2 >= 1.0 {
+            return Err(GeometryError::NoRefraction);
+        }
+        let s = [x, y, (1.0 - tan2).sqrt()];
+        self.check_sun(s)
+    }
+}
+
+/// Angle between two vectors, `atan2(|a×b|, a·b)`: accurate at every angle, unlike `acos`.
+pub fn angle_between(a: [f64; 3], b: [f64; 3]) -> f64 {
+    let c = [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]];
+    let cross = (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt();
+    let dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    cross.atan2(dot)
+}
+
+/// Unit vector at `zeta` off boresight and `azimuth` from +x toward +y [rad].
+pub fn sun_from_angles(zeta: f64, azimuth: f64) -> [f64; 3] {
+    let (sz, cz) = zeta.sin_cos();
+    let (sa, ca) = azimuth.sin_cos();
+    [sz * ca, sz * sa, cz]
+}

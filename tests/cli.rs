@@ -1,0 +1,127 @@
+//! The `suncal` binary end to end: outputs, round trips through files and pipes, bad input.
+
+use std::io::Write;
+use std::process::{Command, Output, Stdio};
+
+fn suncal(args: &[&str], stdin: Option<&str>) -> Output {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_suncal"))
+        .args(args)
+        .stdin(Stdio::piped())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut pipe = child.stdin.take().unwrap();
+    pipe.write_all(stdin.unwrap_or("").as_bytes()).unwrap();
+    drop(pipe);
+    child.wait_with_output().unwrap()
+}
+
+/// A clean failure: non-zero exit, one line on stderr containing `needle`, no panic.
+fn fails_cleanly(args: &[&str], stdin: Option<&str>, needle: &str) {
+    let out = suncal(args, stdin);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success(), "{args:?} succeeded");
+    assert_eq!(err.trim_end().lines().count(), 1, "{args:?}: not one line: {err}");
+    assert!(!err.contains("panicked") && !err.contains("internal error"), "{args:?}: {err}");
+    assert!(err.contains(needle), "{args:?}: '{needle}' not in: {err}");
+}
+
+fn stdout(out: &Output) -> String {
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8(out.stdout.clone()).unwrap()
+}
+
+#[test]
+fn fieldpoints_forward_inverse_round_trip_through_pipes() {
+    let pts = stdout(&suncal(&["fieldpoints", "--points", "200", "--annuli", "6", "--fov-deg", "70", "--out", "-"], None));
+    let mut lines = pts.lines();
+    assert_eq!(lines.next(), Some("id,s0x,s0y,s0z,zeta_deg,azimuth_deg"));
+    assert_eq!(pts.lines().count(), 201);
+    let fwd = stdout(&suncal(&["forward", "--sun", "-", "--out", "-"], Some(&pts)));
+    assert!(fwd.starts_with("id,m_x1,m_x2,m_y1,m_y2,peaks,status\n"));
+    assert!(fwd.lines().skip(1).all(|l| l.ends_with(",ok")), "{fwd}");
+    let inv = stdout(&suncal(&["inverse", "--peaks", "-", "--out", "-"], Some(&fwd)));
+    assert!(inv.starts_with("id,s0x,s0y,s0z,status\n"));
+    for (a, b) in pts.lines().skip(1).zip(inv.lines().skip(1)) {
+        let a: Vec<f64> = a.split(',').skip(1).take(3).map(|x| x.parse().unwrap()).collect();
+        let b: Vec<f64> = b.split(',').skip(1).take(3).map(|x| x.parse().unwrap()).collect();
+        for k in 0..3 {
+            assert!((a[k] - b[k]).abs() < 1e-12, "{a:?} vs {b:?}");
+        }
+    }
+}
+
+#[test]
+fn forward_reports_statuses_per_row() {
+    let input = "id,s0x,s0y,s0z\n0,0,0,1\n1,0,0,-1\n2,0.99,0,0.1\n";
+    let out = stdout(&suncal(&["forward", "--sun", "-", "--out", "-"], Some(input)));
+    let rows: Vec<&str> = out.lines().collect();
+    assert!(rows[1].ends_with(",4,ok"), "{}", rows[1]);
+    assert_eq!(rows[2], "1,,,,,0,behind_sensor");
+    assert_eq!(rows[3], "2,,,,,0,out_of_fov");
+}
+
+#[test]
+fn files_are_written_atomically_and_read_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let sun = dir.path().join("sun.csv");
+    let out = dir.path().join("peaks.csv");
+    std::fs::write(&sun, "id,s0x,s0y,s0z\n5,0.1,0.2,0.97\n").unwrap();
+    let o = suncal(&["forward", "--sun", sun.to_str().unwrap(), "--out", out.to_str().unwrap()], None);
+    assert!(o.status.success());
+    assert!(std::fs::read_to_string(&out).unwrap().starts_with("id,m_x1"));
+    assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2, "temporary file left behind");
+}
+
+#[test]
+fn bad_input_is_one_clean_line() {
+    let fwd = ["forward", "--sun", "-", "--out", "-"];
+    fails_cleanly(&fwd, Some("id,s0x,s0y\n0,0,0\n"), "missing column `s0z`");
+    fails_cleanly(&fwd, Some("id,s0x,s0y,s0z\n0,0,0,1\n1,0,abc,1\n"), "row 2 (line 3), column `s0y`");
+    fails_cleanly(&fwd, Some("id,s0x,s0y,s0z\n0,NaN,0,1\n"), "not a finite number");
+    fails_cleanly(&fwd, Some("id,s0x,s0y,s0z\n0,0,0\n"), "<stdin>");
+    fails_cleanly(&fwd, Some(""), "empty");
+    fails_cleanly(&fwd, Some("id,s0x,s0y,s0z\nx,0,0,1\n"), "column `id`");
+    fails_cleanly(&["forward", "--sun", "/nonexistent/sun.csv", "--out", "-"], None, "/nonexistent/sun.csv");
+    fails_cleanly(&["inverse", "--peaks", "-", "--out", "-"], Some("id,m_x1,m_x2,m_y1\n"), "missing column `m_y2`");
+    fails_cleanly(&["fieldpoints", "--points", "0", "--annuli", "3", "--fov-deg", "70", "--out", "-"], None, "--points");
+    fails_cleanly(&["fieldpoints", "--points", "10", "--annuli", "3", "--fov-deg", "95", "--out", "-"], None, "--fov-deg");
+    fails_cleanly(&["forward", "--sun", "-", "--out", "/nonexistent/dir/out.csv"], Some("id,s0x,s0y,s0z\n0,0,0,1\n"), "/nonexistent/dir/out.csv");
+}
+
+#[test]
+fn bad_sensor_files_name_file_and_key() {
+    let dir = tempfile::tempdir().unwrap();
+    let good = include_str!("../assets/ss411.toml");
+    for (name, text, needle) in [
+        ("unknown.toml", format!("{good}\n[slits2]\nx = 1\n"), "unknown field `slits2`"),
+        ("missing.toml", good.replace("n_glass = 1.51", ""), "missing field `n_glass`"),
+        ("thin.toml", good.replace("h = 4.0e-3", "h = -4.0e-3"), "key `h`"),
+        ("psi.toml", good.replace("psi = 0.7853981633974483", "psi = 1.5708"), "key `psi`"),
+    ] {
+        let p = dir.path().join(name);
+        std::fs::write(&p, text).unwrap();
+        fails_cleanly(&["forward", "--sensor", p.to_str().unwrap(), "--sun", "-", "--out", "-"], Some(""), needle);
+        fails_cleanly(&["forward", "--sensor", p.to_str().unwrap(), "--sun", "-", "--out", "-"], Some(""), name);
+    }
+}
+
+#[test]
+fn platform_commands_are_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let cmd = dir.path().join("cmd.csv");
+    let args = ["fieldpoints", "--points", "20", "--annuli", "2", "--fov-deg", "60", "--out", "-", "--platform-out"];
+    let mut args = args.to_vec();
+    args.push(cmd.to_str().unwrap());
+    assert!(suncal(&args, None).status.success());
+    let text = std::fs::read_to_string(&cmd).unwrap();
+    assert!(text.starts_with("id,a1_deg,a2_deg,a3_deg\n0,"));
+    assert_eq!(text.lines().count(), 21);
+}
+
+#[test]
+fn demo_runs() {
+    let out = stdout(&suncal(&["demo"], None));
+    assert!(out.contains("round trip"), "{out}");
+}
