@@ -1,6 +1,7 @@
 //! The `suncal` command line. Every failure becomes one line on stderr and a non-zero exit.
 
 use crate::fieldpoints::annulus_points;
+use crate::gpu::Backend;
 use crate::io::{num, read_csv, write_csv};
 use crate::mounting::LabMounting;
 use crate::sensor::geometry::angle_between;
@@ -64,8 +65,17 @@ pub enum Command {
         #[arg(long)]
         sensor: Option<PathBuf>,
     },
+    /// Render a synthetic dataset: frames.npy, frames_ideal.npy, truth.csv, manifest.json.
+    Render(RenderArgs),
     /// The main job on the embedded default sensor (grows with every stage of the pipeline).
-    Demo,
+    Demo {
+        /// Where the demo writes its dataset (a temporary directory when omitted).
+        #[arg(long)]
+        out: Option<PathBuf>,
+        /// Engine for the batch stages.
+        #[arg(long, value_enum, default_value = "auto")]
+        backend: Backend,
+    },
     /// Benchmarks (throughput of each backend, measured in one run).
     Bench {
         /// What to measure.
@@ -75,6 +85,73 @@ pub enum Command {
         #[arg(long, default_value_t = 1_000_000)]
         n: usize,
     },
+}
+
+/// Arguments of `suncal render`.
+#[derive(clap::Args, Debug)]
+pub struct RenderArgs {
+    /// Sensor file (TOML); the embedded default SS-411 when omitted.
+    #[arg(long)]
+    pub sensor: Option<PathBuf>,
+    /// Annulus field points: total count M (with --annuli and --fov-deg).
+    #[arg(long, requires_all = ["annuli", "fov_deg"], conflicts_with_all = ["sun", "platform"])]
+    pub points: Option<usize>,
+    /// Annulus field points: number of annuli m.
+    #[arg(long, requires = "points")]
+    pub annuli: Option<usize>,
+    /// Annulus field points: zeta_max [deg].
+    #[arg(long = "fov-deg", requires = "points")]
+    pub fov_deg: Option<f64>,
+    /// Sun vectors in the sensor frame: CSV id,s0x,s0y,s0z.
+    #[arg(long, conflicts_with = "platform")]
+    pub sun: Option<String>,
+    /// Lab platform commands: CSV id,a1_deg,a2_deg,a3_deg, seen through the sensor's [mounting].
+    #[arg(long)]
+    pub platform: Option<String>,
+    /// Frames per field point, each with independent noise.
+    #[arg(long, default_value_t = 1)]
+    pub repeats: usize,
+    /// Seed of the noise draws.
+    #[arg(long)]
+    pub seed: u64,
+    /// Random draws on or off (off writes only frames_ideal.npy).
+    #[arg(long, value_enum, default_value = "on")]
+    pub noise: OnOff,
+    /// Direct light only: no stray light, ghost, gain pattern, dark charge or bias.
+    #[arg(long = "optics-only")]
+    pub optics_only: bool,
+    /// Multiply the disc sample counts (convergence checks).
+    #[arg(long = "sample-scale", default_value_t = 1)]
+    pub sample_scale: u32,
+    /// Engine: a hardware GPU, else lavapipe, else the CPU (auto), or as named.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub backend: Backend,
+    /// Output dataset directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Replace an existing output directory.
+    #[arg(long)]
+    pub force: bool,
+    /// Also write frames.png (16-bit greyscale, one row per frame).
+    #[arg(long)]
+    pub png: bool,
+}
+
+/// `on` / `off` switches.
+#[derive(clap::ValueEnum, Clone, Copy, Debug, PartialEq, Eq)]
+pub enum OnOff {
+    On,
+    Off,
+}
+
+/// A progress bar on stderr (hidden when stderr is not a terminal).
+pub fn progress(n: u64, what: &str) -> indicatif::ProgressBar {
+    let bar = indicatif::ProgressBar::with_draw_target(Some(n), indicatif::ProgressDrawTarget::stderr());
+    let style = indicatif::ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} {per_sec} eta {eta}")
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar());
+    bar.set_style(style.progress_chars("=> "));
+    bar.set_message(what.to_string());
+    bar
 }
 
 /// Benchmarks available to `suncal bench`.
@@ -100,7 +177,8 @@ pub fn run(cli: Cli) -> Result<()> {
             let mounting = sensor_or_default(&sensor)?.mounting;
             fieldpoints(points, annuli, fov_deg, &out, platform_out.as_deref(), &mounting)
         }
-        Command::Demo => demo(),
+        Command::Render(args) => crate::render::cli::render(&args),
+        Command::Demo { out, backend } => demo(out, backend),
         Command::Bench { what: BenchTarget::Forward, n } => {
             if n == 0 {
                 bail!("--n must be at least 1");
@@ -183,8 +261,8 @@ fn fieldpoints(
     Ok(())
 }
 
-/// Field points → forward → inverse on the default sensor, with a summary.
-fn demo() -> Result<()> {
+/// Field points → forward → inverse on the default sensor, then an 800-point calibration set.
+fn demo(out: Option<PathBuf>, backend: Backend) -> Result<()> {
     let sensor = Sensor::ss411();
     let pts = annulus_points(800, 12, sensor.fov_half_angle())?;
     let mut statuses = std::collections::BTreeMap::<&str, usize>::new();
@@ -206,5 +284,34 @@ fn demo() -> Result<()> {
     }
     println!("  three-peak images  {three}");
     println!("  round trip (field points -> forward -> inverse): max angle error {worst:.3e} rad");
+    let tmp = tempdir_for_demo()?;
+    let dir = out.unwrap_or_else(|| tmp.join("calibration-set"));
+    let args = RenderArgs {
+        sensor: None,
+        points: Some(800),
+        annuli: Some(12),
+        fov_deg: Some(70.0),
+        sun: None,
+        platform: None,
+        repeats: 1,
+        seed: 1,
+        noise: OnOff::On,
+        optics_only: false,
+        sample_scale: 1,
+        backend,
+        out: dir.clone(),
+        force: true,
+        png: true,
+    };
+    let summary = crate::render::cli::render(&args);
+    summary?;
+    println!("  rendered an 800-point calibration set into {}", dir.display());
     Ok(())
+}
+
+/// A per-process scratch directory for the demo's outputs.
+fn tempdir_for_demo() -> Result<PathBuf> {
+    let d = std::env::temp_dir().join(format!("suncal-demo-{}", std::process::id()));
+    std::fs::create_dir_all(&d).with_context(|| format!("{}: cannot create", d.display()))?;
+    Ok(d)
 }

@@ -87,7 +87,8 @@ pub fn validate(s: &Sensor) -> Check {
         "in (0, pixel_pitch]",
     )?;
     require(p.active_height > 0.0, "pixel.active_height", p.active_height, "> 0 m")?;
-    crate::mounting::validate(&s.mounting)
+    crate::mounting::validate(&s.mounting)?;
+    crate::render::validate(&s.source, &s.detector)
 }
 
 #[cfg(test)]

@@ -59,6 +59,12 @@ pub struct Sensor {
     /// How the sensor sits on the lab's rotary platform (eq 2.42).
     #[serde(default)]
     pub mounting: crate::mounting::LabMounting,
+    /// The light source (solar disc or lamp) as the renderer samples it.
+    #[serde(default)]
+    pub source: crate::render::Source,
+    /// Detector and noise model of the renderer.
+    #[serde(default)]
+    pub detector: crate::render::Detector,
 }
 
 /// Field-of-view limits and the 3-peak rule.

@@ -1,0 +1,102 @@
+//! CPU twin of `shaders/detector.wgsl` (the detector stage), in the shader's shape and f32:
+//! bindings (params, gain, electrons, counts, ideal), one invocation per (frame, pixel).
+//!
+//! Expected charge `lambda = gain[m] * electrons + dark`; the ideal frame is `lambda / g + bias`
+//! [ADU] with no draw, rounding or clipping. The noisy frame draws shot noise (Poisson, photon and
+//! dark together), adds read noise (Gaussian), converts, rounds and saturates at full scale.
+//! Draws are Philox4x32-10 keyed by (seed; frame id, pixel, draw): independent of batching.
+
+use crate::philox::{box_muller, philox4x32, uniform};
+use crate::render::{DetectorParams, FLAG_READ, FLAG_SHOT};
+use rayon::prelude::*;
+
+/// Below this mean the Poisson draw is exact inversion; above, a normal approximation
+/// (skewness `1/sqrt(lambda)` under 0.1) — see docs/render.md.
+pub const POISSON_EXACT_BELOW: f32 = 100.0;
+
+/// Poisson draw of mean `lambda` from uniforms `u` (inversion) or `(u, u2)` (normal).
+pub fn poisson(lambda: f32, u: f32, u2: f32) -> f32 {
+    if lambda <= 0.0 {
+        return 0.0;
+    }
+    if lambda < POISSON_EXACT_BELOW {
+        // Sequential inversion from the mode keeps the loop short and f32 sums accurate.
+        let mut k = 0.0f32;
+        let mut p = (-lambda).exp();
+        let mut cdf = p;
+        while u > cdf && k < 1000.0 {
+            k += 1.0;
+            p *= lambda / k;
+            cdf += p;
+        }
+        return k;
+    }
+    let (z, _) = box_muller(u, u2);
+    (lambda + lambda.sqrt() * z + 0.5).floor().max(0.0)
+}
+
+/// One invocation: (count, ideal ADU) of pixel `m` in frame `f` of the batch.
+pub fn detector_pixel(p: &DetectorParams, gain: f32, electrons: f32, f: u32, m: u32) -> (u32, f32) {
+    let lambda = gain * electrons + p.dark_e;
+    let ideal = lambda * p.inv_e_per_adu + p.bias_adu;
+    if p.flags == 0 {
+        let q = (ideal + 0.5).floor().clamp(0.0, p.full_scale);
+        return (q as u32, ideal);
+    }
+    let r = philox4x32([p.first_id + f, m, 0, 0], [p.key0, p.key1]).map(uniform);
+    let mut charge = if p.flags & FLAG_SHOT != 0 { poisson(lambda, r[0], r[1]) } else { lambda };
+    if p.flags & FLAG_READ != 0 {
+        let (z, _) = box_muller(r[2], r[3]);
+        charge += p.read_noise_e * z;
+    }
+    let adu = (charge * p.inv_e_per_adu + p.bias_adu + 0.5).floor().clamp(0.0, p.full_scale);
+    (adu as u32, ideal)
+}
+
+/// The stage over a batch, rayon over frames.
+pub fn detector_main(p: &DetectorParams, gain: &[f32], electrons: &[f32], counts: &mut [u32], ideal: &mut [f32]) {
+    let px = p.pixels as usize;
+    counts.par_chunks_mut(px).zip(ideal.par_chunks_mut(px)).enumerate().for_each(|(f, (c, i))| {
+        for m in 0..px {
+            let (q, x) = detector_pixel(p, gain[m], electrons[f * px + m], f as u32, m as u32);
+            c[m] = q;
+            i[m] = x;
+        }
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn poisson_moments_match_on_both_branches() {
+        let key = crate::philox::key(5);
+        for lambda in [0.3f32, 4.0, 40.0, 99.0, 150.0, 5000.0] {
+            let n = 40_000u32;
+            let (mut s, mut s2) = (0.0f64, 0.0f64);
+            for i in 0..n {
+                let u = philox4x32([i, 1, 0, 0], key).map(uniform);
+                let k = poisson(lambda, u[0], u[1]) as f64;
+                s += k;
+                s2 += k * k;
+            }
+            let mean = s / n as f64;
+            let var = s2 / n as f64 - mean * mean;
+            let l = lambda as f64;
+            // 5 standard errors of the mean and of the variance.
+            assert!((mean - l).abs() < 5.0 * (l / n as f64).sqrt() + 0.5 / 12f64.sqrt() / 100.0, "lambda {l}: mean {mean}");
+            let se_var = l * (2.0 / n as f64).sqrt() * (1.0 + 1.0 / (2.0 * l)).sqrt();
+            assert!((var - l).abs() < 5.0 * se_var + 1.0 / 12.0, "lambda {l}: var {var}");
+        }
+    }
+
+    #[test]
+    fn poisson_small_mean_probabilities() {
+        // P(0) = e^-lambda exactly at the inversion's first step.
+        let lambda = 2.0f32;
+        let p0 = (-lambda).exp();
+        assert_eq!(poisson(lambda, p0 * 0.999, 0.5), 0.0);
+        assert_eq!(poisson(lambda, p0 * 1.001, 0.5), 1.0);
+    }
+}

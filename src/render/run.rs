@@ -1,0 +1,111 @@
+//! Rendering batches of frames on the chosen engine, and whole datasets in bounded memory.
+
+use super::dataset::{DatasetDir, Dtype, NpyWriter};
+use super::{disc_samples, gain_pattern, pack_suns, DetectorParams, DiscSample, OpticsParams, RenderOptions};
+use crate::gpu::Engine;
+use crate::sensor::Sensor;
+use anyhow::Result;
+
+/// Frames of one batch: ADC counts and the ideal expected value [ADU], row-major `[frame][pixel]`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Frames {
+    pub counts: Vec<u32>,
+    pub ideal: Vec<f32>,
+}
+
+/// A configured renderer: sensor, switches, seed, the disc table and the gain pattern.
+pub struct Renderer {
+    pub sensor: Sensor,
+    pub opts: RenderOptions,
+    pub seed: u64,
+    pub disc: Vec<DiscSample>,
+    pub gain: Vec<f32>,
+}
+
+impl Renderer {
+    /// Precompute what every batch shares.
+    pub fn new(sensor: &Sensor, opts: RenderOptions, seed: u64) -> Renderer {
+        let disc = disc_samples(&sensor.source, opts.sample_scale.max(1));
+        let gain = gain_pattern(sensor, opts.optics_only);
+        Renderer { sensor: sensor.clone(), opts, seed, disc, gain }
+    }
+
+    /// The two stages' parameter blocks for a batch of `n` frames starting at id `first_id`.
+    pub fn params(&self, first_id: u32, n: usize) -> (OpticsParams, DetectorParams) {
+        let o = OpticsParams::new(&self.sensor, &self.opts, self.disc.len() as u32, n as u32);
+        let d = DetectorParams::new(&self.sensor, &self.opts, self.seed, first_id, n as u32);
+        (o, d)
+    }
+
+    /// Render frames `first_id ..` for the sun vectors `suns` on the CPU twins.
+    pub fn render_cpu(&self, first_id: u32, suns: &[[f64; 3]]) -> Frames {
+        let (o, d) = self.params(first_id, suns.len());
+        let n = suns.len() * self.sensor.pixels as usize;
+        let mut electrons = vec![0.0f32; n];
+        crate::cpu::render::render_main(&o, &self.disc, &pack_suns(suns), &mut electrons);
+        let (mut counts, mut ideal) = (vec![0u32; n], vec![0.0f32; n]);
+        crate::cpu::detector::detector_main(&d, &self.gain, &electrons, &mut counts, &mut ideal);
+        Frames { counts, ideal }
+    }
+
+    /// Render on `engine` (the GPU pipelines or the CPU twins).
+    pub fn render(&self, engine: &Engine, first_id: u32, suns: &[[f64; 3]]) -> Result<Frames> {
+        match engine {
+            Engine::Cpu => Ok(self.render_cpu(first_id, suns)),
+            Engine::Gpu(_) => anyhow::bail!("the GPU renderer is not built yet; use --backend cpu"),
+        }
+    }
+}
+
+/// One frame to render: its id, the truth it came from and the sun vector the sensor sees.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameSpec {
+    pub id: u32,
+    pub s0: [f64; 3],
+}
+
+/// Frames per chunk: bounds memory at about `CHUNK * pixels * 14` bytes whatever the dataset size.
+pub const CHUNK: usize = 8192;
+
+/// Render `frames` in chunks into `frames.npy` (unless `ideal_only`) and `frames_ideal.npy`
+/// inside `dir`, reporting progress; returns the frames' count of saturated pixels.
+pub fn render_dataset(
+    renderer: &Renderer,
+    engine: &Engine,
+    frames: &[FrameSpec],
+    dir: &DatasetDir,
+    ideal_only: bool,
+    mut png_rows: Option<&mut Vec<u16>>,
+) -> Result<u64> {
+    let px = renderer.sensor.pixels as usize;
+    let full = ((1u32 << renderer.sensor.detector.adc_bits) - 1) as u32;
+    let mut counts_w = if ideal_only { None } else { Some(NpyWriter::create(&dir.file("frames.npy"), Dtype::U16, frames.len(), px)?) };
+    let mut ideal_w = NpyWriter::create(&dir.file("frames_ideal.npy"), Dtype::F32, frames.len(), px)?;
+    let bar = crate::cli::progress(frames.len() as u64, "rendering");
+    let mut saturated = 0u64;
+    for chunk in frames.chunks(CHUNK) {
+        // Frame ids are the dataset's row numbers, so a chunk's ids are consecutive.
+        let first = chunk[0].id;
+        let suns: Vec<[f64; 3]> = chunk.iter().map(|f| f.s0).collect();
+        let out = renderer.render(engine, first, &suns)?;
+        if let Some(w) = counts_w.as_mut() {
+            let c16: Vec<u16> = out.counts.iter().map(|&c| c.min(u16::MAX as u32) as u16).collect();
+            saturated += out.counts.iter().filter(|&&c| c >= full).count() as u64;
+            w.write_u16(&c16)?;
+            if let Some(rows) = png_rows.as_deref_mut() {
+                rows.extend(c16.iter().map(|&c| ((c as u32 * 65535) / full.max(1)) as u16));
+            }
+        } else if let Some(rows) = png_rows.as_deref_mut() {
+            rows.extend(out.ideal.iter().map(|&v| ((v / full as f32).clamp(0.0, 1.0) * 65535.0) as u16));
+        }
+        ideal_w.write_f32(&out.ideal)?;
+        bar.inc(chunk.len() as u64);
+    }
+    bar.finish_and_clear();
+    if let Some(w) = counts_w {
+        w.finish()?;
+    }
+    ideal_w.finish()?;
+    let _ = px;
+    Ok(saturated)
+}
