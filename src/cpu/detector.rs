@@ -10,11 +10,12 @@ use crate::philox::{box_muller, philox4x32, uniform};
 use crate::render::{DetectorParams, FLAG_READ, FLAG_SHOT};
 use rayon::prelude::*;
 
-/// Below this mean the Poisson draw is exact inversion; above, a normal approximation
-/// (skewness `1/sqrt(lambda)` under 0.1) — see docs/render.md.
-pub const POISSON_EXACT_BELOW: f32 = 100.0;
+/// Below this mean the Poisson draw is exact inversion (`e^-lambda` stays a normal f32, and the
+/// GPU flushes subnormals); above, the Cornish–Fisher quantile of a normal draw, which matches
+/// the Poisson mean, variance, skewness and kurtosis to O(1/lambda) — see docs/render.md.
+pub const POISSON_EXACT_BELOW: f32 = 30.0;
 
-/// Poisson draw of mean `lambda` from uniforms `u` (inversion) or `(u, u2)` (normal).
+/// Poisson draw of mean `lambda` from uniforms `u` (inversion) or `(u, u2)` (Cornish–Fisher).
 pub fn poisson(lambda: f32, u: f32, u2: f32) -> f32 {
     if lambda <= 0.0 {
         return 0.0;
@@ -32,7 +33,10 @@ pub fn poisson(lambda: f32, u: f32, u2: f32) -> f32 {
         return k;
     }
     let (z, _) = box_muller(u, u2);
-    (lambda + lambda.sqrt() * z + 0.5).floor().max(0.0)
+    let r = lambda.sqrt();
+    let z2 = z * z;
+    let w = r * z + (z2 - 1.0) / 6.0 + z * (z2 - 3.0) / (24.0 * r) - z * (2.0 * z2 - 5.0) / (36.0 * r);
+    (lambda + w + 0.5).floor().max(0.0)
 }
 
 /// One invocation: (count, ideal ADU) of pixel `m` in frame `f` of the batch.
@@ -72,7 +76,7 @@ mod tests {
     #[test]
     fn poisson_moments_match_on_both_branches() {
         let key = crate::philox::key(5);
-        for lambda in [0.3f32, 4.0, 40.0, 99.0, 150.0, 5000.0] {
+        for lambda in [0.3f32, 4.0, 29.0, 31.0, 99.0, 150.0, 5000.0] {
             let n = 40_000u32;
             let (mut s, mut s2) = (0.0f64, 0.0f64);
             for i in 0..n {
@@ -89,6 +93,22 @@ mod tests {
             let se_var = l * (2.0 / n as f64).sqrt() * (1.0 + 1.0 / (2.0 * l)).sqrt();
             assert!((var - l).abs() < 5.0 * se_var + 1.0 / 12.0, "lambda {l}: var {var}");
         }
+    }
+
+    #[test]
+    fn cornish_fisher_branch_has_poisson_skewness() {
+        // Third central moment of Poisson is lambda; a plain normal draw would give 0.
+        let (key, lambda, n) = (crate::philox::key(8), 50.0f32, 200_000u32);
+        let draws: Vec<f64> = (0..n)
+            .map(|i| {
+                let u = philox4x32([i, 2, 0, 0], key).map(uniform);
+                poisson(lambda, u[0], u[1]) as f64
+            })
+            .collect();
+        let mean = draws.iter().sum::<f64>() / n as f64;
+        let m3 = draws.iter().map(|k| (k - mean).powi(3)).sum::<f64>() / n as f64;
+        let se = (6.0 * (lambda as f64).powi(3) / n as f64).sqrt();
+        assert!((m3 - lambda as f64).abs() < 4.0 * se, "third moment {m3}, se {se}");
     }
 
     #[test]

@@ -39,8 +39,9 @@ pub fn disc_ray(p: &OpticsParams, s: [f32; 3], d: DiscSample) -> Ray {
     if dir[2] <= 0.0 {
         return Ray::default();
     }
-    let sx = (dir[0] * p.cos_phi + dir[1] * p.sin_phi) / p.n_glass;
-    let sy = (-dir[0] * p.sin_phi + dir[1] * p.cos_phi) / p.n_glass;
+    // Snell at this sample's wavelength (the disc table carries the dispersed index).
+    let sx = (dir[0] * p.cos_phi + dir[1] * p.sin_phi) / d.n;
+    let sy = (-dir[0] * p.sin_phi + dir[1] * p.cos_phi) / d.n;
     let sz = (1.0 - sx * sx - sy * sy).sqrt();
     let irradiance = d.weight * dir[2] * fresnel_t(dir[2], p.n_glass) / p.fresnel_t0;
     Ray { tx: sx / sz, ty: sy / sz, irradiance }
@@ -99,10 +100,12 @@ fn misses(b: [f32; 4], c: [f32; 2], e: [f32; 2]) -> bool {
 }
 
 /// Lit area of one pixel rectangle for one ray, the mask at depth `depth * h` above the array
-/// (1: direct light; 3: the ghost that went array → mask underside → array).
+/// (1: direct light; 3: the ghost that went array → mask underside → array). `rect` is in
+/// coordinates relative to the pixel centre `c` (keeps f32 areas accurate), bounds `±e`.
 pub fn lit_area(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 2], ray: Ray, depth: f32) -> f32 {
-    let ox = -depth * p.h * ray.tx;
-    let oy = -depth * p.h * ray.ty;
+    let ox = -depth * p.h * ray.tx - c[0];
+    let oy = -depth * p.h * ray.ty - c[1];
+    let c = [0.0, 0.0];
     let (w, l) = (p.slit_half_width, p.slit_half_length);
     let xs = [-p.d_x, p.d_x].map(|x| [x + ox - w, x + ox + w, oy - l, oy + l]);
     let ys = [-p.d_y, p.d_y].map(|y| [ox - l, ox + l, y + oy - w, y + oy + w]);
@@ -153,7 +156,7 @@ pub fn render_pixel(p: &OpticsParams, disc: &[DiscSample], sun: [f32; 4], m: u32
     let (hl, hh) = (p.half_active_length, p.half_active_height);
     let (u, v) = ([p.cos_psi, p.sin_psi], [-p.sin_psi, p.cos_psi]);
     let rect = [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
-        .map(|(a, b)| [c[0] + a * hl * u[0] + b * hh * v[0], c[1] + a * hl * u[1] + b * hh * v[1]]);
+        .map(|(a, b)| [a * hl * u[0] + b * hh * v[0], a * hl * u[1] + b * hh * v[1]]);
     let e = [hl * u[0].abs() + hh * v[0].abs(), hl * u[1].abs() + hh * v[1].abs()];
     let mut lit = 0.0f32;
     for &d in disc {

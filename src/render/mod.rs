@@ -26,11 +26,24 @@ pub struct Source {
     pub rings: u32,
     /// Sectors per ring.
     pub sectors: u32,
+    /// Colour temperature of the source's blackbody spectrum [K] (the sun: 5778 K; a xenon arc
+    /// lamp is close to 6000 K in the visible).
+    pub temperature_k: f64,
+    /// Glass dispersion across the detected band: `"bk7"` (Sellmeier, the crown glass whose
+    /// index matches n_glass = 1.51) or `"none"` (monochromatic, pure geometry).
+    pub dispersion: String,
 }
 
 impl Default for Source {
     fn default() -> Self {
-        Source { angular_diameter_deg: 0.533, limb_darkening: 0.0, rings: 4, sectors: 16 }
+        Source {
+            angular_diameter_deg: 0.533,
+            limb_darkening: 0.0,
+            rings: 4,
+            sectors: 16,
+            temperature_k: 5778.0,
+            dispersion: "bk7".into(),
+        }
     }
 }
 
@@ -98,6 +111,12 @@ pub fn validate(s: &Source, d: &Detector) -> Result<(), (String, String)> {
     }
     if !(0.0..=1.0).contains(&s.limb_darkening) {
         return bad("source.limb_darkening", s.limb_darkening, "in [0, 1]");
+    }
+    if !(s.temperature_k > 500.0 && s.temperature_k < 50_000.0) {
+        return bad("source.temperature_k", s.temperature_k, "in (500, 50000) K");
+    }
+    if s.dispersion != "bk7" && s.dispersion != "none" {
+        return Err(("source.dispersion".into(), format!("'{}' is not one of \"bk7\", \"none\"", s.dispersion)));
     }
     if s.rings == 0 || s.sectors == 0 || s.rings * s.sectors > MAX_DISC_SAMPLES {
         let msg = format!("rings * sectors must be in 1..={MAX_DISC_SAMPLES}");
@@ -289,7 +308,8 @@ impl DetectorParams {
     }
 }
 
-/// One stratified sample of the source disc: angular offsets along the tangent basis and weight.
+/// One stratified sample of the source: angular offsets along the tangent basis, weight, and the
+/// glass index at the sample's wavelength.
 /// Keep in sync with `disc: array<vec4<f32>>` in shaders/render.wgsl.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
@@ -297,13 +317,15 @@ pub struct DiscSample {
     pub a: f32,
     pub b: f32,
     pub weight: f32,
-    pub _pad: f32,
+    pub n: f32,
 }
 
 /// Equal-area stratified disc samples: `rings` annuli of equal area (edges at `R sqrt(j/rings)`),
 /// each cut into `sectors` cells, one sample at each cell's area-median point, alternate rings
-/// turned by half a sector. Weights carry limb darkening and sum to 1.
-pub fn disc_samples(source: &Source, scale: u32) -> Vec<DiscSample> {
+/// turned by half a sector. Weights carry limb darkening and sum to 1. Each sample also carries
+/// one stratified wavelength of the detected spectrum (see [`spectral_indices`]), assigned by a
+/// coprime stride so that wavelength and position on the disc are decorrelated.
+pub fn disc_samples(source: &Source, n_glass: f64, scale: u32) -> Vec<DiscSample> {
     let radius = 0.5 * source.angular_diameter_deg.to_radians();
     let (rings, sectors) = (source.rings * scale, source.sectors * scale);
     let mut out = Vec::with_capacity((rings * sectors) as usize);
@@ -314,7 +336,15 @@ pub fn disc_samples(source: &Source, scale: u32) -> Vec<DiscSample> {
         for k in 0..sectors {
             let turn = if j % 2 == 1 { 0.5 } else { 0.0 };
             let th = std::f64::consts::TAU * (k as f64 + 0.5 + turn) / sectors as f64;
-            out.push(DiscSample { a: (radius * rho * th.cos()) as f32, b: (radius * rho * th.sin()) as f32, weight: w as f32, _pad: 0.0 });
+            let (a, b) = ((radius * rho * th.cos()) as f32, (radius * rho * th.sin()) as f32);
+            out.push(DiscSample { a, b, weight: w as f32, n: n_glass as f32 });
+        }
+    }
+    if source.dispersion == "bk7" {
+        let idx = spectral_indices(source.temperature_k, n_glass, out.len());
+        let stride = coprime_stride(out.len());
+        for (j, s) in out.iter_mut().enumerate() {
+            s.n = idx[(j * stride) % idx.len()] as f32;
         }
     }
     let total: f64 = out.iter().map(|s| s.weight as f64).sum();
@@ -344,4 +374,70 @@ pub fn gain_pattern(sensor: &Sensor, optics_only: bool) -> Vec<f32> {
 /// A frame batch's sun vectors as the shaders read them (xyz, w unused).
 pub fn pack_suns(suns: &[[f64; 3]]) -> Vec<[f32; 4]> {
     suns.iter().map(|s| [s[0] as f32, s[1] as f32, s[2] as f32, 0.0]).collect()
+}
+
+/// BK7 refraction index at `um` micrometres (Schott Sellmeier coefficients).
+pub fn n_bk7(um: f64) -> f64 {
+    let l2 = um * um;
+    let t = 1.039_612_12 * l2 / (l2 - 0.006_000_698_67)
+        + 0.231_792_344 * l2 / (l2 - 0.020_017_914_4)
+        + 1.010_469_45 * l2 / (l2 - 103.560_653);
+    (1.0 + t).sqrt()
+}
+
+/// Relative quantum efficiency of a TSL1401-class silicon photodiode (normalised to 1 at 800 nm;
+/// assumption: a typical front-illuminated silicon curve, zero outside 350–1100 nm).
+pub fn silicon_qe(nm: f64) -> f64 {
+    const T: [(f64, f64); 9] =
+        [(350.0, 0.0), (400.0, 0.30), (500.0, 0.55), (600.0, 0.75), (700.0, 0.90), (800.0, 1.0), (900.0, 0.85), (1000.0, 0.45), (1100.0, 0.0)];
+    if nm <= T[0].0 || nm >= T[8].0 {
+        return 0.0;
+    }
+    let i = T.iter().position(|&(x, _)| x > nm).unwrap_or(8);
+    let ((x0, y0), (x1, y1)) = (T[i - 1], T[i]);
+    y0 + (y1 - y0) * (nm - x0) / (x1 - x0)
+}
+
+/// Detected photon spectrum: blackbody photon radiance at `t_k` times silicon QE (unnormalised).
+pub fn detected_spectrum(nm: f64, t_k: f64) -> f64 {
+    let l = nm * 1e-9;
+    let x = 1.438_776_9e-2 / (l * t_k); // h c / (lambda k T)
+    silicon_qe(nm) / (l.powi(4) * x.exp_m1())
+}
+
+/// `count` equally weighted glass indices at the stratified quantiles of the detected spectrum,
+/// shifted so their weighted mean is `n_glass`: the sensor file's index is the band-effective
+/// index the geometric model uses, BK7's Sellmeier curve gives the spread about it.
+pub fn spectral_indices(t_k: f64, n_glass: f64, count: usize) -> Vec<f64> {
+    let grid: Vec<f64> = (350..=1100).map(|nm| nm as f64).collect();
+    let w: Vec<f64> = grid.iter().map(|&nm| detected_spectrum(nm, t_k)).collect();
+    let total: f64 = w.iter().sum();
+    let n_eff = grid.iter().zip(&w).map(|(&nm, &wi)| n_bk7(nm / 1000.0) * wi).sum::<f64>() / total;
+    let mut out = Vec::with_capacity(count);
+    let (mut cdf, mut i) = (0.0, 0usize);
+    for k in 0..count {
+        let q = (k as f64 + 0.5) / count as f64 * total;
+        while i + 1 < w.len() && cdf + w[i] < q {
+            cdf += w[i];
+            i += 1;
+        }
+        let nm = grid[i] + (q - cdf) / w[i].max(1e-300) - 0.5;
+        out.push(n_glass + n_bk7(nm / 1000.0) - n_eff);
+    }
+    out
+}
+
+/// A stride near the golden fraction of `n` that is coprime with it (a full-period permutation).
+fn coprime_stride(n: usize) -> usize {
+    let gcd = |mut a: usize, mut b: usize| {
+        while b != 0 {
+            (a, b) = (b, a % b);
+        }
+        a
+    };
+    let mut s = ((n as f64 * 0.618_033_988_75) as usize).max(1);
+    while gcd(s, n) != 1 {
+        s += 1;
+    }
+    s
 }

@@ -25,7 +25,7 @@ pub struct Renderer {
 impl Renderer {
     /// Precompute what every batch shares.
     pub fn new(sensor: &Sensor, opts: RenderOptions, seed: u64) -> Renderer {
-        let disc = disc_samples(&sensor.source, opts.sample_scale.max(1));
+        let disc = disc_samples(&sensor.source, sensor.n_glass, opts.sample_scale.max(1));
         let gain = gain_pattern(sensor, opts.optics_only);
         Renderer { sensor: sensor.clone(), opts, seed, disc, gain }
     }

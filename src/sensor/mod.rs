@@ -89,8 +89,9 @@ impl Default for Field {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Slits {
-    /// Each slit's own width [m]. Assumption: 100 um, the width quoted for the SS-411 class
-    /// in the geometric-optics study (`../shared/README.md`); the renderer issue tunes it.
+    /// Each slit's own width [m]. Assumption: 140 um, chosen so the renderer's noise-free peaks
+    /// have a Gaussian-fit sigma of 1.15 px at the boresight (the thesis' NLSQ width); a 100 um
+    /// slit gives 0.84 px (docs/render.md, `examples/width_study.rs`).
     pub width: f64,
     /// Each slit's length [m]. Assumption: long enough that its ends never reach the array.
     pub length: f64,
@@ -98,7 +99,7 @@ pub struct Slits {
 
 impl Default for Slits {
     fn default() -> Self {
-        Slits { width: 100e-6, length: 12e-3 }
+        Slits { width: 140e-6, length: 12e-3 }
     }
 }
 
