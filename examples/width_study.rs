@@ -35,7 +35,13 @@ fn main() {
                 let sw: f64 = frame[lo..=hi].iter().sum();
                 let cen = (lo..=hi).map(|i| i as f64 * frame[i]).sum::<f64>() / sw;
                 let g = fit_gaussian(&frame, lo, hi, false).unwrap();
-                println!("{zeta:5.1} {az:5.0} {} {mk:8.3} {:+.4} {:+.4} {:.3}", suncal::sensor::PEAK_NAMES[k], cen - mk, g.centre - mk, g.sigma);
+                println!(
+                    "{zeta:5.1} {az:5.0} {} {mk:8.3} {:+.4} {:+.4} {:.3}",
+                    suncal::sensor::PEAK_NAMES[k],
+                    cen - mk,
+                    g.centre - mk,
+                    g.sigma
+                );
             }
         }
     }

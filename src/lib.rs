@@ -13,8 +13,11 @@ pub mod fieldpoints;
 pub mod gpu;
 pub mod io;
 pub mod mounting;
+pub mod peakfit;
 pub mod philox;
 pub mod render;
 pub mod sensor;
 
 pub use sensor::Sensor;
+pub mod ekf;
+pub mod plot;

@@ -125,7 +125,8 @@ impl BoresightMounting {
 
 /// Physical range of the mounting parameters, as (key, reason).
 pub fn validate(m: &LabMounting) -> Result<(), (String, String)> {
-    let named = [("mounting.eta1", m.eta1), ("mounting.eta2", m.eta2), ("mounting.r1_y", m.r1_y), ("mounting.r1_z", m.r1_z)];
+    let named =
+        [("mounting.eta1", m.eta1), ("mounting.eta2", m.eta2), ("mounting.r1_y", m.r1_y), ("mounting.r1_z", m.r1_z)];
     for (k, v) in named.into_iter().chain(m.r2.iter().map(|&v| ("mounting.r2", v))) {
         if !v.is_finite() {
             return Err((k.into(), format!("{v} is not finite")));

@@ -26,7 +26,7 @@ pub fn fit_gaussian(frame: &[f64], lo: usize, hi: usize, with_background: bool) 
     // Moments give the start: centroid and second moment above the background.
     let w: Vec<f64> = ys.iter().map(|y| (y - bg0).max(0.0)).collect();
     let sw: f64 = w.iter().sum();
-    if !(sw > 0.0) {
+    if sw.is_nan() || sw <= 0.0 {
         return None;
     }
     let c0 = ks.iter().zip(&w).map(|(k, w)| k * w).sum::<f64>() / sw;
@@ -113,10 +113,11 @@ fn solve(m: &[[f64; 4]; 4], b: &[f64; 4], n: usize) -> Option<[f64; 4]> {
         }
         a.swap(col, piv);
         x.swap(col, piv);
+        let pivot_row = a[col];
         for r in col + 1..n {
-            let f = a[r][col] / a[col][col];
-            for c in col..n {
-                a[r][c] -= f * a[col][c];
+            let f = a[r][col] / pivot_row[col];
+            for (arc, &pc) in a[r].iter_mut().zip(&pivot_row).take(n).skip(col) {
+                *arc -= f * pc;
             }
             x[r] -= f * x[col];
         }
@@ -135,7 +136,8 @@ mod tests {
     #[test]
     fn recovers_a_sampled_gaussian_exactly() {
         for (c, s) in [(20.3, 1.15), (20.0, 0.8), (19.7, 2.5)] {
-            let f: Vec<f64> = (0..40).map(|k| 1000.0 * (-((k as f64 - c) as f64).powi(2) / (2.0 * s * s)).exp() + 7.0).collect();
+            let f: Vec<f64> =
+                (0..40).map(|k| 1000.0 * (-(k as f64 - c).powi(2) / (2.0 * s * s)).exp() + 7.0).collect();
             let g = fit_gaussian(&f, 12, 28, true).unwrap();
             assert!((g.centre - c).abs() < 1e-8 && (g.sigma - s).abs() < 1e-8, "{g:?}");
             assert!((g.amplitude - 1000.0).abs() < 1e-5 && (g.background - 7.0).abs() < 1e-5);

@@ -34,7 +34,8 @@ fn stdout(out: &Output) -> String {
 
 #[test]
 fn fieldpoints_forward_inverse_round_trip_through_pipes() {
-    let pts = stdout(&suncal(&["fieldpoints", "--points", "200", "--annuli", "6", "--fov-deg", "70", "--out", "-"], None));
+    let pts =
+        stdout(&suncal(&["fieldpoints", "--points", "200", "--annuli", "6", "--fov-deg", "70", "--out", "-"], None));
     let mut lines = pts.lines();
     assert_eq!(lines.next(), Some("id,s0x,s0y,s0z,zeta_deg,azimuth_deg"));
     assert_eq!(pts.lines().count(), 201);
@@ -85,9 +86,21 @@ fn bad_input_is_one_clean_line() {
     fails_cleanly(&fwd, Some("id,s0x,s0y,s0z\nx,0,0,1\n"), "column `id`");
     fails_cleanly(&["forward", "--sun", "/nonexistent/sun.csv", "--out", "-"], None, "/nonexistent/sun.csv");
     fails_cleanly(&["inverse", "--peaks", "-", "--out", "-"], Some("id,m_x1,m_x2,m_y1\n"), "missing column `m_y2`");
-    fails_cleanly(&["fieldpoints", "--points", "0", "--annuli", "3", "--fov-deg", "70", "--out", "-"], None, "--points");
-    fails_cleanly(&["fieldpoints", "--points", "10", "--annuli", "3", "--fov-deg", "95", "--out", "-"], None, "--fov-deg");
-    fails_cleanly(&["forward", "--sun", "-", "--out", "/nonexistent/dir/out.csv"], Some("id,s0x,s0y,s0z\n0,0,0,1\n"), "/nonexistent/dir/out.csv");
+    fails_cleanly(
+        &["fieldpoints", "--points", "0", "--annuli", "3", "--fov-deg", "70", "--out", "-"],
+        None,
+        "--points",
+    );
+    fails_cleanly(
+        &["fieldpoints", "--points", "10", "--annuli", "3", "--fov-deg", "95", "--out", "-"],
+        None,
+        "--fov-deg",
+    );
+    fails_cleanly(
+        &["forward", "--sun", "-", "--out", "/nonexistent/dir/out.csv"],
+        Some("id,s0x,s0y,s0z\n0,0,0,1\n"),
+        "/nonexistent/dir/out.csv",
+    );
 }
 
 #[test]

@@ -89,7 +89,10 @@ mod tests {
             let var = s2 / n as f64 - mean * mean;
             let l = lambda as f64;
             // 5 standard errors of the mean and of the variance.
-            assert!((mean - l).abs() < 5.0 * (l / n as f64).sqrt() + 0.5 / 12f64.sqrt() / 100.0, "lambda {l}: mean {mean}");
+            assert!(
+                (mean - l).abs() < 5.0 * (l / n as f64).sqrt() + 0.5 / 12f64.sqrt() / 100.0,
+                "lambda {l}: mean {mean}"
+            );
             let se_var = l * (2.0 / n as f64).sqrt() * (1.0 + 1.0 / (2.0 * l)).sqrt();
             assert!((var - l).abs() < 5.0 * se_var + 1.0 / 12.0, "lambda {l}: var {var}");
         }

@@ -148,7 +148,7 @@ pub fn pixel_centre(p: &OpticsParams, m: u32) -> ([f32; 2], f32) {
 /// stray background), before gain pattern, dark charge and noise.
 pub fn render_pixel(p: &OpticsParams, disc: &[DiscSample], sun: [f32; 4], m: u32) -> f32 {
     let n = (sun[0] * sun[0] + sun[1] * sun[1] + sun[2] * sun[2]).sqrt();
-    if !(n > 0.0) || sun[2] <= 0.0 {
+    if n.is_nan() || n <= 0.0 || sun[2] <= 0.0 {
         return 0.0;
     }
     let s = [sun[0] / n, sun[1] / n, sun[2] / n];
@@ -218,7 +218,12 @@ mod tests {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
         for _ in 0..20 {
             let rect = square([0.1, -0.2], 0.7, rng.random_range(0.0..1.5));
-            let b = [rng.random_range(-1.0..0.3), rng.random_range(0.3..1.0), rng.random_range(-1.0..0.0), rng.random_range(0.0..1.0)];
+            let b = [
+                rng.random_range(-1.0..0.3),
+                rng.random_range(0.3..1.0),
+                rng.random_range(-1.0..0.0),
+                rng.random_range(0.0..1.0),
+            ];
             let exact = clip_area(&rect, b);
             // Grid quadrature of the intersection's indicator.
             let n = 600;

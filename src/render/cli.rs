@@ -79,7 +79,11 @@ pub fn render(args: &RenderArgs) -> Result<()> {
     if args.png && n > 65_535 {
         bail!("--png writes one image row per frame: at most 65535 frames ({n} requested)");
     }
-    let opts = RenderOptions { noise: args.noise == OnOff::On, optics_only: args.optics_only, sample_scale: args.sample_scale };
+    let opts = RenderOptions {
+        noise: args.noise == OnOff::On,
+        optics_only: args.optics_only,
+        sample_scale: args.sample_scale,
+    };
     let renderer = Renderer::new(&sensor, opts, args.seed);
     let engine = resolve_engine(args.backend)?;
     let frames: Vec<FrameSpec> = (0..n).map(|i| FrameSpec { id: i as u32, s0: points[i / args.repeats].s0 }).collect();
@@ -114,13 +118,32 @@ pub fn render(args: &RenderArgs) -> Result<()> {
     let text = serde_json::to_string_pretty(&manifest)?;
     std::fs::write(dir.file("manifest.json"), text).context("manifest.json: cannot write")?;
     dir.commit()?;
-    eprintln!("suncal: rendered {n} frames into {} in {:.2} s ({})", args.out.display(), t0.elapsed().as_secs_f64(), engine.name());
+    eprintln!(
+        "suncal: rendered {n} frames into {} in {:.2} s ({})",
+        args.out.display(),
+        t0.elapsed().as_secs_f64(),
+        engine.name()
+    );
     Ok(())
 }
 
 fn write_truth(dir: &DatasetDir, sensor: &Sensor, points: &[Point], repeats: usize) -> Result<()> {
     let lab = points.iter().any(|p| p.command.is_some());
-    let mut header = vec!["id", "s0x", "s0y", "s0z", "zeta_deg", "azimuth_deg", "m_x1", "m_x2", "m_y1", "m_y2", "peaks", "status", "point"];
+    let mut header = vec![
+        "id",
+        "s0x",
+        "s0y",
+        "s0z",
+        "zeta_deg",
+        "azimuth_deg",
+        "m_x1",
+        "m_x2",
+        "m_y1",
+        "m_y2",
+        "peaks",
+        "status",
+        "point",
+    ];
     if lab {
         header.extend(["a1_deg", "a2_deg", "a3_deg"]);
     }

@@ -84,7 +84,10 @@ impl NpyWriter {
     pub fn finish(mut self) -> Result<(), IoError> {
         let file = self.path.display().to_string();
         if self.remaining != 0 {
-            return Err(IoError::Csv { file, message: format!("{} elements short of the header's shape", self.remaining) });
+            return Err(IoError::Csv {
+                file,
+                message: format!("{} elements short of the header's shape", self.remaining),
+            });
         }
         self.out.flush().map_err(|source| IoError::Io { file: file.clone(), source })?;
         self.out.get_ref().sync_all().map_err(|source| IoError::Io { file, source })
@@ -105,7 +108,9 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     let file = path.display().to_string();
     let bad = |m: &str| IoError::Csv { file: file.clone(), message: m.to_string() };
     let mut bytes = Vec::new();
-    File::open(path).and_then(|mut f| f.read_to_end(&mut bytes)).map_err(|source| IoError::Io { file: file.clone(), source })?;
+    File::open(path)
+        .and_then(|mut f| f.read_to_end(&mut bytes))
+        .map_err(|source| IoError::Io { file: file.clone(), source })?;
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(bad("not an .npy file (bad magic)"));
     }
@@ -143,7 +148,8 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
 fn parse_shape(header: &str) -> Option<(usize, usize)> {
     let s = &header[header.find("'shape':")? + 8..];
     let inner = &s[s.find('(')? + 1..s.find(')')?];
-    let dims: Vec<usize> = inner.split(',').map(str::trim).filter(|t| !t.is_empty()).map(|t| t.parse().ok()).collect::<Option<_>>()?;
+    let dims: Vec<usize> =
+        inner.split(',').map(str::trim).filter(|t| !t.is_empty()).map(|t| t.parse().ok()).collect::<Option<_>>()?;
     match dims[..] {
         [r, c] => Some((r, c)),
         _ => None,
@@ -163,7 +169,8 @@ impl DatasetDir {
     pub fn create(target: &Path, force: bool) -> Result<DatasetDir, IoError> {
         let name = target.display().to_string();
         if target.exists() && !force {
-            let e = std::io::Error::new(std::io::ErrorKind::AlreadyExists, "already exists (use --force to replace it)");
+            let e =
+                std::io::Error::new(std::io::ErrorKind::AlreadyExists, "already exists (use --force to replace it)");
             return Err(IoError::Io { file: name, source: e });
         }
         let tmp = crate::io::temp_name(target);

@@ -153,8 +153,9 @@ pub fn validate(s: &Source, d: &Detector) -> Result<(), (String, String)> {
     Ok(())
 }
 
-/// Largest disc sample table a dispatch accepts (the shader's workgroup array).
-pub const MAX_DISC_SAMPLES: u32 = 1024;
+/// Largest disc sample table a dispatch accepts: the shader keeps it in workgroup memory
+/// (16 bytes a sample within the 16352 bytes of downlevel limits).
+pub const MAX_DISC_SAMPLES: u32 = 1000;
 
 /// What to render: the physical switches of one run.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -388,8 +389,17 @@ pub fn n_bk7(um: f64) -> f64 {
 /// Relative quantum efficiency of a TSL1401-class silicon photodiode (normalised to 1 at 800 nm;
 /// assumption: a typical front-illuminated silicon curve, zero outside 350–1100 nm).
 pub fn silicon_qe(nm: f64) -> f64 {
-    const T: [(f64, f64); 9] =
-        [(350.0, 0.0), (400.0, 0.30), (500.0, 0.55), (600.0, 0.75), (700.0, 0.90), (800.0, 1.0), (900.0, 0.85), (1000.0, 0.45), (1100.0, 0.0)];
+    const T: [(f64, f64); 9] = [
+        (350.0, 0.0),
+        (400.0, 0.30),
+        (500.0, 0.55),
+        (600.0, 0.75),
+        (700.0, 0.90),
+        (800.0, 1.0),
+        (900.0, 0.85),
+        (1000.0, 0.45),
+        (1100.0, 0.0),
+    ];
     if nm <= T[0].0 || nm >= T[8].0 {
         return 0.0;
     }

@@ -78,8 +78,9 @@ pub fn render_dataset(
     mut png_rows: Option<&mut Vec<u16>>,
 ) -> Result<u64> {
     let px = renderer.sensor.pixels as usize;
-    let full = ((1u32 << renderer.sensor.detector.adc_bits) - 1) as u32;
-    let mut counts_w = if ideal_only { None } else { Some(NpyWriter::create(&dir.file("frames.npy"), Dtype::U16, frames.len(), px)?) };
+    let full = (1u32 << renderer.sensor.detector.adc_bits) - 1;
+    let mut counts_w =
+        if ideal_only { None } else { Some(NpyWriter::create(&dir.file("frames.npy"), Dtype::U16, frames.len(), px)?) };
     let mut ideal_w = NpyWriter::create(&dir.file("frames_ideal.npy"), Dtype::F32, frames.len(), px)?;
     let bar = crate::cli::progress(frames.len() as u64, "rendering");
     let mut saturated = 0u64;

@@ -121,11 +121,8 @@ impl Sensor {
     /// and its pixel m sits `gap_long` further along u (docs/geometry.md, "transverse gap").
     pub fn crossing(&self, peak: usize, c: f64, chip: u8) -> f64 {
         let (s, co) = self.psi.sin_cos();
-        let (rho, along, shift) = if peak < 2 {
-            (self.rho_x, co, -self.gap_trans * s)
-        } else {
-            (self.rho_y, s, self.gap_trans * co)
-        };
+        let (rho, along, shift) =
+            if peak < 2 { (self.rho_x, co, -self.gap_trans * s) } else { (self.rho_y, s, self.gap_trans * co) };
         if chip == 1 {
             (c - rho) / (self.pixel_pitch * along)
         } else {

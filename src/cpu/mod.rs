@@ -1,0 +1,5 @@
+//! CPU twins of the WGSL shaders, one file per shader stage, same names and binding order.
+
+pub mod detector;
+pub mod forward;
+pub mod render;

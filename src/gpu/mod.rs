@@ -1,0 +1,244 @@
+//! wgpu device selection and compute pipelines.
+//!
+//! [`Gpu::new`] picks a hardware adapter (discrete, integrated or virtual GPU) first and a
+//! software one (lavapipe, llvmpipe) only when no hardware adapter exists. Each pipeline has a
+//! CPU twin under [`crate::cpu`] with the same name and binding order. Every `shaders/*.wgsl` is
+//! parsed and validated with naga by `build.rs`, so a shader error fails the build.
+
+pub mod forward;
+
+use std::sync::{Arc, Mutex};
+use thiserror::Error;
+
+/// Everything that can go wrong between asking for a GPU and reading results back.
+#[derive(Debug, Error)]
+pub enum GpuError {
+    /// No usable adapter (hardware or software) was found.
+    #[error("no GPU adapter: {0}")]
+    NoAdapter(String),
+    /// The adapter refused to create a device.
+    #[error("cannot create a device on {adapter}: {source}")]
+    RequestDevice { adapter: String, source: wgpu::RequestDeviceError },
+    /// wgpu reported a validation, out-of-memory or internal error.
+    #[error("wgpu error in {context}: {message}")]
+    Wgpu { context: &'static str, message: String },
+    /// Mapping a buffer for readback failed.
+    #[error("buffer readback failed: {0}")]
+    Map(String),
+    /// Waiting for the device failed (timeout or lost device).
+    #[error("waiting for the GPU failed: {0}")]
+    Poll(#[from] wgpu::PollError),
+}
+
+/// A wgpu device and queue on the chosen adapter, plus lazily built pipelines.
+pub struct Gpu {
+    /// The adapter the device was created on.
+    pub adapter: wgpu::Adapter,
+    /// The logical device.
+    pub device: wgpu::Device,
+    /// Its queue.
+    pub queue: wgpu::Queue,
+    /// Adapter name, type, backend and driver.
+    pub info: wgpu::AdapterInfo,
+    forward: Mutex<Option<Arc<forward::ForwardKernel>>>,
+}
+
+impl std::fmt::Debug for Gpu {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Gpu").field("info", &self.info).finish_non_exhaustive()
+    }
+}
+
+/// Rank of an adapter type: lower is preferred; `None` is never used.
+fn type_rank(t: wgpu::DeviceType) -> Option<u8> {
+    match t {
+        wgpu::DeviceType::DiscreteGpu => Some(0),
+        wgpu::DeviceType::IntegratedGpu => Some(1),
+        wgpu::DeviceType::VirtualGpu => Some(2),
+        wgpu::DeviceType::Cpu => Some(3),
+        wgpu::DeviceType::Other => None,
+    }
+}
+
+/// Rank of a backend among adapters of the same type: native APIs before GL.
+fn backend_rank(b: wgpu::Backend) -> u8 {
+    match b {
+        wgpu::Backend::Vulkan | wgpu::Backend::Metal | wgpu::Backend::Dx12 => 0,
+        _ => 1,
+    }
+}
+
+/// One-line description of an adapter: `name (type, backend)`.
+pub fn describe(info: &wgpu::AdapterInfo) -> String {
+    format!("{} ({:?}, {})", info.name, info.device_type, info.backend)
+}
+
+impl Gpu {
+    /// Pick the best adapter (hardware first, then CPU-type) and create a device on it.
+    /// Honours `WGPU_BACKEND` (e.g. `vulkan`, `gl`) to restrict the backends searched.
+    pub fn new() -> Result<Gpu, GpuError> {
+        let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        let backends = desc.backends;
+        let instance = wgpu::Instance::new(desc);
+        let adapters = pollster::block_on(instance.enumerate_adapters(backends));
+        let seen: Vec<String> = adapters.iter().map(|a| describe(&a.get_info())).collect();
+        let best = adapters
+            .into_iter()
+            .filter_map(|a| {
+                let info = a.get_info();
+                type_rank(info.device_type).map(|r| ((r, backend_rank(info.backend)), a))
+            })
+            .min_by_key(|(rank, _)| *rank);
+        let Some((_, adapter)) = best else {
+            let reason = if seen.is_empty() {
+                format!("none found on backends {backends:?}")
+            } else {
+                format!("only unusable adapters: {}", seen.join(", "))
+            };
+            return Err(GpuError::NoAdapter(reason));
+        };
+        Gpu::from_adapter(adapter)
+    }
+
+    /// Create a device on `adapter` with WebGPU's downlevel limits (ample for these kernels).
+    pub fn from_adapter(adapter: wgpu::Adapter) -> Result<Gpu, GpuError> {
+        let info = adapter.get_info();
+        let desc = wgpu::DeviceDescriptor {
+            label: Some("suncal"),
+            required_limits: wgpu::Limits::downlevel_defaults(),
+            ..Default::default()
+        };
+        let (device, queue) = pollster::block_on(adapter.request_device(&desc))
+            .map_err(|source| GpuError::RequestDevice { adapter: describe(&info), source })?;
+        // Errors outside an error scope would otherwise panic inside wgpu.
+        device.on_uncaptured_error(Arc::new(|e| eprintln!("suncal: uncaptured wgpu error: {e}")));
+        Ok(Gpu { adapter, device, queue, info, forward: Mutex::new(None) })
+    }
+
+    /// One-line description of the adapter in use.
+    pub fn describe(&self) -> String {
+        describe(&self.info)
+    }
+
+    /// True for a software (CPU-type) adapter such as lavapipe.
+    pub fn is_software(&self) -> bool {
+        self.info.device_type == wgpu::DeviceType::Cpu
+    }
+
+    /// The forward-model pipeline, built on first use and shared afterwards.
+    pub fn forward_kernel(&self) -> Result<Arc<forward::ForwardKernel>, GpuError> {
+        let mut slot = self.forward.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(k) = slot.as_ref() {
+            return Ok(Arc::clone(k));
+        }
+        let k = Arc::new(forward::ForwardKernel::new(self)?);
+        *slot = Some(Arc::clone(&k));
+        Ok(k)
+    }
+
+    /// Run `f` inside validation, out-of-memory and internal error scopes; any captured error
+    /// becomes [`GpuError::Wgpu`] tagged with `context`.
+    pub fn scoped<T>(&self, context: &'static str, f: impl FnOnce() -> T) -> Result<T, GpuError> {
+        let internal = self.device.push_error_scope(wgpu::ErrorFilter::Internal);
+        let oom = self.device.push_error_scope(wgpu::ErrorFilter::OutOfMemory);
+        let validation = self.device.push_error_scope(wgpu::ErrorFilter::Validation);
+        let value = f();
+        let errors =
+            [pollster::block_on(validation.pop()), pollster::block_on(oom.pop()), pollster::block_on(internal.pop())];
+        match errors.into_iter().flatten().next() {
+            Some(e) => Err(GpuError::Wgpu { context, message: e.to_string() }),
+            None => Ok(value),
+        }
+    }
+}
+
+/// Test helper: a [`Gpu`], or `None` after printing
+/// `no GPU adapter, skipping <name>: <reason>`.
+///
+/// # Panics
+/// When the environment sets `SUNCAL_REQUIRE_GPU=1` (CI does) and no GPU can be created.
+pub fn gpu_or_skip(test_name: &str) -> Option<Gpu> {
+    match Gpu::new() {
+        Ok(gpu) => {
+            eprintln!("{test_name}: using {}", gpu.describe());
+            Some(gpu)
+        }
+        Err(e) => {
+            if std::env::var("SUNCAL_REQUIRE_GPU").is_ok_and(|v| v == "1") {
+                panic!("SUNCAL_REQUIRE_GPU=1 but {test_name} found no GPU: {e}");
+            }
+            let reason = match e {
+                GpuError::NoAdapter(reason) => reason,
+                other => other.to_string(),
+            };
+            eprintln!("no GPU adapter, skipping {test_name}: {reason}");
+            None
+        }
+    }
+}
+
+/// Which engine runs a batch kernel, as chosen on the command line.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
+pub enum Backend {
+    /// A hardware GPU when there is one, else the CPU twin (a software adapter is not used).
+    #[default]
+    Auto,
+    /// A GPU adapter, software (lavapipe) if no hardware one exists; an error if none.
+    Gpu,
+    /// The CPU twin (f64 model, rayon).
+    Cpu,
+}
+
+/// A resolved [`Backend`]: the engine that will actually run.
+// One per run, never stored in bulk: boxing the Gpu would buy nothing.
+#[allow(clippy::large_enum_variant)]
+#[derive(Debug)]
+pub enum Engine {
+    /// The GPU path.
+    Gpu(Gpu),
+    /// The CPU twin.
+    Cpu,
+}
+
+impl Engine {
+    /// `"gpu"` or `"cpu"`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Engine::Gpu(_) => "gpu",
+            Engine::Cpu => "cpu",
+        }
+    }
+}
+
+impl Backend {
+    /// Resolve to an [`Engine`] and say on stderr which one is used and why.
+    pub fn resolve(self) -> Result<Engine, GpuError> {
+        let engine = match self {
+            Backend::Cpu => {
+                eprintln!("suncal: backend cpu (requested)");
+                Engine::Cpu
+            }
+            Backend::Gpu => {
+                let gpu = Gpu::new()?;
+                eprintln!("suncal: backend gpu: {}", gpu.describe());
+                Engine::Gpu(gpu)
+            }
+            Backend::Auto => match Gpu::new() {
+                Ok(gpu) if !gpu.is_software() => {
+                    eprintln!("suncal: backend gpu (auto): {}", gpu.describe());
+                    Engine::Gpu(gpu)
+                }
+                Ok(gpu) => {
+                    let what = gpu.describe();
+                    eprintln!("suncal: backend cpu (auto: only a software adapter, {what})");
+                    Engine::Cpu
+                }
+                Err(e) => {
+                    eprintln!("suncal: backend cpu (auto: {e})");
+                    Engine::Cpu
+                }
+            },
+        };
+        Ok(engine)
+    }
+}

@@ -1,0 +1,295 @@
+//! Small PNG plotting helpers shared by every stage (EKF traces, FOV error maps, width curves,
+//! precision curves). Built on plotters' bitmap backend with the embedded DejaVu Sans font
+//! (`assets/fonts/DejaVuSans.ttf`, registered once as `"sans-serif"`), so plots render the
+//! same on any machine without system fonts.
+//!
+//! Every helper renders into memory and writes the PNG atomically ([`crate::io::AtomicFile`]:
+//! a temporary name in the same directory, then a rename), so a reader never sees half a plot.
+//! Non-finite points are dropped, as are non-positive values on a log axis; an empty plot
+//! (nothing left to draw) is an error, not a blank image.
+
+use crate::io::AtomicFile;
+use anyhow::{anyhow, bail, Context, Result};
+use plotters::prelude::*;
+use plotters::style::{register_font, FontStyle};
+use std::path::Path;
+use std::sync::Once;
+
+/// Default image size [px].
+pub const SIZE: (u32, u32) = (1000, 640);
+
+static FONT: Once = Once::new();
+
+/// Register the embedded font as `"sans-serif"` (idempotent, thread safe).
+pub fn ensure_font() {
+    FONT.call_once(|| {
+        let bytes: &'static [u8] = include_bytes!("../assets/fonts/DejaVuSans.ttf");
+        // The embedded file is a valid TrueType font; a failure here would be a packaging bug
+        // and is surfaced as missing text rather than a panic.
+        let _ = register_font("sans-serif", FontStyle::Normal, bytes);
+    });
+}
+
+/// Series colours: distinct, readable on white, in a fixed order.
+pub const PALETTE: [RGBColor; 8] = [
+    RGBColor(31, 119, 180),
+    RGBColor(214, 39, 40),
+    RGBColor(44, 160, 44),
+    RGBColor(255, 127, 14),
+    RGBColor(148, 103, 189),
+    RGBColor(23, 190, 207),
+    RGBColor(140, 86, 75),
+    RGBColor(127, 127, 127),
+];
+
+/// Value → colour on the viridis scale (matplotlib's default), `t` clamped to [0, 1].
+pub fn viridis(t: f64) -> RGBColor {
+    const STOPS: [(u8, u8, u8); 8] = [
+        (68, 1, 84),
+        (70, 50, 127),
+        (54, 92, 141),
+        (39, 127, 143),
+        (31, 162, 136),
+        (74, 194, 110),
+        (160, 219, 57),
+        (254, 232, 37),
+    ];
+    let t = if t.is_finite() { t.clamp(0.0, 1.0) } else { 0.0 };
+    let x = t * (STOPS.len() - 1) as f64;
+    let i = (x.floor() as usize).min(STOPS.len() - 2);
+    let f = x - i as f64;
+    let mix = |a: u8, b: u8| (a as f64 + f * (b as f64 - a as f64)).round() as u8;
+    let (a, b) = (STOPS[i], STOPS[i + 1]);
+    RGBColor(mix(a.0, b.0), mix(a.1, b.1), mix(a.2, b.2))
+}
+
+/// Axis range of finite values with a small margin; a degenerate range is widened.
+fn padded_range(values: impl Iterator<Item = f64>, log: bool) -> Option<(f64, f64)> {
+    let (mut lo, mut hi) = (f64::INFINITY, f64::NEG_INFINITY);
+    for v in values.filter(|v| v.is_finite() && (!log || *v > 0.0)) {
+        lo = lo.min(v);
+        hi = hi.max(v);
+    }
+    if lo > hi {
+        return None;
+    }
+    if log {
+        let (l, h) = (lo.log10(), hi.log10());
+        let pad = ((h - l) * 0.05).max(0.05);
+        return Some((10f64.powf(l - pad), 10f64.powf(h + pad)));
+    }
+    let span = hi - lo;
+    let pad = if span > 0.0 { 0.04 * span } else { lo.abs().max(1.0) * 0.05 };
+    Some((lo - pad, hi + pad))
+}
+
+/// Encode an RGB buffer as PNG and write it atomically to `path`.
+fn write_png(path: &Path, buf: &[u8], (w, h): (u32, u32)) -> Result<()> {
+    use image::ImageEncoder;
+    let name = path.to_string_lossy().into_owned();
+    let mut file = AtomicFile::create(&name)?;
+    image::codecs::png::PngEncoder::new(&mut file)
+        .write_image(buf, w, h, image::ExtendedColorType::Rgb8)
+        .with_context(|| format!("{name}: PNG encoding failed"))?;
+    file.commit()?;
+    Ok(())
+}
+
+/// Turn a plotters drawing error into one line.
+fn draw_err<E: std::fmt::Display>(path: &Path) -> impl Fn(E) -> anyhow::Error + '_ {
+    move |e| anyhow!("{}: drawing failed: {e}", path.display())
+}
+
+/// A line plot of one or more named series `(label, [(x, y)])`, linear or logarithmic y axis.
+///
+/// Series are drawn in [`PALETTE`] order with a legend. A series with an empty label has no
+/// legend entry and continues the previous series' colour (e.g. the second of a pair of bound
+/// lines). With `log_y`, points with `y <= 0` are dropped. Writes a PNG of [`SIZE`] atomically.
+pub fn line_plot(
+    path: impl AsRef<Path>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(&str, Vec<(f64, f64)>)],
+    log_y: bool,
+) -> Result<()> {
+    ensure_font();
+    let path = path.as_ref();
+    let keep = |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite() && (!log_y || y > 0.0);
+    let clean: Vec<(&str, Vec<(f64, f64)>)> =
+        series.iter().map(|(n, pts)| (*n, pts.iter().copied().filter(keep).collect())).collect();
+    let all = || clean.iter().flat_map(|(_, p)| p.iter());
+    let (Some(xr), Some(yr)) = (padded_range(all().map(|p| p.0), false), padded_range(all().map(|p| p.1), log_y))
+    else {
+        bail!("{}: nothing to plot (no finite points)", path.display());
+    };
+    let mut buf = vec![255u8; (SIZE.0 * SIZE.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, SIZE).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err(path))?;
+        let mut cb = ChartBuilder::on(&root);
+        cb.caption(title, ("sans-serif", 24)).margin(14).x_label_area_size(48).y_label_area_size(90);
+        if log_y {
+            let mut chart = cb.build_cartesian_2d(xr.0..xr.1, (yr.0..yr.1).log_scale()).map_err(draw_err(path))?;
+            chart
+                .configure_mesh()
+                .x_desc(x_label)
+                .y_desc(y_label)
+                .y_label_formatter(&|v| format!("{v:.0e}"))
+                .label_style(("sans-serif", 15))
+                .draw()
+                .map_err(draw_err(path))?;
+            draw_series_lines(&mut chart, &clean, path)?;
+        } else {
+            let mut chart = cb.build_cartesian_2d(xr.0..xr.1, yr.0..yr.1).map_err(draw_err(path))?;
+            let zero = 1e-9 * yr.0.abs().max(yr.1.abs());
+            chart
+                .configure_mesh()
+                .x_desc(x_label)
+                .y_desc(y_label)
+                .y_label_formatter(&|v| format_tick(if v.abs() < zero { 0.0 } else { *v }))
+                .label_style(("sans-serif", 15))
+                .draw()
+                .map_err(draw_err(path))?;
+            draw_series_lines(&mut chart, &clean, path)?;
+        }
+        root.present().map_err(draw_err(path))?;
+    }
+    write_png(path, &buf, SIZE)
+}
+
+/// Compact tick text: plain for ordinary magnitudes, exponent form for tiny or huge ones.
+fn format_tick(v: f64) -> String {
+    let a = v.abs();
+    if a != 0.0 && !(1e-2..1e4).contains(&a) {
+        format!("{v:.1e}")
+    } else {
+        format!("{v:.3}").trim_end_matches('0').trim_end_matches('.').to_string()
+    }
+}
+
+fn draw_series_lines<'a, DB, CT>(
+    chart: &mut ChartContext<'a, DB, CT>,
+    series: &[(&str, Vec<(f64, f64)>)],
+    path: &Path,
+) -> Result<()>
+where
+    DB: DrawingBackend + 'a,
+    CT: CoordTranslate<From = (f64, f64)>,
+{
+    let mut labelled = false;
+    let mut slot = 0usize;
+    for (i, (name, pts)) in series.iter().enumerate() {
+        if i > 0 && !name.is_empty() {
+            slot += 1;
+        }
+        let color = PALETTE[slot % PALETTE.len()];
+        let style = ShapeStyle { color: color.to_rgba(), filled: false, stroke_width: 2 };
+        let drawn = chart.draw_series(LineSeries::new(pts.iter().copied(), style)).map_err(draw_err(path))?;
+        if !name.is_empty() {
+            labelled = true;
+            drawn.label(*name).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], color.stroke_width(3)));
+        }
+    }
+    if labelled {
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.85))
+            .border_style(BLACK)
+            .label_font(("sans-serif", 15))
+            .position(SeriesLabelPosition::UpperRight)
+            .draw()
+            .map_err(draw_err(path))?;
+    }
+    Ok(())
+}
+
+/// A colour-coded scatter map: every `(x, y, value)` drawn as a filled dot whose colour is
+/// `value` on the viridis scale between the smallest and largest finite value (both printed in
+/// the caption with `value_label`, e.g. "error [rad]"). Used for field-of-view error maps
+/// (x, y = zeta cos(azimuth), zeta sin(azimuth) in degrees) and any other 2-D field.
+/// Writes a square PNG atomically; the axes share one scale so circles stay round.
+pub fn scatter_map(
+    path: impl AsRef<Path>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    value_label: &str,
+    points: &[(f64, f64, f64)],
+) -> Result<()> {
+    ensure_font();
+    let path = path.as_ref();
+    let pts: Vec<(f64, f64, f64)> =
+        points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite() && p.2.is_finite()).collect();
+    if pts.is_empty() {
+        bail!("{}: nothing to plot (no finite points)", path.display());
+    }
+    let (vmin, vmax) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.2), b.max(p.2)));
+    let half = pts.iter().map(|p| p.0.abs().max(p.1.abs())).fold(0.0, f64::max).max(1e-12) * 1.05;
+    let size = (820u32, 820u32);
+    let mut buf = vec![255u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err(path))?;
+        let caption = format!("{title} ({value_label}: {} .. {})", format_tick(vmin), format_tick(vmax));
+        let mut chart = ChartBuilder::on(&root)
+            .caption(caption, ("sans-serif", 20))
+            .margin(14)
+            .x_label_area_size(44)
+            .y_label_area_size(60)
+            .build_cartesian_2d(-half..half, -half..half)
+            .map_err(draw_err(path))?;
+        chart
+            .configure_mesh()
+            .x_desc(x_label)
+            .y_desc(y_label)
+            .label_style(("sans-serif", 15))
+            .draw()
+            .map_err(draw_err(path))?;
+        let span = if vmax > vmin { vmax - vmin } else { 1.0 };
+        let dots = pts.iter().map(|&(x, y, v)| Circle::new((x, y), 4, viridis((v - vmin) / span).filled()));
+        chart.draw_series(dots).map_err(draw_err(path))?;
+        root.present().map_err(draw_err(path))?;
+    }
+    write_png(path, &buf, size)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn viridis_ends_and_middle() {
+        assert_eq!(viridis(0.0), RGBColor(68, 1, 84));
+        assert_eq!(viridis(1.0), RGBColor(254, 232, 37));
+        assert_eq!(viridis(-3.0), viridis(0.0));
+        assert_eq!(viridis(f64::NAN), viridis(0.0));
+        // Half way between stop 3 and 4 (t = 3.5 / 7).
+        assert_eq!(viridis(0.5), RGBColor(35, 145, 140));
+    }
+
+    #[test]
+    fn ranges_drop_bad_values() {
+        let r = padded_range([1.0, f64::NAN, 3.0].into_iter(), false).unwrap();
+        assert!((r.0 - 0.92).abs() < 1e-12 && (r.1 - 3.08).abs() < 1e-12, "{r:?}");
+        let r = padded_range([-1.0, 0.0, 1e-3, 1e-1].into_iter(), true).unwrap();
+        assert!(r.0 < 1e-3 && r.0 > 5e-4 && r.1 > 1e-1 && r.1 < 2e-1, "{r:?}");
+        assert!(padded_range([f64::NAN].into_iter(), false).is_none());
+    }
+
+    #[test]
+    fn plots_write_valid_pngs_atomically() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("l.png");
+        let s = vec![("a", (0..50).map(|i| (i as f64, (i as f64 * 0.2).sin() + 1.5)).collect())];
+        line_plot(&p, "t", "x", "y", &s, true).unwrap();
+        let img = image::open(&p).unwrap();
+        assert_eq!((img.width(), img.height()), SIZE);
+        let m = dir.path().join("m.png");
+        scatter_map(&m, "map", "x", "y", "v", &[(0.0, 0.0, 1.0), (1.0, 1.0, 2.0)]).unwrap();
+        assert!(image::open(&m).is_ok());
+        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2, "temporary file left behind");
+        let e = line_plot(dir.path().join("e.png"), "t", "x", "y", &[("a", vec![(0.0, -1.0)])], true).unwrap_err();
+        assert!(e.to_string().contains("nothing to plot"), "{e}");
+    }
+}
