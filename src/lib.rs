@@ -7,6 +7,7 @@
 //! files in and out, [`cli`] the command line.
 
 pub mod bench;
+pub mod calibrate;
 pub mod cli;
 pub mod cpu;
 pub mod fieldpoints;

@@ -59,6 +59,10 @@ pub struct Sensor {
     /// How the sensor sits on the lab's rotary platform (eq 2.42).
     #[serde(default)]
     pub mounting: crate::mounting::LabMounting,
+    /// Alignment of the sensor frame to the truth frame of sun-vector sets:
+    /// `s_sensor = Rx(rx) Ry(ry) Rz(rz) s_truth` (zero: the frames coincide).
+    #[serde(default)]
+    pub boresight: crate::mounting::BoresightMounting,
     /// The light source (solar disc or lamp) as the renderer samples it.
     #[serde(default)]
     pub source: crate::render::Source,

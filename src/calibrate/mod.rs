@@ -1,0 +1,141 @@
+//! Vector-domain calibration (thesis §2.4.4, §3.3, Table 3.2): the sensor's geometric parameters
+//! and its mounting, fitted so that the inverse model maps measured peak positions onto the truth
+//! directions. The outer optimisation runs on the CPU through argmin (Nelder–Mead, as the thesis'
+//! fminsearch, or Gauss–Newton on the angular-error components); standard errors and correlations
+//! come from the Jacobian at the optimum. See docs/calibrate.md.
+
+pub mod params;
+pub mod solve;
+
+pub use params::{CalState, ParamSpec, PARAMS};
+pub use solve::{calibrate, CalibrationResult, Cost, SolverKind};
+
+use crate::mounting::PlatformCommand;
+use crate::sensor::geometry::angle_between;
+
+/// What a frame's truth is: a sun vector in the truth frame, or a lab platform command.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Truth {
+    Sun([f64; 3]),
+    Platform(PlatformCommand),
+}
+
+/// One calibration observation: measured peak positions and the truth they belong to.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Observation {
+    pub id: u64,
+    /// `[m_x1, m_x2, m_y1, m_y2]` in pixels.
+    pub m: [f64; 4],
+    pub truth: Truth,
+}
+
+/// Residual used when the inverse model has no solution for a trial parameter set [rad per
+/// component]: large against any real error, finite so every solver keeps going.
+pub const NO_SOLUTION_PENALTY: f64 = 0.1;
+
+impl CalState {
+    /// The sun vector the sensor should see for `truth` under this state's mounting.
+    pub fn true_sun(&self, truth: &Truth) -> [f64; 3] {
+        match truth {
+            Truth::Sun(s) => self.boresight.apply(*s),
+            Truth::Platform(c) => self.sensor.mounting.sun_vector(*c),
+        }
+    }
+
+    /// Angular error of one observation (eq 2.40 as `atan2(|a×b|, a·b)`), `None` without solution.
+    pub fn angle_error(&self, o: &Observation) -> Option<f64> {
+        let est = self.sensor.inverse(o.m).ok()?;
+        Some(angle_between(self.true_sun(&o.truth), est))
+    }
+
+    /// The two components of the error rotation `s_true × s_est`, scaled to radians: a smooth
+    /// residual whose norm is the angular error (the least-squares form of eq 2.41).
+    ///
+    /// For sun-vector truth the error rotation is taken back into the truth frame and projected
+    /// on a basis fixed to the truth vector, so that rotations of the sensor (phi, boresight)
+    /// move the residual components the same way they move the angles.
+    pub fn residual(&self, o: &Observation) -> [f64; 2] {
+        let t = self.true_sun(&o.truth);
+        let Ok(e) = self.sensor.inverse(o.m) else { return [NO_SOLUTION_PENALTY; 2] };
+        let c = cross(t, e);
+        let s = norm(c);
+        let theta = s.atan2(dot(t, e));
+        let k = if s > 0.0 { theta / s } else { 1.0 };
+        let (c, anchor) = match o.truth {
+            Truth::Sun(st) => {
+                let back = self.boresight.rotation().transpose() * glam::DVec3::from_array(c);
+                (back.to_array(), st)
+            }
+            Truth::Platform(_) => (c, t),
+        };
+        let (e1, e2) = tangent_basis(anchor);
+        [k * dot(c, e1), k * dot(c, e2)]
+    }
+}
+
+/// Two unit vectors perpendicular to unit `t` and to each other.
+pub fn tangent_basis(t: [f64; 3]) -> ([f64; 3], [f64; 3]) {
+    let a = if t[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+    let e1 = cross(t, a);
+    let n = norm(e1);
+    let e1 = e1.map(|c| c / n);
+    (e1, cross(t, e1))
+}
+
+fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+fn dot(a: [f64; 3], b: [f64; 3]) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+fn norm(a: [f64; 3]) -> f64 {
+    dot(a, a).sqrt()
+}
+
+/// Error statistics of a set of angular errors [rad].
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ErrorStats {
+    pub count: usize,
+    pub failed: usize,
+    pub mean: f64,
+    pub rms: f64,
+    pub p95: f64,
+    pub max: f64,
+}
+
+/// Mean, RMS, 95th percentile and max of the observations' errors under `state`.
+pub fn error_stats(state: &CalState, obs: &[Observation]) -> ErrorStats {
+    let mut e: Vec<f64> = obs.iter().filter_map(|o| state.angle_error(o)).collect();
+    let failed = obs.len() - e.len();
+    e.sort_by(f64::total_cmp);
+    let n = e.len().max(1) as f64;
+    let mean = e.iter().sum::<f64>() / n;
+    let rms = (e.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
+    let p95 = e.get(((e.len() as f64 * 0.95).ceil() as usize).saturating_sub(1)).copied().unwrap_or(0.0);
+    ErrorStats { count: e.len(), failed, mean, rms, p95, max: e.last().copied().unwrap_or(0.0) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::sensor::geometry::sun_from_angles;
+    use crate::Sensor;
+
+    #[test]
+    fn residual_norm_is_the_angle() {
+        let state = CalState::new(Sensor::ss411());
+        let truth_sensor = {
+            let mut s = Sensor::ss411();
+            s.h = 4.05e-3;
+            s
+        };
+        for i in 0..20 {
+            let s0 = sun_from_angles(0.05 * i as f64, 0.4 * i as f64);
+            let m = truth_sensor.forward(s0).unwrap().positions();
+            let o = Observation { id: i, m, truth: Truth::Sun(s0) };
+            let r = state.residual(&o);
+            let a = state.angle_error(&o).unwrap();
+            assert!((r[0].hypot(r[1]) - a).abs() < 1e-15 + 1e-12 * a, "{r:?} {a}");
+        }
+    }
+}
