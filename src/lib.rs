@@ -16,6 +16,7 @@ pub mod io;
 pub mod mounting;
 pub mod peakfit;
 pub mod philox;
+pub mod precision;
 pub mod render;
 pub mod sensor;
 
