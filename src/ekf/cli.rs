@@ -36,7 +36,7 @@ pub struct EkfArgs {
     #[arg(long, default_value_t = 200.0)]
     pub duration: f64,
     /// Monte Carlo runs (seeds) per case.
-    #[arg(long, default_value_t = 20)]
+    #[arg(long, default_value_t = 50)]
     pub runs: usize,
     /// Base seed; run i uses a seed derived from it, so results are reproducible.
     #[arg(long)]
@@ -51,7 +51,7 @@ pub struct EkfArgs {
     /// Statistics use samples from this time on [s] (§5.4.1: 60 s).
     #[arg(long, default_value_t = 60.0)]
     pub settle: f64,
-    /// Override the sensor's noise sigma [deg].
+    /// Override the sensor's noise sigma [deg] (single case only).
     #[arg(long = "sigma-deg")]
     pub sigma_deg: Option<f64>,
     /// Filter process noise on the rates, Q_C [rad^2 s^-3].
@@ -76,7 +76,7 @@ pub struct EkfArgs {
     #[arg(long = "bias-scale", default_value_t = 1.0)]
     pub bias_scale: f64,
     /// Runs per case in the sensitivity sweep (--cases only).
-    #[arg(long = "sweep-runs", default_value_t = 8)]
+    #[arg(long = "sweep-runs", default_value_t = 16)]
     pub sweep_runs: usize,
     /// Skip the sensitivity sweep (--cases only).
     #[arg(long = "no-sweep")]

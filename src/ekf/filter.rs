@@ -122,7 +122,6 @@ impl Ekf {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::ekf::dynamics::state;
     use crate::ekf::observe::sun_observation;
 
     fn cfg() -> FilterConfig {
@@ -165,6 +164,5 @@ mod tests {
         h.normalise();
         assert!((g.x - h.x).norm() < 1e-15);
         assert!((g.p - h.p).norm() < 1e-9 * h.p.norm(), "{}", (g.p - h.p).norm());
-        let _ = state;
     }
 }

@@ -186,7 +186,7 @@ pub fn relative_noise(z: &[Vec3; 3], sigma: f64) -> (Mat3, Mat3) {
     let r: [Mat3; 3] = [0, 1, 2].map(|k| sun_noise_cov(&z[k], sigma));
     let (sa, sb, sab) = (skew(&a), skew(&b), skew(&(a + b)));
     let cov = sb * r[2] * sb.transpose() + sab * r[1] * sab.transpose() + sa * r[0] * sa.transpose();
-    (cov, -sb * r[2])
+    (0.5 * (cov + cov.transpose()), -sb * r[2])
 }
 
 /// The relative observation stacked on the sun-vector observation (eq 5.45):

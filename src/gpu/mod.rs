@@ -6,6 +6,7 @@
 //! parsed and validated with naga by `build.rs`, so a shader error fails the build.
 
 pub mod forward;
+pub mod render;
 
 use std::sync::{Arc, Mutex};
 use thiserror::Error;
@@ -41,6 +42,7 @@ pub struct Gpu {
     /// Adapter name, type, backend and driver.
     pub info: wgpu::AdapterInfo,
     forward: Mutex<Option<Arc<forward::ForwardKernel>>>,
+    render: Mutex<Option<Arc<render::RenderKernel>>>,
 }
 
 impl std::fmt::Debug for Gpu {
@@ -112,7 +114,7 @@ impl Gpu {
             .map_err(|source| GpuError::RequestDevice { adapter: describe(&info), source })?;
         // Errors outside an error scope would otherwise panic inside wgpu.
         device.on_uncaptured_error(Arc::new(|e| eprintln!("suncal: uncaptured wgpu error: {e}")));
-        Ok(Gpu { adapter, device, queue, info, forward: Mutex::new(None) })
+        Ok(Gpu { adapter, device, queue, info, forward: Mutex::new(None), render: Mutex::new(None) })
     }
 
     /// One-line description of the adapter in use.
@@ -132,6 +134,17 @@ impl Gpu {
             return Ok(Arc::clone(k));
         }
         let k = Arc::new(forward::ForwardKernel::new(self)?);
+        *slot = Some(Arc::clone(&k));
+        Ok(k)
+    }
+
+    /// The renderer's optics and detector pipelines, built on first use and shared afterwards.
+    pub fn render_kernel(&self) -> Result<Arc<render::RenderKernel>, GpuError> {
+        let mut slot = self.render.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(k) = slot.as_ref() {
+            return Ok(Arc::clone(k));
+        }
+        let k = Arc::new(render::RenderKernel::new(self)?);
         *slot = Some(Arc::clone(&k));
         Ok(k)
     }

@@ -52,7 +52,7 @@ impl Renderer {
     pub fn render(&self, engine: &Engine, first_id: u32, suns: &[[f64; 3]]) -> Result<Frames> {
         match engine {
             Engine::Cpu => Ok(self.render_cpu(first_id, suns)),
-            Engine::Gpu(_) => anyhow::bail!("the GPU renderer is not built yet; use --backend cpu"),
+            Engine::Gpu(gpu) => crate::gpu::render::render(gpu, self, first_id, suns),
         }
     }
 }
