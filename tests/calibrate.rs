@@ -140,3 +140,37 @@ fn unidentifiable_parameters_are_named() {
     let r = calibrate(&CalState::new(truth), &specs, &obs, Cost::SumSq, SolverKind::NelderMead, false).unwrap();
     assert!(r.warnings.iter().any(|w| w.contains("`d_x`")), "{:?}", r.warnings);
 }
+
+#[test]
+fn image_domain_recovers_geometry_from_noisy_frames() {
+    use suncal::calibrate::image::{calibrate_image, ImageObservation};
+    use suncal::render::run::Renderer;
+    use suncal::render::RenderOptions;
+    let truth = truth_sensor();
+    let pts = annulus_points(120, 5, 65f64.to_radians()).unwrap();
+    let suns: Vec<[f64; 3]> = pts.iter().map(|p| p.s0).collect();
+    let frames = Renderer::new(&truth, RenderOptions::default(), 21).render_cpu(0, &suns);
+    let px = truth.pixels as usize;
+    let obs: Vec<ImageObservation> = pts
+        .iter()
+        .enumerate()
+        .map(|(i, p)| ImageObservation {
+            id: i as u64,
+            truth: Truth::Sun(p.s0),
+            frame: frames.counts[i * px..(i + 1) * px].iter().map(|&c| c as f32).collect(),
+        })
+        .collect();
+    let check = sun_observations(&truth);
+    let specs = parse_params("rho_x,rho_y,h,gap_long").unwrap();
+    let mut start = truth.clone();
+    start.rho_x += 5e-5;
+    start.h -= 4e-5;
+    start.gap_long = 0.0;
+    let r = calibrate_image(&CalState::new(start), &specs, &obs, &check, &suncal::gpu::Engine::Cpu, false).unwrap();
+    let s = &r.state.sensor;
+    // Shot and read noise leave a scatter of the order of the reported standard errors.
+    for (k, (got, want)) in [(s.rho_x, truth.rho_x), (s.rho_y, truth.rho_y), (s.h, truth.h), (s.gap_long, truth.gap_long)].iter().enumerate() {
+        assert!((got - want).abs() < 5.0 * r.std_errors[k] + 1e-9, "{}: {got} vs {want} (se {})", specs[k].name, r.std_errors[k]);
+    }
+    assert!(r.after.mean < 0.05 * r.before.mean, "{:?} -> {:?}", r.before, r.after);
+}

@@ -93,12 +93,15 @@ impl Jacobian for Problem<'_> {
     type Param = DVector<f64>;
     type Jacobian = DMatrix<f64>;
     fn jacobian(&self, x: &Self::Param) -> Result<Self::Jacobian, Error> {
-        Ok(fd_jacobian(self, x))
+        Ok(fd_jacobian(&|v| self.residuals(v), x))
     }
 }
 
-/// Central-difference Jacobian of the residuals in scaled units.
-fn fd_jacobian(p: &Problem, x: &DVector<f64>) -> DMatrix<f64> {
+/// Residuals as a function of the scaled parameter vector.
+pub type ResidualFn<'a> = dyn Fn(&DVector<f64>) -> DVector<f64> + 'a;
+
+/// Central-difference Jacobian of the residuals in scaled units (step 1e-3 of each scale).
+pub fn fd_jacobian(f: &ResidualFn, x: &DVector<f64>) -> DMatrix<f64> {
     let n = x.len();
     let cols: Vec<DVector<f64>> = (0..n)
         .map(|k| {
@@ -106,14 +109,14 @@ fn fd_jacobian(p: &Problem, x: &DVector<f64>) -> DMatrix<f64> {
             let (mut a, mut b) = (x.clone(), x.clone());
             a[k] += h;
             b[k] -= h;
-            (p.residuals(&a) - p.residuals(&b)) / (2.0 * h)
+            (f(&a) - f(&b)) / (2.0 * h)
         })
         .collect();
     DMatrix::from_columns(&cols)
 }
 
 /// Progress on stderr: iteration, cost, best cost.
-struct Progress;
+pub(crate) struct Progress;
 
 impl<I: State> Observe<I> for Progress
 where
@@ -146,7 +149,7 @@ pub fn calibrate(
     };
     let state = start.with_scaled(specs, x.as_slice());
     let problem = Problem { base: start, specs, obs, cost };
-    let (std_errors, correlations, warnings) = statistics(&problem, &x);
+    let (std_errors, correlations, warnings) = statistics(specs, &|v| problem.residuals(v), &x);
     Ok(CalibrationResult {
         before: error_stats(start, obs),
         after: error_stats(&state, obs),
@@ -208,10 +211,10 @@ fn gauss_newton(problem: Problem, x0: DVector<f64>, progress: bool) -> anyhow::R
 
 /// Standard errors and correlations from the Jacobian (`cov = s² (JᵀJ)⁻¹`), and warnings for
 /// parameters the set cannot identify (a near-null direction of the column-normalised J).
-fn statistics(p: &Problem, x: &DVector<f64>) -> (Vec<f64>, Vec<Vec<f64>>, Vec<String>) {
+pub fn statistics(specs: &[ParamSpec], f: &ResidualFn, x: &DVector<f64>) -> (Vec<f64>, Vec<Vec<f64>>, Vec<String>) {
     let n = x.len();
-    let j = fd_jacobian(p, x);
-    let r = p.residuals(x);
+    let j = fd_jacobian(f, x);
+    let r = f(x);
     let dof = (r.len() as f64 - n as f64).max(1.0);
     let s2 = r.norm_squared() / dof;
     let mut warnings = Vec::new();
@@ -219,7 +222,7 @@ fn statistics(p: &Problem, x: &DVector<f64>) -> (Vec<f64>, Vec<Vec<f64>>, Vec<St
     let scale = norms.iter().cloned().fold(0.0, f64::max).max(1e-300);
     for (k, &c) in norms.iter().enumerate() {
         if c <= 1e-9 * scale {
-            warnings.push(format!("`{}` does not change the error at all: this set cannot identify it", p.specs[k].name));
+            warnings.push(format!("`{}` does not change the error at all: this set cannot identify it", specs[k].name));
         }
     }
     let mut jn = j.clone();
@@ -236,7 +239,7 @@ fn statistics(p: &Problem, x: &DVector<f64>) -> (Vec<f64>, Vec<Vec<f64>>, Vec<St
                 let row = vt.row(i);
                 let mut parts: Vec<(usize, f64)> = row.iter().map(|v| v.abs()).enumerate().collect();
                 parts.sort_by(|a, b| b.1.total_cmp(&a.1));
-                let names: Vec<&str> = parts.iter().take_while(|(_, w)| *w > 0.2).map(|(k, _)| p.specs[*k].name).collect();
+                let names: Vec<&str> = parts.iter().take_while(|(_, w)| *w > 0.2).map(|(k, _)| specs[*k].name).collect();
                 warnings.push(format!(
                     "{} are not separately identifiable by this set (condition {:.1e})",
                     names.join(" and "),
@@ -247,7 +250,7 @@ fn statistics(p: &Problem, x: &DVector<f64>) -> (Vec<f64>, Vec<Vec<f64>>, Vec<St
     }
     let jtj = j.transpose() * &j;
     let cov = jtj.clone().pseudo_inverse(1e-12 * jtj.norm()).unwrap_or_else(|_| DMatrix::from_element(n, n, f64::NAN)) * s2;
-    let std_errors: Vec<f64> = (0..n).map(|k| cov[(k, k)].max(0.0).sqrt() * p.specs[k].scale).collect();
+    let std_errors: Vec<f64> = (0..n).map(|k| cov[(k, k)].max(0.0).sqrt() * specs[k].scale).collect();
     let corr = (0..n)
         .map(|a| (0..n).map(|b| cov[(a, b)] / (cov[(a, a)] * cov[(b, b)]).sqrt()).map(|v| if v.is_finite() { v } else { 0.0 }).collect())
         .collect();

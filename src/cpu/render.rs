@@ -147,11 +147,25 @@ pub fn pixel_centre(p: &OpticsParams, m: u32) -> ([f32; 2], f32) {
 /// One invocation: the expected electrons of pixel `m` of frame `f` (direct light, ghost,
 /// stray background), before gain pattern, dark charge and noise.
 pub fn render_pixel(p: &OpticsParams, disc: &[DiscSample], sun: [f32; 4], m: u32) -> f32 {
+    match frame_rays(p, disc, sun) {
+        Some((s, rays)) => pixel_from_rays(p, s[2], &rays, m),
+        None => 0.0,
+    }
+}
+
+/// The shader's first phase, shared by a frame's pixels (its workgroup array): the unit sun
+/// and one ray per disc sample. `None` for a sun that is not in front of the sensor.
+pub fn frame_rays(p: &OpticsParams, disc: &[DiscSample], sun: [f32; 4]) -> Option<([f32; 3], Vec<Ray>)> {
     let n = (sun[0] * sun[0] + sun[1] * sun[1] + sun[2] * sun[2]).sqrt();
     if n.is_nan() || n <= 0.0 || sun[2] <= 0.0 {
-        return 0.0;
+        return None;
     }
     let s = [sun[0] / n, sun[1] / n, sun[2] / n];
+    Some((s, disc.iter().map(|&d| disc_ray(p, s, d)).collect()))
+}
+
+/// The shader's second phase: pixel `m` from the frame's rays (`sz` = the sun's cosine).
+pub fn pixel_from_rays(p: &OpticsParams, sz: f32, rays: &[Ray], m: u32) -> f32 {
     let (c, response) = pixel_centre(p, m);
     let (hl, hh) = (p.half_active_length, p.half_active_height);
     let (u, v) = ([p.cos_psi, p.sin_psi], [-p.sin_psi, p.cos_psi]);
@@ -159,8 +173,7 @@ pub fn render_pixel(p: &OpticsParams, disc: &[DiscSample], sun: [f32; 4], m: u32
         .map(|(a, b)| [a * hl * u[0] + b * hh * v[0], a * hl * u[1] + b * hh * v[1]]);
     let e = [hl * u[0].abs() + hh * v[0].abs(), hl * u[1].abs() + hh * v[1].abs()];
     let mut lit = 0.0f32;
-    for &d in disc {
-        let ray = disc_ray(p, s, d);
+    for &ray in rays {
         if ray.irradiance == 0.0 {
             continue;
         }
@@ -170,7 +183,7 @@ pub fn render_pixel(p: &OpticsParams, disc: &[DiscSample], sun: [f32; 4], m: u32
         }
     }
     let area = 4.0 * hl * hh;
-    let stray = p.stray_fraction * s[2] * stray_profile(m, p.pixels);
+    let stray = p.stray_fraction * sz * stray_profile(m, p.pixels);
     p.signal_e * response * (lit / area + stray)
 }
 
@@ -183,10 +196,13 @@ pub fn stray_profile(m: u32, pixels: u32) -> f32 {
 /// The stage over a batch: `out[f * pixels + m]`, rayon over frames.
 pub fn render_main(p: &OpticsParams, disc: &[DiscSample], suns: &[[f32; 4]], out: &mut [f32]) {
     let px = p.pixels as usize;
-    out.par_chunks_mut(px).zip(suns.par_iter()).for_each(|(frame, &sun)| {
-        for (m, v) in frame.iter_mut().enumerate() {
-            *v = render_pixel(p, disc, sun, m as u32);
+    out.par_chunks_mut(px).zip(suns.par_iter()).for_each(|(frame, &sun)| match frame_rays(p, disc, sun) {
+        Some((s, rays)) => {
+            for (m, v) in frame.iter_mut().enumerate() {
+                *v = pixel_from_rays(p, s[2], &rays, m as u32);
+            }
         }
+        None => frame.fill(0.0),
     });
 }
 

@@ -115,7 +115,7 @@ pub fn build_set(cfg: &PrecisionConfig, sensor: &Sensor) -> Result<PrecisionSet>
         truth.extend(std::iter::repeat_n(c, cfg.ring_points));
         group.extend(std::iter::repeat_n(Group::Control(j), cfg.ring_points));
     }
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(cfg.seed);
+    let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
     let wander = Normal::new(0.0, cfg.platform_sigma.max(0.0)).map_err(|e| anyhow::anyhow!("platform sigma: {e}"))?;
     let frames = truth
         .iter()

@@ -1,0 +1,154 @@
+//! Image-domain calibration (beyond the thesis): fit the sensor parameters directly to the raw
+//! frames, comparing each frame with the frame the renderer predicts for its truth direction.
+//!
+//! The prediction is the renderer's ideal frame (every deterministic effect, no noise); each
+//! frame's photometry (gain and offset) is fitted in closed form so the geometry alone is
+//! calibrated; residuals are weighted by the detector's noise model (shot + read + quantisation),
+//! so the least-squares fit is the maximum-likelihood one. Prediction runs on the chosen engine
+//! (GPU batch or CPU twins); per-frame sums are accumulated in f64 on the host.
+
+use super::params::{CalState, ParamSpec};
+use super::solve::{statistics, CalibrationResult};
+use super::{error_stats, Observation, Truth};
+use crate::gpu::Engine;
+use crate::render::run::Renderer;
+use crate::render::RenderOptions;
+use argmin::core::{Error, Executor, Jacobian, Operator, State};
+use argmin::solver::gaussnewton::GaussNewton;
+use nalgebra::{DMatrix, DVector};
+
+/// One raw frame [ADU] and its truth.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageObservation {
+    pub id: u64,
+    pub truth: Truth,
+    pub frame: Vec<f32>,
+}
+
+#[derive(Clone, Copy)]
+struct ImageProblem<'a> {
+    base: &'a CalState,
+    specs: &'a [ParamSpec],
+    obs: &'a [ImageObservation],
+    weights: &'a [f64],
+    engine: &'a Engine,
+}
+
+/// Per-pixel weights `1/sigma` from the observed counts and the detector model.
+pub fn noise_weights(state: &CalState, obs: &[ImageObservation]) -> Vec<f64> {
+    let d = &state.sensor.detector;
+    let g = d.e_per_adu;
+    obs.iter()
+        .flat_map(|o| o.frame.iter().map(move |&c| (c as f64 - d.bias_adu).max(0.0) / g + (d.read_noise_e / g).powi(2) + 1.0 / 12.0))
+        .map(|var| 1.0 / var.sqrt())
+        .collect()
+}
+
+impl ImageProblem<'_> {
+    fn residuals(&self, x: &DVector<f64>) -> DVector<f64> {
+        let px = self.base.sensor.pixels as usize;
+        let n = self.obs.len() * px;
+        let state = self.base.with_scaled(self.specs, x.as_slice());
+        if !state.is_valid() {
+            return DVector::from_element(n, 1e3);
+        }
+        let suns: Vec<[f64; 3]> = self.obs.iter().map(|o| state.true_sun(&o.truth)).collect();
+        let opts = RenderOptions { noise: false, optics_only: false, sample_scale: 1 };
+        let renderer = Renderer::new(&state.sensor, opts, 0);
+        let Ok(pred) = renderer.render(self.engine, 0, &suns) else { return DVector::from_element(n, 1e3) };
+        let mut r = Vec::with_capacity(n);
+        for (f, o) in self.obs.iter().enumerate() {
+            let p = &pred.ideal[f * px..(f + 1) * px];
+            let w = &self.weights[f * px..(f + 1) * px];
+            let (a, b) = affine_fit(p, &o.frame, w);
+            r.extend((0..px).map(|m| w[m] * (o.frame[m] as f64 - a * p[m] as f64 - b)));
+        }
+        DVector::from_vec(r)
+    }
+}
+
+/// Weighted least-squares `obs ≈ a pred + b` for one frame (closed form, f64 sums).
+pub fn affine_fit(pred: &[f32], obs: &[f32], w: &[f64]) -> (f64, f64) {
+    let (mut sw, mut sp, mut so, mut spp, mut spo) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for ((&p, &o), &wi) in pred.iter().zip(obs).zip(w) {
+        let (p, o, w2) = (p as f64, o as f64, wi * wi);
+        sw += w2;
+        sp += w2 * p;
+        so += w2 * o;
+        spp += w2 * p * p;
+        spo += w2 * p * o;
+    }
+    let det = sw * spp - sp * sp;
+    if det.abs() < 1e-12 * sw * spp.max(1e-300) {
+        return (0.0, so / sw.max(1e-300));
+    }
+    ((sw * spo - sp * so) / det, (spp * so - sp * spo) / det)
+}
+
+impl Operator for ImageProblem<'_> {
+    type Param = DVector<f64>;
+    type Output = DVector<f64>;
+    fn apply(&self, x: &Self::Param) -> Result<Self::Output, Error> {
+        Ok(self.residuals(x))
+    }
+}
+
+impl Jacobian for ImageProblem<'_> {
+    type Param = DVector<f64>;
+    type Jacobian = DMatrix<f64>;
+    fn jacobian(&self, x: &Self::Param) -> Result<Self::Jacobian, Error> {
+        Ok(super::solve::fd_jacobian(&|v| self.residuals(v), x))
+    }
+}
+
+/// Fit `specs` to raw frames by Gauss–Newton on the noise-weighted pixel residuals.
+/// `vector_check` (peak positions with the same truths) reports the angular errors before/after.
+pub fn calibrate_image(
+    start: &CalState,
+    specs: &[ParamSpec],
+    obs: &[ImageObservation],
+    vector_check: &[Observation],
+    engine: &Engine,
+    progress: bool,
+) -> anyhow::Result<CalibrationResult> {
+    if obs.is_empty() {
+        anyhow::bail!("no frames to calibrate against");
+    }
+    let weights = noise_weights(start, obs);
+    let problem = ImageProblem { base: start, specs, obs, weights: &weights, engine };
+    let x0 = DVector::from_vec(start.to_scaled(specs));
+    let solver: GaussNewton<f64> = GaussNewton::new().with_tolerance(1e-10)?;
+    let mut exec = Executor::new(problem, solver).configure(|s| s.param(x0).max_iters(25));
+    if progress {
+        exec = exec.add_observer(super::solve::Progress, argmin::core::observers::ObserverMode::Always);
+    }
+    let res = exec.run().map_err(|e| anyhow::anyhow!("image-domain Gauss–Newton failed: {e}"))?;
+    let st = res.state();
+    let x = st.get_best_param().cloned().unwrap_or_default();
+    let state = start.with_scaled(specs, x.as_slice());
+    let (std_errors, correlations, warnings) = statistics(specs, &|v| problem.residuals(v), &x);
+    Ok(CalibrationResult {
+        before: error_stats(start, vector_check),
+        after: error_stats(&state, vector_check),
+        state,
+        specs: specs.to_vec(),
+        iterations: st.get_iter(),
+        cost: st.get_best_cost(),
+        std_errors,
+        correlations,
+        warnings,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn affine_fit_is_exact_on_an_affine_frame() {
+        let pred: Vec<f32> = (0..50).map(|i| (i as f32 * 0.37).sin() * 100.0 + 120.0).collect();
+        let obs: Vec<f32> = pred.iter().map(|p| 1.7 * p + 40.0).collect();
+        let (a, b) = affine_fit(&pred, &obs, &vec![1.0; 50]);
+        assert!((a - 1.7).abs() < 1e-5 && (b - 40.0).abs() < 1e-3, "{a} {b}");
+    }
+}
