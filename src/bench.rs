@@ -2,7 +2,12 @@
 
 use crate::cpu::forward::forward as twin;
 use crate::gpu::forward::{pack_suns, ForwardJob, ForwardKernel, ForwardOut};
+use crate::cpu::detector::detector_pixel;
+use crate::cpu::render::render_pixel;
 use crate::gpu::Gpu;
+use crate::render::pack_suns as pack_render_suns;
+use crate::render::run::{Frames, Renderer};
+use crate::render::RenderOptions;
 use crate::sensor::geometry::sun_from_angles;
 use crate::Sensor;
 use std::fmt::Write;
@@ -132,6 +137,160 @@ fn bench_gpu(
     Ok(())
 }
 
+/// Peak resident set size of this process (`VmHWM` in /proc/self/status) in bytes, where the
+/// platform reports it.
+pub fn peak_rss_bytes() -> Option<u64> {
+    let status = std::fs::read_to_string("/proc/self/status").ok()?;
+    let line = status.lines().find(|l| l.starts_with("VmHWM:"))?;
+    let kib: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kib * 1024)
+}
+
+/// `"peak RSS 123.4 MiB"`, or a note that the platform does not report it.
+pub fn peak_rss_note() -> String {
+    match peak_rss_bytes() {
+        Some(b) => format!("peak RSS {:.1} MiB", b as f64 / (1024.0 * 1024.0)),
+        None => "peak RSS unavailable (no /proc/self/status)".into(),
+    }
+}
+
+fn frame_line(report: &mut String, what: &str, n: usize, t: Duration, base: Option<Duration>) {
+    let secs = t.as_secs_f64().max(1e-9);
+    let ratio = base.map_or(String::new(), |b| format!("{:>8.2}x", b.as_secs_f64() / secs));
+    let _ = writeln!(
+        report,
+        "  {what:<42} {:>10.3} ms {:>10.1} frames/s {:>9.3} ms/frame {ratio}",
+        secs * 1e3,
+        n as f64 / secs,
+        secs * 1e3 / n as f64
+    );
+}
+
+/// The simplest honest renderer: one thread, frame after frame, pixel after pixel through
+/// [`render_pixel`] and [`detector_pixel`]; returns the sum of the counts.
+fn render_scalar(r: &Renderer, suns: &[[f32; 4]]) -> u64 {
+    let (o, d) = r.params(0, suns.len());
+    let mut total = 0u64;
+    for (f, &sun) in suns.iter().enumerate() {
+        for m in 0..o.pixels {
+            let e = render_pixel(&o, &r.disc, sun, m);
+            total += detector_pixel(&d, r.gain[m as usize], e, f as u32, m).0 as u64;
+        }
+    }
+    total
+}
+
+/// Time the frame renderer (optics + detector, noise on, default quality) on `n` frames spread
+/// over the field of view: a single-thread scalar loop over the CPU twin's per-pixel functions,
+/// the CPU twin (rayon), and the GPU end to end (upload, both stages, readback) when an adapter
+/// exists; ratios are against the scalar loop. Then the cost per frame as
+/// `sample_scale` grows (1, 2, 3: 1x, 4x, 9x disc samples), on a quarter of the frames.
+/// Returns the report text.
+pub fn bench_render(n: usize) -> String {
+    let n = n.max(1);
+    let sensor = Sensor::ss411();
+    let suns = spiral(&sensor, n);
+    let packed = pack_render_suns(&suns);
+    let r = Renderer::new(&sensor, RenderOptions::default(), 1);
+    let mut report = String::new();
+    let _ = writeln!(
+        report,
+        "frame renderer, {n} frames of {} pixels (default SS-411, noise on, {} disc samples, spiral over the {} deg \
+         field), best of {REPEATS}",
+        sensor.pixels,
+        r.disc.len(),
+        sensor.field.fov_half_angle_deg
+    );
+    let scalar = best_of(|| render_scalar(&r, &packed));
+    frame_line(&mut report, "cpu f32 scalar loop (1 thread)", n, scalar, Some(scalar));
+    let threads = rayon::current_num_threads();
+    let mut cpu = None;
+    let t = best_of(|| cpu = Some(r.render_cpu(0, &suns)));
+    frame_line(&mut report, &format!("cpu twin f32 (rayon, {threads} threads)"), n, t, Some(scalar));
+    let cpu = cpu.unwrap_or_else(|| r.render_cpu(0, &suns));
+
+    let gpu = match Gpu::new() {
+        Ok(gpu) => match bench_render_gpu(&mut report, &gpu, &r, &suns, &cpu, scalar) {
+            Ok(()) => Some(gpu),
+            Err(e) => {
+                let _ = writeln!(report, "  gpu: failed ({e})");
+                None
+            }
+        },
+        Err(e) => {
+            let _ = writeln!(report, "  gpu: unavailable ({e})");
+            None
+        }
+    };
+
+    let m = (n / 4).max(1);
+    let _ = writeln!(report, "cost per frame as the disc sampling grows ({m} frames each)");
+    let (mut base_cpu, mut base_gpu) = (None, None);
+    for scale in 1..=3u32 {
+        let rs = Renderer::new(&sensor, RenderOptions { sample_scale: scale, ..RenderOptions::default() }, 1);
+        let what = format!("x{scale}: {} disc samples", rs.disc.len());
+        let t = best_of(|| rs.render_cpu(0, &suns[..m]));
+        let b = *base_cpu.get_or_insert(t);
+        frame_line(&mut report, &format!("{what}, cpu twin"), m, t, None);
+        let _ = writeln!(report, "{:>48}{:.2}x the x1 cost", "", t.as_secs_f64() / b.as_secs_f64().max(1e-12));
+        if let Some(gpu) = &gpu {
+            let mut failure = None;
+            let t = best_of(|| {
+                if let Err(e) = crate::gpu::render::render(gpu, &rs, 0, &suns[..m]) {
+                    failure = Some(e);
+                }
+            });
+            if let Some(e) = failure {
+                let _ = writeln!(report, "  {what}, gpu: failed ({e})");
+                continue;
+            }
+            let b = *base_gpu.get_or_insert(t);
+            frame_line(&mut report, &format!("{what}, gpu"), m, t, None);
+            let _ = writeln!(report, "{:>48}{:.2}x the x1 cost", "", t.as_secs_f64() / b.as_secs_f64().max(1e-12));
+        }
+    }
+    let _ = writeln!(report, "  {}", peak_rss_note());
+    report
+}
+
+fn bench_render_gpu(
+    report: &mut String,
+    gpu: &Gpu,
+    r: &Renderer,
+    suns: &[[f64; 3]],
+    cpu: &Frames,
+    scalar: Duration,
+) -> anyhow::Result<()> {
+    let n = suns.len();
+    let t = Instant::now();
+    gpu.render_kernel()?;
+    let build = t.elapsed();
+    let mut out = None;
+    let mut failure = None;
+    let t = best_of(|| match crate::gpu::render::render(gpu, r, 0, suns) {
+        Ok(f) => out = Some(f),
+        Err(e) => failure = Some(e),
+    });
+    if let Some(e) = failure {
+        return Err(e);
+    }
+    frame_line(report, "gpu f32 upload+optics+detector+readback", n, t, Some(scalar));
+    let Some(g) = out else { anyhow::bail!("no frames came back") };
+    let full = ((1u32 << r.sensor.detector.adc_bits) - 1) as f64;
+    let max_d = g.ideal.iter().zip(&cpu.ideal).map(|(&a, &b)| (a as f64 - b as f64).abs()).fold(0.0, f64::max);
+    let off = g.counts.iter().zip(&cpu.counts).filter(|(a, b)| a != b).count();
+    let _ = writeln!(
+        report,
+        "  gpu: {}; pipeline build {:.1} ms; vs twin: max |d ideal| {:.2e} FS, {off} of {} counts differ ({:.4}%)",
+        gpu.describe(),
+        build.as_secs_f64() * 1e3,
+        max_d / full,
+        g.counts.len(),
+        100.0 * off as f64 / g.counts.len().max(1) as f64
+    );
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     /// `SUNCAL_BENCH_N=1000000 cargo test --release --lib print_bench -- --ignored --nocapture`
@@ -140,6 +299,22 @@ mod tests {
     fn print_bench() {
         let n = std::env::var("SUNCAL_BENCH_N").ok().and_then(|v| v.parse().ok()).unwrap_or(1_000_000);
         eprintln!("{}", super::bench_forward(n));
+    }
+
+    /// `SUNCAL_BENCH_FRAMES=2000 cargo test --release --lib print_render_bench -- --ignored --nocapture`
+    #[test]
+    #[ignore = "benchmark; run by hand in release"]
+    fn print_render_bench() {
+        let n = std::env::var("SUNCAL_BENCH_FRAMES").ok().and_then(|v| v.parse().ok()).unwrap_or(2000);
+        eprintln!("{}", super::bench_render(n));
+    }
+
+    #[test]
+    fn render_report_has_every_line() {
+        let r = super::bench_render(4);
+        for what in ["scalar loop", "cpu twin", "x1:", "x3:", "peak RSS"] {
+            assert!(r.contains(what), "{what} missing from\n{r}");
+        }
     }
 
     #[test]

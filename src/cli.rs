@@ -67,6 +67,16 @@ pub enum Command {
     },
     /// Render a synthetic dataset: frames.npy, frames_ideal.npy, truth.csv, manifest.json.
     Render(RenderArgs),
+    /// Frames → peaks → sun vectors (centroid, NLSQ, linear phase), with statuses and errors.
+    Estimate(crate::estimate::cli::EstimateArgs),
+    /// Fit the peak-width model of chapter 3 (eq 3.4 quartic per family) to a dataset.
+    WidthFit(crate::calibrate::cli::WidthFitArgs),
+    /// Calibrate sensor and mounting parameters against a dataset's truth (vector or image domain).
+    Calibrate(crate::calibrate::cli::CalibrateArgs),
+    /// Precision test (chapter 4): motion limit, RMS and normalised RMS curves, precision map.
+    Precision(crate::precision::cli::PrecisionArgs),
+    /// Rate-sensing EKF (chapter 5): one sensor, or the four-case study with --cases.
+    Ekf(crate::ekf::cli::EkfArgs),
     /// The main job on the embedded default sensor (grows with every stage of the pipeline).
     Demo {
         /// Where the demo writes its dataset (a temporary directory when omitted).
@@ -157,7 +167,10 @@ pub fn progress(n: u64, what: &str) -> indicatif::ProgressBar {
 /// Benchmarks available to `suncal bench`.
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
 pub enum BenchTarget {
+    /// Forward model: sun vectors per second.
     Forward,
+    /// Renderer: frames per second, and cost as the sample counts grow.
+    Render,
 }
 
 /// The sensor from a file, or the embedded default.
@@ -178,12 +191,21 @@ pub fn run(cli: Cli) -> Result<()> {
             fieldpoints(points, annuli, fov_deg, &out, platform_out.as_deref(), &mounting)
         }
         Command::Render(args) => crate::render::cli::render(&args),
+        Command::Estimate(args) => crate::estimate::cli::run(&args),
+        Command::WidthFit(args) => crate::calibrate::cli::width_fit(&args),
+        Command::Calibrate(args) => crate::calibrate::cli::run(&args),
+        Command::Precision(args) => crate::precision::cli::run(&args),
+        Command::Ekf(args) => crate::ekf::cli::run(&args),
         Command::Demo { out, backend } => demo(out, backend),
-        Command::Bench { what: BenchTarget::Forward, n } => {
+        Command::Bench { what, n } => {
             if n == 0 {
                 bail!("--n must be at least 1");
             }
-            eprintln!("{}", crate::bench::bench_forward(n));
+            let report = match what {
+                BenchTarget::Forward => crate::bench::bench_forward(n),
+                BenchTarget::Render => crate::bench::bench_render(n),
+            };
+            println!("{report}");
             Ok(())
         }
     }

@@ -8,7 +8,7 @@ use suncal::ekf::dynamics::{
     derivative, exact_axisymmetric, propagate, rates, state, steps_for, sun, RigidBody, State, Vec3,
 };
 use suncal::ekf::observe::{
-    measured_relative, predict_relative, relative_noise, stacked_observation, sun_observation, RelModel,
+    measured_relative, predict_relative, relative_noise, stacked_observation, sun_observation, RelModel, RelSetup,
 };
 use suncal::ekf::sensors::{fov_coords, mismatch_error, random_tilt, BiasMap, SensorModel};
 use suncal::ekf::study::{chi2_mean_bounds, monte_carlo, summarize, FilterSettings, Scenario};
@@ -96,7 +96,11 @@ fn torque_drives_eulers_equations() {
 
 // ---------------------------------------------------------------- observations
 
-fn fd_jacobian<const M: usize>(f: impl Fn(&State) -> nalgebra::SVector<f64, M>, x: &State, eps: f64) -> nalgebra::SMatrix<f64, M, 6> {
+fn fd_jacobian<const M: usize>(
+    f: impl Fn(&State) -> nalgebra::SVector<f64, M>,
+    x: &State,
+    eps: f64,
+) -> nalgebra::SMatrix<f64, M, 6> {
     let mut j = nalgebra::SMatrix::<f64, M, 6>::zeros();
     for c in 0..6 {
         let (mut xp, mut xm) = (*x, *x);
@@ -202,7 +206,8 @@ fn stacked_observation_is_consistent_with_its_parts() {
     let x = state(&w0(), &sun30());
     let at = |t: f64| exact_axisymmetric(&body, &w0(), &sun30(), t).unwrap().1;
     let z = [at(-0.2), at(-0.1), at(0.0)];
-    let (o, pred) = stacked_observation(RelModel::Exact, &body, &x, 0.1, 0.005, &z, 1e-3, true);
+    let rs = RelSetup { model: RelModel::Exact, body, dt: 0.1, max_turn: 0.005, cross_cov: true };
+    let (o, pred) = stacked_observation(&rs, &x, &z, 1e-3);
     // Noise-free measurements of the filter's own state: the innovation vanishes (up to RK4
     // error in the back-propagation and rounding in the sun part).
     let (rel, sunpart) = (o.nu.fixed_rows::<3>(0).norm(), o.nu.fixed_rows::<2>(3).norm());
@@ -391,23 +396,26 @@ fn tuned_filter_is_consistent() {
 
 #[test]
 fn relative_observation_study_effects() {
-    // Paired runs (same truths and noise): with the exact model the relative observation changes
-    // the noisy generic sensor's error by a few percent; eq 5.25's truncated form biases the rate
-    // estimate and makes it clearly worse; the printed sign makes it diverge from the truth.
-    let scn = Scenario { duration: 120.0, settle: 60.0, ..Scenario::default() };
-    let g = SensorModel::generic();
-    let err = |m: RelModel, rel: bool| {
+    // Paired runs (same truths and noise). With the exact prediction the relative observation
+    // changes the error by a few percent; eq 5.25's truncated form (about 10% off in h) biases
+    // the rate estimate, which a low-noise sensor cannot afford; the printed sign is worse still.
+    let scn = Scenario { duration: 60.0, settle: 30.0, ..Scenario::default() };
+    let err = |sensor: &SensorModel, m: RelModel, rel: bool| {
         let fs = FilterSettings { rel_model: m, ..FilterSettings::default() };
-        let st = monte_carlo(&scn, &g, &fs, &[rel], 8, 3, &|| {}).unwrap().remove(0);
+        let st = monte_carlo(&scn, sensor, &fs, &[rel], 8, 3, &|| {}).unwrap().remove(0);
         summarize(&scn, &st, None).mean_error
     };
-    let vector = err(RelModel::Exact, false);
-    let exact = err(RelModel::Exact, true);
-    let thesis = err(RelModel::Thesis, true);
-    let printed = err(RelModel::ThesisPrinted, true);
-    assert!((exact / vector - 1.0).abs() < 0.15, "exact {exact:e} vs vector {vector:e}");
-    assert!(thesis > 1.3 * vector, "thesis form {thesis:e} vs vector {vector:e}");
-    assert!(printed > 10.0 * vector, "printed sign {printed:e} vs vector {vector:e}");
+    let generic = SensorModel::generic();
+    let quiet = SensorModel::ss411().with_bias_scale(0.0); // 0.005 deg noise, no bias
+    for (name, s) in [("generic", &generic), ("quiet", &quiet)] {
+        let vector = err(s, RelModel::Exact, false);
+        let exact = err(s, RelModel::Exact, true);
+        assert!((exact / vector - 1.0).abs() < 0.1, "{name}: exact {exact:e} vs vector {vector:e}");
+        let printed = err(s, RelModel::ThesisPrinted, true);
+        assert!(printed > 10.0 * vector, "{name}: printed sign {printed:e} vs vector {vector:e}");
+    }
+    let (vector, thesis) = (err(&quiet, RelModel::Exact, false), err(&quiet, RelModel::Thesis, true));
+    assert!(thesis > 3.0 * vector, "quiet sensor, thesis form {thesis:e} vs vector {vector:e}");
 }
 
 #[test]
@@ -421,7 +429,11 @@ fn biased_sensor_error_is_set_by_the_bias() {
     let (v, r) = (summarize(&scn, &st[0], None), summarize(&scn, &st[1], None));
     let bias: f64 = {
         let t = &st[0].trace;
-        let after: Vec<f64> = t.iter().filter(|s| s.k >= scn.settle_index()).map(|s| m.map().unwrap().eval(&sun(&s.truth)).unwrap().norm()).collect();
+        let after: Vec<f64> = t
+            .iter()
+            .filter(|s| s.k >= scn.settle_index())
+            .map(|s| m.map().unwrap().eval(&sun(&s.truth)).unwrap().norm())
+            .collect();
         after.iter().sum::<f64>() / after.len() as f64
     };
     // The filter fits a rigid-body trajectory to the biased readings and absorbs part of the
@@ -482,7 +494,7 @@ fn args(out: &std::path::Path) -> EkfArgs {
         truth_q: 0.0,
         r_scale: 1.0,
         rel_model: RelModel::Exact,
-        no_cross_cov: false,
+        cross_cov: false,
         sun_zeta_deg: 30.0,
         bias_scale: 1.0,
         sweep_runs: 1,
@@ -516,10 +528,18 @@ fn cli_rejects_bad_input_with_one_line() {
 fn cli_single_case_writes_its_outputs() {
     let dir = tempfile::tempdir().unwrap();
     run(&EkfArgs { sensor: Some("ss411".into()), relative: true, ..args(dir.path()) }).unwrap();
-    for f in ["summary.json", "steps_ss411_relative.csv", "err_ss411_relative.png", "relx_ss411.png", "bias_map.csv", "bias_map.png"] {
+    for f in [
+        "summary.json",
+        "steps_ss411_relative.csv",
+        "err_ss411_relative.png",
+        "relx_ss411.png",
+        "bias_map.csv",
+        "bias_map.png",
+    ] {
         assert!(dir.path().join(f).is_file(), "{f} missing");
     }
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap()).unwrap();
     assert!(v["cases"]["ss411"]["relative"]["mean_error"].as_f64().unwrap() > 0.0);
     let csv = std::fs::read_to_string(dir.path().join("steps_ss411_relative.csv")).unwrap();
     assert_eq!(csv.lines().count(), 1 + 121, "header + one row per sample");
@@ -530,7 +550,8 @@ fn cli_single_case_writes_its_outputs() {
 fn cli_four_cases_summary_has_the_documented_shape() {
     let dir = tempfile::tempdir().unwrap();
     run(&EkfArgs { cases: true, sensor: None, duration: 6.0, settle: 2.0, ..args(dir.path()) }).unwrap();
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap()).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.path().join("summary.json")).unwrap()).unwrap();
     for kind in ["generic", "ss411"] {
         for obs in ["vector", "relative"] {
             let c = &v["cases"][kind][obs];

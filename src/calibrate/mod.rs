@@ -4,6 +4,7 @@
 //! fminsearch, or Gauss–Newton on the angular-error components); standard errors and correlations
 //! come from the Jacobian at the optimum. See docs/calibrate.md.
 
+pub mod cli;
 pub mod image;
 pub mod params;
 pub mod solve;

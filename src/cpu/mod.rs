@@ -2,4 +2,5 @@
 
 pub mod detector;
 pub mod forward;
+pub mod nlsq;
 pub mod render;

@@ -66,9 +66,10 @@ pub struct EkfArgs {
     /// How the filter predicts the relative observation.
     #[arg(long = "rel-model", value_enum, default_value_t = RelModel::Exact)]
     pub rel_model: RelModel,
-    /// Treat the relative and sun-vector parts of an update as independent.
-    #[arg(long = "no-cross-cov")]
-    pub no_cross_cov: bool,
+    /// Keep the noise correlation between the relative and sun-vector parts of one update
+    /// (both use the current measurement). Off by default: see docs/ekf.md.
+    #[arg(long = "cross-cov")]
+    pub cross_cov: bool,
     /// Initial sun direction: degrees off the boresight (in the x–z plane).
     #[arg(long = "sun-zeta-deg", default_value_t = DEFAULT_SUN_ZETA_DEG)]
     pub sun_zeta_deg: f64,
@@ -98,7 +99,7 @@ pub fn setup(args: &EkfArgs) -> Result<(Scenario, FilterSettings)> {
     if !(args.settle.is_finite() && args.settle >= 0.0 && args.settle < args.duration) {
         bail!("--settle must be in [0, duration) s, got {}", args.settle);
     }
-    if !(args.q.is_finite() && args.q >= 0.0) || !(args.truth_q.is_finite() && args.truth_q >= 0.0) {
+    if !(args.q.is_finite() && args.q >= 0.0 && args.truth_q.is_finite() && args.truth_q >= 0.0) {
         bail!("--q and --truth-q must be finite and >= 0");
     }
     if !finite_pos(args.r_scale) {
@@ -123,7 +124,7 @@ pub fn setup(args: &EkfArgs) -> Result<(Scenario, FilterSettings)> {
         ..Scenario::default()
     };
     let fs =
-        FilterSettings { q_w: args.q, r_scale: args.r_scale, rel_model: args.rel_model, cross_cov: !args.no_cross_cov };
+        FilterSettings { q_w: args.q, r_scale: args.r_scale, rel_model: args.rel_model, cross_cov: args.cross_cov };
     Ok((scn, fs))
 }
 

@@ -189,23 +189,29 @@ pub fn relative_noise(z: &[Vec3; 3], sigma: f64) -> (Mat3, Mat3) {
     (0.5 * (cov + cov.transpose()), -sb * r[2])
 }
 
+/// How the relative observation is formed and predicted.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct RelSetup {
+    /// The prediction model.
+    pub model: RelModel,
+    /// The body model used by [`RelModel::Exact`] and [`RelModel::Rate`].
+    pub body: RigidBody,
+    /// Time between the three measurements [s].
+    pub dt: f64,
+    /// Largest rotation per RK4 step of the back-propagation [rad].
+    pub max_turn: f64,
+    /// Model the noise correlation between the relative and the sun-vector parts.
+    pub cross_cov: bool,
+}
+
 /// The relative observation stacked on the sun-vector observation (eq 5.45):
 /// `[Δs_n × Δs_{n-1}; Eᵀ z_n]`, 5 components. With `cross_cov` the noise covariance keeps the
 /// correlation between the two parts (both use `z_n`); without it they are treated as
 /// independent. The correlation with earlier updates (they used `z_{n-1}`, `z_{n-2}`) is
 /// never modelled: the filter treats each step's noise as white.
-pub fn stacked_observation(
-    model: RelModel,
-    body: &RigidBody,
-    x: &State,
-    dt: f64,
-    max_turn: f64,
-    z: &[Vec3; 3],
-    sigma: f64,
-    cross_cov: bool,
-) -> (Obs<5>, RelPrediction) {
+pub fn stacked_observation(rs: &RelSetup, x: &State, z: &[Vec3; 3], sigma: f64) -> (Obs<5>, RelPrediction) {
     let sun_obs = sun_observation(x, &z[2], sigma);
-    let pred = predict_relative(model, body, x, dt, max_turn);
+    let pred = predict_relative(rs.model, &rs.body, x, rs.dt, rs.max_turn);
     let (r_rel, c) = relative_noise(z, sigma);
     let e = tangent_basis(&sun(x));
     let mut o =
@@ -216,7 +222,7 @@ pub fn stacked_observation(
     o.h.fixed_view_mut::<2, 6>(3, 0).copy_from(&sun_obs.h);
     o.r.fixed_view_mut::<3, 3>(0, 0).copy_from(&r_rel);
     o.r.fixed_view_mut::<2, 2>(3, 3).copy_from(&sun_obs.r);
-    if cross_cov {
+    if rs.cross_cov {
         let ce = c * e;
         o.r.fixed_view_mut::<3, 2>(0, 3).copy_from(&ce);
         o.r.fixed_view_mut::<2, 3>(3, 0).copy_from(&ce.transpose());

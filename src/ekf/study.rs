@@ -8,7 +8,7 @@
 
 use super::dynamics::{propagate, rates, state, steps_for, sun, RigidBody, State, Vec3};
 use super::filter::{Ekf, FilterConfig};
-use super::observe::{stacked_observation, sun_observation, RelModel};
+use super::observe::{measured_relative, stacked_observation, sun_observation, RelModel, RelSetup};
 use super::sensors::SensorModel;
 use super::EkfError;
 use crate::sensor::geometry::{angle_between, sun_from_angles};
@@ -99,12 +99,14 @@ pub struct FilterSettings {
     /// How the relative observation is predicted.
     pub rel_model: RelModel,
     /// Keep the correlation between the relative and the sun-vector parts of one update.
+    /// Off by default: with only this one correlation modelled (and the ones with earlier
+    /// updates not), the filter is less consistent than with none (docs/ekf.md).
     pub cross_cov: bool,
 }
 
 impl Default for FilterSettings {
     fn default() -> Self {
-        FilterSettings { q_w: DEFAULT_Q_W, r_scale: 1.0, rel_model: RelModel::Exact, cross_cov: true }
+        FilterSettings { q_w: DEFAULT_Q_W, r_scale: 1.0, rel_model: RelModel::Exact, cross_cov: false }
     }
 }
 
@@ -192,6 +194,8 @@ pub fn run_filter(
 ) -> Result<Vec<Step>, EkfError> {
     let k0 = truth.z.iter().position(Option::is_some).ok_or(EkfError::NoMeasurement)?;
     let cfg = filter_config(scn, sensor_sigma, fs);
+    let rs =
+        RelSetup { model: fs.rel_model, body: cfg.body, dt: cfg.dt, max_turn: cfg.max_turn, cross_cov: fs.cross_cov };
     let mut f = Ekf::new(cfg, &truth.w_est0, &truth.z[k0].expect("found above"), scn.sigma_w0);
     let mut out = Vec::with_capacity(truth.x.len() - k0);
     out.push(record(&f, k0, &truth.x[k0], None, None)?);
@@ -202,17 +206,8 @@ pub fn run_filter(
             let hist = if relative && k >= k0 + 2 { truth.z[k - 2].zip(truth.z[k - 1]) } else { None };
             if let Some((z2, z1)) = hist {
                 let zs = [z2, z1, z];
-                let (obs, pred) = stacked_observation(
-                    fs.rel_model,
-                    &cfg.body,
-                    &f.x,
-                    cfg.dt,
-                    cfg.max_turn,
-                    &zs,
-                    cfg.sigma,
-                    fs.cross_cov,
-                );
-                rel = Some((super::observe::measured_relative(&zs), pred.h));
+                let (obs, pred) = stacked_observation(&rs, &f.x, &zs, cfg.sigma);
+                rel = Some((measured_relative(&zs), pred.h));
                 nis = Some((f.update(&obs)?, 5));
             } else {
                 nis = Some((f.update(&sun_observation(&f.x, &z, cfg.sigma))?, 2));
@@ -506,7 +501,13 @@ pub fn sweep_variants(base: &Scenario, fs: &FilterSettings) -> Vec<Variant> {
     for m in [RelModel::Rate, RelModel::Thesis, RelModel::ThesisPrinted] {
         push("rel_model", m.name().into(), f64::NAN, *base, FilterSettings { rel_model: m, ..*fs });
     }
-    push("cross_cov", "false".into(), f64::NAN, *base, FilterSettings { cross_cov: false, ..*fs });
+    push(
+        "cross_cov",
+        format!("{}", !fs.cross_cov),
+        f64::NAN,
+        *base,
+        FilterSettings { cross_cov: !fs.cross_cov, ..*fs },
+    );
     for tq in [1e-14, 1e-12] {
         push("truth_q", format!("{tq:e}"), f64::log10(tq), Scenario { truth_q: tq, ..*base }, *fs);
     }
@@ -517,9 +518,14 @@ pub fn sweep_variants(base: &Scenario, fs: &FilterSettings) -> Vec<Variant> {
     for b in [0.0, 0.1] {
         v.push(Variant { parameter: "bias_scale", value: format!("{b}"), x: b, scn: *base, fs: *fs, bias_scale: b });
     }
-    for (m, b) in [(RelModel::Thesis, 0.0)] {
-        let fs = FilterSettings { rel_model: m, ..*fs };
-        v.push(Variant { parameter: "rel_model+bias_scale", value: format!("{}+{b}", m.name()), x: f64::NAN, scn: *base, fs, bias_scale: b });
-    }
+    // The thesis' form of h on a quiet, unbiased sensor (where its truncation error shows).
+    v.push(Variant {
+        parameter: "rel_model+bias_scale",
+        value: "thesis+0".into(),
+        x: f64::NAN,
+        scn: *base,
+        fs: FilterSettings { rel_model: RelModel::Thesis, ..*fs },
+        bias_scale: 0.0,
+    });
     v
 }

@@ -6,6 +6,7 @@
 //! parsed and validated with naga by `build.rs`, so a shader error fails the build.
 
 pub mod forward;
+pub mod nlsq;
 pub mod render;
 
 use std::sync::{Arc, Mutex};

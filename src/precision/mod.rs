@@ -2,6 +2,7 @@
 //! offsets around it, the motion-limit t-test, per-annulus best-rotation bias removal and the
 //! RMS / offset-normalised RMS precision curves. Decisions in docs/precision.md.
 
+pub mod cli;
 pub mod rotation;
 pub mod stats;
 

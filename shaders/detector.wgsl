@@ -1,0 +1,146 @@
+// Detector stage of the frame renderer in f32: expected charge, ideal frame [ADU], and the noisy
+// ADC counts (Poisson shot noise of photon and dark charge, Gaussian read noise, rounding,
+// saturation). Mirrors src/cpu/detector.rs and src/philox.rs operation by operation; the host
+// side is src/gpu/render.rs.
+//
+// One workgroup per frame (2-D grid: frame = wid.y * num_workgroups.x + wid.x), threads striding
+// over its pixels. Draws are Philox4x32-10 keyed by (seed; frame id, pixel, 0, 0), so a frame
+// does not depend on batching.
+
+// Keep in sync with DetectorParams in src/render/mod.rs.
+struct DetectorParams {
+    inv_e_per_adu: f32,
+    bias_adu: f32,
+    read_noise_e: f32,
+    dark_e: f32,
+    full_scale: f32,
+    key0: u32,
+    key1: u32,
+    first_id: u32,
+    pixels: u32,
+    n_frames: u32,
+    // Bit 0: shot noise, bit 1: read noise.
+    flags: u32,
+    _pad: u32,
+}
+
+// Keep in sync with FLAG_SHOT / FLAG_READ in src/render/mod.rs.
+const FLAG_SHOT: u32 = 1u;
+const FLAG_READ: u32 = 2u;
+// Keep in sync with POISSON_EXACT_BELOW in src/cpu/detector.rs.
+const POISSON_EXACT_BELOW: f32 = 30.0;
+const TAU: f32 = 6.28318530717958647692;
+// Threads per workgroup; keep in sync with DETECTOR_WORKGROUP in src/gpu/render.rs.
+const WG: u32 = 64u;
+
+@group(0) @binding(0) var<uniform> p: DetectorParams;
+// Fixed-pattern gain per pixel.
+@group(0) @binding(1) var<storage, read> gain: array<f32>;
+// Expected electrons from the optics stage, [frame * pixels + m].
+@group(0) @binding(2) var<storage, read> electrons: array<f32>;
+@group(0) @binding(3) var<storage, read_write> counts: array<u32>;
+@group(0) @binding(4) var<storage, read_write> ideal: array<f32>;
+
+// ---- Philox4x32-10 (Salmon et al., SC'11), bit-identical to src/philox.rs ----
+
+const M0: u32 = 0xD2511F53u;
+const M1: u32 = 0xCD9E8D57u;
+const W0: u32 = 0x9E3779B9u;
+const W1: u32 = 0xBB67AE85u;
+
+// (high, low) 32-bit halves of the 64-bit product a * b, from 16-bit halves.
+fn mulhilo(a: u32, b: u32) -> vec2<u32> {
+    let a_lo = a & 0xffffu;
+    let a_hi = a >> 16u;
+    let b_lo = b & 0xffffu;
+    let b_hi = b >> 16u;
+    let ll = a_lo * b_lo;
+    let hl = a_hi * b_lo;
+    let lh = a_lo * b_hi;
+    let hh = a_hi * b_hi;
+    // At most 0xffff + 0xffff + 0xfffe0001 = 0xffffffff: no carry lost.
+    let mid = (ll >> 16u) + (hl & 0xffffu) + lh;
+    let hi = hh + (hl >> 16u) + (mid >> 16u);
+    let lo = (mid << 16u) | (ll & 0xffffu);
+    return vec2<u32>(hi, lo);
+}
+
+fn philox4x32(counter: vec4<u32>, key: vec2<u32>) -> vec4<u32> {
+    var c = counter;
+    var k = key;
+    for (var r = 0u; r < 10u; r++) {
+        let p0 = mulhilo(M0, c.x);
+        let p1 = mulhilo(M1, c.z);
+        c = vec4<u32>(p1.x ^ c.y ^ k.x, p1.y, p0.x ^ c.w ^ k.y, p0.y);
+        k = vec2<u32>(k.x + W0, k.y + W1);
+    }
+    return c;
+}
+
+// A uniform in (0, 1) from the top 24 bits, exact in f32.
+fn uniform01(x: u32) -> f32 {
+    return (f32(x >> 8u) + 0.5) * (1.0 / 16777216.0);
+}
+
+// The first standard normal of Box–Muller (the twin's box_muller(u0, u1).0).
+fn box_muller_cos(u0: f32, u1: f32) -> f32 {
+    let r = sqrt(-2.0 * log(u0));
+    let a = TAU * u1;
+    return r * cos(a);
+}
+
+// Poisson draw of mean lambda: exact inversion below POISSON_EXACT_BELOW, else Cornish–Fisher.
+fn poisson(lambda: f32, u: f32, u2: f32) -> f32 {
+    if lambda <= 0.0 {
+        return 0.0;
+    }
+    if lambda < POISSON_EXACT_BELOW {
+        var k = 0.0;
+        var q = exp(-lambda);
+        var cdf = q;
+        while u > cdf && k < 1000.0 {
+            k += 1.0;
+            q *= lambda / k;
+            cdf += q;
+        }
+        return k;
+    }
+    let z = box_muller_cos(u, u2);
+    let r = sqrt(lambda);
+    let z2 = z * z;
+    let w = r * z + (z2 - 1.0) / 6.0 + z * (z2 - 3.0) / (24.0 * r) - z * (2.0 * z2 - 5.0) / (36.0 * r);
+    return max(floor(lambda + w + 0.5), 0.0);
+}
+
+@compute @workgroup_size(64)
+fn main(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let f = wid.y * nwg.x + wid.x;
+    if f >= p.n_frames {
+        return;
+    }
+    let key = vec2<u32>(p.key0, p.key1);
+    for (var m = lid; m < p.pixels; m += WG) {
+        let i = f * p.pixels + m;
+        let lambda = gain[m] * electrons[i] + p.dark_e;
+        let x = lambda * p.inv_e_per_adu + p.bias_adu;
+        ideal[i] = x;
+        if p.flags == 0u {
+            counts[i] = u32(clamp(floor(x + 0.5), 0.0, p.full_scale));
+            continue;
+        }
+        let b = philox4x32(vec4<u32>(p.first_id + f, m, 0u, 0u), key);
+        let r = vec4<f32>(uniform01(b.x), uniform01(b.y), uniform01(b.z), uniform01(b.w));
+        var charge = lambda;
+        if (p.flags & FLAG_SHOT) != 0u {
+            charge = poisson(lambda, r.x, r.y);
+        }
+        if (p.flags & FLAG_READ) != 0u {
+            charge += p.read_noise_e * box_muller_cos(r.z, r.w);
+        }
+        counts[i] = u32(clamp(floor(charge * p.inv_e_per_adu + p.bias_adu + 0.5), 0.0, p.full_scale));
+    }
+}

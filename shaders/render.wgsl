@@ -1,0 +1,303 @@
+// Optics stage of the frame renderer in f32: expected electrons of every pixel of every frame
+// (direct light through the slit mask and the glass, the internal-reflection ghost, the smooth
+// stray background), before gain pattern, dark charge and noise.
+// Mirrors src/cpu/render.rs (render_pixel and helpers) operation by operation; the host side is
+// src/gpu/render.rs.
+//
+// One workgroup per frame (2-D grid: frame = wid.y * num_workgroups.x + wid.x). The frame's rays
+// (glass slopes and irradiance of every disc sample) are computed once into workgroup memory;
+// then each thread integrates its pixels (stride WG) over them in the CPU twin's order. A disc
+// table larger than the workgroup array (TILE samples; only sample_scale >= 4 makes one) is
+// read straight from storage, each thread computing the same rays itself.
+
+// Keep in sync with OpticsParams in src/render/mod.rs.
+struct OpticsParams {
+    cos_phi: f32,
+    sin_phi: f32,
+    n_glass: f32,
+    h: f32,
+    d_x: f32,
+    d_y: f32,
+    slit_half_width: f32,
+    slit_half_length: f32,
+    rho_x: f32,
+    rho_y: f32,
+    cos_psi: f32,
+    sin_psi: f32,
+    pitch: f32,
+    gap_long: f32,
+    gap_trans: f32,
+    half_active_length: f32,
+    half_active_height: f32,
+    signal_e: f32,
+    ghost_gain: f32,
+    stray_fraction: f32,
+    edge_response: f32,
+    edge_shift: f32,
+    fresnel_t0: f32,
+    pixels: u32,
+    chip_pixels: u32,
+    n_disc: u32,
+    n_frames: u32,
+    _pad: u32,
+}
+
+// Threads per workgroup; keep in sync with OPTICS_WORKGROUP in src/gpu/render.rs.
+const WG: u32 = 64u;
+// Disc samples held in workgroup memory (16 bytes each, within downlevel's 16352 bytes);
+// keep in sync with MAX_DISC_SAMPLES in src/render/mod.rs.
+const TILE: u32 = 1000u;
+const PI: f32 = 3.14159265358979323846;
+
+@group(0) @binding(0) var<uniform> p: OpticsParams;
+// DiscSample {a, b, weight, n}.
+@group(0) @binding(1) var<storage, read> disc: array<vec4<f32>>;
+// Sun vectors, xyz (w unused).
+@group(0) @binding(2) var<storage, read> suns: array<vec4<f32>>;
+// Electrons, [frame * pixels + m].
+@group(0) @binding(3) var<storage, read_write> out: array<f32>;
+
+// (tx, ty, irradiance, 0) of the tile's disc samples for this workgroup's frame.
+var<workgroup> rays: array<vec4<f32>, TILE>;
+
+// Unpolarised Fresnel transmission into glass of index n at incidence cosine ci.
+fn fresnel_t(ci: f32, n: f32) -> f32 {
+    let si2 = 1.0 - ci * ci;
+    let ct = sqrt(max(1.0 - si2 / (n * n), 0.0));
+    let rs = (ci - n * ct) / (ci + n * ct);
+    let rp = (n * ci - ct) / (n * ci + ct);
+    return 1.0 - 0.5 * (rs * rs + rp * rp);
+}
+
+// One disc sample d = (a, b, weight, n) around the unit sun vector s: slopes and irradiance.
+fn disc_ray(s: vec3<f32>, d: vec4<f32>) -> vec4<f32> {
+    let l = sqrt(s.x * s.x + s.y * s.y);
+    var e1 = vec3<f32>(1.0, 0.0, 0.0);
+    if l > 1e-6 {
+        e1 = vec3<f32>(-s.y / l, s.x / l, 0.0);
+    }
+    let e2 = vec3<f32>(s.y * e1.z - s.z * e1.y, s.z * e1.x - s.x * e1.z, s.x * e1.y - s.y * e1.x);
+    let r = sqrt(d.x * d.x + d.y * d.y);
+    var c = 1.0;
+    var k = 1.0;
+    if r > 0.0 {
+        c = cos(r);
+        k = sin(r) / r;
+    }
+    let dir = vec3<f32>(
+        s.x * c + (d.x * e1.x + d.y * e2.x) * k,
+        s.y * c + (d.x * e1.y + d.y * e2.y) * k,
+        s.z * c + (d.x * e1.z + d.y * e2.z) * k,
+    );
+    if dir.z <= 0.0 {
+        return vec4<f32>(0.0);
+    }
+    let sx = (dir.x * p.cos_phi + dir.y * p.sin_phi) / d.w;
+    let sy = (-dir.x * p.sin_phi + dir.y * p.cos_phi) / d.w;
+    let sz = sqrt(1.0 - sx * sx - sy * sy);
+    let irradiance = d.z * dir.z * fresnel_t(dir.z, p.n_glass) / p.fresnel_t0;
+    return vec4<f32>(sx / sz, sy / sz, irradiance, 0.0);
+}
+
+// Signed distance inside edge e of box b = [x0, x1, y0, y1] (positive = inside).
+fn edge_dist(q: vec2<f32>, b: vec4<f32>, e: u32) -> f32 {
+    switch e {
+        case 0u: { return q.x - b.x; }
+        case 1u: { return b.y - q.x; }
+        case 2u: { return q.y - b.z; }
+        default: { return b.w - q.y; }
+    }
+}
+
+// Area of the rectangle (4 corners) clipped to box b: Sutherland–Hodgman, then shoelace.
+fn clip_area(rect: array<vec2<f32>, 4>, b: vec4<f32>) -> f32 {
+    var poly: array<vec2<f32>, 8>;
+    for (var i = 0u; i < 4u; i++) {
+        poly[i] = rect[i];
+    }
+    var n = 4u;
+    for (var edge = 0u; edge < 4u; edge++) {
+        var o: array<vec2<f32>, 8>;
+        var m = 0u;
+        for (var i = 0u; i < n; i++) {
+            let a = poly[i];
+            let c = poly[(i + 1u) % n];
+            let da = edge_dist(a, b, edge);
+            let dc = edge_dist(c, b, edge);
+            if da >= 0.0 {
+                o[m] = a;
+                m += 1u;
+            }
+            if (da >= 0.0) != (dc >= 0.0) {
+                let t = da / (da - dc);
+                o[m] = vec2<f32>(a.x + t * (c.x - a.x), a.y + t * (c.y - a.y));
+                m += 1u;
+            }
+        }
+        poly = o;
+        n = m;
+        if n == 0u {
+            return 0.0;
+        }
+    }
+    var twice = 0.0;
+    for (var i = 0u; i < n; i++) {
+        let a = poly[i];
+        let c = poly[(i + 1u) % n];
+        twice += a.x * c.y - c.x * a.y;
+    }
+    return 0.5 * abs(twice);
+}
+
+// Whether box b misses the bounds [±e.x, ±e.y] (the pixel centre is the origin).
+fn misses(b: vec4<f32>, e: vec2<f32>) -> bool {
+    return b.y < -e.x || b.x > e.x || b.w < -e.y || b.z > e.y;
+}
+
+// Lit area of one pixel rectangle (relative to its centre c, bounds ±e) for one ray, the mask
+// at depth * h above the array (1: direct light; 3: the ghost).
+fn lit_area(rect: array<vec2<f32>, 4>, c: vec2<f32>, e: vec2<f32>, ray: vec4<f32>, depth: f32) -> f32 {
+    let ox = -depth * p.h * ray.x - c.x;
+    let oy = -depth * p.h * ray.y - c.y;
+    let w = p.slit_half_width;
+    let l = p.slit_half_length;
+    let xs = array<vec4<f32>, 2>(
+        vec4<f32>(-p.d_x + ox - w, -p.d_x + ox + w, oy - l, oy + l),
+        vec4<f32>(p.d_x + ox - w, p.d_x + ox + w, oy - l, oy + l),
+    );
+    let ys = array<vec4<f32>, 2>(
+        vec4<f32>(ox - l, ox + l, -p.d_y + oy - w, -p.d_y + oy + w),
+        vec4<f32>(ox - l, ox + l, p.d_y + oy - w, p.d_y + oy + w),
+    );
+    var area = 0.0;
+    for (var i = 0u; i < 2u; i++) {
+        if !misses(xs[i], e) {
+            area += clip_area(rect, xs[i]);
+        }
+    }
+    for (var j = 0u; j < 2u; j++) {
+        let by = ys[j];
+        if misses(by, e) {
+            continue;
+        }
+        area += clip_area(rect, by);
+        for (var i = 0u; i < 2u; i++) {
+            let bx = xs[i];
+            let both = vec4<f32>(max(bx.x, by.x), min(bx.y, by.y), max(bx.z, by.z), min(bx.w, by.w));
+            if both.x < both.y && both.z < both.w && !misses(both, e) {
+                area -= clip_area(rect, both);
+            }
+        }
+    }
+    return area;
+}
+
+// Pixel m's active-area centre (xy) and responsivity (z).
+fn pixel_centre(m: u32) -> vec3<f32> {
+    let chip2 = m >= p.chip_pixels;
+    var tau = f32(m) * p.pitch;
+    var g = 0.0;
+    if chip2 {
+        tau = f32(m) * p.pitch + p.gap_long;
+        g = p.gap_trans;
+    }
+    var response = 1.0;
+    if m + 1u == p.chip_pixels || m == p.chip_pixels {
+        if chip2 {
+            tau += p.edge_shift;
+        } else {
+            tau += -p.edge_shift;
+        }
+        response = p.edge_response;
+    }
+    return vec3<f32>(
+        p.rho_x + tau * p.cos_psi - g * p.sin_psi,
+        p.rho_y + tau * p.sin_psi + g * p.cos_psi,
+        response,
+    );
+}
+
+// Smooth stray-light profile over the array.
+fn stray_profile(m: u32, pixels: u32) -> f32 {
+    let x = (f32(m) + 0.5) / f32(pixels) - 0.5;
+    return 0.75 + 0.25 * cos(PI * x);
+}
+
+// The expected electrons of pixel m for the unit sun vector s: every ray's lit area, direct and
+// ghost, then the stray background. With `cached` the rays come from workgroup memory, else each
+// is computed here (disc tables larger than TILE); the values and their order are the same.
+fn render_pixel(s: vec3<f32>, m: u32, rect: array<vec2<f32>, 4>, e: vec2<f32>, cached: bool) -> f32 {
+    let pc = pixel_centre(m);
+    let c = pc.xy;
+    var lit = 0.0;
+    for (var i = 0u; i < p.n_disc; i++) {
+        var ray: vec4<f32>;
+        if cached {
+            ray = rays[i];
+        } else {
+            ray = disc_ray(s, disc[i]);
+        }
+        if ray.z == 0.0 {
+            continue;
+        }
+        lit += ray.z * lit_area(rect, c, e, ray, 1.0);
+        if p.ghost_gain > 0.0 {
+            lit += p.ghost_gain * ray.z * lit_area(rect, c, e, ray, 3.0);
+        }
+    }
+    let area = 4.0 * p.half_active_length * p.half_active_height;
+    let stray = p.stray_fraction * s.z * stray_profile(m, p.pixels);
+    return p.signal_e * pc.z * (lit / area + stray);
+}
+
+@compute @workgroup_size(64)
+fn main(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) lid: u32,
+) {
+    let frame = wid.y * nwg.x + wid.x;
+    // Every thread of the workgroup runs the tile loop to its end (barriers need uniform control
+    // flow); a frame past the batch or an invalid sun vector only skips the work.
+    let in_batch = frame < p.n_frames;
+    let base = frame * p.pixels;
+    var sun = vec4<f32>(0.0, 0.0, 1.0, 0.0);
+    if in_batch {
+        sun = suns[frame];
+    }
+    let n = sqrt(sun.x * sun.x + sun.y * sun.y + sun.z * sun.z);
+    let valid = in_batch && n > 0.0 && sun.z > 0.0;
+    let s = vec3<f32>(sun.x / n, sun.y / n, sun.z / n);
+
+    // The pixel rectangle relative to its centre, and its axis-aligned half extents.
+    let hl = p.half_active_length;
+    let hh = p.half_active_height;
+    let u = vec2<f32>(p.cos_psi, p.sin_psi);
+    let v = vec2<f32>(-p.sin_psi, p.cos_psi);
+    let rect = array<vec2<f32>, 4>(
+        vec2<f32>(-1.0 * hl * u.x + -1.0 * hh * v.x, -1.0 * hl * u.y + -1.0 * hh * v.y),
+        vec2<f32>(1.0 * hl * u.x + -1.0 * hh * v.x, 1.0 * hl * u.y + -1.0 * hh * v.y),
+        vec2<f32>(1.0 * hl * u.x + 1.0 * hh * v.x, 1.0 * hl * u.y + 1.0 * hh * v.y),
+        vec2<f32>(-1.0 * hl * u.x + 1.0 * hh * v.x, -1.0 * hl * u.y + 1.0 * hh * v.y),
+    );
+    let e = vec2<f32>(hl * abs(u.x) + hh * abs(v.x), hl * abs(u.y) + hh * abs(v.y));
+
+    // Barriers stay out of loops (Mesa 22's lavapipe ends a loop holding a barrier early).
+    let cached = p.n_disc <= TILE;
+    if cached {
+        if valid {
+            for (var i = lid; i < p.n_disc; i += WG) {
+                rays[i] = disc_ray(s, disc[i]);
+            }
+        }
+        workgroupBarrier();
+    }
+    for (var m = lid; valid && m < p.pixels; m += WG) {
+        out[base + m] = render_pixel(s, m, rect, e, cached);
+    }
+    if in_batch && !valid {
+        for (var m = lid; m < p.pixels; m += WG) {
+            out[base + m] = 0.0;
+        }
+    }
+}

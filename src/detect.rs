@@ -1,0 +1,537 @@
+//! Peak detection and physical → logical matching (thesis §2.2, eq 2.10–2.14).
+//!
+//! A frame's *physical* peaks are the local maxima of eq 2.10 above a noise-aware threshold;
+//! matching assigns the four *logical* peaks (x1, x2, y1, y2) to them by minimising eq 2.14's
+//! Phi over every assignment, including the 3-peak case where one physical peak stands for an x
+//! and a y peak, and pairs that straddle the chip gap. Decisions are in `docs/estimate.md`.
+//!
+//! Coordinates: a peak's *pixel coordinate* `m` is continuous on its chip (docs/geometry.md);
+//! the *chip-1 coordinate* `u` of family f (0 = x, 1 = y) is `m` on chip 1 and `m + delta[f]` on
+//! chip 2 — where a strip would cross chip 1's line extended. In `u` the two peaks of a pair are
+//! always exactly `spacing[f]` apart, whichever chips they fall on (see [`Layout`]).
+
+use crate::sensor::Sensor;
+use thiserror::Error;
+
+/// Most maxima above threshold a frame may have; more means it is not a sun image.
+pub const MAX_PEAKS: usize = 16;
+/// Matching considers the brightest this many physical peaks.
+pub const MATCH_CANDIDATES: usize = 8;
+
+/// Why a frame yields no logical peaks. Each maps to a CSV status word ([`Failure::status`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Error)]
+pub enum Failure {
+    /// A pixel value is NaN or infinite.
+    #[error("frame has non-finite pixel values")]
+    BadFrame,
+    /// No pixel rises above the threshold: no sun in the image.
+    #[error("no peak above the threshold")]
+    NoPeaks,
+    /// One or two physical peaks, or three that cannot be read as an x/y overlap.
+    #[error("too few peaks for four logical peaks")]
+    TooFewPeaks,
+    /// Peaks were found but no assignment fits the slit-pair spacings (or there are more than
+    /// [`MAX_PEAKS`] maxima).
+    #[error("no assignment of the peaks fits the slit spacings")]
+    NoMatch,
+    /// Two assignments fit the spacings equally well and put the logical peaks in different places.
+    #[error("two assignments of the peaks fit the slit spacings")]
+    AmbiguousMatch,
+}
+
+impl Failure {
+    /// The status word written in CSV outputs.
+    pub fn status(&self) -> &'static str {
+        match self {
+            Failure::BadFrame => "bad_frame",
+            Failure::NoPeaks => "no_peaks",
+            Failure::TooFewPeaks => "too_few_peaks",
+            Failure::NoMatch => "no_match",
+            Failure::AmbiguousMatch => "ambiguous_match",
+        }
+    }
+}
+
+/// Thresholds and tolerances of detection and matching.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DetectConfig {
+    /// A maximum must exceed the background by this many robust noise sigmas.
+    pub k_sigma: f64,
+    /// ... and by this fraction of the brightest pixel's height above the background (rejects
+    /// the mask ghost, 0.5 % of the direct light, and stray-light bumps).
+    pub rel_height: f64,
+    /// Largest |eq 2.14 term| of a pair, `|(u2 - u1) - spacing|`, for a consistent match [px].
+    pub spacing_tol_px: f64,
+    /// Extra tolerance for a pair whose member is a merged (shared) physical peak: the merged
+    /// maximum lies between the two logical peaks, at most this far from either [px].
+    pub merge_px: f64,
+    /// Two consistent assignments whose logical positions differ by more than this are ambiguous [px].
+    pub ambiguity_px: f64,
+}
+
+impl Default for DetectConfig {
+    fn default() -> Self {
+        DetectConfig { k_sigma: 8.0, rel_height: 0.1, spacing_tol_px: 1.5, merge_px: 2.5, ambiguity_px: 1.0 }
+    }
+}
+
+/// Where the two logical-peak families sit on the split array, in chip-1 coordinates.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Layout {
+    /// Pixels in the array.
+    pub pixels: usize,
+    /// Pixels per chip: chip 2 starts at this index.
+    pub chip: usize,
+    /// Pair spacing per family, `u2 - u1` (eq 2.12/2.13 with the y spacing `D_y / sin psi`) [px].
+    pub spacing: [f64; 2],
+    /// Per family: chip-2 pixel `k` sits at chip-1 coordinate `k + delta` (gap_long, gap_trans).
+    pub delta: [f64; 2],
+}
+
+impl Layout {
+    /// The layout of `sensor`, from its own crossing model (so gaps are handled exactly as the
+    /// forward model handles them).
+    pub fn new(sensor: &Sensor) -> Layout {
+        let c = |peak: usize, x: f64, chip: u8| sensor.crossing(peak, x, chip);
+        Layout {
+            pixels: sensor.pixels as usize,
+            chip: sensor.chip_pixels() as usize,
+            spacing: [c(1, 2.0 * sensor.d_x, 1) - c(0, 0.0, 1), c(3, 2.0 * sensor.d_y, 1) - c(2, 0.0, 1)],
+            delta: [c(0, 0.0, 1) - c(0, 0.0, 2), c(2, 0.0, 1) - c(2, 0.0, 2)],
+        }
+    }
+
+    /// The chip edge, `chip - 0.5`: pixel coordinates at or above it are on chip 2.
+    pub fn edge(&self) -> f64 {
+        self.chip as f64 - 0.5
+    }
+
+    /// Chip-1 coordinate of pixel coordinate `m` for family `f`.
+    pub fn u_of_m(&self, f: usize, m: f64) -> f64 {
+        if m >= self.edge() {
+            m + self.delta[f]
+        } else {
+            m
+        }
+    }
+
+    /// Chip-1 coordinate of pixel `k`'s centre for family `f`.
+    pub fn u_of_pixel(&self, f: usize, k: usize) -> f64 {
+        k as f64 + if k >= self.chip { self.delta[f] } else { 0.0 }
+    }
+
+    /// Pixel coordinate of chip-1 coordinate `u` (the chip rule of docs/geometry.md); `None` when
+    /// the strip crosses neither chip's line within the chip (it lies in the gap).
+    pub fn m_of_u(&self, f: usize, u: f64) -> Option<f64> {
+        if u < self.edge() {
+            return Some(u);
+        }
+        let m2 = u - self.delta[f];
+        (m2 >= self.edge()).then_some(m2)
+    }
+
+    /// Family of logical peak `k` in `[x1, x2, y1, y2]` order.
+    pub fn family(k: usize) -> usize {
+        k / 2
+    }
+}
+
+/// The frame's background level and noise, estimated robustly (most pixels see no slit).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Background {
+    /// Median pixel value [ADU].
+    pub level: f64,
+    /// Noise sigma from the median absolute deviation, `1.4826 MAD` [ADU].
+    pub noise: f64,
+}
+
+/// Median and MAD of `frame`, using `scratch` (no allocation once it has grown).
+pub fn background(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
+    scratch.clear();
+    scratch.extend_from_slice(frame);
+    let level = median_in_place(scratch);
+    for v in scratch.iter_mut() {
+        *v = (*v - level as f32).abs();
+    }
+    let mad = median_in_place(scratch);
+    Background { level, noise: 1.4826 * mad }
+}
+
+fn median_in_place(v: &mut [f32]) -> f64 {
+    if v.is_empty() {
+        return 0.0;
+    }
+    let n = v.len();
+    let (_, &mut hi, _) = v.select_nth_unstable_by(n / 2, f32::total_cmp);
+    if n % 2 == 1 {
+        return hi as f64;
+    }
+    let lo = v[..n / 2].iter().copied().fold(f32::NEG_INFINITY, f32::max);
+    0.5 * (lo as f64 + hi as f64)
+}
+
+/// One physical peak: the pixel of the maximum and a 3-point refined position.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct PhysicalPeak {
+    /// Pixel index of the maximum.
+    pub index: usize,
+    /// Vertex of the parabola through the maximum and its two neighbours, within ±0.5 px [px].
+    pub position: f64,
+    /// Height of the maximum above the background [ADU].
+    pub height: f64,
+}
+
+/// The physical peaks of one frame (eq 2.11's P), in increasing position.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Detection {
+    pub background: Background,
+    /// Pixels must exceed this [ADU].
+    pub threshold: f64,
+    pub peaks: [PhysicalPeak; MAX_PEAKS],
+    pub count: usize,
+}
+
+impl Detection {
+    /// The peaks found.
+    pub fn peaks(&self) -> &[PhysicalPeak] {
+        &self.peaks[..self.count]
+    }
+}
+
+/// Eq 2.10 with a deliberate tie rule: pixel `n` is a maximum when it is *strictly* greater
+/// than the (up to) two pixels on its left and *at least* as great as the two on its right.
+/// A plateau of equal values (two equal pixels of a uint16 frame with the peak half-way between
+/// them) thus yields exactly one maximum, its leftmost pixel, instead of none.
+pub fn is_maximum(frame: &[f32], n: usize) -> bool {
+    let v = frame[n];
+    let left = n.saturating_sub(2)..n;
+    let right = (n + 1)..(n + 3).min(frame.len());
+    left.into_iter().all(|j| v > frame[j]) && right.into_iter().all(|j| v >= frame[j])
+}
+
+/// Refined position of the maximum at `n`: the parabola vertex through `n - 1, n, n + 1`, which
+/// for a two-pixel plateau is its middle. Clamped to ±0.5 px; the pixel itself at the array ends.
+fn vertex(frame: &[f32], n: usize) -> f64 {
+    if n == 0 || n + 1 >= frame.len() {
+        return n as f64;
+    }
+    let (a, b, c) = (frame[n - 1] as f64, frame[n] as f64, frame[n + 1] as f64);
+    let den = a - 2.0 * b + c;
+    if den >= 0.0 {
+        return n as f64;
+    }
+    n as f64 + (0.5 * (a - c) / den).clamp(-0.5, 0.5)
+}
+
+/// Find the physical peaks of `frame`: the robust background, the threshold
+/// `level + max(k_sigma noise, rel_height (max - level))`, then eq 2.10 above it. Fails only for
+/// a non-finite pixel or more than [`MAX_PEAKS`] maxima; see [`detect`] for the count check.
+pub fn find_peaks(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> Result<Detection, Failure> {
+    if frame.iter().any(|v| !v.is_finite()) {
+        return Err(Failure::BadFrame);
+    }
+    let background = background(frame, scratch);
+    let top = frame.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+    let rise = (cfg.k_sigma * background.noise).max(cfg.rel_height * (top - background.level));
+    let threshold = background.level + rise;
+    let mut det = Detection { background, threshold, peaks: [PhysicalPeak::default(); MAX_PEAKS], count: 0 };
+    for n in 0..frame.len() {
+        if (frame[n] as f64) <= threshold || !is_maximum(frame, n) {
+            continue;
+        }
+        if det.count == MAX_PEAKS {
+            return Err(Failure::NoMatch);
+        }
+        let height = frame[n] as f64 - background.level;
+        det.peaks[det.count] = PhysicalPeak { index: n, position: vertex(frame, n), height };
+        det.count += 1;
+    }
+    Ok(det)
+}
+
+/// [`find_peaks`], then at least three physical peaks (eq 2.11: P has 4, or 3 with an overlap).
+pub fn detect(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> Result<Detection, Failure> {
+    let det = find_peaks(frame, cfg, scratch)?;
+    count_check(&det)?;
+    Ok(det)
+}
+
+/// `no_peaks` for an empty detection, `too_few_peaks` for one or two peaks.
+pub fn count_check(det: &Detection) -> Result<(), Failure> {
+    match det.count {
+        0 => Err(Failure::NoPeaks),
+        1 | 2 => Err(Failure::TooFewPeaks),
+        _ => Ok(()),
+    }
+}
+
+/// The logical peaks of one frame at pixel resolution: the result of matching.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Match {
+    /// Coarse chip-1 coordinates `[u_x1, u_x2, u_y1, u_y2]`; a shared peak's logical positions
+    /// are its pair partner's ± the spacing.
+    pub u: [f64; 4],
+    /// Index (into [`Detection::peaks`]) of the physical peak each logical peak was matched to.
+    pub physical: [usize; 4],
+    /// The x and y logical peaks (indices into `[x1, x2, y1, y2]`) that share one physical peak.
+    pub shared: Option<(usize, usize)>,
+    /// Eq 2.14 of the chosen assignment [px^2].
+    pub phi: f64,
+    /// Physical peaks the assignment explains (4, or 3 with an overlap).
+    pub used: usize,
+}
+
+impl Match {
+    /// Whether logical peak `k` is one half of a merged physical peak.
+    pub fn is_shared(&self, k: usize) -> bool {
+        self.shared.is_some_and(|(i, j)| i == k || j == k)
+    }
+
+    /// Coarse pixel coordinates `[m_x1, m_x2, m_y1, m_y2]` (a peak predicted in the gap keeps
+    /// its chip-1 coordinate).
+    pub fn m(&self, layout: &Layout) -> [f64; 4] {
+        std::array::from_fn(|k| layout.m_of_u(Layout::family(k), self.u[k]).unwrap_or(self.u[k]))
+    }
+}
+
+/// One candidate assignment during matching.
+#[derive(Debug, Clone, Copy)]
+struct Candidate {
+    idx: [usize; 4],
+    u: [f64; 4],
+    shared: Option<(usize, usize)>,
+    phi: f64,
+    used: usize,
+}
+
+/// Match the physical peaks to the logical ones (eq 2.14): every assignment of ordered pairs
+/// `x1 < x2`, `y1 < y2` to the (at most [`MATCH_CANDIDATES`] brightest) physical peaks, the two
+/// pairs sharing at most one peak. An assignment is *consistent* when each pair's spacing error
+/// is within `spacing_tol_px` (plus `merge_px` for a pair with a shared peak). Among consistent
+/// ones the assignment explaining the most physical peaks wins, then the smallest Phi; another
+/// consistent one as complete that moves a logical peak by more than `ambiguity_px` makes the
+/// match ambiguous.
+pub fn match_peaks(layout: &Layout, det: &Detection, cfg: &DetectConfig) -> Result<Match, Failure> {
+    let mut order = [0usize; MAX_PEAKS];
+    let n = det.count.min(MAX_PEAKS);
+    for (i, o) in order.iter_mut().enumerate().take(n) {
+        *o = i;
+    }
+    let n = if n > MATCH_CANDIDATES {
+        order[..n].sort_by(|&a, &b| det.peaks[b].height.total_cmp(&det.peaks[a].height));
+        order[..MATCH_CANDIDATES].sort_unstable();
+        MATCH_CANDIDATES
+    } else {
+        n
+    };
+    let order = &order[..n];
+    let candidates = || {
+        pairs(n).flat_map(move |(x1, x2)| {
+            pairs(n).filter_map(move |(y1, y2)| candidate(layout, det, order, [x1, x2, y1, y2], cfg))
+        })
+    };
+    let best = candidates().fold(None, |best: Option<Candidate>, c| match best {
+        Some(b) if (b.used, -b.phi) >= (c.used, -c.phi) => Some(b),
+        _ => Some(c),
+    });
+    let Some(b) = best else {
+        return Err(if det.count == 3 { Failure::TooFewPeaks } else { Failure::NoMatch });
+    };
+    let rival = candidates().any(|c| c.used == b.used && (0..4).any(|k| (c.u[k] - b.u[k]).abs() > cfg.ambiguity_px));
+    if rival {
+        return Err(Failure::AmbiguousMatch);
+    }
+    Ok(Match { u: b.u, physical: b.idx, shared: b.shared, phi: b.phi, used: b.used })
+}
+
+/// Ordered index pairs `(i, j)`, `i < j < n`.
+fn pairs(n: usize) -> impl Iterator<Item = (usize, usize)> {
+    (0..n).flat_map(move |i| (i + 1..n).map(move |j| (i, j)))
+}
+
+/// Evaluate one assignment (positions into `order`); `None` unless it is consistent.
+fn candidate(layout: &Layout, det: &Detection, order: &[usize], pos: [usize; 4], cfg: &DetectConfig) -> Option<Candidate> {
+    let [x1, x2, y1, y2] = pos;
+    if (x1, x2) == (y1, y2) {
+        return None;
+    }
+    let shared = match (x1 == y1 || x1 == y2, x2 == y1 || x2 == y2) {
+        (false, false) => None,
+        (true, false) => Some((0, if x1 == y1 { 2 } else { 3 })),
+        (false, true) => Some((1, if x2 == y1 { 2 } else { 3 })),
+        (true, true) => return None,
+    };
+    let idx = pos.map(|p| order[p]);
+    let mut u: [f64; 4] = std::array::from_fn(|k| layout.u_of_m(Layout::family(k), det.peaks[idx[k]].position));
+    let e = [u[1] - u[0] - layout.spacing[0], u[3] - u[2] - layout.spacing[1]];
+    for (f, ef) in e.iter().enumerate() {
+        let merged = shared.is_some_and(|(i, j)| Layout::family(i) == f || Layout::family(j) == f);
+        if ef.abs() > cfg.spacing_tol_px + if merged { cfg.merge_px } else { 0.0 } {
+            return None;
+        }
+    }
+    // A merged peak's logical positions follow from the partner and the spacing.
+    if let Some((i, j)) = shared {
+        for k in [i, j] {
+            let f = Layout::family(k);
+            u[k] = if k % 2 == 0 { u[k + 1] - layout.spacing[f] } else { u[k - 1] + layout.spacing[f] };
+        }
+    }
+    let used = 4 - shared.is_some() as usize;
+    Some(Candidate { idx, u, shared, phi: e[0] * e[0] + e[1] * e[1], used })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn gauss_frame(centres: &[(f64, f64)], n: usize, bg: f32) -> Vec<f32> {
+        (0..n)
+            .map(|k| {
+                bg + centres
+                    .iter()
+                    .map(|&(c, a)| (a * (-(k as f64 - c).powi(2) / (2.0 * 1.15f64.powi(2))).exp()) as f32)
+                    .sum::<f32>()
+            })
+            .collect()
+    }
+
+    #[test]
+    fn ties_give_exactly_one_maximum() {
+        // A peak half-way between two pixels: equal integer values at 10 and 11.
+        let f = [5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 5.0, 60.0, 900.0, 2000.0, 2000.0, 900.0, 60.0, 5.0, 5.0f32];
+        let maxima: Vec<usize> = (0..f.len()).filter(|&n| is_maximum(&f, n)).collect();
+        assert!(maxima.contains(&10) && !maxima.contains(&11), "{maxima:?}");
+        assert_eq!(vertex(&f, 10), 10.5);
+        // The strict eq 2.10 would find nothing at the peak.
+        let strict = (2..f.len() - 2).filter(|&n| (1..=2).all(|d| f[n] > f[n - d] && f[n] > f[n + d])).count();
+        assert_eq!(strict, 0);
+        let mut s = Vec::new();
+        let mut frame = vec![5.0f32; 64];
+        frame[20..36].copy_from_slice(&f);
+        frame[40..56].copy_from_slice(&f);
+        frame[2..18].copy_from_slice(&f);
+        let d = detect(&frame, &DetectConfig::default(), &mut s).unwrap();
+        let idx: Vec<usize> = d.peaks().iter().map(|p| p.index).collect();
+        assert_eq!(idx, vec![12, 30, 50]);
+    }
+
+    #[test]
+    fn threshold_ignores_ghosts_and_noise() {
+        // Peaks of 2000 ADU, a 10 ADU ghost bump, background 70: only the four peaks.
+        let f = gauss_frame(&[(40.0, 2000.0), (73.4, 2000.0), (150.0, 10.0), (100.0, 2000.0), (111.1, 2000.0)], 256, 70.0);
+        let d = detect(&f, &DetectConfig::default(), &mut Vec::new()).unwrap();
+        assert_eq!(d.count, 4);
+        assert!((d.background.level - 70.0).abs() < 1e-3);
+        let flat = vec![70.0f32; 256];
+        assert_eq!(detect(&flat, &DetectConfig::default(), &mut Vec::new()).unwrap_err(), Failure::NoPeaks);
+        let mut nan = flat.clone();
+        nan[3] = f32::NAN;
+        assert_eq!(detect(&nan, &DetectConfig::default(), &mut Vec::new()).unwrap_err(), Failure::BadFrame);
+    }
+
+    #[test]
+    fn median_of_even_and_odd() {
+        assert_eq!(median_in_place(&mut [3.0, 1.0, 2.0]), 2.0);
+        assert_eq!(median_in_place(&mut [4.0, 1.0, 3.0, 2.0]), 2.5);
+    }
+
+    fn layout() -> Layout {
+        Layout { pixels: 256, chip: 128, spacing: [33.4, 11.13], delta: [0.0, 0.0] }
+    }
+
+    fn det_of(centres: &[f64]) -> Detection {
+        let f = gauss_frame(&centres.iter().map(|&c| (c, 2000.0)).collect::<Vec<_>>(), 256, 70.0);
+        detect(&f, &DetectConfig::default(), &mut Vec::new()).unwrap()
+    }
+
+    #[test]
+    fn four_peaks_match_in_every_order() {
+        let cfg = DetectConfig::default();
+        // x1 < y1 < y2 < x2, and x1 < x2 < y1 < y2.
+        for (m, want) in [
+            ([100.0, 133.4, 110.0, 121.13], [100.0, 133.4, 110.0, 121.13]),
+            ([20.0, 53.4, 150.0, 161.13], [20.0, 53.4, 150.0, 161.13]),
+            ([150.0, 183.4, 60.0, 71.13], [150.0, 183.4, 60.0, 71.13]),
+        ] {
+            let d = det_of(&m);
+            let r = match_peaks(&layout(), &d, &cfg).unwrap();
+            assert_eq!(r.used, 4);
+            for k in 0..4 {
+                assert!((r.u[k] - want[k]).abs() < 0.05, "{m:?}: {:?}", r.u);
+            }
+        }
+    }
+
+    #[test]
+    fn three_peaks_are_an_overlap() {
+        // x1 and y1 one pixel apart merge into one maximum.
+        let d = det_of(&[100.0, 133.4, 101.0, 112.13]);
+        assert_eq!(d.count, 3);
+        let r = match_peaks(&layout(), &d, &DetectConfig::default()).unwrap();
+        assert_eq!(r.shared, Some((0, 2)));
+        assert!((r.u[0] - 100.0).abs() < 0.05 && (r.u[2] - 101.0).abs() < 0.05, "{:?}", r.u);
+    }
+
+    #[test]
+    fn pairs_straddling_the_gap_use_the_gap_offset() {
+        // Chip-2 pixels sit 1.2 px further along (a longitudinal gap).
+        let l = Layout { delta: [1.2, 1.2], ..layout() };
+        // x1 at u = 110 (chip 1), x2 at u = 143.4, i.e. pixel 142.2 on chip 2.
+        let d = det_of(&[110.0, 142.2, 60.0, 71.13]);
+        let r = match_peaks(&l, &d, &DetectConfig::default()).unwrap();
+        assert!((r.u[1] - 143.4).abs() < 0.05, "{:?}", r.u);
+        assert!((r.m(&l)[1] - 142.2).abs() < 0.05);
+        // Ignoring the gap the spacing is 1.2 px short: still within tolerance, but Phi shows it.
+        let r0 = match_peaks(&layout(), &d, &DetectConfig::default()).unwrap();
+        assert!(r0.phi > 1.0 && r.phi < 0.01, "{} {}", r0.phi, r.phi);
+        // A 2 px gap ignored is no match at all.
+        let d = det_of(&[110.0, 141.4, 60.0, 71.13]);
+        assert_eq!(match_peaks(&layout(), &d, &DetectConfig::default()).unwrap_err(), Failure::NoMatch);
+        let l2 = Layout { delta: [2.0, 2.0], ..layout() };
+        assert!(match_peaks(&l2, &d, &DetectConfig::default()).is_ok());
+    }
+
+    #[test]
+    fn failures_are_named() {
+        let cfg = DetectConfig::default();
+        // Three peaks that are no overlap: a y peak is missing.
+        let d = det_of(&[100.0, 133.4, 60.0]);
+        assert_eq!(match_peaks(&layout(), &d, &cfg).unwrap_err(), Failure::TooFewPeaks);
+        // Four peaks with wrong spacings.
+        let d = det_of(&[20.0, 70.0, 150.0, 190.0]);
+        assert_eq!(match_peaks(&layout(), &d, &cfg).unwrap_err(), Failure::NoMatch);
+        // A second y pair candidate 11.13 px further: two equally good assignments.
+        let d = det_of(&[20.0, 53.4, 150.0, 161.13, 172.26]);
+        assert_eq!(match_peaks(&layout(), &d, &cfg).unwrap_err(), Failure::AmbiguousMatch);
+        // A spurious fifth peak that fits nothing is ignored.
+        let d = det_of(&[20.0, 53.4, 150.0, 161.13, 220.0]);
+        let r = match_peaks(&layout(), &d, &cfg).unwrap();
+        assert!((r.u[3] - 161.13).abs() < 0.05);
+    }
+
+    #[test]
+    fn layout_of_the_default_sensor() {
+        let s = Sensor::ss411();
+        let l = Layout::new(&s);
+        let want_x = 2.0 * s.d_x / (s.pixel_pitch * s.psi.cos());
+        let want_y = 2.0 * s.d_y / (s.pixel_pitch * s.psi.sin()); // eq 2.13 with D_y / sin psi
+        assert!((l.spacing[0] - want_x).abs() < 1e-9 && (l.spacing[1] - want_y).abs() < 1e-9);
+        assert!(l.delta.iter().all(|d| d.abs() < 1e-9), "{:?}", l.delta);
+        let mut g = s.clone();
+        (g.gap_long, g.gap_trans, g.psi) = (2e-5, 1e-5, 0.8);
+        let l = Layout::new(&g);
+        // Every peak of every sun direction sits at u = m (+ delta on chip 2), spacing apart.
+        for zeta in [0.0f64, 0.3, 0.6] {
+            for az in [0.0f64, 1.0, 2.5, 4.0] {
+                let s0 = crate::sensor::geometry::sun_from_angles(zeta, az);
+                let Ok(p) = g.forward(s0) else { continue };
+                let u: Vec<f64> = (0..4).map(|k| l.u_of_m(k / 2, p.peaks[k].m)).collect();
+                assert!((u[1] - u[0] - l.spacing[0]).abs() < 1e-9 && (u[3] - u[2] - l.spacing[1]).abs() < 1e-9);
+                for k in 0..4 {
+                    assert!((l.m_of_u(k / 2, u[k]).unwrap() - p.peaks[k].m).abs() < 1e-9);
+                }
+            }
+        }
+    }
+}

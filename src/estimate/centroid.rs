@@ -1,0 +1,116 @@
+//! First-order centroid (thesis §2.3.1, eq 2.15–2.16 in one dimension): each logical peak's
+//! position is the intensity-weighted mean pixel position over a window around its coarse
+//! position, after subtracting the frame's background.
+//!
+//! The window is centred on the pixel nearest the current estimate and reaches
+//! `window_sigmas × sigma` (at least 2 px) either side; it stops half-way to a neighbouring
+//! peak of the other family, and is re-centred (at most twice) when the centroid moves to
+//! another pixel. Pixel positions are chip-1 coordinates, so a window that crosses the chip gap
+//! stays metric. A logical peak merged with another (the 3-peak case) takes its pair partner's
+//! position plus or minus the spacing, as §2.3.3 does for linear-phase.
+//!
+//! Known bias: the window truncates the peak's tails (for a sampled Gaussian of sigma 1.15 px
+//! and ±3 px, the tail beyond the window pulls the centroid toward the window centre by at most
+//! ~0.01 px) and a nearby peak of the other family leaks in when closer than ~5 px.
+
+use super::{Estimator, FrameContext, Refined, Status, Workspace};
+use crate::detect::Layout;
+use crate::estimate::width_model::WidthModel;
+
+/// Window settings of the centroid.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CentroidConfig {
+    /// Half-width of the window in peak sigmas (at least 2 px).
+    pub window_sigmas: f64,
+}
+
+impl Default for CentroidConfig {
+    fn default() -> Self {
+        CentroidConfig { window_sigmas: 2.6 }
+    }
+}
+
+/// The centroid estimator.
+#[derive(Debug, Clone)]
+pub struct Centroid {
+    pub layout: Layout,
+    pub width: WidthModel,
+    pub config: CentroidConfig,
+}
+
+impl Centroid {
+    pub fn new(layout: Layout, width: WidthModel, config: CentroidConfig) -> Centroid {
+        Centroid { layout, width, config }
+    }
+
+    /// Eq 2.15 over pixels `lo..=hi`: `sum u(k) (I_k - b) / sum (I_k - b)` in chip-1
+    /// coordinates of family `f`; `None` when the window holds no signal.
+    pub fn window_centroid(&self, frame: &[f32], bg: f64, f: usize, lo: usize, hi: usize) -> Option<f64> {
+        let (mut s, mut sk) = (0.0, 0.0);
+        for (k, &v) in frame.iter().enumerate().take(hi + 1).skip(lo) {
+            let w = v as f64 - bg;
+            s += w;
+            sk += w * self.layout.u_of_pixel(f, k);
+        }
+        (s > 0.0).then(|| sk / s)
+    }
+
+    /// The window `[lo, hi]` around pixel `c` for logical peak `k`, cut half-way to the other
+    /// family's peaks (`m` holds the current pixel coordinates of all four).
+    fn window(&self, k: usize, c: usize, half: usize, m: &[f64; 4], same: &[bool; 4], len: usize) -> (usize, usize) {
+        let (mut lo, mut hi) = (c.saturating_sub(half) as f64, (c + half).min(len - 1) as f64);
+        for (j, &mj) in m.iter().enumerate() {
+            if j == k || same[j] {
+                continue;
+            }
+            let mid = 0.5 * (m[k] + mj);
+            if mj > m[k] {
+                hi = hi.min(mid.floor());
+            } else {
+                lo = lo.max(mid.ceil());
+            }
+        }
+        (lo.max(0.0) as usize, hi.max(lo) as usize)
+    }
+}
+
+impl Estimator for Centroid {
+    fn refine(&self, ctx: &FrameContext<'_>, _ws: &mut Workspace) -> Result<Refined, Status> {
+        let mt = &ctx.prep.matched;
+        let (frame, bg) = (ctx.frame, ctx.background());
+        let mut u = mt.u;
+        let mut m = mt.m(&self.layout);
+        for k in 0..4 {
+            if mt.is_shared(k) {
+                continue;
+            }
+            let f = Layout::family(k);
+            let sigma = self.width.family(f).sigma(mt.u[2 * f]);
+            let half = (self.config.window_sigmas * sigma).ceil().max(2.0) as usize;
+            // Peaks of the same family never need cutting off: they are a spacing apart.
+            let same: [bool; 4] = std::array::from_fn(|j| Layout::family(j) == f);
+            let mut c = m[k].round().clamp(0.0, (frame.len() - 1) as f64) as usize;
+            for _ in 0..3 {
+                let (lo, hi) = self.window(k, c, half, &m, &same, frame.len());
+                let uk = self.window_centroid(frame, bg, f, lo, hi).ok_or(Status::Diverged)?;
+                u[k] = uk;
+                m[k] = self.layout.m_of_u(f, uk).unwrap_or(uk);
+                let next = m[k].round().clamp(0.0, (frame.len() - 1) as f64) as usize;
+                if next == c {
+                    break;
+                }
+                c = next;
+            }
+            if (u[k] - mt.u[k]).abs() > 2.0 * half as f64 {
+                return Err(Status::Diverged);
+            }
+        }
+        if let Some((i, j)) = mt.shared {
+            for k in [i, j] {
+                let s = self.layout.spacing[Layout::family(k)];
+                u[k] = if k % 2 == 0 { u[k + 1] - s } else { u[k - 1] + s };
+            }
+        }
+        Ok(Refined { u, iterations: 0, residual_rms: None })
+    }
+}

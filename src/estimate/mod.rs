@@ -1,0 +1,381 @@
+//! Frames → sun vectors (thesis §2.2–2.3): detection and matching ([`crate::detect`]), then a
+//! super-resolution estimator refines the four logical peak positions and the inverse model
+//! turns them into a sun vector. Three estimators share one interface ([`Estimator`]):
+//! [`centroid`] (eq 2.15–2.16), [`nlsq`] (eq 2.17–2.27, batched on the GPU with a CPU twin) and
+//! [`linear_phase`] (eq 2.28–2.34). Every frame gets a [`Status`]; a frame that cannot be
+//! trusted says why instead of returning a wrong answer. Decisions: `docs/estimate.md`.
+
+pub mod centroid;
+pub mod cli;
+pub mod crlb;
+pub mod linear_phase;
+pub mod nlsq;
+pub mod report;
+pub mod synth;
+pub mod width_model;
+
+use crate::detect::{count_check, find_peaks, match_peaks, DetectConfig, Detection, Failure, Layout, Match};
+use crate::gpu::{Engine, GpuError};
+use crate::sensor::{GeometryError, Sensor};
+use rayon::prelude::*;
+use width_model::WidthModel;
+
+/// What became of one frame. The CSV word is [`Status::as_str`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Status {
+    /// Four logical peaks refined and a sun vector inside the field of view.
+    Ok,
+    /// A pixel value is NaN or infinite.
+    BadFrame,
+    /// Nothing rises above the detection threshold (no sun in view).
+    NoPeaks,
+    /// One or two physical peaks, or three that are not an x/y overlap (a peak is off the
+    /// array, in the gap, or too faint).
+    TooFewPeaks,
+    /// No assignment of physical to logical peaks fits the slit spacings.
+    NoMatch,
+    /// Two assignments fit the spacings and disagree.
+    AmbiguousMatch,
+    /// A pixel of a matched peak is at the ADC's full scale: positions and sun vector are
+    /// reported (the NLSQ fit leaves saturated pixels out) but flagged.
+    Saturated,
+    /// The estimator failed: NLSQ hit its iteration cap, moved a peak further than its window
+    /// allows, or lost a peak (amplitude <= 0); a centroid window had no signal; the
+    /// linear-phase spectrum had no usable frequencies.
+    Diverged,
+    /// A refined logical peak lies in the gap between the chips.
+    InGap,
+    /// A refined logical peak lies past either end of the array.
+    OffArray,
+    /// The refined peaks imply a sun outside the field of view (or no refracted ray at all).
+    OutOfFov,
+}
+
+impl Status {
+    /// Every status, in CSV order.
+    pub const ALL: [Status; 11] = [
+        Status::Ok,
+        Status::BadFrame,
+        Status::NoPeaks,
+        Status::TooFewPeaks,
+        Status::NoMatch,
+        Status::AmbiguousMatch,
+        Status::Saturated,
+        Status::Diverged,
+        Status::InGap,
+        Status::OffArray,
+        Status::OutOfFov,
+    ];
+
+    /// The status word of CSV outputs.
+    pub fn as_str(&self) -> &'static str {
+        match self {
+            Status::Ok => "ok",
+            Status::BadFrame => "bad_frame",
+            Status::NoPeaks => "no_peaks",
+            Status::TooFewPeaks => "too_few_peaks",
+            Status::NoMatch => "no_match",
+            Status::AmbiguousMatch => "ambiguous_match",
+            Status::Saturated => "saturated",
+            Status::Diverged => "diverged",
+            Status::InGap => "in_gap",
+            Status::OffArray => "off_array",
+            Status::OutOfFov => "out_of_fov",
+        }
+    }
+}
+
+impl From<Failure> for Status {
+    fn from(f: Failure) -> Status {
+        match f {
+            Failure::BadFrame => Status::BadFrame,
+            Failure::NoPeaks => Status::NoPeaks,
+            Failure::TooFewPeaks => Status::TooFewPeaks,
+            Failure::NoMatch => Status::NoMatch,
+            Failure::AmbiguousMatch => Status::AmbiguousMatch,
+        }
+    }
+}
+
+/// Which super-resolution estimator refines the peaks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, clap::ValueEnum)]
+pub enum Algorithm {
+    /// First-order centroid in a window around each peak (eq 2.15–2.16).
+    Centroid,
+    /// Non-linear least squares of the four-Gaussian image model (eq 2.17–2.27).
+    Nlsq,
+    /// Linear phase of the DFT against model reference images (eq 2.28–2.34).
+    LinearPhase,
+}
+
+impl Algorithm {
+    /// Every algorithm.
+    pub const ALL: [Algorithm; 3] = [Algorithm::Centroid, Algorithm::Nlsq, Algorithm::LinearPhase];
+
+    /// The command-line spelling.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Algorithm::Centroid => "centroid",
+            Algorithm::Nlsq => "nlsq",
+            Algorithm::LinearPhase => "linear-phase",
+        }
+    }
+}
+
+/// The detector's noise model in ADU, for the NLSQ weights and the Cramér–Rao bound:
+/// `var(I) = max(I - bias, 0) / g + (read / g)^2 (+ 1/12 for integer frames)`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NoiseModel {
+    /// Conversion gain g [e- per ADU].
+    pub e_per_adu: f64,
+    /// Read noise [e- rms].
+    pub read_noise_e: f64,
+    /// Electrical offset [ADU] (carries no shot noise).
+    pub bias_adu: f64,
+    /// Photon and dark shot noise present.
+    pub shot_noise: bool,
+    /// Frames are rounded to integer counts (adds 1/12 ADU² of quantisation noise).
+    pub quantised: bool,
+}
+
+impl NoiseModel {
+    /// The noise model of a sensor's `[detector]` section (integer frames).
+    pub fn from_sensor(s: &Sensor) -> NoiseModel {
+        let d = &s.detector;
+        NoiseModel {
+            e_per_adu: d.e_per_adu,
+            read_noise_e: if d.read_noise { d.read_noise_e } else { 0.0 },
+            bias_adu: d.bias_adu,
+            shot_noise: d.shot_noise,
+            quantised: true,
+        }
+    }
+
+    /// ADU² of shot variance per ADU of signal, `1 / g` (0 without shot noise).
+    pub fn inv_gain(&self) -> f64 {
+        if self.shot_noise {
+            1.0 / self.e_per_adu
+        } else {
+            0.0
+        }
+    }
+
+    /// Variance that does not depend on the signal: read noise and quantisation [ADU²],
+    /// never below 1e-3 ADU² so that weights stay finite on noise-free frames.
+    pub fn floor_variance(&self) -> f64 {
+        let read = self.read_noise_e / self.e_per_adu;
+        (read * read + if self.quantised { 1.0 / 12.0 } else { 0.0 }).max(1e-3)
+    }
+
+    /// Variance of a pixel whose expected value is `mean` [ADU²].
+    pub fn variance(&self, mean: f64) -> f64 {
+        (mean - self.bias_adu).max(0.0) * self.inv_gain() + self.floor_variance()
+    }
+}
+
+/// Everything the per-frame pipeline is configured by.
+#[derive(Debug, Clone, PartialEq)]
+pub struct EstimateOptions {
+    pub algorithm: Algorithm,
+    /// Peak widths: a constant (default 1.15 px) or the eq 3.4 quartics of a width-model file.
+    pub width: WidthModel,
+    pub detect: DetectConfig,
+    pub nlsq: nlsq::NlsqConfig,
+    pub centroid: centroid::CentroidConfig,
+    pub linear_phase: linear_phase::LinearPhaseConfig,
+    /// Noise model (NLSQ weights); by default the sensor's detector section.
+    pub noise: NoiseModel,
+    /// Pixels at or above this value are saturated [ADU]; by default the ADC's full scale.
+    pub saturation_adu: f64,
+}
+
+impl EstimateOptions {
+    /// Defaults for `sensor` with `algorithm`.
+    pub fn new(sensor: &Sensor, algorithm: Algorithm) -> EstimateOptions {
+        EstimateOptions {
+            algorithm,
+            width: WidthModel::default(),
+            detect: DetectConfig::default(),
+            nlsq: nlsq::NlsqConfig::default(),
+            centroid: centroid::CentroidConfig::default(),
+            linear_phase: linear_phase::LinearPhaseConfig::default(),
+            noise: NoiseModel::from_sensor(sensor),
+            saturation_adu: ((1u64 << sensor.detector.adc_bits) - 1) as f64,
+        }
+    }
+}
+
+/// A frame after detection and matching.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Prepared {
+    pub det: Detection,
+    pub matched: Match,
+    /// A pixel within 2 px of a matched peak is at or above the saturation level.
+    pub saturated: bool,
+}
+
+/// What an estimator sees of one frame.
+#[derive(Debug, Clone, Copy)]
+pub struct FrameContext<'a> {
+    /// The frame's pixels [ADU].
+    pub frame: &'a [f32],
+    /// Detection, matching and the saturation flag.
+    pub prep: &'a Prepared,
+}
+
+impl FrameContext<'_> {
+    /// The frame's background level [ADU].
+    pub fn background(&self) -> f64 {
+        self.prep.det.background.level
+    }
+}
+
+/// An estimator's refined logical peaks.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Refined {
+    /// Chip-1 coordinates `[u_x1, u_x2, u_y1, u_y2]` (see [`crate::detect`]).
+    pub u: [f64; 4],
+    /// Iterations (NLSQ: LM trials; 0 for the one-pass estimators).
+    pub iterations: u32,
+    /// NLSQ: rms of data − model over the fitted pixels [ADU]; linear-phase: rms of the phase
+    /// line fit [rad]; centroid: none.
+    pub residual_rms: Option<f64>,
+}
+
+/// Per-thread scratch space, so that no estimator allocates per frame.
+#[derive(Default)]
+pub struct Workspace {
+    /// Median scratch of detection.
+    pub scratch: Vec<f32>,
+    /// FFT buffers of the linear-phase estimator.
+    pub fft: linear_phase::FftScratch,
+}
+
+/// One super-resolution estimator: coarse matched peaks in, refined positions out.
+pub trait Estimator: Sync {
+    /// Refine the four logical peaks of one prepared frame.
+    fn refine(&self, ctx: &FrameContext<'_>, ws: &mut Workspace) -> Result<Refined, Status>;
+}
+
+/// One frame's result.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FrameEstimate {
+    pub status: Status,
+    /// Physical peaks detected.
+    pub peaks: usize,
+    /// Refined pixel coordinates `[m_x1, m_x2, m_y1, m_y2]` when the estimator produced them.
+    pub m: Option<[f64; 4]>,
+    /// Unit sun vector in the mounting frame.
+    pub s0: Option<[f64; 3]>,
+    pub iterations: u32,
+    pub residual_rms: Option<f64>,
+}
+
+impl FrameEstimate {
+    /// A frame that failed before refinement.
+    pub fn failed(status: Status, peaks: usize) -> FrameEstimate {
+        FrameEstimate { status, peaks, m: None, s0: None, iterations: 0, residual_rms: None }
+    }
+}
+
+/// Detection, matching and the saturation check of one frame; a failure carries the number of
+/// physical peaks found.
+pub fn prepare(
+    frame: &[f32],
+    layout: &Layout,
+    opts: &EstimateOptions,
+    scratch: &mut Vec<f32>,
+) -> Result<Prepared, (Failure, usize)> {
+    let det = find_peaks(frame, &opts.detect, scratch).map_err(|f| (f, 0))?;
+    count_check(&det).map_err(|f| (f, det.count))?;
+    let matched = match_peaks(layout, &det, &opts.detect).map_err(|f| (f, det.count))?;
+    let saturated = matched.m(layout).iter().any(|&m| {
+        let c = m.round() as isize;
+        (c - 2..=c + 2).any(|k| k >= 0 && (k as usize) < frame.len() && frame[k as usize] as f64 >= opts.saturation_adu)
+    });
+    Ok(Prepared { det, matched, saturated })
+}
+
+/// Refined chip-1 coordinates → pixel coordinates → sun vector, with the frame's status.
+pub fn finalize(sensor: &Sensor, layout: &Layout, prep: &Prepared, r: Refined) -> FrameEstimate {
+    let peaks = prep.det.count;
+    let mut est = FrameEstimate { status: Status::Ok, peaks, m: None, s0: None, iterations: r.iterations, residual_rms: r.residual_rms };
+    let mut m = [0.0; 4];
+    for k in 0..4 {
+        match layout.m_of_u(Layout::family(k), r.u[k]) {
+            Some(v) => m[k] = v,
+            None => {
+                est.status = Status::InGap;
+                return est;
+            }
+        }
+    }
+    est.m = Some(m);
+    match sensor.inverse(m) {
+        Ok(s) => est.s0 = Some(s),
+        Err(e) => {
+            est.status = match e {
+                GeometryError::OffArray { .. } => Status::OffArray,
+                GeometryError::InGap { .. } => Status::InGap,
+                GeometryError::OutOfFov { .. } | GeometryError::NoRefraction | GeometryError::BehindSensor => Status::OutOfFov,
+                GeometryError::NotFinite | GeometryError::ZeroVector => Status::Diverged,
+            };
+            return est;
+        }
+    }
+    if prep.saturated {
+        est.status = Status::Saturated;
+    }
+    est
+}
+
+/// The configured estimator of `opts.algorithm`.
+pub fn estimator(sensor: &Sensor, opts: &EstimateOptions) -> Box<dyn Estimator> {
+    let layout = Layout::new(sensor);
+    match opts.algorithm {
+        Algorithm::Centroid => Box::new(centroid::Centroid::new(layout, opts.width, opts.centroid)),
+        Algorithm::Nlsq => Box::new(nlsq::Nlsq::new(layout, opts)),
+        Algorithm::LinearPhase => Box::new(linear_phase::LinearPhase::new(layout, opts.width, opts.linear_phase)),
+    }
+}
+
+/// Estimate one frame on the CPU.
+pub fn estimate_frame(
+    sensor: &Sensor,
+    layout: &Layout,
+    est: &dyn Estimator,
+    opts: &EstimateOptions,
+    frame: &[f32],
+    ws: &mut Workspace,
+) -> FrameEstimate {
+    let prep = match prepare(frame, layout, opts, &mut ws.scratch) {
+        Ok(p) => p,
+        Err((f, n)) => return FrameEstimate::failed(f.into(), n),
+    };
+    match est.refine(&FrameContext { frame, prep: &prep }, ws) {
+        Ok(r) => finalize(sensor, layout, &prep, r),
+        Err(s) => FrameEstimate::failed(s, prep.det.count),
+    }
+}
+
+/// Estimate every frame of `frames` (row-major `[frame][pixel]`, `sensor.pixels` per row).
+/// NLSQ runs on `engine` (the WGSL kernel in blocks, or the CPU twin); centroid and
+/// linear-phase always run on the CPU. Frames are processed in parallel over rayon.
+pub fn estimate_frames(
+    sensor: &Sensor,
+    frames: &[f32],
+    opts: &EstimateOptions,
+    engine: &Engine,
+) -> Result<Vec<FrameEstimate>, GpuError> {
+    let px = sensor.pixels as usize;
+    assert_eq!(frames.len() % px.max(1), 0, "frames must hold whole rows of sensor.pixels");
+    if let (Algorithm::Nlsq, Engine::Gpu(gpu)) = (opts.algorithm, engine) {
+        return nlsq::estimate_gpu(gpu, sensor, frames, opts);
+    }
+    let layout = Layout::new(sensor);
+    let est = estimator(sensor, opts);
+    Ok(frames
+        .par_chunks(px)
+        .map_init(Workspace::default, |ws, f| estimate_frame(sensor, &layout, est.as_ref(), opts, f, ws))
+        .collect())
+}

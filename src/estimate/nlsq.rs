@@ -1,0 +1,232 @@
+//! Non-linear least squares (thesis §2.3.2, eq 2.17–2.27): the four-Gaussian image model fitted
+//! by Gauss–Newton with Levenberg–Marquardt damping, six parameters `a1..a4, m_x1, m_y1` (eq
+//! 2.20), each pair's spacing fixed by the geometry and the gap ([`Layout`]), the background
+//! estimated from the frame and held fixed, sigma constant or from the width model (eq 3.4).
+//!
+//! The iteration itself is [`crate::cpu::nlsq`] (CPU twin, f64) and `shaders/nlsq.wgsl`
+//! (GPU, f32, [`crate::gpu::nlsq`]); this module builds each frame's starting point and pixel
+//! windows ([`Nlsq::setup`]), reads the result back ([`Nlsq::finish`]) and runs batches.
+
+use super::{finalize, prepare, EstimateOptions, Estimator, FrameContext, FrameEstimate, Refined, Status, Workspace};
+use crate::detect::Layout;
+use crate::estimate::width_model::WidthModel;
+use crate::gpu::nlsq::{NlsqFrame, NlsqKernel, NlsqOut, NlsqParams, NLSQ_CONVERGED};
+use crate::gpu::{Gpu, GpuError};
+use crate::sensor::Sensor;
+use rayon::prelude::*;
+
+/// Solver settings of the NLSQ fit.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct NlsqConfig {
+    /// Most LM trials (each one evaluation of the model over the windows).
+    pub max_iter: u32,
+    /// Converged when both position steps are below this [px] ...
+    pub tol_px: f64,
+    /// ... and every amplitude step below this fraction of the amplitude.
+    pub tol_rel: f64,
+    /// A position that moves further than this from its start has diverged [px].
+    pub max_shift_px: f64,
+    /// Initial Marquardt damping (relative to the Jacobi-scaled normal equations).
+    pub lambda0: f64,
+    /// Weight residuals by the noise model's inverse variance (iteratively reweighted: the
+    /// Poisson-plus-read-noise likelihood's score equation); `false` is the thesis' eq 2.27.
+    pub weighted: bool,
+    /// Each peak's window reaches this many sigmas either side of its coarse position.
+    pub window_sigmas: f64,
+}
+
+impl Default for NlsqConfig {
+    fn default() -> Self {
+        NlsqConfig {
+            max_iter: 50,
+            tol_px: 1e-5,
+            tol_rel: 1e-5,
+            max_shift_px: 3.0,
+            lambda0: 1e-3,
+            weighted: true,
+            window_sigmas: 4.0,
+        }
+    }
+}
+
+impl NlsqConfig {
+    /// With an iteration cap; rejects 0.
+    pub fn with_max_iter(mut self, n: u32) -> Result<Self, String> {
+        if n == 0 {
+            return Err("max_iter must be at least 1".into());
+        }
+        self.max_iter = n;
+        Ok(self)
+    }
+}
+
+/// The NLSQ estimator: layout, width model and the kernel's uniform block.
+#[derive(Debug, Clone)]
+pub struct Nlsq {
+    pub layout: Layout,
+    pub width: WidthModel,
+    pub config: NlsqConfig,
+    pub params: NlsqParams,
+}
+
+impl Nlsq {
+    /// The estimator for `layout` with the options' width, noise model, saturation and solver.
+    pub fn new(layout: Layout, opts: &EstimateOptions) -> Nlsq {
+        let params = NlsqParams::new(&layout, &opts.width, &opts.noise, opts.saturation_adu, &opts.nlsq);
+        Nlsq { layout, width: opts.width, config: opts.nlsq, params }
+    }
+
+    /// Starting point and windows of one prepared frame: integer references at the rounded
+    /// coarse `u_x1`, `u_y1`; amplitudes from the pixel nearest each coarse peak (a merged
+    /// peak's two logical peaks take their partners' amplitudes, tied); a window of `window_sigmas` sigmas either side of every logical
+    /// peak, merged into at most four disjoint pixel ranges.
+    pub fn setup(&self, ctx: &FrameContext<'_>) -> NlsqFrame {
+        let (frame, mt) = (ctx.frame, &ctx.prep.matched);
+        let bg = ctx.background();
+        let m = mt.m(&self.layout);
+        let refs = [mt.u[0].round(), mt.u[2].round()];
+        let mut amp = [0.0f32; 4];
+        let mut ranges = [(0usize, 0usize); 4];
+        for k in 0..4 {
+            let f = Layout::family(k);
+            let sigma = self.width.family(f).sigma(mt.u[2 * f]);
+            let c = m[k].round().clamp(0.0, (frame.len() - 1) as f64) as usize;
+            let share = if mt.is_shared(k) { 0.5 } else { 1.0 };
+            amp[k] = ((frame[c] as f64 - bg) * share).max(1.0) as f32;
+            let half = (self.config.window_sigmas * sigma).ceil() as usize;
+            ranges[k] = (c.saturating_sub(half), (c + half + 1).min(frame.len()));
+        }
+        let (lo, hi) = merge_ranges(ranges);
+        let mut tie = [0, 1, 2, 3];
+        if let Some((i, j)) = mt.shared {
+            for k in [i, j] {
+                let partner = k ^ 1;
+                tie[k] = partner as u32;
+                amp[k] = amp[partner];
+            }
+        }
+        NlsqFrame {
+            amp,
+            pos: [(mt.u[0] - refs[0]) as f32, (mt.u[2] - refs[1]) as f32, refs[0] as f32, refs[1] as f32],
+            lo,
+            hi,
+            misc: [bg as f32, 0.0, 0.0, 0.0],
+            tie,
+        }
+    }
+
+    /// The fit's logical peaks in chip-1 coordinates, or why it failed (any status other than
+    /// converged, or a peak whose amplitude went to zero or below: `diverged`).
+    pub fn finish(&self, setup: &NlsqFrame, out: &NlsqOut) -> Result<Refined, Status> {
+        if out.status() != NLSQ_CONVERGED || out.amp.iter().any(|&a| !(a > 0.0)) {
+            return Err(Status::Diverged);
+        }
+        let ux = setup.pos[2] as f64 + out.pos[0] as f64;
+        let uy = setup.pos[3] as f64 + out.pos[1] as f64;
+        let s = self.layout.spacing;
+        Ok(Refined { u: [ux, ux + s[0], uy, uy + s[1]], iterations: out.iterations(), residual_rms: Some(out.pos[2] as f64) })
+    }
+}
+
+/// Merge four `[lo, hi)` ranges into sorted disjoint ones (unused slots `lo == hi == 0`).
+pub fn merge_ranges(mut r: [(usize, usize); 4]) -> ([u32; 4], [u32; 4]) {
+    r.sort_unstable();
+    let mut lo = [0u32; 4];
+    let mut hi = [0u32; 4];
+    let mut n = 0;
+    for (a, b) in r {
+        if b <= a {
+            continue;
+        }
+        if n > 0 && a <= hi[n - 1] as usize {
+            hi[n - 1] = hi[n - 1].max(b as u32);
+        } else {
+            lo[n] = a as u32;
+            hi[n] = b as u32;
+            n += 1;
+        }
+    }
+    (lo, hi)
+}
+
+impl Estimator for Nlsq {
+    fn refine(&self, ctx: &FrameContext<'_>, _ws: &mut Workspace) -> Result<Refined, Status> {
+        let setup = self.setup(ctx);
+        let out = crate::cpu::nlsq::fit_frame(&self.params, &setup, ctx.frame);
+        self.finish(&setup, &out)
+    }
+}
+
+/// Frames per GPU block: detection and matching for a block on the CPU, then one upload and
+/// dispatch, then the inverse model; bounds memory whatever the dataset size.
+pub const GPU_BLOCK: usize = 65_536;
+
+/// What the CPU stage leaves for the GPU stage of one frame.
+enum Stage {
+    Failed(FrameEstimate),
+    Fit(Box<super::Prepared>, NlsqFrame),
+}
+
+/// NLSQ of every frame on the GPU: [`prepare`] and [`Nlsq::setup`] over rayon, the fits in
+/// the WGSL kernel, [`finalize`] over rayon.
+pub fn estimate_gpu(gpu: &Gpu, sensor: &Sensor, frames: &[f32], opts: &EstimateOptions) -> Result<Vec<FrameEstimate>, GpuError> {
+    let px = sensor.pixels as usize;
+    let layout = Layout::new(sensor);
+    let nlsq = Nlsq::new(layout, opts);
+    let kernel = NlsqKernel::new(gpu)?;
+    let mut out = Vec::with_capacity(frames.len() / px.max(1));
+    for block in frames.chunks(GPU_BLOCK * px) {
+        let stages: Vec<Stage> = block
+            .par_chunks(px)
+            .map_init(Vec::new, |scratch, frame| match prepare(frame, &layout, opts, scratch) {
+                Err((f, n)) => Stage::Failed(FrameEstimate::failed(f.into(), n)),
+                Ok(prep) => {
+                    let setup = nlsq.setup(&FrameContext { frame, prep: &prep });
+                    Stage::Fit(Box::new(prep), setup)
+                }
+            })
+            .collect();
+        let fit: Vec<usize> = (0..stages.len()).filter(|&i| matches!(stages[i], Stage::Fit(..))).collect();
+        let setups: Vec<NlsqFrame> =
+            fit.iter().map(|&i| if let Stage::Fit(_, s) = &stages[i] { *s } else { unreachable!() }).collect();
+        let mut packed = Vec::with_capacity(fit.len() * px);
+        for &i in &fit {
+            packed.extend_from_slice(&block[i * px..(i + 1) * px]);
+        }
+        let mut results = kernel.run(gpu, &nlsq.params, &setups, &packed, usize::MAX)?.into_iter();
+        let mut done = Vec::with_capacity(stages.len());
+        for st in stages {
+            done.push(match st {
+                Stage::Failed(e) => e,
+                Stage::Fit(prep, setup) => {
+                    let r = results.next().ok_or_else(|| GpuError::Map("fewer NLSQ results than frames".into()))?;
+                    match nlsq.finish(&setup, &r) {
+                        Ok(refined) => finalize(sensor, &layout, &prep, refined),
+                        Err(s) => FrameEstimate::failed(s, prep.det.count),
+                    }
+                }
+            });
+        }
+        out.extend(done);
+    }
+    Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn ranges_merge() {
+        let (lo, hi) = merge_ranges([(30, 40), (10, 20), (18, 25), (50, 51)]);
+        assert_eq!((lo, hi), ([10, 30, 50, 0], [25, 40, 51, 0]));
+        let (lo, hi) = merge_ranges([(0, 5), (5, 9), (3, 4), (0, 0)]);
+        assert_eq!((lo, hi), ([0, 0, 0, 0], [9, 0, 0, 0]));
+    }
+
+    #[test]
+    fn config_builder_rejects_zero() {
+        assert!(NlsqConfig::default().with_max_iter(0).unwrap_err().contains("at least 1"));
+        assert_eq!(NlsqConfig::default().with_max_iter(7).unwrap().max_iter, 7);
+    }
+}

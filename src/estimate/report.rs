@@ -1,0 +1,221 @@
+//! Accuracy over the field of view: error statistics (mean, RMS, 95th percentile, max, in mrad)
+//! overall and by off-boresight angle, the status counts, and PNGs — a field-of-view error map
+//! like the thesis' Fig 3.5/3.6 and the statistics against the angle.
+
+use super::FrameEstimate;
+use crate::sensor::geometry::angle_between;
+use anyhow::{Context, Result};
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::path::Path;
+
+/// Statistics of a set of angular errors.
+#[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
+pub struct ErrorStats {
+    pub n: usize,
+    pub mean_mrad: f64,
+    pub rms_mrad: f64,
+    /// Nearest-rank 95th percentile.
+    pub p95_mrad: f64,
+    pub max_mrad: f64,
+}
+
+/// Statistics of `errs` [rad]; `None` when empty.
+pub fn error_stats(errs: &[f64]) -> Option<ErrorStats> {
+    if errs.is_empty() {
+        return None;
+    }
+    let mut v: Vec<f64> = errs.iter().map(|e| e * 1e3).collect();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    let rank = ((0.95 * n as f64).ceil() as usize).clamp(1, n);
+    Some(ErrorStats {
+        n,
+        mean_mrad: v.iter().sum::<f64>() / n as f64,
+        rms_mrad: (v.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt(),
+        p95_mrad: v[rank - 1],
+        max_mrad: v[n - 1],
+    })
+}
+
+/// One ring of off-boresight angle.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct AngleBin {
+    pub zeta_lo_deg: f64,
+    pub zeta_hi_deg: f64,
+    pub stats: Option<ErrorStats>,
+}
+
+/// Width of the off-boresight rings of the report [deg].
+pub const BIN_DEG: f64 = 5.0;
+
+/// One algorithm's accuracy on one dataset.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct AccuracyReport {
+    pub algorithm: String,
+    pub frames: usize,
+    /// Frames per status word.
+    pub statuses: BTreeMap<String, usize>,
+    /// Errors of the frames with status ok.
+    pub overall: Option<ErrorStats>,
+    pub by_angle: Vec<AngleBin>,
+}
+
+/// Angular error of every ok frame against its truth `s0` [rad] (`atan2(|a×b|, a·b)`).
+pub fn frame_errors(results: &[FrameEstimate], truth: &[[f64; 3]]) -> Vec<Option<f64>> {
+    results
+        .iter()
+        .zip(truth)
+        .map(|(r, t)| r.s0.filter(|_| r.status == super::Status::Ok).map(|s| angle_between(s, *t)))
+        .collect()
+}
+
+/// Off-boresight angle of a truth vector [deg].
+fn zeta_deg(t: &[f64; 3]) -> f64 {
+    angle_between(*t, [0.0, 0.0, 1.0]).to_degrees()
+}
+
+/// Build the report of `results` against `truth` (one truth vector per frame).
+pub fn accuracy(algorithm: &str, results: &[FrameEstimate], truth: &[[f64; 3]]) -> AccuracyReport {
+    let errs = frame_errors(results, truth);
+    let mut statuses = BTreeMap::new();
+    for r in results {
+        *statuses.entry(r.status.as_str().to_string()).or_insert(0) += 1;
+    }
+    let ok: Vec<f64> = errs.iter().flatten().copied().collect();
+    let top = truth.iter().map(zeta_deg).fold(0.0, f64::max);
+    let bins = ((top / BIN_DEG).floor() as usize + 1).max(1);
+    let by_angle = (0..bins)
+        .map(|b| {
+            let (lo, hi) = (b as f64 * BIN_DEG, (b + 1) as f64 * BIN_DEG);
+            let e: Vec<f64> = errs
+                .iter()
+                .zip(truth)
+                .filter(|(_, t)| (lo..hi).contains(&zeta_deg(t)))
+                .filter_map(|(e, _)| *e)
+                .collect();
+            AngleBin { zeta_lo_deg: lo, zeta_hi_deg: hi, stats: error_stats(&e) }
+        })
+        .collect();
+    AccuracyReport { algorithm: algorithm.to_string(), frames: results.len(), statuses, overall: error_stats(&ok), by_angle }
+}
+
+impl AccuracyReport {
+    /// One line: `nlsq  ok 790/800  mean 0.123  rms ...  [mrad]`.
+    pub fn line(&self) -> String {
+        let ok = self.statuses.get("ok").copied().unwrap_or(0);
+        match &self.overall {
+            Some(s) => format!(
+                "{:<13} ok {ok:>6}/{:<6} mean {:>8.4}  rms {:>8.4}  p95 {:>8.4}  max {:>8.4} mrad",
+                self.algorithm, self.frames, s.mean_mrad, s.rms_mrad, s.p95_mrad, s.max_mrad
+            ),
+            None => format!("{:<13} ok {ok:>6}/{:<6} (no ok frame)", self.algorithm, self.frames),
+        }
+    }
+
+    /// The full text: statuses, overall line, and the table by angle.
+    pub fn text(&self) -> String {
+        let mut t = String::new();
+        let _ = writeln!(t, "{}", self.line());
+        let st: Vec<String> = self.statuses.iter().map(|(k, v)| format!("{k} {v}")).collect();
+        let _ = writeln!(t, "  statuses: {}", st.join(", "));
+        let _ = writeln!(t, "  zeta [deg]      n   mean    rms    p95    max [mrad]");
+        for b in &self.by_angle {
+            match &b.stats {
+                Some(s) => {
+                    let _ = writeln!(
+                        t,
+                        "  {:>4.0} - {:<4.0} {:>6} {:>6.3} {:>6.3} {:>6.3} {:>6.3}",
+                        b.zeta_lo_deg, b.zeta_hi_deg, s.n, s.mean_mrad, s.rms_mrad, s.p95_mrad, s.max_mrad
+                    );
+                }
+                None => {
+                    let _ = writeln!(t, "  {:>4.0} - {:<4.0}      0", b.zeta_lo_deg, b.zeta_hi_deg);
+                }
+            }
+        }
+        t
+    }
+}
+
+/// Write `ALG_summary.txt`, `ALG_summary.json`, `ALG_by_angle.csv`, `ALG_fov_error_map.png` and
+/// `ALG_error_vs_angle.png` into `dir` (created if needed).
+pub fn write_report(dir: &Path, rep: &AccuracyReport, results: &[FrameEstimate], truth: &[[f64; 3]]) -> Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create the report directory", dir.display()))?;
+    let name = |suffix: &str| dir.join(format!("{}_{suffix}", rep.algorithm));
+    let write = |path: std::path::PathBuf, text: String| -> Result<()> {
+        let mut f = crate::io::AtomicFile::create(&path.display().to_string())?;
+        std::io::Write::write_all(&mut f, text.as_bytes()).with_context(|| format!("{}: cannot write", path.display()))?;
+        f.commit()?;
+        Ok(())
+    };
+    write(name("summary.txt"), rep.text())?;
+    write(name("summary.json"), serde_json::to_string_pretty(rep)? + "\n")?;
+    let rows = rep.by_angle.iter().map(|b| {
+        let mut r = vec![crate::io::num(b.zeta_lo_deg), crate::io::num(b.zeta_hi_deg)];
+        match &b.stats {
+            Some(s) => r.extend([
+                s.n.to_string(),
+                crate::io::num(s.mean_mrad),
+                crate::io::num(s.rms_mrad),
+                crate::io::num(s.p95_mrad),
+                crate::io::num(s.max_mrad),
+            ]),
+            None => r.extend(["0".to_string(), String::new(), String::new(), String::new(), String::new()]),
+        }
+        r
+    });
+    let header = ["zeta_lo_deg", "zeta_hi_deg", "n", "mean_mrad", "rms_mrad", "p95_mrad", "max_mrad"];
+    crate::io::write_csv(&name("by_angle.csv").display().to_string(), &header, rows)?;
+    fov_map(&name("fov_error_map.png"), rep, results, truth)?;
+    let series = |f: fn(&ErrorStats) -> f64| -> Vec<(f64, f64)> {
+        rep.by_angle.iter().filter_map(|b| b.stats.as_ref().map(|s| (0.5 * (b.zeta_lo_deg + b.zeta_hi_deg), f(s)))).collect()
+    };
+    let lines = [
+        ("mean", series(|s| s.mean_mrad)),
+        ("rms", series(|s| s.rms_mrad)),
+        ("95th percentile", series(|s| s.p95_mrad)),
+        ("max", series(|s| s.max_mrad)),
+    ];
+    let title = format!("{}: sun-vector error by off-boresight angle", rep.algorithm);
+    crate::plot::line_plot(name("error_vs_angle.png"), &title, "off-boresight angle zeta [deg]", "error [mrad]", &lines, true)
+}
+
+/// The field-of-view error map: every ok frame at `(zeta cos az, zeta sin az)` [deg], coloured
+/// by its error [mrad], the colour scale clipped at the 99th percentile so one outlier does not
+/// wash out the map (the caption gives the range).
+fn fov_map(path: &Path, rep: &AccuracyReport, results: &[FrameEstimate], truth: &[[f64; 3]]) -> Result<()> {
+    let errs = frame_errors(results, truth);
+    let mut mrad: Vec<f64> = errs.iter().flatten().map(|e| e * 1e3).collect();
+    if mrad.is_empty() {
+        anyhow::bail!("{}: no ok frame to map", path.display());
+    }
+    mrad.sort_by(f64::total_cmp);
+    let clip = mrad[((0.99 * mrad.len() as f64).ceil() as usize).clamp(1, mrad.len()) - 1];
+    let pts: Vec<(f64, f64, f64)> = errs
+        .iter()
+        .zip(truth)
+        .filter_map(|(e, t)| {
+            let e = (*e)?;
+            let (z, az) = (zeta_deg(t), t[1].atan2(t[0]));
+            Some((z * az.cos(), z * az.sin(), (e * 1e3).min(clip)))
+        })
+        .collect();
+    let title = format!("{}: FOV error map, clipped at p99", rep.algorithm);
+    crate::plot::scatter_map(path, &title, "zeta cos(azimuth) [deg]", "zeta sin(azimuth) [deg]", "error [mrad]", &pts)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn stats_of_known_values() {
+        let errs: Vec<f64> = (1..=100).map(|i| i as f64 * 1e-3).collect();
+        let s = error_stats(&errs).unwrap();
+        assert_eq!((s.n, s.p95_mrad, s.max_mrad), (100, 95.0, 100.0));
+        assert!((s.mean_mrad - 50.5).abs() < 1e-9);
+        assert!((s.rms_mrad - (338_350.0f64 / 100.0).sqrt()).abs() < 1e-9);
+        assert!(error_stats(&[]).is_none());
+    }
+}

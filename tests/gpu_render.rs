@@ -1,0 +1,196 @@
+//! GPU renderer (shaders/render.wgsl + shaders/detector.wgsl) against its CPU twins, and the GPU
+//! frames' independence of batching. Skips without an adapter unless `SUNCAL_REQUIRE_GPU=1`.
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use suncal::gpu::render::{render, RenderJob};
+use suncal::gpu::{gpu_or_skip, Gpu};
+use suncal::render::run::{Frames, Renderer};
+use suncal::render::{pack_suns, RenderOptions};
+use suncal::sensor::geometry::sun_from_angles;
+use suncal::Sensor;
+
+/// Noise-free frames agree to this fraction of full scale.
+const TOL_FS: f64 = 1e-4;
+/// With noise, at most this fraction of pixels may differ, each by one ADU.
+const MAX_OFF_BY_ONE: f64 = 1e-3;
+
+/// A sensor unlike the default: turned, other glass, both chip gaps.
+fn perturbed() -> Sensor {
+    let mut s = Sensor::ss411();
+    s.phi = 0.012;
+    s.psi = 0.80;
+    s.n_glass = 1.47;
+    s.gap_long = 40e-6;
+    s.gap_trans = -15e-6;
+    s
+}
+
+fn full_scale(s: &Sensor) -> f64 {
+    ((1u32 << s.detector.adc_bits) - 1) as f64
+}
+
+/// `n` sun vectors uniform in solid angle across the 70 deg field, then up to 24 directions
+/// where an x and a y peak overlap (3 physical peaks), then a few invalid ones.
+fn field(sensor: &Sensor, n: usize, seed: u64) -> Vec<[f64; 3]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let cos_fov = 70f64.to_radians().cos();
+    let mut v: Vec<[f64; 3]> = (0..n)
+        .map(|_| {
+            let zeta = rng.random_range(cos_fov..1.0f64).acos();
+            sun_from_angles(zeta, rng.random_range(0.0..std::f64::consts::TAU))
+        })
+        .collect();
+    let mut three = vec![];
+    for zi in 1..70 {
+        for ai in 0..720 {
+            let s0 = sun_from_angles((zi as f64).to_radians(), (ai as f64 * 0.5).to_radians());
+            if sensor.forward(s0).is_ok_and(|p| p.physical_count() == 3) {
+                three.push(s0);
+            }
+        }
+    }
+    assert!(three.len() >= 24, "only {} three-peak directions", three.len());
+    let step = three.len() / 24;
+    v.extend(three.iter().step_by(step).take(24));
+    v.extend([[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]);
+    v
+}
+
+fn sensors() -> [(&'static str, Sensor); 2] {
+    [("default", Sensor::ss411()), ("perturbed", perturbed())]
+}
+
+/// Largest |ideal_gpu - ideal_cpu| in units of full scale.
+fn max_ideal_diff(a: &Frames, b: &Frames, fs: f64) -> f64 {
+    assert_eq!(a.ideal.len(), b.ideal.len());
+    a.ideal.iter().zip(&b.ideal).map(|(&x, &y)| (x as f64 - y as f64).abs() / fs).fold(0.0, f64::max)
+}
+
+fn gpu_frames(gpu: &Gpu, r: &Renderer, first_id: u32, suns: &[[f64; 3]]) -> Frames {
+    render(gpu, r, first_id, suns).expect("GPU render")
+}
+
+#[test]
+fn noise_free_frames_match_the_cpu_twin() {
+    let Some(gpu) = gpu_or_skip("noise_free_frames_match_the_cpu_twin") else { return };
+    for (name, sensor) in sensors() {
+        let suns = field(&sensor, 160, 1);
+        let fs = full_scale(&sensor);
+        for optics_only in [false, true] {
+            let opts = RenderOptions { noise: false, optics_only, sample_scale: 1 };
+            let r = Renderer::new(&sensor, opts, 7);
+            let cpu = r.render_cpu(1000, &suns);
+            let g = gpu_frames(&gpu, &r, 1000, &suns);
+            let worst = max_ideal_diff(&g, &cpu, fs);
+            let peak = cpu.ideal.iter().fold(0.0f32, |a, &b| a.max(b)) as f64;
+            eprintln!(
+                "{name} sensor, optics_only {optics_only}: {} frames, max |d ideal| = {worst:.3e} FS \
+                 ({:.3e} ADU; brightest pixel {peak:.0} ADU)",
+                suns.len(),
+                worst * fs
+            );
+            assert!(peak > 0.3 * fs, "frames are lit");
+            assert!(worst <= TOL_FS, "{name}: {worst:e} of full scale");
+        }
+    }
+}
+
+#[test]
+fn noisy_counts_match_the_cpu_twin_but_for_rare_rounding() {
+    let Some(gpu) = gpu_or_skip("noisy_counts_match_the_cpu_twin_but_for_rare_rounding") else { return };
+    let (mut off, mut total) = (0usize, 0usize);
+    for (name, sensor) in sensors() {
+        let suns = field(&sensor, 160, 2);
+        let r = Renderer::new(&sensor, RenderOptions::default(), 99);
+        let first = 123_456;
+        let (cpu, g) = (r.render_cpu(first, &suns), gpu_frames(&gpu, &r, first, &suns));
+        assert_eq!(g.counts.len(), cpu.counts.len());
+        let mut n_off = 0;
+        for (i, (&a, &b)) in g.counts.iter().zip(&cpu.counts).enumerate() {
+            let d = a.abs_diff(b);
+            assert!(d <= 1, "{name}: frame {} pixel {}: gpu {a} cpu {b}", i / 256, i % 256);
+            n_off += d as usize;
+        }
+        let fs = full_scale(&sensor);
+        eprintln!(
+            "{name} sensor, noisy: {n_off} of {} pixels off by one ADU ({:.4}%); max |d ideal| = {:.3e} FS",
+            g.counts.len(),
+            100.0 * n_off as f64 / g.counts.len() as f64,
+            max_ideal_diff(&g, &cpu, fs)
+        );
+        // The noise is real: counts scatter about the ideal frame.
+        let scatter = g.counts.iter().zip(&g.ideal).filter(|(&c, &x)| (c as f32 - x).abs() > 1.0).count();
+        assert!(scatter > g.counts.len() / 4, "{name}: only {scatter} noisy pixels");
+        off += n_off;
+        total += g.counts.len();
+    }
+    let frac = off as f64 / total as f64;
+    eprintln!("all: {off} of {total} pixels off by one ({:.4}%)", 100.0 * frac);
+    assert!(frac <= MAX_OFF_BY_ONE, "{frac}");
+}
+
+#[test]
+fn gpu_frames_do_not_depend_on_batching() {
+    let Some(gpu) = gpu_or_skip("gpu_frames_do_not_depend_on_batching") else { return };
+    let sensor = perturbed();
+    let suns = field(&sensor, 72, 3);
+    let r = Renderer::new(&sensor, RenderOptions::default(), 5);
+    let first = 40;
+    let whole = gpu_frames(&gpu, &r, first, &suns);
+    let px = sensor.pixels as usize;
+
+    // Another split into calls: frames first.. and first+k.. rendered separately.
+    for k in [1, 33, 64] {
+        let a = gpu_frames(&gpu, &r, first, &suns[..k]);
+        let b = gpu_frames(&gpu, &r, first + k as u32, &suns[k..]);
+        assert_eq!(a.counts[..], whole.counts[..k * px], "split at {k}");
+        assert_eq!(b.counts[..], whole.counts[k * px..], "split at {k}");
+        assert_eq!(a.ideal[..], whole.ideal[..k * px]);
+        assert_eq!(b.ideal[..], whole.ideal[k * px..]);
+    }
+
+    // Smaller dispatches inside one call.
+    let kernel = gpu.render_kernel().unwrap();
+    let packed = pack_suns(&suns);
+    for chunk in [1, 7, 50] {
+        let c = kernel.run_chunked(&gpu, &r, first, &packed, chunk).unwrap();
+        assert_eq!(c, whole, "chunks of {chunk}");
+    }
+
+    // A 2-D workgroup grid (width 7: 15 rows, the last one partly past the batch).
+    let mut job = RenderJob::new(&gpu, &kernel, &r, suns.len()).unwrap();
+    job.limit_grid_width(7);
+    job.set_renderer(&gpu, &r).unwrap();
+    job.upload(&gpu, first, &packed).unwrap();
+    job.dispatch(&gpu, true).unwrap();
+    let mut out = Frames { counts: vec![], ideal: vec![] };
+    job.read_into(&gpu, &mut out).unwrap();
+    assert_eq!(out, whole, "2-D grid");
+
+    // The same frames through the engine dispatch the dataset writer uses.
+    let engine = suncal::gpu::Engine::Gpu(gpu);
+    assert_eq!(r.render(&engine, first, &suns).unwrap(), whole);
+}
+
+#[test]
+fn disc_tables_larger_than_workgroup_memory_are_tiled() {
+    let Some(gpu) = gpu_or_skip("disc_tables_larger_than_workgroup_memory_are_tiled") else { return };
+    let sensor = perturbed();
+    // 16 rings x 64 sectors = 1024 samples: two tiles of the shader's 1000.
+    let r = Renderer::new(&sensor, RenderOptions { noise: false, optics_only: false, sample_scale: 4 }, 1);
+    assert!(r.disc.len() > suncal::render::MAX_DISC_SAMPLES as usize);
+    let suns = field(&sensor, 8, 4);
+    let suns = &suns[..12];
+    let worst = max_ideal_diff(&gpu_frames(&gpu, &r, 0, suns), &r.render_cpu(0, suns), full_scale(&sensor));
+    eprintln!("1024 disc samples: max |d ideal| = {worst:.3e} FS");
+    assert!(worst <= TOL_FS, "{worst:e}");
+}
+
+#[test]
+fn empty_batches_render_nothing() {
+    let Some(gpu) = gpu_or_skip("empty_batches_render_nothing") else { return };
+    let r = Renderer::new(&Sensor::ss411(), RenderOptions::default(), 0);
+    let f = gpu_frames(&gpu, &r, 0, &[]);
+    assert!(f.counts.is_empty() && f.ideal.is_empty());
+}
