@@ -104,3 +104,29 @@ fn scratch_crlb() {
     o.nlsq.weighted = false;
     let _ = o;
 }
+
+#[test]
+fn scratch_lp_iters() {
+    use suncal::estimate::synth::{self, SynthSpec};
+    use suncal::estimate::width_model::WidthModel;
+    let s = Sensor::ss411();
+    let layout = Layout::new(&s);
+    let pts = annulus_points(200, 12, 70f64.to_radians()).unwrap();
+    for iters in [1u32, 2, 3, 5, 10, 20] {
+        for alg in [Algorithm::LinearPhase, Algorithm::Centroid, Algorithm::Nlsq] {
+            let mut o = EstimateOptions::new(&s, alg);
+            o.linear_phase.iterations = iters;
+            o.noise.quantised = false;
+            let mut worst: f64 = 0.0; let mut ss = 0.0; let mut n = 0;
+            for p in &pts {
+                let Ok(t) = synth::truth(&s, &SynthSpec::default(), p.s0) else { continue };
+                if s.forward(p.s0).unwrap().physical_count() != 4 { continue; }
+                let f: Vec<f32> = synth::expected_frame(&layout, &WidthModel::default(), t.u, t.amp, 70.0).iter().map(|&v| v as f32).collect();
+                let r = estimate_frames(&s, &f, &o, &Engine::Cpu).unwrap()[0];
+                let Some(m) = r.m else { eprintln!("{:?}", r.status); continue };
+                for k in 0..4 { let e = m[k] - t.m[k]; worst = worst.max(e.abs()); ss += e * e; n += 1; }
+            }
+            eprintln!("iters {iters} {:<12} worst {worst:.2e} rms {:.2e}", alg.name(), (ss / n as f64).sqrt());
+        }
+    }
+}

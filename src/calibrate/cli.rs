@@ -2,7 +2,7 @@
 
 use super::image::{calibrate_image, ImageObservation};
 use super::params::{parse_params, CalState, ParamSpec};
-use super::{calibrate, error_stats, CalibrationResult, Cost, ErrorStats, Observation, SolverKind, Truth};
+use super::{calibrate, error_stats, CalibrationResult, Cost, Observation, SolverKind, Truth};
 use crate::estimate::cli::{load_dataset, Dataset};
 use crate::estimate::width_model::WidthModel;
 use crate::estimate::{estimate_frames, Algorithm, EstimateOptions, FrameEstimate, Status};
@@ -136,9 +136,9 @@ fn calibrate_pass(
     if specs.iter().any(|p| p.refits_peaks) {
         eprintln!("calibrate: re-fitting peaks with the updated geometry");
         let (again, _) = observations(ds, truths, &r.state.sensor, args.algorithm, width, engine)?;
-        let before = r.before;
         r = calibrate(&r.state, specs, &again, args.cost, args.solver, true)?;
-        r.before = ErrorStats { ..before };
+        // Before/after on the same frames: the start's errors on the final set.
+        r.before = error_stats(start, &again);
         obs = again;
     }
     Ok((r, obs))
@@ -265,7 +265,6 @@ fn write_outputs(args: &CalibrateArgs, ds: &Dataset, start: &CalState, r: &Calib
         obs.len(),
         r.iterations
     );
-    let _ = error_stats;
     Ok(())
 }
 

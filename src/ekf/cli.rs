@@ -30,10 +30,10 @@ pub struct EkfArgs {
     #[arg(long)]
     pub relative: bool,
     /// Measurement interval [s].
-    #[arg(long, default_value_t = 0.1)]
+    #[arg(long, default_value_t = 0.1, allow_negative_numbers = true)]
     pub dt: f64,
     /// Simulated time [s].
-    #[arg(long, default_value_t = 200.0)]
+    #[arg(long, default_value_t = 200.0, allow_negative_numbers = true)]
     pub duration: f64,
     /// Monte Carlo runs (seeds) per case.
     #[arg(long, default_value_t = 50)]
@@ -49,19 +49,19 @@ pub struct EkfArgs {
     #[arg(long)]
     pub cases: bool,
     /// Statistics use samples from this time on [s] (§5.4.1: 60 s).
-    #[arg(long, default_value_t = 60.0)]
+    #[arg(long, default_value_t = 60.0, allow_negative_numbers = true)]
     pub settle: f64,
     /// Override the sensor's noise sigma [deg] (single case only).
-    #[arg(long = "sigma-deg")]
+    #[arg(long = "sigma-deg", allow_negative_numbers = true)]
     pub sigma_deg: Option<f64>,
     /// Filter process noise on the rates, Q_C [rad^2 s^-3].
-    #[arg(long, default_value_t = DEFAULT_Q_W)]
+    #[arg(long, default_value_t = DEFAULT_Q_W, allow_negative_numbers = true)]
     pub q: f64,
     /// White random angular acceleration in the truth [rad^2 s^-3] (0: torque free, §5.2.2).
-    #[arg(long = "truth-q", default_value_t = 0.0)]
+    #[arg(long = "truth-q", default_value_t = 0.0, allow_negative_numbers = true)]
     pub truth_q: f64,
     /// The filter assumes this multiple of the sensor's noise sigma (R mismatch).
-    #[arg(long = "r-scale", default_value_t = 1.0)]
+    #[arg(long = "r-scale", default_value_t = 1.0, allow_negative_numbers = true)]
     pub r_scale: f64,
     /// How the filter predicts the relative observation.
     #[arg(long = "rel-model", value_enum, default_value_t = RelModel::Exact)]
@@ -71,10 +71,10 @@ pub struct EkfArgs {
     #[arg(long = "cross-cov")]
     pub cross_cov: bool,
     /// Initial sun direction: degrees off the boresight (in the x–z plane).
-    #[arg(long = "sun-zeta-deg", default_value_t = DEFAULT_SUN_ZETA_DEG)]
+    #[arg(long = "sun-zeta-deg", default_value_t = DEFAULT_SUN_ZETA_DEG, allow_negative_numbers = true)]
     pub sun_zeta_deg: f64,
     /// Scale the SS-411 model's bias map (0: noise only).
-    #[arg(long = "bias-scale", default_value_t = 1.0)]
+    #[arg(long = "bias-scale", default_value_t = 1.0, allow_negative_numbers = true)]
     pub bias_scale: f64,
     /// Runs per case in the sensitivity sweep (--cases only).
     #[arg(long = "sweep-runs", default_value_t = 16)]

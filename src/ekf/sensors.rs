@@ -110,7 +110,8 @@ impl SensorModel {
             "generic" => SensorModel::generic(),
             "ss411" => SensorModel::ss411(),
             path if path.ends_with(".toml") => {
-                let truth = crate::sensor::load_sensor(std::path::Path::new(path))?;
+                let truth =
+                    crate::sensor::load_sensor(std::path::Path::new(path)).map_err(|e| anyhow::anyhow!("{e}"))?;
                 let map = BiasMap::from_mismatch(&truth, &Sensor::ss411(), MAP_SPACING_DEG.to_radians());
                 let source = format!("{path}: truth sensor vs the embedded nominal SS-411");
                 SensorModel::Biased { sigma: SS411_SIGMA_DEG.to_radians(), map: Arc::new(map), source }
@@ -296,7 +297,8 @@ impl BiasMap {
     /// `ex,ey,ez = s_est - s_true`; other columns are ignored. Field of view: the largest ζ in
     /// the file. Resampled with [`BiasMap::from_scattered`] at `step` [rad].
     pub fn load_csv(path: &str, step: f64) -> Result<BiasMap> {
-        let t = read_csv(path).with_context(|| "reading the bias map".to_string())?;
+        // One line: the I/O error already names the file and its cause.
+        let t = read_csv(path).map_err(|e| anyhow::anyhow!("bias map {e}"))?;
         let dirs: Vec<Vec3> = if t.has_column("s0x") {
             t.f64_columns(["s0x", "s0y", "s0z"])?.into_iter().map(|v| Vec3::new(v[0], v[1], v[2])).collect()
         } else if t.has_column("zeta_deg") {
