@@ -330,6 +330,7 @@ mod tests {
             rates.push(sum.false_alarm_rate.unwrap());
         }
         let rate = rates.iter().sum::<f64>() / rates.len() as f64;
+        eprintln!("false-alarm rates {rates:?}");
         // 2000 control rings at alpha = 5%: binomial sd 0.5%; the reference's own sampling
         // error is shared by the rings of one seed, so allow a little more.
         assert!(rate < 0.05 + 0.025, "false-alarm rate {rate} ({rates:?})");
