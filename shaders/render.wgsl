@@ -136,9 +136,9 @@ fn clip_area(rect: array<vec2<f32>, 4>, b: vec4<f32>) -> f32 {
         }
         poly = o;
         n = m;
-        if n == 0u {
-            return 0.0;
-        }
+        // No early return when n reaches 0 (the twin's shortcut): the remaining edges and the
+        // shoelace then run over no vertex and give the same 0. A return inside this loop makes
+        // Mesa 22's lavapipe leave the caller's loop too.
     }
     var twice = 0.0;
     for (var i = 0u; i < n; i++) {

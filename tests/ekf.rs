@@ -341,6 +341,24 @@ fn bias_map_csv_round_trip_and_errors() {
 }
 
 #[test]
+fn sensor_toml_defines_the_truth_of_a_mismatch_map() {
+    let dir = tempfile::tempdir().unwrap();
+    let text = suncal::sensor::DEFAULT_SENSOR_TOML.replace("n_glass = 1.51", "n_glass = 1.50");
+    assert_ne!(text, suncal::sensor::DEFAULT_SENSOR_TOML);
+    let p = dir.path().join("truth.toml");
+    std::fs::write(&p, text).unwrap();
+    let m = SensorModel::from_spec(p.to_str().unwrap(), Some(0.01)).unwrap();
+    assert!((m.sigma() - 0.01f64.to_radians()).abs() < 1e-18);
+    let mut truth = Sensor::ss411();
+    truth.n_glass = 1.50;
+    let s = suncal::ekf::sensors::fov_direction([-15f64.to_radians(), 7f64.to_radians()]);
+    let direct = mismatch_error(&truth, &Sensor::ss411(), &s).unwrap();
+    assert!((m.map().unwrap().eval(&s).unwrap() - direct).norm() < 1e-12, "{direct}");
+    let e = format!("{:#}", SensorModel::from_spec("generic", Some(-1.0)).unwrap_err());
+    assert!(e.contains("--sigma-deg"), "{e}");
+}
+
+#[test]
 fn default_ss411_map_is_the_documented_mismatch() {
     let m = SensorModel::ss411();
     let map = m.map().unwrap();

@@ -10,7 +10,7 @@ fn dbg() {
     let src = std::fs::read_to_string("/tmp/dbg/render.wgsl").unwrap();
     let k = RenderKernel::from_sources(&gpu, &src, suncal::gpu::render::DETECTOR_WGSL).unwrap();
     let sensor = Sensor::ss411();
-    for keep in [200usize, 300] { let scale = 4;
+    for keep in [64usize, 300, 1000, 1024] { let scale = 4;
     let opts = RenderOptions { noise: false, optics_only: false, sample_scale: scale };
     let mut r = Renderer::new(&sensor, opts, 1); r.disc.truncate(keep); let k = RenderKernel::from_sources(&gpu, &src, suncal::gpu::render::DETECTOR_WGSL).unwrap();
     let suns: Vec<_> = (0..2).map(|i| sun_from_angles(0.05 * i as f64, 0.3 * i as f64)).collect();
@@ -20,7 +20,6 @@ fn dbg() {
     let c = r.render_cpu(0, &suns);
     let d = g.ideal.iter().zip(&c.ideal).map(|(a, b)| (a - b).abs()).fold(0.0f32, f32::max);
     
-    for m in 0..256 { if c.ideal[m] > 100.0 { eprintln!("  {m} gpu {} cpu {}", g.ideal[m], c.ideal[m]); } }
     eprintln!("keep {keep} scale {scale}: max diff {d} ADU, gpu {tg:?} {:?}", &g.ideal[..4]);
     }
 }

@@ -3,16 +3,17 @@
 //! model (eq 2.33/2.34); the phase of the cross spectrum is linear in frequency with slope set by
 //! the shift (eq 2.29/2.30), and a weighted least-squares line through the origin gives it.
 //!
-//! Per pair: the sub-image is the background-subtracted frame inside a window of
-//! `window_sigmas × sigma` around each member (cut half-way to the other family's peaks), zero
-//! elsewhere, on an `N`-point grid (64, or the next power of two that holds the pair with room to
+//! Per pair: the sub-image (eq 2.32) is the frame less its background and less the other
+//! pair's model at its current estimate, inside a window of `window_sigmas × sigma` around each
+//! member, zero elsewhere, on an `N`-point grid (64, or the next power of two that holds the pair with room to
 //! shift). The reference is the model pair — Gaussians of the width model's sigma at the current
 //! estimate, `spacing` apart in chip-1 coordinates (so a pair straddling the chip gap keeps its
 //! metric), with amplitudes fitted by linear least squares so unequal peaks do not bias the phase —
 //! under the same window. Cross spectrum `C[k] = D[k] conj(R[k])`, phase
 //! `psi[k] = -2 pi k alpha / N` (eq 2.30), weights `|R[k]|^2` (the phase noise of bin k scales as
 //! `1 / |R[k]|^2` under white noise), unwrapped against the running estimate. The estimate moves
-//! by alpha (eq 2.31) and the reference is rebuilt (`iterations` passes).
+//! by alpha (eq 2.31), and the two pairs take turns (`iterations` rounds), each sub-image using
+//! the other pair's latest estimate.
 //!
 //! Overlap (3-peak case), as §2.3.3 says: the merged physical peak belongs to both sub-images
 //! and is used by neither; each pair is located from its other, non-overlapping member alone.
@@ -138,12 +139,38 @@ fn wrap(a: f64) -> f64 {
     a - t * ((a + std::f64::consts::PI) / t).floor()
 }
 
+/// The running estimate of both pairs: first-member chip-1 coordinates and amplitudes.
+#[derive(Debug, Clone, Copy)]
+struct PairState {
+    u1: [f64; 2],
+    amp: [[f64; 2]; 2],
+    sigma: [f64; 2],
+}
+
 impl LinearPhase {
     pub fn new(layout: Layout, width: WidthModel, config: LinearPhaseConfig) -> LinearPhase {
         LinearPhase { layout, width, config }
     }
 
-    /// Windows of the non-merged members of family `f`, cut half-way to the other family.
+    /// The model's peak shape at pixel `p` (chip-1 coordinate) for a centre `u`.
+    fn shape(p: f64, u: f64, sigma: f64) -> f64 {
+        let e = p - u;
+        (-0.5 * e * e / (sigma * sigma)).exp()
+    }
+
+    /// Centre of member `j` (0 or 1) of family `f`.
+    fn centre(&self, st: &PairState, f: usize, j: usize) -> f64 {
+        st.u1[f] + j as f64 * self.layout.spacing[f]
+    }
+
+    /// The other family's model at pixel `k` (what eq 2.32 separates out of the sub-image).
+    fn other_model(&self, st: &PairState, f: usize, k: usize) -> f64 {
+        let g = 1 - f;
+        let p = self.layout.u_of_pixel(g, k);
+        (0..2).map(|j| st.amp[g][j] * Self::shape(p, self.centre(st, g, j), st.sigma[g])).sum()
+    }
+
+    /// Windows `lo..=hi` of the non-merged members of family `f`, `window_sigmas` sigmas wide.
     fn windows(&self, ctx: &FrameContext<'_>, f: usize, sigma: f64, out: &mut [Window; 2]) -> usize {
         let mt = &ctx.prep.matched;
         let m = mt.m(&self.layout);
@@ -155,91 +182,94 @@ impl LinearPhase {
                 continue;
             }
             let c = m[k].round().clamp(0.0, last);
-            let (mut lo, mut hi) = ((c - half).max(0.0), (c + half).min(last));
-            for (j, &mj) in m.iter().enumerate() {
-                if Layout::family(j) == f {
-                    continue;
-                }
-                let mid = 0.5 * (m[k] + mj);
-                if mj > m[k] {
-                    hi = hi.min(mid.floor());
-                } else {
-                    lo = lo.max(mid.ceil());
-                }
-            }
-            out[n] = Window { k, lo: lo as usize, hi: hi.max(lo) as usize };
+            out[n] = Window { k, lo: (c - half).max(0.0) as usize, hi: (c + half).min(last) as usize };
             n += 1;
         }
         n
     }
 
-    /// The model's peak shape at pixel `p` (chip-1 coordinate) for a centre `u`.
-    fn shape(p: f64, u: f64, sigma: f64) -> f64 {
-        let e = p - u;
-        (-0.5 * e * e / (sigma * sigma)).exp()
+    /// Linear least-squares amplitudes of family `f`'s clean members on the sub-image (frame
+    /// minus background minus the other family); a merged member takes its partner's.
+    fn amplitudes(&self, ctx: &FrameContext<'_>, st: &mut PairState, f: usize, wins: &[Window]) {
+        let (frame, bg) = (ctx.frame, ctx.background());
+        for w in wins {
+            let j = w.k % 2;
+            let (mut sdg, mut sgg) = (0.0, 0.0);
+            for p in w.lo..=w.hi {
+                let g = Self::shape(self.layout.u_of_pixel(f, p), self.centre(st, f, j), st.sigma[f]);
+                sdg += (frame[p] as f64 - bg - self.other_model(st, f, p)) * g;
+                sgg += g * g;
+            }
+            st.amp[f][j] = if sgg > 0.0 { sdg / sgg } else { 0.0 };
+        }
+        if wins.len() == 1 {
+            let j = wins[0].k % 2;
+            st.amp[f][1 - j] = st.amp[f][j];
+        }
     }
 
-    /// Locate family `f`: returns the refined first-member coordinate and the last phase rms.
-    fn locate(&self, ctx: &FrameContext<'_>, f: usize, fft: &mut FftScratch) -> Result<(f64, f64), Status> {
-        let mt = &ctx.prep.matched;
+    /// One linear-phase step for family `f`: sub-image and reference on the union of the
+    /// windows, FFT, phase slope; moves `st.u1[f]` by alpha and returns the phase rms.
+    fn step(&self, ctx: &FrameContext<'_>, st: &mut PairState, f: usize, wins: &[Window], fft: &mut FftScratch) -> Result<f64, Status> {
         let (frame, bg) = (ctx.frame, ctx.background());
-        let spacing = self.layout.spacing[f];
-        let sigma = self.width.family(f).sigma(mt.u[2 * f]);
-        let mut wins = [Window { k: 0, lo: 0, hi: 0 }; 2];
-        let nw = self.windows(ctx, f, sigma, &mut wins);
-        let wins = &wins[..nw];
-        if wins.is_empty() {
+        self.amplitudes(ctx, st, f, wins);
+        if wins.iter().any(|w| !(st.amp[f][w.k % 2] > 0.0)) {
             return Err(Status::Diverged);
         }
         let n0 = wins.iter().map(|w| w.lo).min().unwrap_or(0);
         let span = wins.iter().map(|w| w.hi).max().unwrap_or(0) - n0 + 1;
         let n = (span + 16).next_power_of_two().max(64);
         let plan = fft.plan(n);
-        let mut u1 = mt.u[2 * f];
-        let mut rms = 0.0;
-        for _ in 0..self.config.iterations.max(1) {
-            let centre = |k: usize| if k % 2 == 0 { u1 } else { u1 + spacing };
-            let z = Complex::new(0.0, 0.0);
-            fft.data.iter_mut().for_each(|c| *c = z);
-            fft.reference.iter_mut().for_each(|c| *c = z);
-            for w in wins {
-                // Linear least-squares amplitude of this member under its window.
-                let (mut sdg, mut sgg) = (0.0, 0.0);
-                for p in w.lo..=w.hi {
-                    let g = Self::shape(self.layout.u_of_pixel(f, p), centre(w.k), sigma);
-                    sdg += (frame[p] as f64 - bg) * g;
-                    sgg += g * g;
-                }
-                let a = if sgg > 0.0 { sdg / sgg } else { 0.0 };
-                if !(a > 0.0) {
-                    return Err(Status::Diverged);
-                }
-                for p in w.lo..=w.hi {
-                    let g = Self::shape(self.layout.u_of_pixel(f, p), centre(w.k), sigma);
-                    fft.data[p - n0] = Complex::new(frame[p] as f64 - bg, 0.0);
-                    fft.reference[p - n0] = Complex::new(a * g, 0.0);
-                }
+        let z = Complex::new(0.0, 0.0);
+        fft.data.iter_mut().for_each(|c| *c = z);
+        fft.reference.iter_mut().for_each(|c| *c = z);
+        for p in n0..n0 + span {
+            if !wins.iter().any(|w| (w.lo..=w.hi).contains(&p)) {
+                continue;
             }
-            plan.process_with_scratch(&mut fft.data, &mut fft.work);
-            plan.process_with_scratch(&mut fft.reference, &mut fft.work);
-            let fit = phase_slope(&fft.data, &fft.reference, self.config.min_power).ok_or(Status::Diverged)?;
-            u1 += fit.alpha;
-            rms = fit.rms;
-            if (u1 - mt.u[2 * f]).abs() > 3.0 || !u1.is_finite() {
-                return Err(Status::Diverged);
-            }
+            let up = self.layout.u_of_pixel(f, p);
+            let r: f64 = wins.iter().map(|w| st.amp[f][w.k % 2] * Self::shape(up, self.centre(st, f, w.k % 2), st.sigma[f])).sum();
+            fft.data[p - n0] = Complex::new(frame[p] as f64 - bg - self.other_model(st, f, p), 0.0);
+            fft.reference[p - n0] = Complex::new(r, 0.0);
         }
-        Ok((u1, rms))
+        plan.process_with_scratch(&mut fft.data, &mut fft.work);
+        plan.process_with_scratch(&mut fft.reference, &mut fft.work);
+        let fit = phase_slope(&fft.data, &fft.reference, self.config.min_power).ok_or(Status::Diverged)?;
+        st.u1[f] += fit.alpha;
+        Ok(fit.rms)
     }
 }
 
 impl Estimator for LinearPhase {
     fn refine(&self, ctx: &FrameContext<'_>, ws: &mut Workspace) -> Result<Refined, Status> {
-        let (ux, rx) = self.locate(ctx, 0, &mut ws.fft)?;
-        let (uy, ry) = self.locate(ctx, 1, &mut ws.fft)?;
+        let mt = &ctx.prep.matched;
+        let sigma = [0, 1].map(|f| self.width.family(f).sigma(mt.u[2 * f]));
+        let mut st = PairState { u1: [mt.u[0], mt.u[2]], amp: [[0.0; 2]; 2], sigma };
+        let mut wins = [[Window { k: 0, lo: 0, hi: 0 }; 2]; 2];
+        let mut nw = [0; 2];
+        for f in 0..2 {
+            nw[f] = self.windows(ctx, f, sigma[f], &mut wins[f]);
+            if nw[f] == 0 {
+                return Err(Status::Diverged);
+            }
+        }
+        // Start from the raw frame: amplitudes of both families with the other one absent.
+        for f in 0..2 {
+            self.amplitudes(ctx, &mut st, f, &wins[f][..nw[f]]);
+        }
+        let mut rms = [0.0; 2];
+        for _ in 0..self.config.iterations.max(1) {
+            for f in 0..2 {
+                rms[f] = self.step(ctx, &mut st, f, &wins[f][..nw[f]], &mut ws.fft)?;
+                if (st.u1[f] - mt.u[2 * f]).abs() > 3.0 || !st.u1[f].is_finite() {
+                    return Err(Status::Diverged);
+                }
+            }
+        }
         let s = self.layout.spacing;
-        let rms = (0.5 * (rx * rx + ry * ry)).sqrt();
-        Ok(Refined { u: [ux, ux + s[0], uy, uy + s[1]], iterations: 0, residual_rms: Some(rms) })
+        let (ux, uy) = (st.u1[0], st.u1[1]);
+        let rms = (0.5 * (rms[0] * rms[0] + rms[1] * rms[1])).sqrt();
+        Ok(Refined { u: [ux, ux + s[0], uy, uy + s[1]], iterations: self.config.iterations, residual_rms: Some(rms) })
     }
 }
 
