@@ -3,7 +3,7 @@
 // src/gpu/nlsq.rs. Each iteration: every invocation accumulates its share of the pixels' J^T W J,
 // J^T W r and cost; a tree reduction in workgroup memory sums them; invocation 0 solves the
 // Jacobi-scaled, Levenberg-Marquardt damped 6x6 system by Cholesky; all invocations evaluate the
-// trial cost; invocation 0 accepts or rejects. Control decisions live in workgroup memory and are
+// cost change of the trial; invocation 0 accepts or rejects. Control decisions live in workgroup memory and are
 // read with workgroupUniformLoad, so every barrier is in uniform control flow.
 
 // Keep in sync with NlsqParams in src/gpu/nlsq.rs.
@@ -50,6 +50,10 @@ const NLSQ_MOVED: u32 = 2u;
 const NLSQ_NOT_FINITE: u32 = 3u;
 const NLSQ_NO_PIXELS: u32 = 4u;
 const FLAG_WEIGHTED: u32 = 1u;
+// Accept a trial whose cost rises by at most this fraction (ACCEPT_REL in the twin).
+const ACCEPT_REL: f32 = 1e-6;
+// Steps below this (positions [px], amplitudes relative) skip the cost test (TRUST_STEP in the twin).
+const TRUST_STEP: f32 = 1e-3;
 
 const NP: u32 = 6u;
 // Partial sums per invocation: 21 packed J^T W J, 6 J^T W r, cost, rss, pixel count.
@@ -75,6 +79,7 @@ var<workgroup> phase: u32;
 var<workgroup> status: u32;
 var<workgroup> iterations: u32;
 var<workgroup> small: u32;
+var<workgroup> trusted: u32;
 var<workgroup> lambda: f32;
 
 // Per-family quantities that depend on theta only (Family in the twin).
@@ -241,15 +246,16 @@ fn accumulate(fi: u32, s: NlsqFrame, lid: u32) {
     }
 }
 
-// This invocation's share of the trial cost (weights from theta).
-fn trial_cost(fi: u32, s: NlsqFrame, lid: u32) {
+// This invocation's share of the cost change from theta to trial, weights from theta
+// (cost_change in the twin): sum w (dm^2 - 2 r dm), summed as a change to stay resolvable in f32.
+fn cost_change(fi: u32, s: NlsqFrame, lid: u32) {
     let th = load_theta();
     let tr = load_trial();
     let wx = family(s, th, 0u);
     let wy = family(s, th, 1u);
     let tx = family(s, tr, 0u);
     let ty = family(s, tr, 1u);
-    var cost = 0.0;
+    var change = 0.0;
     let px = params.counts.x;
     for (var r = 0u; r < 4u; r++) {
         let hi = min(s.hi[r], px);
@@ -258,12 +264,13 @@ fn trial_cost(fi: u32, s: NlsqFrame, lid: u32) {
             if !(y0 < params.noise.w) {
                 continue;
             }
-            let w = weight(s, model_value(s, wx, wy, th, k));
-            let res = (y0 - s.misc.x) - model_value(s, tx, ty, tr, k);
-            cost += w * res * res;
+            let m = model_value(s, wx, wy, th, k);
+            let w = weight(s, m);
+            let dm = model_value(s, tx, ty, tr, k) - m;
+            change += w * dm * (dm - 2.0 * ((y0 - s.misc.x) - m));
         }
     }
-    red[lid * NS] = cost;
+    red[lid * NS] = change;
 }
 
 // The damped step into trial (damped_step in the twin); false when not positive definite.
@@ -312,16 +319,21 @@ fn solve_step() -> bool {
         }
         x[i] = s / l[tri(i, i)];
     }
-    // is_small in the twin.
+    // is_small and is_trusted in the twin.
     var sm = abs(x[4] * d[4]) < params.solver.x && abs(x[5] * d[5]) < params.solver.x;
+    var tr = abs(x[4] * d[4]) < TRUST_STEP && abs(x[5] * d[5]) < TRUST_STEP;
     for (var i = 0u; i < NP; i++) {
         let step = x[i] * d[i];
         trial[i] = theta[i] + step;
         if i < 4u && !(abs(step) < params.solver.y * max(abs(theta[i]), 1.0)) {
             sm = false;
         }
+        if i < 4u && !(abs(step) < TRUST_STEP * max(abs(theta[i]), 1.0)) {
+            tr = false;
+        }
     }
     small = select(0u, 1u, sm);
+    trusted = select(0u, 1u, tr);
     return true;
 }
 
@@ -368,12 +380,12 @@ fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) 
         }
         let ph2 = workgroupUniformLoad(&phase);
         if ph2 == PHASE_TRIAL {
-            trial_cost(fi, s, lid);
+            cost_change(fi, s, lid);
             reduce(lid, 1u);
             if lid == 0u {
-                let cost = red[0];
+                let change = red[0];
                 var next = PHASE_SOLVE;
-                if cost <= sys[27] {
+                if trusted != 0u || change <= ACCEPT_REL * sys[27] {
                     for (var i = 0u; i < NP; i++) {
                         theta[i] = trial[i];
                     }

@@ -4,11 +4,18 @@
 // Mirrors src/cpu/render.rs (render_pixel and helpers) operation by operation; the host side is
 // src/gpu/render.rs.
 //
-// One workgroup per frame (2-D grid: frame = wid.y * num_workgroups.x + wid.x). The frame's rays
-// (glass slopes and irradiance of every disc sample) are computed once into workgroup memory;
-// then each thread integrates its pixels (stride WG) over them in the CPU twin's order. A disc
-// table larger than the workgroup array (TILE samples; only sample_scale >= 4 makes one) is
-// read straight from storage, each thread computing the same rays itself.
+// One workgroup per frame (2-D grid: frame = wid.y * num_workgroups.x + wid.x), one thread per
+// pixel (striding when a sensor has more than WG). The frame's rays (glass slopes and irradiance
+// of every disc sample) are computed once into workgroup memory; then each thread integrates its
+// pixel over them in the CPU twin's order. A disc table larger than the workgroup array (TILE
+// samples; sample_scale >= 4) is read straight from storage, each thread computing the same rays.
+//
+// Loop budget: Mesa's llvmpipe/lavapipe ends every loop of an invocation once the loops' back
+// edges together reach 65535 (LP_MAX_TGSI_LOOP_ITERATIONS, one counter shared by all loops,
+// never reset), silently. So the clipping below has no loops (Sutherland–Hodgman unrolled over
+// its at most 8 vertices), the 8 boxes of a ray are one loop, and a pixel costs about
+// 1 + 2 * 9 = 19 back edges per disc sample; src/gpu/render.rs (LOOP_BUDGET) refuses a software
+// adapter a disc table that would overrun.
 
 // Keep in sync with OpticsParams in src/render/mod.rs.
 struct OpticsParams {
@@ -43,7 +50,7 @@ struct OpticsParams {
 }
 
 // Threads per workgroup; keep in sync with OPTICS_WORKGROUP in src/gpu/render.rs.
-const WG: u32 = 64u;
+const WG: u32 = 256u;
 // Disc samples held in workgroup memory (16 bytes each, within downlevel's 16352 bytes);
 // keep in sync with MAX_DISC_SAMPLES in src/render/mod.rs.
 const TILE: u32 = 1000u;
@@ -57,7 +64,7 @@ const PI: f32 = 3.14159265358979323846;
 // Electrons, [frame * pixels + m].
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
-// (tx, ty, irradiance, 0) of the tile's disc samples for this workgroup's frame.
+// (tx, ty, irradiance, 0) of the disc samples for this workgroup's frame.
 var<workgroup> rays: array<vec4<f32>, TILE>;
 
 // Unpolarised Fresnel transmission into glass of index n at incidence cosine ci.
@@ -69,8 +76,9 @@ fn fresnel_t(ci: f32, n: f32) -> f32 {
     return 1.0 - 0.5 * (rs * rs + rp * rp);
 }
 
-// One disc sample d = (a, b, weight, n) around the unit sun vector s: slopes and irradiance.
+// One disc sample d = (a, b, weight, n) around the unit sun vector s: (tx, ty, irradiance, 0).
 fn disc_ray(s: vec3<f32>, d: vec4<f32>) -> vec4<f32> {
+    // Tangent basis of s: e1 = z x s normalised (x when s is the boresight), e2 = s x e1.
     let l = sqrt(s.x * s.x + s.y * s.y);
     var e1 = vec3<f32>(1.0, 0.0, 0.0);
     if l > 1e-6 {
@@ -92,6 +100,7 @@ fn disc_ray(s: vec3<f32>, d: vec4<f32>) -> vec4<f32> {
     if dir.z <= 0.0 {
         return vec4<f32>(0.0);
     }
+    // Snell at this sample's wavelength (the disc table carries the dispersed index).
     let sx = (dir.x * p.cos_phi + dir.y * p.sin_phi) / d.w;
     let sy = (-dir.x * p.sin_phi + dir.y * p.cos_phi) / d.w;
     let sz = sqrt(1.0 - sx * sx - sy * sy);
@@ -109,90 +118,151 @@ fn edge_dist(q: vec2<f32>, b: vec4<f32>, e: u32) -> f32 {
     }
 }
 
-// Area of the rectangle (4 corners) clipped to box b: Sutherland–Hodgman, then shoelace.
-fn clip_area(rect: array<vec2<f32>, 4>, b: vec4<f32>) -> f32 {
-    var poly: array<vec2<f32>, 8>;
-    for (var i = 0u; i < 4u; i++) {
-        poly[i] = rect[i];
+// A convex polygon of at most 8 vertices.
+struct Poly {
+    v: array<vec2<f32>, 8>,
+    n: u32,
+}
+
+// Sutherland–Hodgman's step for vertex i of `poly` against edge `e` of box b, appending to `o`.
+fn clip_vertex(o: ptr<function, Poly>, poly: ptr<function, Poly>, i: u32, b: vec4<f32>, e: u32) {
+    let n = (*poly).n;
+    if i >= n {
+        return;
     }
-    var n = 4u;
-    for (var edge = 0u; edge < 4u; edge++) {
-        var o: array<vec2<f32>, 8>;
-        var m = 0u;
-        for (var i = 0u; i < n; i++) {
-            let a = poly[i];
-            let c = poly[(i + 1u) % n];
-            let da = edge_dist(a, b, edge);
-            let dc = edge_dist(c, b, edge);
-            if da >= 0.0 {
-                o[m] = a;
-                m += 1u;
-            }
-            if (da >= 0.0) != (dc >= 0.0) {
-                let t = da / (da - dc);
-                o[m] = vec2<f32>(a.x + t * (c.x - a.x), a.y + t * (c.y - a.y));
-                m += 1u;
-            }
-        }
-        poly = o;
-        n = m;
-        // No early return when n reaches 0 (the twin's shortcut): the remaining edges and the
-        // shoelace then run over no vertex and give the same 0. A return inside this loop makes
-        // Mesa 22's lavapipe leave the caller's loop too.
+    let a = (*poly).v[i];
+    let c = (*poly).v[(i + 1u) % n];
+    let da = edge_dist(a, b, e);
+    let dc = edge_dist(c, b, e);
+    if da >= 0.0 {
+        (*o).v[(*o).n] = a;
+        (*o).n += 1u;
+    }
+    if (da >= 0.0) != (dc >= 0.0) {
+        let t = da / (da - dc);
+        (*o).v[(*o).n] = vec2<f32>(a.x + t * (c.x - a.x), a.y + t * (c.y - a.y));
+        (*o).n += 1u;
+    }
+}
+
+// `poly` clipped against edge e of box b (the twin's loop over i < n, unrolled).
+fn clip_edge(poly: ptr<function, Poly>, b: vec4<f32>, e: u32) {
+    var o: Poly;
+    o.n = 0u;
+    clip_vertex(&o, poly, 0u, b, e);
+    clip_vertex(&o, poly, 1u, b, e);
+    clip_vertex(&o, poly, 2u, b, e);
+    clip_vertex(&o, poly, 3u, b, e);
+    clip_vertex(&o, poly, 4u, b, e);
+    clip_vertex(&o, poly, 5u, b, e);
+    clip_vertex(&o, poly, 6u, b, e);
+    clip_vertex(&o, poly, 7u, b, e);
+    *poly = o;
+}
+
+// Twice the signed area's term of vertex i (0 past the last vertex: adding it changes nothing).
+fn shoelace_term(poly: ptr<function, Poly>, i: u32) -> f32 {
+    let n = (*poly).n;
+    if i >= n {
+        return 0.0;
+    }
+    let a = (*poly).v[i];
+    let c = (*poly).v[(i + 1u) % n];
+    return a.x * c.y - c.x * a.y;
+}
+
+// Area of the rectangle (4 corners) clipped to box b: Sutherland–Hodgman against the four
+// edges, then the shoelace formula.
+fn clip_area(rect: array<vec2<f32>, 4>, b: vec4<f32>) -> f32 {
+    var poly: Poly;
+    poly.v[0] = rect[0];
+    poly.v[1] = rect[1];
+    poly.v[2] = rect[2];
+    poly.v[3] = rect[3];
+    poly.n = 4u;
+    clip_edge(&poly, b, 0u);
+    if poly.n == 0u {
+        return 0.0;
+    }
+    clip_edge(&poly, b, 1u);
+    if poly.n == 0u {
+        return 0.0;
+    }
+    clip_edge(&poly, b, 2u);
+    if poly.n == 0u {
+        return 0.0;
+    }
+    clip_edge(&poly, b, 3u);
+    if poly.n == 0u {
+        return 0.0;
     }
     var twice = 0.0;
-    for (var i = 0u; i < n; i++) {
-        let a = poly[i];
-        let c = poly[(i + 1u) % n];
-        twice += a.x * c.y - c.x * a.y;
-    }
+    twice += shoelace_term(&poly, 0u);
+    twice += shoelace_term(&poly, 1u);
+    twice += shoelace_term(&poly, 2u);
+    twice += shoelace_term(&poly, 3u);
+    twice += shoelace_term(&poly, 4u);
+    twice += shoelace_term(&poly, 5u);
+    twice += shoelace_term(&poly, 6u);
+    twice += shoelace_term(&poly, 7u);
     return 0.5 * abs(twice);
 }
 
-// Whether box b misses the bounds [±e.x, ±e.y] (the pixel centre is the origin).
+// Whether box b misses the bounds [-e.x, e.x] x [-e.y, e.y] (the pixel centre is the origin).
 fn misses(b: vec4<f32>, e: vec2<f32>) -> bool {
     return b.y < -e.x || b.x > e.x || b.w < -e.y || b.z > e.y;
 }
 
-// Lit area of one pixel rectangle (relative to its centre c, bounds ±e) for one ray, the mask
-// at depth * h above the array (1: direct light; 3: the ghost).
+// The x box i, x boxes crossed by y box j, and their intersection.
+fn crossing(bx: vec4<f32>, by: vec4<f32>) -> vec4<f32> {
+    return vec4<f32>(max(bx.x, by.x), min(bx.y, by.y), max(bx.z, by.z), min(bx.w, by.w));
+}
+
+// Lit area of one pixel rectangle (relative to its centre c, bounds +-e) for one ray, the mask
+// at depth * h above the array (1: direct light; 3: the ghost). The twin's order of terms as one
+// loop over 8 boxes: +x0, +x1, +y0, -x0y0, -x1y0, +y1, -x0y1, -x1y1.
 fn lit_area(rect: array<vec2<f32>, 4>, c: vec2<f32>, e: vec2<f32>, ray: vec4<f32>, depth: f32) -> f32 {
     let ox = -depth * p.h * ray.x - c.x;
     let oy = -depth * p.h * ray.y - c.y;
     let w = p.slit_half_width;
     let l = p.slit_half_length;
-    let xs = array<vec4<f32>, 2>(
-        vec4<f32>(-p.d_x + ox - w, -p.d_x + ox + w, oy - l, oy + l),
-        vec4<f32>(p.d_x + ox - w, p.d_x + ox + w, oy - l, oy + l),
-    );
-    let ys = array<vec4<f32>, 2>(
-        vec4<f32>(ox - l, ox + l, -p.d_y + oy - w, -p.d_y + oy + w),
-        vec4<f32>(ox - l, ox + l, p.d_y + oy - w, p.d_y + oy + w),
-    );
+    let x0 = vec4<f32>(-p.d_x + ox - w, -p.d_x + ox + w, oy - l, oy + l);
+    let x1 = vec4<f32>(p.d_x + ox - w, p.d_x + ox + w, oy - l, oy + l);
+    let y0 = vec4<f32>(ox - l, ox + l, -p.d_y + oy - w, -p.d_y + oy + w);
+    let y1 = vec4<f32>(ox - l, ox + l, p.d_y + oy - w, p.d_y + oy + w);
+    let y0_hits = !misses(y0, e);
+    let y1_hits = !misses(y1, e);
     var area = 0.0;
-    for (var i = 0u; i < 2u; i++) {
-        if !misses(xs[i], e) {
-            area += clip_area(rect, xs[i]);
+    for (var k = 0u; k < 8u; k++) {
+        var b: vec4<f32>;
+        var take: bool;
+        var crossed = false;
+        switch k {
+            case 0u: { b = x0; take = !misses(x0, e); }
+            case 1u: { b = x1; take = !misses(x1, e); }
+            case 2u: { b = y0; take = y0_hits; }
+            case 3u: { b = crossing(x0, y0); take = y0_hits; crossed = true; }
+            case 4u: { b = crossing(x1, y0); take = y0_hits; crossed = true; }
+            case 5u: { b = y1; take = y1_hits; }
+            case 6u: { b = crossing(x0, y1); take = y1_hits; crossed = true; }
+            default: { b = crossing(x1, y1); take = y1_hits; crossed = true; }
         }
-    }
-    for (var j = 0u; j < 2u; j++) {
-        let by = ys[j];
-        if misses(by, e) {
-            continue;
+        if crossed {
+            take = take && b.x < b.y && b.z < b.w && !misses(b, e);
         }
-        area += clip_area(rect, by);
-        for (var i = 0u; i < 2u; i++) {
-            let bx = xs[i];
-            let both = vec4<f32>(max(bx.x, by.x), min(bx.y, by.y), max(bx.z, by.z), min(bx.w, by.w));
-            if both.x < both.y && both.z < both.w && !misses(both, e) {
-                area -= clip_area(rect, both);
+        if take {
+            let a = clip_area(rect, b);
+            if crossed {
+                area -= a;
+            } else {
+                area += a;
             }
         }
     }
     return area;
 }
 
-// Pixel m's active-area centre (xy) and responsivity (z).
+// Pixel m's active-area centre (xy) and responsivity (z): split array, gaps, warped edge pixels.
 fn pixel_centre(m: u32) -> vec3<f32> {
     let chip2 = m >= p.chip_pixels;
     var tau = f32(m) * p.pitch;
@@ -217,18 +287,22 @@ fn pixel_centre(m: u32) -> vec3<f32> {
     );
 }
 
-// Smooth stray-light profile over the array.
+// Smooth stray-light profile over the array (broad, brightest mid-array).
 fn stray_profile(m: u32, pixels: u32) -> f32 {
     let x = (f32(m) + 0.5) / f32(pixels) - 0.5;
     return 0.75 + 0.25 * cos(PI * x);
 }
 
-// The expected electrons of pixel m for the unit sun vector s: every ray's lit area, direct and
+// The expected electrons of pixel m for the unit sun vector s: every ray's lit area, direct then
 // ghost, then the stray background. With `cached` the rays come from workgroup memory, else each
-// is computed here (disc tables larger than TILE); the values and their order are the same.
+// is computed here; the values and their order are the same either way.
 fn render_pixel(s: vec3<f32>, m: u32, rect: array<vec2<f32>, 4>, e: vec2<f32>, cached: bool) -> f32 {
     let pc = pixel_centre(m);
     let c = pc.xy;
+    var depths = 1u;
+    if p.ghost_gain > 0.0 {
+        depths = 2u;
+    }
     var lit = 0.0;
     for (var i = 0u; i < p.n_disc; i++) {
         var ray: vec4<f32>;
@@ -240,9 +314,12 @@ fn render_pixel(s: vec3<f32>, m: u32, rect: array<vec2<f32>, 4>, e: vec2<f32>, c
         if ray.z == 0.0 {
             continue;
         }
-        lit += ray.z * lit_area(rect, c, e, ray, 1.0);
-        if p.ghost_gain > 0.0 {
-            lit += p.ghost_gain * ray.z * lit_area(rect, c, e, ray, 3.0);
+        for (var k = 0u; k < depths; k++) {
+            if k == 0u {
+                lit += ray.z * lit_area(rect, c, e, ray, 1.0);
+            } else {
+                lit += p.ghost_gain * ray.z * lit_area(rect, c, e, ray, 3.0);
+            }
         }
     }
     let area = 4.0 * p.half_active_length * p.half_active_height;
@@ -250,15 +327,15 @@ fn render_pixel(s: vec3<f32>, m: u32, rect: array<vec2<f32>, 4>, e: vec2<f32>, c
     return p.signal_e * pc.z * (lit / area + stray);
 }
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(256)
 fn main(
     @builtin(workgroup_id) wid: vec3<u32>,
     @builtin(num_workgroups) nwg: vec3<u32>,
     @builtin(local_invocation_index) lid: u32,
 ) {
     let frame = wid.y * nwg.x + wid.x;
-    // Every thread of the workgroup runs the tile loop to its end (barriers need uniform control
-    // flow); a frame past the batch or an invalid sun vector only skips the work.
+    // Every thread reaches the barrier (it needs uniform control flow); a frame past the batch
+    // or an invalid sun vector only skips the work.
     let in_batch = frame < p.n_frames;
     let base = frame * p.pixels;
     var sun = vec4<f32>(0.0, 0.0, 1.0, 0.0);
@@ -282,7 +359,7 @@ fn main(
     );
     let e = vec2<f32>(hl * abs(u.x) + hh * abs(v.x), hl * abs(u.y) + hh * abs(v.y));
 
-    // Barriers stay out of loops (Mesa 22's lavapipe ends a loop holding a barrier early).
+    // The barrier stays out of loops and inside uniform control flow (p is uniform).
     let cached = p.n_disc <= TILE;
     if cached {
         if valid {
@@ -292,11 +369,13 @@ fn main(
         }
         workgroupBarrier();
     }
-    for (var m = lid; valid && m < p.pixels; m += WG) {
-        out[base + m] = render_pixel(s, m, rect, e, cached);
+    if !in_batch {
+        return;
     }
-    if in_batch && !valid {
-        for (var m = lid; m < p.pixels; m += WG) {
+    for (var m = lid; m < p.pixels; m += WG) {
+        if valid {
+            out[base + m] = render_pixel(s, m, rect, e, cached);
+        } else {
             out[base + m] = 0.0;
         }
     }

@@ -1,9 +1,9 @@
 //! Throughput benchmarks behind `suncal bench`.
 
-use crate::cpu::forward::forward as twin;
-use crate::gpu::forward::{pack_suns, ForwardJob, ForwardKernel, ForwardOut};
 use crate::cpu::detector::detector_pixel;
+use crate::cpu::forward::forward as twin;
 use crate::cpu::render::render_pixel;
+use crate::gpu::forward::{pack_suns, ForwardJob, ForwardKernel, ForwardOut};
 use crate::gpu::Gpu;
 use crate::render::pack_suns as pack_render_suns;
 use crate::render::run::{Frames, Renderer};

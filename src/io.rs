@@ -10,8 +10,8 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 pub enum IoError {
     /// The file could not be opened, read or written.
-    #[error("{file}: {source}")]
-    Io { file: String, source: std::io::Error },
+    #[error("{file}: {error}")]
+    Io { file: String, error: std::io::Error },
     /// The CSV is malformed (ragged row, bad quoting, no header).
     #[error("{file}: {message}")]
     Csv { file: String, message: String },
@@ -35,7 +35,7 @@ pub struct CsvTable {
 pub fn read_csv(path: &str) -> Result<CsvTable, IoError> {
     let file = if path == "-" { "<stdin>".to_string() } else { path.to_string() };
     let mut text = String::new();
-    let io = |source| IoError::Io { file: file.clone(), source };
+    let io = |source| IoError::Io { file: file.clone(), error: source };
     if path == "-" {
         std::io::stdin().read_to_string(&mut text).map_err(io)?;
     } else {
@@ -152,7 +152,7 @@ impl AtomicFile {
         }
         let final_path = PathBuf::from(path);
         let tmp = temp_name(&final_path);
-        let f = File::create(&tmp).map_err(|source| IoError::Io { file: path.to_string(), source })?;
+        let f = File::create(&tmp).map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
         let out: Box<dyn Write> = Box::new(BufWriter::new(f));
         Ok(AtomicFile { target: Some((tmp, final_path)), out: Some(out), name: path.to_string() })
     }
@@ -164,7 +164,7 @@ impl AtomicFile {
 
     /// Flush, sync and move into place.
     pub fn commit(mut self) -> Result<(), IoError> {
-        let io = |source| IoError::Io { file: self.name.clone(), source };
+        let io = |source| IoError::Io { file: self.name.clone(), error: source };
         let mut out = self.out.take().expect("not yet committed");
         out.flush().map_err(io)?;
         drop(out);

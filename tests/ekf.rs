@@ -356,6 +356,12 @@ fn sensor_toml_defines_the_truth_of_a_mismatch_map() {
     assert!((m.map().unwrap().eval(&s).unwrap() - direct).norm() < 1e-12, "{direct}");
     let e = format!("{:#}", SensorModel::from_spec("generic", Some(-1.0)).unwrap_err());
     assert!(e.contains("--sigma-deg"), "{e}");
+    // Truth and nominal swapped: the same direction gives the reverse mismatch.
+    let q = dir.path().join("nominal.toml");
+    std::fs::write(&q, suncal::sensor::DEFAULT_SENSOR_TOML).unwrap();
+    let m2 = SensorModel::from_sensor_files(q.to_str().unwrap(), Some(p.to_str().unwrap())).unwrap();
+    let back = mismatch_error(&Sensor::ss411(), &truth, &s).unwrap();
+    assert!((m2.map().unwrap().eval(&s).unwrap() - back).norm() < 1e-12, "{back}");
 }
 
 #[test]
@@ -499,6 +505,7 @@ fn attitude_integration_agrees_with_sun_kinematics() {
 fn args(out: &std::path::Path) -> EkfArgs {
     EkfArgs {
         sensor: Some("generic".into()),
+        nominal: None,
         relative: false,
         dt: 0.1,
         duration: 12.0,
@@ -532,9 +539,11 @@ fn cli_rejects_bad_input_with_one_line() {
         (EkfArgs { duration: 0.1, ..base.clone() }, "--duration"),
         (EkfArgs { settle: 12.0, ..base.clone() }, "--settle"),
         (EkfArgs { r_scale: 0.0, ..base.clone() }, "--r-scale"),
+        (EkfArgs { sigma_deg: Some(-0.1), ..base.clone() }, "--sigma-deg"),
         (EkfArgs { sensor: Some("/nonexistent/map.csv".into()), ..base.clone() }, "/nonexistent/map.csv"),
         (EkfArgs { sensor: Some("/nonexistent/s.toml".into()), ..base.clone() }, "/nonexistent/s.toml"),
         (EkfArgs { sensor: None, ..base.clone() }, "--sensor"),
+        (EkfArgs { nominal: Some("x.toml".into()), ..base.clone() }, "--nominal"),
         (EkfArgs { sensor: Some("ss411".into()), sun_zeta_deg: 80.0, ..base.clone() }, "field of view"),
     ] {
         let e = format!("{:#}", run(&a).unwrap_err());

@@ -174,17 +174,33 @@ fn gpu_frames_do_not_depend_on_batching() {
 }
 
 #[test]
-fn disc_tables_larger_than_workgroup_memory_are_tiled() {
-    let Some(gpu) = gpu_or_skip("disc_tables_larger_than_workgroup_memory_are_tiled") else { return };
+fn finer_disc_sampling_matches_too() {
+    let Some(gpu) = gpu_or_skip("finer_disc_sampling_matches_too") else { return };
     let sensor = perturbed();
-    // 16 rings x 64 sectors = 1024 samples: two tiles of the shader's 1000.
-    let r = Renderer::new(&sensor, RenderOptions { noise: false, optics_only: false, sample_scale: 4 }, 1);
-    assert!(r.disc.len() > suncal::render::MAX_DISC_SAMPLES as usize);
     let suns = field(&sensor, 8, 4);
+    // 8 random directions and 4 three-peak ones.
     let suns = &suns[..12];
-    let worst = max_ideal_diff(&gpu_frames(&gpu, &r, 0, suns), &r.render_cpu(0, suns), full_scale(&sensor));
-    eprintln!("1024 disc samples: max |d ideal| = {worst:.3e} FS");
-    assert!(worst <= TOL_FS, "{worst:e}");
+    // x3: 576 samples in workgroup memory; x4: 1024, beyond it, read from storage.
+    for scale in [3, 4] {
+        let r = Renderer::new(&sensor, RenderOptions { noise: false, optics_only: false, sample_scale: scale }, 1);
+        assert_eq!(r.disc.len() > suncal::render::MAX_DISC_SAMPLES as usize, scale == 4);
+        let worst = max_ideal_diff(&gpu_frames(&gpu, &r, 0, suns), &r.render_cpu(0, suns), full_scale(&sensor));
+        eprintln!("sample_scale {scale} ({} disc samples): max |d ideal| = {worst:.3e} FS", r.disc.len());
+        assert!(worst <= TOL_FS, "{worst:e}");
+    }
+}
+
+#[test]
+fn software_adapters_refuse_what_their_loop_limit_would_cut_short() {
+    let Some(gpu) = gpu_or_skip("software_adapters_refuse_what_their_loop_limit_would_cut_short") else { return };
+    if !gpu.is_software() {
+        eprintln!("hardware adapter: no loop limit to test");
+        return;
+    }
+    // 64 x 64 = 4096 disc samples: ~78k loop iterations an invocation, beyond llvmpipe's 65535.
+    let r = Renderer::new(&Sensor::ss411(), RenderOptions { sample_scale: 8, ..RenderOptions::default() }, 1);
+    let err = render(&gpu, &r, 0, &[[0.0, 0.0, 1.0]]).unwrap_err().to_string();
+    assert!(err.contains("loop iterations"), "{err}");
 }
 
 #[test]

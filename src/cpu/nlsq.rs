@@ -15,7 +15,10 @@
 //! at the start of the iteration (iteratively reweighted: its fixed point solves the Poisson
 //! likelihood's score equation), or `w_k = 1` for the thesis' unweighted eq 2.27.
 //! Step: Levenberg–Marquardt on the Jacobi-scaled normal equations
-//! `(D^-1/2 JᵀWJ D^-1/2 + lambda I) x = D^-1/2 JᵀWr`, `delta = D^-1/2 x`, by Cholesky.
+//! `(D^-1/2 JᵀWJ D^-1/2 + lambda I) x = D^-1/2 JᵀWr`, `delta = D^-1/2 x`, by Cholesky; a trial
+//! is accepted when the cost change (summed as a change, [`cost_change`]) is at most
+//! [`ACCEPT_REL`] of the cost, or without the test when it is below f32's resolution
+//! ([`TRUST_STEP`]); converged when the proposed step is below the tolerances.
 
 use crate::gpu::nlsq::{
     NlsqFrame, NlsqOut, NlsqParams, FLAG_WEIGHTED, NLSQ_CONVERGED, NLSQ_MAX_ITER, NLSQ_MOVED, NLSQ_NOT_FINITE,
@@ -196,16 +199,34 @@ pub fn accumulate(c: &Consts, f: &NlsqFrame, frame: &[f32], theta: &[f64; NP]) -
     s
 }
 
-/// Weighted cost of `trial` with the weights of `theta`.
-pub fn trial_cost(c: &Consts, f: &NlsqFrame, frame: &[f32], theta: &[f64; NP], trial: &[f64; NP]) -> f64 {
+/// Change of the weighted cost from `theta` to `trial`, with the weights of `theta`:
+/// `sum w (dm^2 - 2 r dm)`, `r = y - I(theta)`, `dm = I(trial) - I(theta)`. Summing the change
+/// itself, not two costs, keeps it resolvable in f32 near the minimum.
+pub fn cost_change(c: &Consts, f: &NlsqFrame, frame: &[f32], theta: &[f64; NP], trial: &[f64; NP]) -> f64 {
     let (fw, ft) = (families(c, f, theta), families(c, f, trial));
-    let mut cost = 0.0;
+    let mut change = 0.0;
     for (k, y) in pixels(c, f, frame) {
-        let w = weight(c, f, model_value(c, f, &fw, theta, k));
-        let r = y - model_value(c, f, &ft, trial, k);
-        cost += w * r * r;
+        let m = model_value(c, f, &fw, theta, k);
+        let w = weight(c, f, m);
+        let dm = model_value(c, f, &ft, trial, k) - m;
+        change += w * dm * (dm - 2.0 * (y - m));
     }
-    cost
+    change
+}
+
+/// A trial is accepted when the cost rises by at most this fraction (rounding of the sum).
+pub const ACCEPT_REL: f64 = 1e-6;
+
+/// Steps with every position below this [px] and every amplitude below this fraction are
+/// taken as plain Gauss–Newton steps, without the cost test: their cost change (~1e-1 for
+/// 1e-3 px at the bound's curvature) is below what f32 resolves of a cost of ~1e4 with the
+/// GPU's `exp`, so the test would reject good steps on rounding and stall the GPU short of the
+/// minimum. Near the minimum Gauss–Newton converges quadratically, so this is safe.
+pub const TRUST_STEP: f64 = 1e-3;
+
+/// Whether a step is within [`TRUST_STEP`].
+pub fn is_trusted(theta: &[f64; NP], step: &[f64; NP]) -> bool {
+    step[4].abs() < TRUST_STEP && step[5].abs() < TRUST_STEP && (0..4).all(|i| step[i].abs() < TRUST_STEP * theta[i].abs().max(1.0))
 }
 
 /// The damped step: Jacobi-scale `JᵀWJ` to unit diagonal, add `lambda I`, Cholesky-solve,
@@ -281,8 +302,8 @@ pub fn fit_frame(p: &NlsqParams, f: &NlsqFrame, frame: &[f32]) -> NlsqOut {
         };
         let trial: [f64; NP] = std::array::from_fn(|i| theta[i] + step[i]);
         let small = is_small(&c, &theta, &step);
-        let cost = trial_cost(&c, f, frame, &theta, &trial);
-        if cost <= sys.cost {
+        let accept = is_trusted(&theta, &step) || cost_change(&c, f, frame, &theta, &trial) <= ACCEPT_REL * sys.cost;
+        if accept {
             theta = trial;
             lambda = (lambda * 0.1).max(1e-9);
             if !small {

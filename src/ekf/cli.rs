@@ -26,6 +26,10 @@ pub struct EkfArgs {
     /// replaces the built-in SS-411 model.
     #[arg(long)]
     pub sensor: Option<String>,
+    /// With a sensor TOML as --sensor (the truth): the sensor model the estimator inverts, e.g.
+    /// a calibration result. Default: the embedded SS-411.
+    #[arg(long)]
+    pub nominal: Option<String>,
     /// Add the relative observation Δs_n × Δs_{n-1} to the sun-vector observation.
     #[arg(long)]
     pub relative: bool,
@@ -107,6 +111,9 @@ pub fn setup(args: &EkfArgs) -> Result<(Scenario, FilterSettings)> {
     }
     if !(args.sun_zeta_deg.is_finite() && (0.0..90.0).contains(&args.sun_zeta_deg)) {
         bail!("--sun-zeta-deg must be in [0, 90), got {}", args.sun_zeta_deg);
+    }
+    if let Some(d) = args.sigma_deg.filter(|d| !(d.is_finite() && *d >= 0.0)) {
+        bail!("--sigma-deg must be a finite angle >= 0, got {d}");
     }
     if !args.bias_scale.is_finite() {
         bail!("--bias-scale must be finite, got {}", args.bias_scale);
@@ -193,7 +200,11 @@ fn thesis_value(kind: &str, relative: bool) -> Option<f64> {
 
 fn run_single(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, out: &Out) -> Result<()> {
     let spec = args.sensor.as_deref().expect("checked by run");
-    let sensor = SensorModel::from_spec(spec, args.sigma_deg)?.with_bias_scale(args.bias_scale);
+    let sensor = sensor_model(spec, args)?;
+    let sensor = match args.sigma_deg {
+        Some(d) => with_sigma(&sensor, d.to_radians()),
+        None => sensor,
+    };
     check_in_view(scn, &sensor)?;
     let pb = progress(args.runs as u64, "ekf");
     let st = monte_carlo(scn, &sensor, fs, &[args.relative], args.runs, args.seed, &|| pb.inc(1))
@@ -220,7 +231,7 @@ fn run_single(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, out: &Out) ->
 fn run_cases(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, out: &Out) -> Result<()> {
     let generic = SensorModel::from_spec("generic", None)?;
     let ss411_spec = args.sensor.as_deref().filter(|s| *s != "generic").unwrap_or("ss411");
-    let ss411 = SensorModel::from_spec(ss411_spec, None)?.with_bias_scale(args.bias_scale);
+    let ss411 = sensor_model(ss411_spec, args)?;
     check_in_view(scn, &ss411)?;
     let variants = if args.no_sweep { Vec::new() } else { sweep_variants(scn, fs) };
     let total = 2 * args.runs + 2 * args.sweep_runs * variants.len();
@@ -261,6 +272,25 @@ fn run_cases(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, out: &Out) -> 
         println!("{kind:<8} relative/vector = {:.4}", r / v);
     }
     Ok(())
+}
+
+/// The sensor of `spec` with `--nominal` and `--bias-scale` applied.
+fn sensor_model(spec: &str, args: &EkfArgs) -> Result<SensorModel> {
+    let model = match &args.nominal {
+        Some(n) if spec.ends_with(".toml") => SensorModel::from_sensor_files(spec, Some(n))?,
+        Some(_) => bail!("--nominal needs a sensor TOML as --sensor (the truth), got `{spec}`"),
+        None => SensorModel::from_spec(spec, None)?,
+    };
+    Ok(model.with_bias_scale(args.bias_scale))
+}
+
+/// The model with another noise sigma [rad].
+fn with_sigma(m: &SensorModel, s: f64) -> SensorModel {
+    let mut m = m.clone();
+    match &mut m {
+        SensorModel::Generic { sigma } | SensorModel::Biased { sigma, .. } => *sigma = s,
+    }
+    m
 }
 
 /// Fail early, with one line, if the sun never enters a biased sensor's field of view.

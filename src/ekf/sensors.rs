@@ -109,13 +109,7 @@ impl SensorModel {
         let mut model = match spec {
             "generic" => SensorModel::generic(),
             "ss411" => SensorModel::ss411(),
-            path if path.ends_with(".toml") => {
-                let truth =
-                    crate::sensor::load_sensor(std::path::Path::new(path)).map_err(|e| anyhow::anyhow!("{e}"))?;
-                let map = BiasMap::from_mismatch(&truth, &Sensor::ss411(), MAP_SPACING_DEG.to_radians());
-                let source = format!("{path}: truth sensor vs the embedded nominal SS-411");
-                SensorModel::Biased { sigma: SS411_SIGMA_DEG.to_radians(), map: Arc::new(map), source }
-            }
+            path if path.ends_with(".toml") => SensorModel::from_sensor_files(path, None)?,
             path => {
                 let map = BiasMap::load_csv(path, MAP_SPACING_DEG.to_radians())?;
                 SensorModel::Biased { sigma: SS411_SIGMA_DEG.to_radians(), map: Arc::new(map), source: path.into() }
@@ -130,6 +124,21 @@ impl SensorModel {
             }
         }
         Ok(model)
+    }
+
+    /// The mismatch model of two sensor files: `truth` is the sensor that makes the peaks,
+    /// `nominal` the model the estimator inverts (the embedded SS-411 when `None`), e.g. a
+    /// manufactured sensor and its calibration. Noise 0.005°.
+    pub fn from_sensor_files(truth: &str, nominal: Option<&str>) -> Result<SensorModel> {
+        let load = |p: &str| crate::sensor::load_sensor(std::path::Path::new(p)).map_err(|e| anyhow::anyhow!("{e}"));
+        let t = load(truth)?;
+        let (n, nname) = match nominal {
+            Some(p) => (load(p)?, p.to_string()),
+            None => (Sensor::ss411(), "the embedded nominal SS-411".to_string()),
+        };
+        let map = BiasMap::from_mismatch(&t, &n, MAP_SPACING_DEG.to_radians());
+        let source = format!("{truth}: truth sensor vs {nname}");
+        Ok(SensorModel::Biased { sigma: SS411_SIGMA_DEG.to_radians(), map: Arc::new(map), source })
     }
 
     /// The same model with its bias map scaled by `f` (0: noise only). Generic: unchanged.

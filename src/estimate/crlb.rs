@@ -65,12 +65,15 @@ pub struct EfficiencyRow {
     pub drawn: usize,
     /// RMS error of the pair positions `[x, y]` [px].
     pub rms_px: [f64; 2],
-    /// Mean error (bias) of the pair positions [px].
+    /// Mean error (bias) of the pair positions over all frames [px].
     pub bias_px: [f64; 2],
     /// RMS of the per-frame bound over the same frames [px].
     pub bound_px: [f64; 2],
     /// `sqrt(sum err^2 / sum bound^2)` over both families: 1 is efficient.
     pub efficiency: f64,
+    /// The same with each point's own mean error removed (spread over the repeats only): the
+    /// noise part, free of the estimator's position-dependent bias.
+    pub noise_efficiency: f64,
 }
 
 /// The pair position `(u_f1 + u_f2 - S_f) / 2` of family `f`.
@@ -78,9 +81,36 @@ pub fn pair_position(u: &[f64; 4], layout: &Layout, f: usize) -> f64 {
     0.5 * (u[2 * f] + u[2 * f + 1] - layout.spacing[f])
 }
 
+/// Sums of one algorithm's errors: per family, over frames.
+#[derive(Debug, Clone, Copy, Default)]
+struct Sums {
+    n: usize,
+    e: [f64; 2],
+    e2: [f64; 2],
+    b2: [f64; 2],
+    /// Within-point sum of squares and its bound-weighted degrees of freedom.
+    within: f64,
+    dof_b2: f64,
+}
+
+impl Sums {
+    fn add(&mut self, o: &Sums) {
+        self.n += o.n;
+        for f in 0..2 {
+            self.e[f] += o.e[f];
+            self.e2[f] += o.e2[f];
+            self.b2[f] += o.b2[f];
+        }
+        self.within += o.within;
+        self.dof_b2 += o.dof_b2;
+    }
+}
+
 /// Model-matched frames (the estimators' own Gaussian model at `spec`'s width, with `noise`)
 /// at every sun vector of `suns`, `repeats` draws each; every algorithm of `algorithms`
 /// estimates them on the CPU, and its pair-position errors are compared with the bound.
+/// Frames with a merged x/y peak are skipped (their bound depends on how an estimator
+/// constrains the merged amplitudes).
 pub fn model_matched_study(
     sensor: &Sensor,
     spec: &SynthSpec,
@@ -96,15 +126,17 @@ pub fn model_matched_study(
         .map(|&a| EstimateOptions { width: spec.width, noise: *noise, ..EstimateOptions::new(sensor, a) })
         .collect();
     let ests: Vec<_> = opts.iter().map(|o| super::estimator(sensor, o)).collect();
-    // Per algorithm: (ok frames, sum err, sum err^2, sum bound^2) per family.
-    type Acc = Vec<(usize, [f64; 2], [f64; 2], [f64; 2])>;
-    let zero: Acc = vec![(0, [0.0; 2], [0.0; 2], [0.0; 2]); algorithms.len()];
-    let acc = suns
+    let zero = vec![Sums::default(); algorithms.len()];
+    let mut drawn = 0;
+    let per_point: Vec<Vec<Sums>> = suns
         .par_iter()
         .enumerate()
         .map(|(i, &s0)| {
             let mut acc = zero.clone();
             let Ok(t) = synth::truth(sensor, spec, s0) else { return acc };
+            if sensor.forward(s0).map(|p| p.physical_count()).unwrap_or(0) != 4 {
+                return acc;
+            }
             let Some(bound) = position_bound(&layout, &spec.width, [t.u[0], t.u[2]], t.amp, spec.background_adu, noise) else {
                 return acc;
             };
@@ -117,44 +149,46 @@ pub fn model_matched_study(
                     let r = estimate_frame(sensor, &layout, e.as_ref(), o, &frame, &mut ws);
                     let Some(m) = r.m.filter(|_| r.status == super::Status::Ok) else { continue };
                     let u: [f64; 4] = std::array::from_fn(|k| layout.u_of_m(Layout::family(k), m[k]));
-                    acc[a].0 += 1;
+                    acc[a].n += 1;
                     for f in 0..2 {
                         let err = pair_position(&u, &layout, f) - t.u[2 * f];
-                        acc[a].1[f] += err;
-                        acc[a].2[f] += err * err;
-                        acc[a].3[f] += bound[f] * bound[f];
+                        acc[a].e[f] += err;
+                        acc[a].e2[f] += err * err;
+                        acc[a].b2[f] += bound[f] * bound[f];
                     }
                 }
             }
+            for s in acc.iter_mut().filter(|s| s.n > 1) {
+                let n = s.n as f64;
+                s.within = (0..2).map(|f| s.e2[f] - s.e[f] * s.e[f] / n).sum();
+                s.dof_b2 = (0..2).map(|f| s.b2[f] / n * (n - 1.0)).sum();
+            }
             acc
         })
-        .reduce(
-            || zero.clone(),
-            |mut a, b| {
-                for (x, y) in a.iter_mut().zip(b) {
-                    x.0 += y.0;
-                    for f in 0..2 {
-                        x.1[f] += y.1[f];
-                        x.2[f] += y.2[f];
-                        x.3[f] += y.3[f];
-                    }
-                }
-                a
-            },
-        );
+        .collect();
+    let mut total = zero.clone();
+    for p in &per_point {
+        if p.iter().any(|s| s.n > 0) {
+            drawn += repeats;
+        }
+        for (t, s) in total.iter_mut().zip(p) {
+            t.add(s);
+        }
+    }
     algorithms
         .iter()
-        .zip(acc)
-        .map(|(&algorithm, (n, s, s2, b2))| {
-            let nf = n.max(1) as f64;
+        .zip(total)
+        .map(|(&algorithm, s)| {
+            let nf = s.n.max(1) as f64;
             EfficiencyRow {
                 algorithm,
-                frames: n,
-                drawn: suns.len() * repeats,
-                rms_px: [(s2[0] / nf).sqrt(), (s2[1] / nf).sqrt()],
-                bias_px: [s[0] / nf, s[1] / nf],
-                bound_px: [(b2[0] / nf).sqrt(), (b2[1] / nf).sqrt()],
-                efficiency: ((s2[0] + s2[1]) / (b2[0] + b2[1])).sqrt(),
+                frames: s.n,
+                drawn,
+                rms_px: [(s.e2[0] / nf).sqrt(), (s.e2[1] / nf).sqrt()],
+                bias_px: [s.e[0] / nf, s.e[1] / nf],
+                bound_px: [(s.b2[0] / nf).sqrt(), (s.b2[1] / nf).sqrt()],
+                efficiency: ((s.e2[0] + s.e2[1]) / (s.b2[0] + s.b2[1])).sqrt(),
+                noise_efficiency: (s.within / s.dof_b2).sqrt(),
             }
         })
         .collect()

@@ -12,8 +12,10 @@
 //! under the same window. Cross spectrum `C[k] = D[k] conj(R[k])`, phase
 //! `psi[k] = -2 pi k alpha / N` (eq 2.30), weights `|R[k]|^2` (the phase noise of bin k scales as
 //! `1 / |R[k]|^2` under white noise), unwrapped against the running estimate. The estimate moves
-//! by alpha (eq 2.31), and the two pairs take turns (`iterations` rounds), each sub-image using
-//! the other pair's latest estimate.
+//! by alpha (eq 2.31), and the two pairs take turns (up to `iterations` rounds, until both move
+//! less than `tol_px`), each sub-image using the other pair's latest estimate. The fixed point is
+//! where data and model agree in phase; on model-matched frames it is the truth (to 1e-7 px in 8
+//! rounds), the separation of eq 2.32 removing the bias a neighbouring peak would otherwise cause.
 //!
 //! Overlap (3-peak case), as §2.3.3 says: the merged physical peak belongs to both sub-images
 //! and is used by neither; each pair is located from its other, non-overlapping member alone.
@@ -30,15 +32,17 @@ use std::sync::Arc;
 pub struct LinearPhaseConfig {
     /// Half-width of each member's window in sigmas.
     pub window_sigmas: f64,
-    /// Reference rebuilds (each one FFT pair per family).
+    /// Most rounds (each one FFT pair per family, the reference rebuilt at the new estimate).
     pub iterations: u32,
+    /// Stop when both pairs moved less than this in a round [px].
+    pub tol_px: f64,
     /// Frequencies whose reference power is below this fraction of the largest are left out.
     pub min_power: f64,
 }
 
 impl Default for LinearPhaseConfig {
     fn default() -> Self {
-        LinearPhaseConfig { window_sigmas: 4.0, iterations: 3, min_power: 1e-4 }
+        LinearPhaseConfig { window_sigmas: 4.0, iterations: 8, tol_px: 1e-6, min_power: 1e-4 }
     }
 }
 
@@ -258,18 +262,24 @@ impl Estimator for LinearPhase {
             self.amplitudes(ctx, &mut st, f, &wins[f][..nw[f]]);
         }
         let mut rms = [0.0; 2];
-        for _ in 0..self.config.iterations.max(1) {
+        let mut rounds = 0;
+        while rounds < self.config.iterations.max(1) {
+            rounds += 1;
+            let before = st.u1;
             for f in 0..2 {
                 rms[f] = self.step(ctx, &mut st, f, &wins[f][..nw[f]], &mut ws.fft)?;
                 if (st.u1[f] - mt.u[2 * f]).abs() > 3.0 || !st.u1[f].is_finite() {
                     return Err(Status::Diverged);
                 }
             }
+            if (0..2).all(|f| (st.u1[f] - before[f]).abs() < self.config.tol_px) {
+                break;
+            }
         }
         let s = self.layout.spacing;
         let (ux, uy) = (st.u1[0], st.u1[1]);
         let rms = (0.5 * (rms[0] * rms[0] + rms[1] * rms[1])).sqrt();
-        Ok(Refined { u: [ux, ux + s[0], uy, uy + s[1]], iterations: self.config.iterations, residual_rms: Some(rms) })
+        Ok(Refined { u: [ux, ux + s[0], uy, uy + s[1]], iterations: rounds, residual_rms: Some(rms) })
     }
 }
 

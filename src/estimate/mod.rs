@@ -235,7 +235,7 @@ impl FrameContext<'_> {
 pub struct Refined {
     /// Chip-1 coordinates `[u_x1, u_x2, u_y1, u_y2]` (see [`crate::detect`]).
     pub u: [f64; 4],
-    /// Iterations (NLSQ: LM trials; 0 for the one-pass estimators).
+    /// Iterations (NLSQ: LM trials; linear-phase: rounds; centroid: 0).
     pub iterations: u32,
     /// NLSQ: rms of data − model over the fitted pixels [ADU]; linear-phase: rms of the phase
     /// line fit [rad]; centroid: none.

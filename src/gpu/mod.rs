@@ -30,6 +30,9 @@ pub enum GpuError {
     /// Waiting for the device failed (timeout or lost device).
     #[error("waiting for the GPU failed: {0}")]
     Poll(#[from] wgpu::PollError),
+    /// The job is beyond what this adapter can run correctly.
+    #[error("unsupported on this adapter: {0}")]
+    Unsupported(String),
 }
 
 /// A wgpu device and queue on the chosen adapter, plus lazily built pipelines.

@@ -18,14 +18,46 @@ pub const RENDER_WGSL: &str = include_str!("../../shaders/render.wgsl");
 /// WGSL source of the detector stage.
 pub const DETECTOR_WGSL: &str = include_str!("../../shaders/detector.wgsl");
 
-/// Threads per optics workgroup (`WG` in shaders/render.wgsl); one workgroup renders one frame.
-pub const OPTICS_WORKGROUP: u32 = 64;
+/// Threads per optics workgroup (`WG` in shaders/render.wgsl): one workgroup renders one frame,
+/// one thread a pixel (downlevel limits allow 256 invocations a workgroup).
+pub const OPTICS_WORKGROUP: u32 = 256;
 /// Threads per detector workgroup (`WG` in shaders/detector.wgsl); one workgroup per frame.
 pub const DETECTOR_WORKGROUP: u32 = 64;
 
 /// Most frames per dispatch: about 5 KiB of device memory a frame at 256 pixels (electrons,
 /// counts, ideal, staging), so 80 MiB, and a dispatch short enough for any watchdog.
 pub const MAX_CHUNK_FRAMES: usize = 16384;
+
+/// Loop back edges an llvmpipe/lavapipe invocation may take in all before Mesa silently ends
+/// every loop (`LP_MAX_TGSI_LOOP_ITERATIONS`, one counter for the whole shader, never reset).
+pub const SOFTWARE_LOOP_BUDGET: u64 = 65_535;
+
+/// Upper bound on the loop back edges one optics invocation takes (shaders/render.wgsl): per
+/// pixel it strides over, the disc loop and per sample the depth loop (direct, ghost) and the
+/// 8-box loop of `lit_area`; plus the ray-table fill.
+pub fn optics_loop_edges(pixels: u32, n_disc: usize, ghost: bool) -> u64 {
+    let depths = if ghost { 2 } else { 1 };
+    let strides = pixels.div_ceil(OPTICS_WORKGROUP).max(1) as u64;
+    let n = n_disc as u64;
+    strides * (1 + n * (1 + depths * 9)) + n.div_ceil(OPTICS_WORKGROUP as u64) + 1
+}
+
+/// Refuse what a software adapter would get silently wrong (see [`SOFTWARE_LOOP_BUDGET`]).
+fn check_budget(gpu: &Gpu, r: &Renderer) -> Result<(), GpuError> {
+    let ghost = !r.opts.optics_only && r.sensor.detector.ghost_fraction > 0.0;
+    let edges = optics_loop_edges(r.sensor.pixels, r.disc.len(), ghost);
+    if gpu.is_software() && edges > SOFTWARE_LOOP_BUDGET {
+        return Err(GpuError::Unsupported(format!(
+            "{} disc samples on {} pixels need up to {edges} loop iterations an invocation, beyond the \
+             {SOFTWARE_LOOP_BUDGET} that {} runs before ending loops early; use a lower sample_scale or \
+             the CPU backend",
+            r.disc.len(),
+            r.sensor.pixels,
+            gpu.describe()
+        )));
+    }
+    Ok(())
+}
 
 /// Workgroup grid `(x, y)` covering `n` workgroups with at most `max` per dimension.
 pub fn grid(n: u32, max: u32) -> (u32, u32) {
@@ -170,8 +202,10 @@ impl RenderKernel {
         suns: &[[f32; 4]],
         chunk: usize,
     ) -> Result<Frames, GpuError> {
+        check_budget(gpu, r)?;
         let px = r.sensor.pixels as usize;
-        let mut out = Frames { counts: Vec::with_capacity(suns.len() * px), ideal: Vec::with_capacity(suns.len() * px) };
+        let mut out =
+            Frames { counts: Vec::with_capacity(suns.len() * px), ideal: Vec::with_capacity(suns.len() * px) };
         if suns.is_empty() {
             return Ok(out);
         }
@@ -312,18 +346,16 @@ impl RenderJob {
 
     /// Take `r`'s parameters, disc table and gain pattern (the buffers must [`RenderJob::fits`]).
     pub fn set_renderer(&mut self, gpu: &Gpu, r: &Renderer) -> Result<(), GpuError> {
+        check_budget(gpu, r)?;
         if !self.fits(r, 0) || r.gain.len() != self.pixels as usize {
-            return Err(GpuError::Wgpu {
-                context: "render job",
-                message: format!(
-                    "buffers for {} pixels and {} disc samples cannot take {} pixels ({} gains) and {} samples",
-                    self.pixels,
-                    self.disc_capacity,
-                    r.sensor.pixels,
-                    r.gain.len(),
-                    r.disc.len()
-                ),
-            });
+            return Err(GpuError::Unsupported(format!(
+                "render buffers for {} pixels and {} disc samples cannot take {} pixels ({} gains) and {} samples",
+                self.pixels,
+                self.disc_capacity,
+                r.sensor.pixels,
+                r.gain.len(),
+                r.disc.len()
+            )));
         }
         (self.optics_params, self.detector_params) = r.params(0, 0);
         gpu.scoped("render tables", || {
@@ -365,8 +397,8 @@ impl RenderJob {
             for (label, pipeline, group) in
                 [("optics", &self.optics, &self.optics_group), ("detector", &self.detector, &self.detector_group)]
             {
-                let mut pass =
-                    encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(label), timestamp_writes: None });
+                let mut pass = encoder
+                    .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some(label), timestamp_writes: None });
                 pass.set_pipeline(pipeline);
                 pass.set_bind_group(0, group, &[]);
                 pass.dispatch_workgroups(gx, gy, 1);
@@ -427,6 +459,14 @@ mod tests {
         assert_eq!(size_of::<OpticsParams>(), 112);
         assert_eq!(size_of::<DetectorParams>(), 48);
         assert_eq!(size_of::<DiscSample>(), 16);
+    }
+
+    #[test]
+    fn loop_budget_allows_sample_scale_up_to_7() {
+        let samples = |scale: usize| 64 * scale * scale;
+        assert!(optics_loop_edges(256, samples(7), true) <= SOFTWARE_LOOP_BUDGET);
+        assert!(optics_loop_edges(256, samples(8), true) > SOFTWARE_LOOP_BUDGET);
+        assert!(optics_loop_edges(512, samples(4), true) <= SOFTWARE_LOOP_BUDGET);
     }
 
     #[test]

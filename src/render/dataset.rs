@@ -53,7 +53,7 @@ pub struct NpyWriter {
 impl NpyWriter {
     /// Create `path` for `rows × cols` elements of `dtype`.
     pub fn create(path: &Path, dtype: Dtype, rows: usize, cols: usize) -> Result<NpyWriter, IoError> {
-        let err = |source| IoError::Io { file: path.display().to_string(), source };
+        let err = |source| IoError::Io { file: path.display().to_string(), error: source };
         let mut out = BufWriter::new(File::create(path).map_err(err)?);
         out.write_all(&npy_header(dtype, rows, cols)).map_err(err)?;
         Ok(NpyWriter { out, path: path.to_path_buf(), dtype, remaining: rows * cols })
@@ -65,7 +65,7 @@ impl NpyWriter {
             return Err(IoError::Csv { file: self.path.display().to_string(), message: msg });
         }
         self.remaining -= n;
-        self.out.write_all(bytes).map_err(|source| IoError::Io { file: self.path.display().to_string(), source })
+        self.out.write_all(bytes).map_err(|source| IoError::Io { file: self.path.display().to_string(), error: source })
     }
 
     /// Append uint16 elements.
@@ -89,8 +89,8 @@ impl NpyWriter {
                 message: format!("{} elements short of the header's shape", self.remaining),
             });
         }
-        self.out.flush().map_err(|source| IoError::Io { file: file.clone(), source })?;
-        self.out.get_ref().sync_all().map_err(|source| IoError::Io { file, source })
+        self.out.flush().map_err(|source| IoError::Io { file: file.clone(), error: source })?;
+        self.out.get_ref().sync_all().map_err(|source| IoError::Io { file, error: source })
     }
 }
 
@@ -110,7 +110,7 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     let mut bytes = Vec::new();
     File::open(path)
         .and_then(|mut f| f.read_to_end(&mut bytes))
-        .map_err(|source| IoError::Io { file: file.clone(), source })?;
+        .map_err(|source| IoError::Io { file: file.clone(), error: source })?;
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(bad("not an .npy file (bad magic)"));
     }
@@ -171,11 +171,11 @@ impl DatasetDir {
         if target.exists() && !force {
             let e =
                 std::io::Error::new(std::io::ErrorKind::AlreadyExists, "already exists (use --force to replace it)");
-            return Err(IoError::Io { file: name, source: e });
+            return Err(IoError::Io { file: name, error: e });
         }
         let tmp = crate::io::temp_name(target);
         let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir_all(&tmp).map_err(|source| IoError::Io { file: name, source })?;
+        std::fs::create_dir_all(&tmp).map_err(|source| IoError::Io { file: name, error: source })?;
         Ok(DatasetDir { tmp, target: target.to_path_buf(), done: false })
     }
 
@@ -186,7 +186,7 @@ impl DatasetDir {
 
     /// Move the finished directory into place (replacing an old one when forced).
     pub fn commit(mut self) -> Result<(), IoError> {
-        let err = |source| IoError::Io { file: self.target.display().to_string(), source };
+        let err = |source| IoError::Io { file: self.target.display().to_string(), error: source };
         if self.target.exists() {
             std::fs::remove_dir_all(&self.target).map_err(err)?;
         }

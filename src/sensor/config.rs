@@ -8,8 +8,8 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 pub enum ConfigError {
     /// The file could not be read.
-    #[error("{file}: cannot read: {source}")]
-    Io { file: String, source: std::io::Error },
+    #[error("{file}: cannot read: {error}")]
+    Io { file: String, error: std::io::Error },
     /// TOML syntax error, unknown key, missing key or wrong type.
     #[error("{file}:{line}: {message}")]
     Parse { file: String, line: usize, message: String },
@@ -21,7 +21,7 @@ pub enum ConfigError {
 /// Read and validate a sensor file.
 pub fn load_sensor(path: &Path) -> Result<Sensor, ConfigError> {
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { file: file.clone(), source })?;
+    let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { file: file.clone(), error: source })?;
     parse_sensor(&text, &file)
 }
 
