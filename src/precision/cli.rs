@@ -102,6 +102,7 @@ pub fn run(args: &PrecisionArgs) -> Result<()> {
         platform_sigma: args.platform_sigma_deg.to_radians(),
         seed: args.seed,
     };
+    build_set(&cfg, &sensor)?; // validate before choosing an engine
     let engine = crate::render::cli::resolve_engine(args.backend)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
     let sum = run_test(&sensor, &cfg, args.algorithm, &engine)?;
