@@ -312,7 +312,8 @@ fn demo(out: Option<PathBuf>, backend: Backend) -> Result<()> {
     // A "manufactured" sensor: the nominal SS-411 with deviations of the size the thesis calibrates.
     let truth = demo_truth_sensor();
     let truth_file = root.join("manufactured.toml");
-    std::fs::write(&truth_file, toml::to_string(&truth)?).with_context(|| format!("{}: cannot write", truth_file.display()))?;
+    std::fs::write(&truth_file, toml::to_string(&truth)?)
+        .with_context(|| format!("{}: cannot write", truth_file.display()))?;
     let dir = root.join("calibration-set");
     let args = RenderArgs {
         sensor: Some(truth_file),
@@ -350,35 +351,76 @@ fn demo_truth_sensor() -> Sensor {
     s
 }
 
-fn demo_estimate_and_calibrate(dir: &std::path::Path, root: &std::path::Path, truth: &Sensor, backend: Backend) -> Result<()> {
+fn demo_estimate_and_calibrate(
+    dir: &std::path::Path,
+    root: &std::path::Path,
+    truth: &Sensor,
+    backend: Backend,
+) -> Result<()> {
     use crate::calibrate::{CalState, Cost, SolverKind};
     use crate::estimate::{estimate_frames, Algorithm, EstimateOptions, Status};
     let nominal = Sensor::ss411();
-    let ds = crate::estimate::cli::load_dataset(dir, Some(std::path::Path::new("assets/ss411.toml")).filter(|p| p.exists()))?;
+    let ds = crate::estimate::cli::load_dataset(
+        dir,
+        Some(std::path::Path::new("assets/ss411.toml")).filter(|p| p.exists()),
+    )?;
     let ds = crate::estimate::cli::Dataset { sensor: nominal.clone(), ..ds };
     let truths = crate::calibrate::cli::dataset_truths(dir, &ds)?;
     let engine = crate::render::cli::resolve_engine(backend)?;
     println!("  estimates with the nominal sensor (mean / rms angular error):");
     for alg in Algorithm::ALL {
         let est = estimate_frames(&nominal, &ds.frames, &EstimateOptions::new(&nominal, alg), &engine)?;
-        let (obs, _) = (crate::calibrate::cli::observations(&ds, &truths, &nominal, alg, &Default::default(), &engine)?, ());
+        let (obs, _) =
+            (crate::calibrate::cli::observations(&ds, &truths, &nominal, alg, &Default::default(), &engine)?, ());
         let st = crate::calibrate::error_stats(&CalState::new(nominal.clone()), &obs.0);
         let ok = est.iter().filter(|e| e.status == Status::Ok).count();
-        println!("    {:<13} {ok:>4}/{} ok   mean {:.3} mrad   rms {:.3} mrad", alg.name(), est.len(), st.mean * 1e3, st.rms * 1e3);
+        println!(
+            "    {:<13} {ok:>4}/{} ok   mean {:.3} mrad   rms {:.3} mrad",
+            alg.name(),
+            est.len(),
+            st.mean * 1e3,
+            st.rms * 1e3
+        );
     }
     let specs = crate::calibrate::params::parse_params("rho_x,rho_y,phi,psi,h,n_glass,gap_long,gap_trans")?;
-    let (obs, _) = crate::calibrate::cli::observations(&ds, &truths, &nominal, Algorithm::Nlsq, &Default::default(), &engine)?;
-    let r = crate::calibrate::calibrate(&CalState::new(nominal.clone()), &specs, &obs, Cost::SumSq, SolverKind::GaussNewton, false)?;
-    let (obs2, _) = crate::calibrate::cli::observations(&ds, &truths, &r.state.sensor, Algorithm::Nlsq, &Default::default(), &engine)?;
+    let (obs, _) =
+        crate::calibrate::cli::observations(&ds, &truths, &nominal, Algorithm::Nlsq, &Default::default(), &engine)?;
+    let r = crate::calibrate::calibrate(
+        &CalState::new(nominal.clone()),
+        &specs,
+        &obs,
+        Cost::SumSq,
+        SolverKind::GaussNewton,
+        false,
+    )?;
+    let (obs2, _) = crate::calibrate::cli::observations(
+        &ds,
+        &truths,
+        &r.state.sensor,
+        Algorithm::Nlsq,
+        &Default::default(),
+        &engine,
+    )?;
     let r = crate::calibrate::calibrate(&r.state, &specs, &obs2, Cost::SumSq, SolverKind::GaussNewton, false)?;
     let before = crate::calibrate::error_stats(&CalState::new(nominal.clone()), &obs2);
-    println!("  calibration (NLSQ peaks, Gauss-Newton, 8 parameters): mean error {:.3} -> {:.3} mrad", before.mean * 1e3, r.after.mean * 1e3);
+    println!(
+        "  calibration (NLSQ peaks, Gauss-Newton, 8 parameters): mean error {:.3} -> {:.3} mrad",
+        before.mean * 1e3,
+        r.after.mean * 1e3
+    );
     let want = CalState::new(truth.clone());
     for (k, p) in specs.iter().enumerate() {
-        println!("    {:<10} true {:>12.5e}  fitted {:>12.5e}  +- {:.1e}", p.name, want.get(p.name), r.state.get(p.name), r.std_errors[k]);
+        println!(
+            "    {:<10} true {:>12.5e}  fitted {:>12.5e}  +- {:.1e}",
+            p.name,
+            want.get(p.name),
+            r.state.get(p.name),
+            r.std_errors[k]
+        );
     }
     let out = root.join("calibrated.toml");
-    std::fs::write(&out, toml::to_string(&r.state.to_sensor())?).with_context(|| format!("{}: cannot write", out.display()))?;
+    std::fs::write(&out, toml::to_string(&r.state.to_sensor())?)
+        .with_context(|| format!("{}: cannot write", out.display()))?;
     println!("  calibrated sensor written to {}", out.display());
     Ok(())
 }

@@ -136,8 +136,7 @@ mod tests {
     #[test]
     fn recovers_a_sampled_gaussian_exactly() {
         for (c, s) in [(20.3, 1.15), (20.0, 0.8), (19.7, 2.5)] {
-            let f: Vec<f64> =
-                (0..40).map(|k| 1000.0 * (-(k as f64 - c).powi(2) / (2.0 * s * s)).exp() + 7.0).collect();
+            let f: Vec<f64> = (0..40).map(|k| 1000.0 * (-(k as f64 - c).powi(2) / (2.0 * s * s)).exp() + 7.0).collect();
             let g = fit_gaussian(&f, 12, 28, true).unwrap();
             assert!((g.centre - c).abs() < 1e-8 && (g.sigma - s).abs() < 1e-8, "{g:?}");
             assert!((g.amplitude - 1000.0).abs() < 1e-5 && (g.background - 7.0).abs() < 1e-5);

@@ -48,7 +48,13 @@ pub fn width_samples(sensor: &Sensor, frames: &[f32], estimates: &[FrameEstimate
                 continue;
             }
             let family = k / 2;
-            out.push(WidthSample { family, second: k % 2 == 1, x: layout.u_of_m(family, m[2 * family]), m: m[k], sigma: g.sigma });
+            out.push(WidthSample {
+                family,
+                second: k % 2 == 1,
+                x: layout.u_of_m(family, m[2 * family]),
+                m: m[k],
+                sigma: g.sigma,
+            });
         }
     }
     out
@@ -59,7 +65,11 @@ pub fn fit_width_model(samples: &[WidthSample]) -> Result<WidthModel> {
     let fam = |f: usize| -> Result<Quartic> {
         let pts: Vec<(f64, f64)> = samples.iter().filter(|s| s.family == f).map(|s| (s.x, s.sigma)).collect();
         if pts.len() < 8 {
-            bail!("only {} isolated {} peaks could be fitted: the dataset is too small for a width model", pts.len(), ["x", "y"][f]);
+            bail!(
+                "only {} isolated {} peaks could be fitted: the dataset is too small for a width model",
+                pts.len(),
+                ["x", "y"][f]
+            );
         }
         fit_quartic(&pts).ok_or_else(|| anyhow::anyhow!("the {} family's quartic fit is singular", ["x", "y"][f]))
     };
@@ -85,17 +95,32 @@ pub fn plot_widths(path: &std::path::Path, samples: &[WidthSample], model: &Widt
             .y_label_area_size(60)
             .build_cartesian_2d(0.0..pixels as f64, 0.0..ymax.max(0.5))
             .map_err(|e| err(&e))?;
-        chart.configure_mesh().x_desc("first-peak position x [px]").y_desc("Gaussian sigma [px]").draw().map_err(|e| err(&e))?;
+        chart
+            .configure_mesh()
+            .x_desc("first-peak position x [px]")
+            .y_desc("Gaussian sigma [px]")
+            .draw()
+            .map_err(|e| err(&e))?;
         let colours = [crate::plot::PALETTE[0], crate::plot::PALETTE[1]];
         for (f, name) in ["x family", "y family"].iter().enumerate() {
             let c = colours[f];
-            let dots = samples.iter().filter(|s| s.family == f).map(|s| Circle::new((s.x, s.sigma), 2, c.mix(0.5).filled()));
-            chart.draw_series(dots).map_err(|e| err(&e))?.label(*name).legend(move |(x, y)| Circle::new((x, y), 4, c.filled()));
+            let dots =
+                samples.iter().filter(|s| s.family == f).map(|s| Circle::new((s.x, s.sigma), 2, c.mix(0.5).filled()));
+            chart
+                .draw_series(dots)
+                .map_err(|e| err(&e))?
+                .label(*name)
+                .legend(move |(x, y)| Circle::new((x, y), 4, c.filled()));
             let q = *model.family(f);
             let line = (0..=pixels).map(|x| (x as f64, q.sigma(x as f64)));
             chart.draw_series(LineSeries::new(line, c.stroke_width(3))).map_err(|e| err(&e))?;
         }
-        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(|e| err(&e))?;
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(|e| err(&e))?;
         root.present().map_err(|e| err(&e))?;
     }
     let img = image::RgbImage::from_raw(size.0, size.1, buf).ok_or_else(|| anyhow::anyhow!("image buffer"))?;

@@ -82,7 +82,8 @@ fn lab_mounting_is_recovered_from_platform_commands() {
         })
         .collect();
     let specs = parse_params(&format!("{GEOMETRY},tip_tilt,r1")).unwrap();
-    let r = calibrate(&CalState::new(Sensor::ss411()), &specs, &obs, Cost::SumSq, SolverKind::GaussNewton, false).unwrap();
+    let r =
+        calibrate(&CalState::new(Sensor::ss411()), &specs, &obs, Cost::SumSq, SolverKind::GaussNewton, false).unwrap();
     assert!(r.after.max < 1e-8, "{:?}", r.after);
     assert!((r.state.sensor.mounting.eta1 - 3e-3).abs() < 1e-8);
     assert!((r.state.sensor.mounting.r1_z + 3e-3).abs() < 1e-8);
@@ -110,7 +111,8 @@ fn standard_errors_scale_with_measurement_noise() {
                 o
             })
             .collect();
-        let r = calibrate(&CalState::new(truth.clone()), &specs, &obs, Cost::SumSq, SolverKind::GaussNewton, false).unwrap();
+        let r = calibrate(&CalState::new(truth.clone()), &specs, &obs, Cost::SumSq, SolverKind::GaussNewton, false)
+            .unwrap();
         estimates.push(r.state.sensor.h);
         reported.push(r.std_errors[1]);
     }
@@ -126,7 +128,8 @@ fn phi_and_a_boresight_roll_are_one_rotation() {
     // Both turn the sensor about +z: a set of sun vectors cannot tell them apart.
     let obs = sun_observations(&truth_sensor());
     let specs = parse_params("rho_x,phi,rz").unwrap();
-    let r = calibrate(&CalState::new(Sensor::ss411()), &specs, &obs, Cost::SumSq, SolverKind::NelderMead, false).unwrap();
+    let r =
+        calibrate(&CalState::new(Sensor::ss411()), &specs, &obs, Cost::SumSq, SolverKind::NelderMead, false).unwrap();
     let w = r.warnings.join("; ");
     assert!(w.contains("phi") && w.contains("boresight.rz"), "{w}");
 }
@@ -169,8 +172,17 @@ fn image_domain_recovers_geometry_from_noisy_frames() {
     let r = calibrate_image(&CalState::new(start), &specs, &obs, &check, &suncal::gpu::Engine::Cpu, false).unwrap();
     let s = &r.state.sensor;
     // Shot and read noise leave a scatter of the order of the reported standard errors.
-    for (k, (got, want)) in [(s.rho_x, truth.rho_x), (s.rho_y, truth.rho_y), (s.h, truth.h), (s.gap_long, truth.gap_long)].iter().enumerate() {
-        assert!((got - want).abs() < 5.0 * r.std_errors[k] + 1e-9, "{}: {got} vs {want} (se {})", specs[k].name, r.std_errors[k]);
+    for (k, (got, want)) in
+        [(s.rho_x, truth.rho_x), (s.rho_y, truth.rho_y), (s.h, truth.h), (s.gap_long, truth.gap_long)]
+            .iter()
+            .enumerate()
+    {
+        assert!(
+            (got - want).abs() < 5.0 * r.std_errors[k] + 1e-9,
+            "{}: {got} vs {want} (se {})",
+            specs[k].name,
+            r.std_errors[k]
+        );
     }
     assert!(r.after.mean < 0.05 * r.before.mean, "{:?} -> {:?}", r.before, r.after);
 }

@@ -150,7 +150,23 @@ fn render_calibrate_width_fit_end_to_end() {
         .replace("gap_long = 0.0 ", "gap_long = 30e-6 ");
     std::fs::write(d("truth.toml"), truth).unwrap();
     let r = suncal(
-        &["render", "--sensor", &d("truth.toml"), "--points", "300", "--annuli", "8", "--fov-deg", "68", "--seed", "4", "--backend", "cpu", "--out", &d("set")],
+        &[
+            "render",
+            "--sensor",
+            &d("truth.toml"),
+            "--points",
+            "300",
+            "--annuli",
+            "8",
+            "--fov-deg",
+            "68",
+            "--seed",
+            "4",
+            "--backend",
+            "cpu",
+            "--out",
+            &d("set"),
+        ],
         None,
     );
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
@@ -159,28 +175,64 @@ fn render_calibrate_width_fit_end_to_end() {
     }
     let c = suncal(
         &[
-            "calibrate", "--dataset", &d("set"), "--sensor", "assets/ss411.toml", "--params", "rho_x,rho_y,h,gap_long",
-            "--solver", "gauss-newton", "--backend", "cpu", "--out", &d("cal.toml"), "--report", &d("report.json"), "--plots", &d("plots"),
+            "calibrate",
+            "--dataset",
+            &d("set"),
+            "--sensor",
+            "assets/ss411.toml",
+            "--params",
+            "rho_x,rho_y,h,gap_long",
+            "--solver",
+            "gauss-newton",
+            "--backend",
+            "cpu",
+            "--out",
+            &d("cal.toml"),
+            "--report",
+            &d("report.json"),
+            "--plots",
+            &d("plots"),
         ],
         None,
     );
     assert!(c.status.success(), "{}", String::from_utf8_lossy(&c.stderr));
     let rep: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("report.json")).unwrap()).unwrap();
-    let (before, after) = (rep["mean_error_rad_before"].as_f64().unwrap(), rep["mean_error_rad_after"].as_f64().unwrap());
+    let (before, after) =
+        (rep["mean_error_rad_before"].as_f64().unwrap(), rep["mean_error_rad_after"].as_f64().unwrap());
     assert!(after < 0.1 * before, "{before} -> {after}");
     let h = &rep["parameters"]["h"];
     assert!((h["value"].as_f64().unwrap() - 4.05e-3).abs() < 5e-6, "{h}");
     assert!(h["std_error"].as_f64().unwrap() > 0.0);
     assert!(dir.path().join("plots/fov_error_after.png").exists());
     // The calibrated file is a sensor file every command accepts.
-    let f = suncal(&["forward", "--sensor", &d("cal.toml"), "--sun", "-", "--out", "-"], Some("id,s0x,s0y,s0z\n0,0,0,1\n"));
+    let f =
+        suncal(&["forward", "--sensor", &d("cal.toml"), "--sun", "-", "--out", "-"], Some("id,s0x,s0y,s0z\n0,0,0,1\n"));
     assert!(f.status.success(), "{}", String::from_utf8_lossy(&f.stderr));
     let w = suncal(&["width-fit", "--dataset", &d("set"), "--out", &d("width.toml")], None);
     assert!(w.status.success(), "{}", String::from_utf8_lossy(&w.stderr));
     assert!(dir.path().join("width.png").exists());
-    let e = suncal(&["estimate", "--dataset", &d("set"), "--algorithm", "nlsq", "--width-model", &d("width.toml"), "--backend", "cpu", "--out", &d("est.csv")], None);
+    let e = suncal(
+        &[
+            "estimate",
+            "--dataset",
+            &d("set"),
+            "--algorithm",
+            "nlsq",
+            "--width-model",
+            &d("width.toml"),
+            "--backend",
+            "cpu",
+            "--out",
+            &d("est.csv"),
+        ],
+        None,
+    );
     assert!(e.status.success(), "{}", String::from_utf8_lossy(&e.stderr));
-    fails_cleanly(&["calibrate", "--dataset", &d("set"), "--params", "rho_x,hh", "--out", &d("x.toml"), "--report", &d("x.json")], None, "`hh`");
+    fails_cleanly(
+        &["calibrate", "--dataset", &d("set"), "--params", "rho_x,hh", "--out", &d("x.toml"), "--report", &d("x.json")],
+        None,
+        "`hh`",
+    );
 }
 
 #[test]
@@ -188,12 +240,24 @@ fn precision_writes_summary_and_rejects_bad_centres() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("p");
     let args = [
-        "precision", "--center-deg", "10,30", "--repeats", "30", "--rings", "0.005/0.05,0.05/0.3", "--controls", "10", "--backend", "cpu",
-        "--out", out.to_str().unwrap(),
+        "precision",
+        "--center-deg",
+        "10,30",
+        "--repeats",
+        "30",
+        "--rings",
+        "0.005/0.05,0.05/0.3",
+        "--controls",
+        "10",
+        "--backend",
+        "cpu",
+        "--out",
+        out.to_str().unwrap(),
     ];
     let r = suncal(&args, None);
     assert!(r.status.success(), "{}", String::from_utf8_lossy(&r.stderr));
-    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let s: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     for k in ["motion_limit_rad", "confidence", "false_alarm_rate", "nrms_min_offset_rad"] {
         assert!(s.get(k).is_some(), "summary.json lacks {k}");
     }

@@ -92,14 +92,26 @@ pub fn dataset_truths(dir: &Path, ds: &Dataset) -> Result<Vec<Truth>> {
     }
     if t.has_column("a1_deg") {
         let c = t.f64_columns(["a1_deg", "a2_deg", "a3_deg"])?;
-        return Ok(c.iter().map(|a| Truth::Platform(PlatformCommand { a1: a[0].to_radians(), a2: a[1].to_radians(), a3: a[2].to_radians() })).collect());
+        return Ok(c
+            .iter()
+            .map(|a| {
+                Truth::Platform(PlatformCommand { a1: a[0].to_radians(), a2: a[1].to_radians(), a3: a[2].to_radians() })
+            })
+            .collect());
     }
     let s = t.f64_columns(["s0x", "s0y", "s0z"])?;
     Ok(s.into_iter().map(Truth::Sun).collect())
 }
 
 /// Peak positions of every frame under `sensor` (frames whose estimate failed are left out).
-pub fn observations(ds: &Dataset, truths: &[Truth], sensor: &Sensor, algorithm: Algorithm, width: &WidthModel, engine: &Engine) -> Result<(Vec<Observation>, Vec<FrameEstimate>)> {
+pub fn observations(
+    ds: &Dataset,
+    truths: &[Truth],
+    sensor: &Sensor,
+    algorithm: Algorithm,
+    width: &WidthModel,
+    engine: &Engine,
+) -> Result<(Vec<Observation>, Vec<FrameEstimate>)> {
     let mut opts = EstimateOptions::new(sensor, algorithm);
     opts.width = *width;
     let est = estimate_frames(sensor, &ds.frames, &opts, engine)?;
@@ -203,7 +215,14 @@ pub fn run(args: &CalibrateArgs) -> Result<()> {
     write_outputs(args, &ds, &start, &result, &obs, stages)
 }
 
-fn write_outputs(args: &CalibrateArgs, ds: &Dataset, start: &CalState, r: &CalibrationResult, obs: &[Observation], stages: Vec<serde_json::Value>) -> Result<()> {
+fn write_outputs(
+    args: &CalibrateArgs,
+    ds: &Dataset,
+    start: &CalState,
+    r: &CalibrationResult,
+    obs: &[Observation],
+    stages: Vec<serde_json::Value>,
+) -> Result<()> {
     let sensor = r.state.to_sensor();
     let text = toml::to_string(&sensor).context("cannot serialise the calibrated sensor")?;
     // The output must be a sensor file every command accepts.
@@ -215,7 +234,9 @@ fn write_outputs(args: &CalibrateArgs, ds: &Dataset, start: &CalState, r: &Calib
         r.specs.iter().map(|p| p.name).collect::<Vec<_>>().join(",")
     );
     let mut f = AtomicFile::create(&args.out.display().to_string())?;
-    f.write_all(header.as_bytes()).and_then(|_| f.write_all(text.as_bytes())).context("cannot write the sensor file")?;
+    f.write_all(header.as_bytes())
+        .and_then(|_| f.write_all(text.as_bytes()))
+        .context("cannot write the sensor file")?;
     f.commit()?;
     let parameters: serde_json::Map<String, serde_json::Value> = r
         .specs
@@ -255,7 +276,14 @@ fn write_outputs(args: &CalibrateArgs, ds: &Dataset, start: &CalState, r: &Calib
         std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
         for (name, state) in [("fov_error_before.png", start), ("fov_error_after.png", &r.state)] {
             let pts: Vec<(f64, f64, f64)> = obs.iter().filter_map(|o| fov_point(state, o)).collect();
-            crate::plot::scatter_map(dir.join(name), name.trim_end_matches(".png"), "zeta cos(az) [deg]", "zeta sin(az) [deg]", "error [rad]", &pts)?;
+            crate::plot::scatter_map(
+                dir.join(name),
+                name.trim_end_matches(".png"),
+                "zeta cos(az) [deg]",
+                "zeta sin(az) [deg]",
+                "error [rad]",
+                &pts,
+            )?;
         }
     }
     eprintln!(

@@ -39,7 +39,11 @@ pub fn noise_weights(state: &CalState, obs: &[ImageObservation]) -> Vec<f64> {
     let d = &state.sensor.detector;
     let g = d.e_per_adu;
     obs.iter()
-        .flat_map(|o| o.frame.iter().map(move |&c| (c as f64 - d.bias_adu).max(0.0) / g + (d.read_noise_e / g).powi(2) + 1.0 / 12.0))
+        .flat_map(|o| {
+            o.frame
+                .iter()
+                .map(move |&c| (c as f64 - d.bias_adu).max(0.0) / g + (d.read_noise_e / g).powi(2) + 1.0 / 12.0)
+        })
         .map(|var| 1.0 / var.sqrt())
         .collect()
 }

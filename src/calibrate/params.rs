@@ -79,8 +79,12 @@ pub fn parse_params(list: &str) -> Result<Vec<ParamSpec>> {
             "r1" | "mounting.r1" => vec!["mounting.r1_y".into(), "mounting.r1_z".into()],
             "r2" | "mounting.r2" => ["x", "y", "z"].iter().map(|c| format!("mounting.r2_{c}")).collect(),
             "tip_tilt" => vec!["mounting.eta1".into(), "mounting.eta2".into()],
-            "mounting" => PARAMS.iter().filter(|p| p.name.starts_with("mounting.")).map(|p| p.name.to_string()).collect(),
-            "boresight" => PARAMS.iter().filter(|p| p.name.starts_with("boresight.")).map(|p| p.name.to_string()).collect(),
+            "mounting" => {
+                PARAMS.iter().filter(|p| p.name.starts_with("mounting.")).map(|p| p.name.to_string()).collect()
+            }
+            "boresight" => {
+                PARAMS.iter().filter(|p| p.name.starts_with("boresight.")).map(|p| p.name.to_string()).collect()
+            }
             other => vec![canonical(other)],
         };
         for n in names {
@@ -205,7 +209,10 @@ mod tests {
     fn lists_expand_and_reject_unknown_names() {
         let v = parse_params("rho_x, h,r2,tip_tilt,eta1").unwrap();
         let names: Vec<&str> = v.iter().map(|p| p.name).collect();
-        assert_eq!(names, ["rho_x", "h", "mounting.r2_x", "mounting.r2_y", "mounting.r2_z", "mounting.eta1", "mounting.eta2"]);
+        assert_eq!(
+            names,
+            ["rho_x", "h", "mounting.r2_x", "mounting.r2_y", "mounting.r2_z", "mounting.eta1", "mounting.eta2"]
+        );
         let e = parse_params("rho_x,hh").unwrap_err().to_string();
         assert!(e.contains("`hh`"), "{e}");
         assert!(parse_params(" , ").is_err());

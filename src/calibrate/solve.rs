@@ -123,7 +123,12 @@ where
     I::Float: std::fmt::LowerExp,
 {
     fn observe_iter(&mut self, state: &I, _kv: &KV) -> Result<(), Error> {
-        eprintln!("calibrate: iter {:>5}  cost {:.6e}  best {:.6e}", state.get_iter(), state.get_cost(), state.get_best_cost());
+        eprintln!(
+            "calibrate: iter {:>5}  cost {:.6e}  best {:.6e}",
+            state.get_iter(),
+            state.get_cost(),
+            state.get_best_cost()
+        );
         Ok(())
     }
 }
@@ -239,7 +244,8 @@ pub fn statistics(specs: &[ParamSpec], f: &ResidualFn, x: &DVector<f64>) -> (Vec
                 let row = vt.row(i);
                 let mut parts: Vec<(usize, f64)> = row.iter().map(|v| v.abs()).enumerate().collect();
                 parts.sort_by(|a, b| b.1.total_cmp(&a.1));
-                let names: Vec<&str> = parts.iter().take_while(|(_, w)| *w > 0.2).map(|(k, _)| specs[*k].name).collect();
+                let names: Vec<&str> =
+                    parts.iter().take_while(|(_, w)| *w > 0.2).map(|(k, _)| specs[*k].name).collect();
                 warnings.push(format!(
                     "{} are not separately identifiable by this set (condition {:.1e})",
                     names.join(" and "),
@@ -249,10 +255,16 @@ pub fn statistics(specs: &[ParamSpec], f: &ResidualFn, x: &DVector<f64>) -> (Vec
         }
     }
     let jtj = j.transpose() * &j;
-    let cov = jtj.clone().pseudo_inverse(1e-12 * jtj.norm()).unwrap_or_else(|_| DMatrix::from_element(n, n, f64::NAN)) * s2;
+    let cov =
+        jtj.clone().pseudo_inverse(1e-12 * jtj.norm()).unwrap_or_else(|_| DMatrix::from_element(n, n, f64::NAN)) * s2;
     let std_errors: Vec<f64> = (0..n).map(|k| cov[(k, k)].max(0.0).sqrt() * specs[k].scale).collect();
     let corr = (0..n)
-        .map(|a| (0..n).map(|b| cov[(a, b)] / (cov[(a, a)] * cov[(b, b)]).sqrt()).map(|v| if v.is_finite() { v } else { 0.0 }).collect())
+        .map(|a| {
+            (0..n)
+                .map(|b| cov[(a, b)] / (cov[(a, a)] * cov[(b, b)]).sqrt())
+                .map(|v| if v.is_finite() { v } else { 0.0 })
+                .collect()
+        })
         .collect();
     (std_errors, corr, warnings)
 }

@@ -70,7 +70,12 @@ fn parse_center(s: &str) -> Result<(f64, f64)> {
 }
 
 /// Render, estimate and analyse one precision test.
-pub fn run_test(sensor: &Sensor, cfg: &PrecisionConfig, algorithm: Algorithm, engine: &Engine) -> Result<PrecisionSummary> {
+pub fn run_test(
+    sensor: &Sensor,
+    cfg: &PrecisionConfig,
+    algorithm: Algorithm,
+    engine: &Engine,
+) -> Result<PrecisionSummary> {
     let set = build_set(cfg, sensor)?;
     let renderer = Renderer::new(sensor, RenderOptions::default(), cfg.seed);
     let px = sensor.pixels as usize;
@@ -131,7 +136,19 @@ pub fn run(args: &PrecisionArgs) -> Result<()> {
 }
 
 fn write_rings(path: &std::path::Path, s: &PrecisionSummary) -> Result<()> {
-    let header = ["offset_rad", "offset_deg", "n", "mean_angle_rad", "t", "dof", "confidence", "detected", "rms_rad", "rms_raw_rad", "nrms"];
+    let header = [
+        "offset_rad",
+        "offset_deg",
+        "n",
+        "mean_angle_rad",
+        "t",
+        "dof",
+        "confidence",
+        "detected",
+        "rms_rad",
+        "rms_raw_rad",
+        "nrms",
+    ];
     let rows = s.rings.iter().map(|r| {
         vec![
             num(r.offset_rad),
@@ -152,8 +169,11 @@ fn write_rings(path: &std::path::Path, s: &PrecisionSummary) -> Result<()> {
 }
 
 fn plots(dir: &std::path::Path, s: &PrecisionSummary) -> Result<()> {
-    let pts = |f: &dyn Fn(&super::RingResult) -> f64| s.rings.iter().map(|r| (r.offset_rad.log10(), f(r))).collect::<Vec<_>>();
-    let threshold = vec![(s.rings[0].offset_rad.log10(), s.confidence), (s.rings.last().unwrap().offset_rad.log10(), s.confidence)];
+    let pts = |f: &dyn Fn(&super::RingResult) -> f64| {
+        s.rings.iter().map(|r| (r.offset_rad.log10(), f(r))).collect::<Vec<_>>()
+    };
+    let threshold =
+        vec![(s.rings[0].offset_rad.log10(), s.confidence), (s.rings.last().unwrap().offset_rad.log10(), s.confidence)];
     crate::plot::line_plot(
         dir.join("motion_confidence.png"),
         "Confidence that motion occurred (Fig 4.1)",
@@ -182,13 +202,25 @@ fn plots(dir: &std::path::Path, s: &PrecisionSummary) -> Result<()> {
 
 /// The precision map: the test at an n×n grid over the field of view (points outside it are
 /// skipped), as motion-limit and RMS-at-offset maps.
-fn precision_map(sensor: &Sensor, base: &PrecisionConfig, args: &PrecisionArgs, n: usize, engine: &Engine) -> Result<serde_json::Value> {
+fn precision_map(
+    sensor: &Sensor,
+    base: &PrecisionConfig,
+    args: &PrecisionArgs,
+    n: usize,
+    engine: &Engine,
+) -> Result<serde_json::Value> {
     if !(2..=25).contains(&n) {
         bail!("--map must be in 2..=25");
     }
     let lim = sensor.fov_half_angle().to_degrees() * 0.95;
     let at = args.map_offset_deg.to_radians();
-    let k_at = base.rings.iter().enumerate().min_by(|a, b| (a.1 - at).abs().total_cmp(&(b.1 - at).abs())).map(|(k, _)| k).unwrap_or(0);
+    let k_at = base
+        .rings
+        .iter()
+        .enumerate()
+        .min_by(|a, b| (a.1 - at).abs().total_cmp(&(b.1 - at).abs()))
+        .map(|(k, _)| k)
+        .unwrap_or(0);
     let mut cells = Vec::new();
     let bar = crate::cli::progress((n * n) as u64, "precision map");
     for i in 0..n {
@@ -208,8 +240,22 @@ fn precision_map(sensor: &Sensor, base: &PrecisionConfig, args: &PrecisionArgs, 
     let out = &args.out;
     let ml: Vec<(f64, f64, f64)> = cells.iter().map(|c| (c.0, c.1, c.2)).collect();
     let rms: Vec<(f64, f64, f64)> = cells.iter().map(|c| (c.0, c.1, c.3)).collect();
-    crate::plot::scatter_map(out.join("map_motion_limit.png"), "Motion limit over the FOV", "zeta cos(az) [deg]", "zeta sin(az) [deg]", "limit [rad]", &ml)?;
-    crate::plot::scatter_map(out.join("map_rms.png"), "RMS error over the FOV", "zeta cos(az) [deg]", "zeta sin(az) [deg]", "RMS [rad]", &rms)?;
+    crate::plot::scatter_map(
+        out.join("map_motion_limit.png"),
+        "Motion limit over the FOV",
+        "zeta cos(az) [deg]",
+        "zeta sin(az) [deg]",
+        "limit [rad]",
+        &ml,
+    )?;
+    crate::plot::scatter_map(
+        out.join("map_rms.png"),
+        "RMS error over the FOV",
+        "zeta cos(az) [deg]",
+        "zeta sin(az) [deg]",
+        "RMS [rad]",
+        &rms,
+    )?;
     let rows = cells.iter().map(|c| vec![num(c.0), num(c.1), num(c.2), num(c.3)]);
     write_csv(&out.join("map.csv").display().to_string(), &["x_deg", "y_deg", "motion_limit_rad", "rms_rad"], rows)?;
     Ok(serde_json::json!({"grid": n, "centres": cells.len(), "rms_offset_rad": base.rings[k_at]}))

@@ -43,7 +43,9 @@ pub fn parse_rings(spec: &str) -> Result<Vec<f64>> {
     let mut out: Vec<f64> = Vec::new();
     let mut start = 0.0f64;
     for seg in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
-        let Some((step, max)) = seg.split_once('/') else { bail!("--rings: segment `{seg}` is not STEP/MAX (degrees)") };
+        let Some((step, max)) = seg.split_once('/') else {
+            bail!("--rings: segment `{seg}` is not STEP/MAX (degrees)")
+        };
         let (step, max): (f64, f64) = match (step.trim().parse(), max.trim().parse()) {
             (Ok(a), Ok(b)) => (a, b),
             _ => bail!("--rings: segment `{seg}` is not two numbers STEP/MAX"),
@@ -101,7 +103,11 @@ pub fn build_set(cfg: &PrecisionConfig, sensor: &Sensor) -> Result<PrecisionSet>
     }
     let c = sun_from_angles(cfg.center.0, cfg.center.1);
     if let Err(e) = sensor.forward(c) {
-        bail!("--center-deg {:.4},{:.4}: the centre has no peak set ({e})", cfg.center.0.to_degrees(), cfg.center.1.to_degrees());
+        bail!(
+            "--center-deg {:.4},{:.4}: the centre has no peak set ({e})",
+            cfg.center.0.to_degrees(),
+            cfg.center.1.to_degrees()
+        );
     }
     let mut truth = vec![c; cfg.repeats];
     let mut group = vec![Group::Reference; cfg.repeats];
@@ -193,7 +199,13 @@ fn mean_direction(v: &[[f64; 3]]) -> [f64; 3] {
 /// Run the statistics on the estimates of `set`'s frames (`None` for frames that failed).
 pub fn analyse(cfg: &PrecisionConfig, set: &PrecisionSet, est: &[Option<[f64; 3]>]) -> Result<PrecisionSummary> {
     let pick = |g: Group| -> Vec<([f64; 3], [f64; 3])> {
-        set.group.iter().zip(est).zip(&set.truth).filter(|((gr, e), _)| **gr == g && e.is_some()).map(|((_, e), t)| (e.unwrap(), *t)).collect()
+        set.group
+            .iter()
+            .zip(est)
+            .zip(&set.truth)
+            .filter(|((gr, e), _)| **gr == g && e.is_some())
+            .map(|((_, e), t)| (e.unwrap(), *t))
+            .collect()
     };
     let reference: Vec<[f64; 3]> = pick(Group::Reference).into_iter().map(|(e, _)| e).collect();
     if reference.len() < 2 {
@@ -204,11 +216,13 @@ pub fn analyse(cfg: &PrecisionConfig, set: &PrecisionSet, est: &[Option<[f64; 3]
     // zero-offset ring (against the mean of all) has the same distribution (docs/precision.md).
     let theta0: Vec<f64> = (0..reference.len())
         .map(|i| {
-            let others: Vec<[f64; 3]> = reference.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, v)| *v).collect();
+            let others: Vec<[f64; 3]> =
+                reference.iter().enumerate().filter(|(j, _)| *j != i).map(|(_, v)| *v).collect();
             angle_between(reference[i], mean_direction(&others))
         })
         .collect();
-    let reference_rms_rad = (reference.iter().map(|e| angle_between(*e, m0).powi(2)).sum::<f64>() / reference.len() as f64).sqrt();
+    let reference_rms_rad =
+        (reference.iter().map(|e| angle_between(*e, m0).powi(2)).sum::<f64>() / reference.len() as f64).sqrt();
     let mut rings = Vec::with_capacity(cfg.rings.len());
     for (k, &off) in cfg.rings.iter().enumerate() {
         let pts = pick(Group::Ring(k));
@@ -243,7 +257,8 @@ pub fn analyse(cfg: &PrecisionConfig, set: &PrecisionSet, est: &[Option<[f64; 3]
         }
     }
     let (limit, bracket, interp) = motion_limit(&rings, cfg.confidence);
-    let nrms_min_offset_rad = rings.iter().min_by(|a, b| a.nrms.total_cmp(&b.nrms)).map(|r| r.offset_rad).unwrap_or(f64::NAN);
+    let nrms_min_offset_rad =
+        rings.iter().min_by(|a, b| a.nrms.total_cmp(&b.nrms)).map(|r| r.offset_rad).unwrap_or(f64::NAN);
     Ok(PrecisionSummary {
         motion_limit_rad: limit,
         motion_limit_bracket_rad: bracket,
@@ -295,7 +310,10 @@ mod tests {
     fn noisy(set: &PrecisionSet, sigma: f64, seed: u64) -> Vec<Option<[f64; 3]>> {
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
         let n = Normal::new(0.0, sigma).unwrap();
-        set.truth.iter().map(|&t| Some(perturb(t, [n.sample(&mut rng), n.sample(&mut rng), n.sample(&mut rng)]))).collect()
+        set.truth
+            .iter()
+            .map(|&t| Some(perturb(t, [n.sample(&mut rng), n.sample(&mut rng), n.sample(&mut rng)])))
+            .collect()
     }
 
     #[test]
@@ -341,7 +359,9 @@ mod tests {
         let c = PrecisionConfig { rings: parse_rings("0.0005/0.05").unwrap(), repeats: 200, ring_points: 60, ..cfg(0) };
         let s = build_set(&c, &Sensor::ss411()).unwrap();
         let limit = |sigma: f64| -> f64 {
-            let v: Vec<f64> = (0..6).map(|seed| analyse(&c, &s, &noisy(&s, sigma, seed)).unwrap().motion_limit_interp_rad.unwrap()).collect();
+            let v: Vec<f64> = (0..6)
+                .map(|seed| analyse(&c, &s, &noisy(&s, sigma, seed)).unwrap().motion_limit_interp_rad.unwrap())
+                .collect();
             v.iter().sum::<f64>() / v.len() as f64
         };
         let (a, b) = (limit(2e-5), limit(4e-5));
