@@ -86,7 +86,8 @@ pub fn render(args: &RenderArgs) -> Result<()> {
     };
     let renderer = Renderer::new(&sensor, opts, args.seed);
     let engine = resolve_engine(args.backend)?;
-    let frames: Vec<FrameSpec> = (0..n).map(|i| FrameSpec { id: i as u32, s0: points[i / args.repeats].s0 }).collect();
+    let frames: Vec<FrameSpec> =
+        (0..n).map(|i| FrameSpec { id: i as u32, s0: sensor_frame_sun(&sensor, &points[i / args.repeats]) }).collect();
 
     let dir = DatasetDir::create(&args.out, args.force)?;
     let mut png_rows = args.png.then(Vec::new);
@@ -127,6 +128,16 @@ pub fn render(args: &RenderArgs) -> Result<()> {
     Ok(())
 }
 
+/// The sun the sensor sees for a truth point: platform commands already went through the lab
+/// mounting; truth-frame sun vectors go through the sensor's boresight alignment.
+fn sensor_frame_sun(sensor: &Sensor, p: &Point) -> [f64; 3] {
+    if p.command.is_some() {
+        p.s0
+    } else {
+        sensor.boresight.apply(p.s0)
+    }
+}
+
 fn write_truth(dir: &DatasetDir, sensor: &Sensor, points: &[Point], repeats: usize) -> Result<()> {
     let lab = points.iter().any(|p| p.command.is_some());
     let mut header = vec![
@@ -147,32 +158,34 @@ fn write_truth(dir: &DatasetDir, sensor: &Sensor, points: &[Point], repeats: usi
     if lab {
         header.extend(["a1_deg", "a2_deg", "a3_deg"]);
     }
-    let mut rows = Vec::with_capacity(points.len() * repeats);
-    for (k, p) in points.iter().enumerate() {
+    // Rows are produced lazily: a million-frame dataset never holds its truth table in memory.
+    let rows = points.iter().enumerate().flat_map(|(k, p)| {
         let zeta = angle_between(p.s0, [0.0, 0.0, 1.0]).to_degrees();
         let az = p.s0[1].atan2(p.s0[0]).to_degrees();
-        let geo = sensor.forward(p.s0);
-        for r in 0..repeats {
-            let mut row = vec![(k * repeats + r).to_string()];
-            row.extend(p.s0.map(num));
-            row.extend([num(zeta), num(az)]);
-            match &geo {
-                Ok(ps) => {
-                    row.extend(ps.positions().map(num));
-                    row.extend([ps.physical_count().to_string(), "ok".into()]);
-                }
-                Err(e) => {
-                    row.extend(std::iter::repeat_n(String::new(), 4));
-                    row.extend(["0".into(), e.status().into()]);
-                }
+        let seen = sensor_frame_sun(sensor, p);
+        let mut tail = Vec::with_capacity(8);
+        match sensor.forward(seen) {
+            Ok(ps) => {
+                tail.extend(ps.positions().map(num));
+                tail.extend([ps.physical_count().to_string(), "ok".into()]);
             }
-            row.push(p.source_id.to_string());
-            if let Some(c) = p.command {
-                row.extend([c.a1, c.a2, c.a3].map(|a| num(a.to_degrees())));
+            Err(e) => {
+                tail.extend(std::iter::repeat_n(String::new(), 4));
+                tail.extend(["0".into(), e.status().into()]);
             }
-            rows.push(row);
         }
-    }
+        tail.push(p.source_id.to_string());
+        if let Some(c) = p.command {
+            tail.extend([c.a1, c.a2, c.a3].map(|a| num(a.to_degrees())));
+        }
+        let head: Vec<String> = p.s0.map(num).into_iter().chain([num(zeta), num(az)]).collect();
+        (0..repeats).map(move |r| {
+            let mut row = vec![(k * repeats + r).to_string()];
+            row.extend(head.iter().cloned());
+            row.extend(tail.iter().cloned());
+            row
+        })
+    });
     let path = dir.file("truth.csv");
     write_csv(&path.display().to_string(), &header, rows)?;
     Ok(())
