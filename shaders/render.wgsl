@@ -1,8 +1,8 @@
 // Optics stage of the frame renderer in f32: expected electrons of every pixel of every frame
 // (direct light through the slit mask and the glass, the internal-reflection ghost, the smooth
 // stray background), before gain pattern, dark charge and noise.
-// Mirrors src/cpu/render.rs (render_pixel and helpers) operation by operation; the host side is
-// src/gpu/render.rs.
+// Mirrors src/cpu/render.rs operation by operation: frame_rays is the workgroup's first phase,
+// pixel_from_rays (here render_pixel) each thread's second; the host side is src/gpu/render.rs.
 //
 // One workgroup per frame (2-D grid: frame = wid.y * num_workgroups.x + wid.x), one thread per
 // pixel (striding when a sensor has more than WG). The frame's rays (glass slopes and irradiance
@@ -13,8 +13,9 @@
 // Loop budget: Mesa's llvmpipe/lavapipe ends every loop of an invocation once the loops' back
 // edges together reach 65535 (LP_MAX_TGSI_LOOP_ITERATIONS, one counter shared by all loops,
 // never reset), silently. So the clipping below has no loops (Sutherland–Hodgman unrolled over
-// its at most 8 vertices), the 8 boxes of a ray are one loop, and a pixel costs about
-// 1 + 2 * 9 = 19 back edges per disc sample; src/gpu/render.rs (LOOP_BUDGET) refuses a software
+// its at most 8 vertices, with constant array indices only: dynamic indexing of private arrays
+// is slow there), the 8 boxes of a ray are one loop, and a pixel costs at most 1 + 2 * 9 = 19
+// back edges per disc sample; src/gpu/render.rs (SOFTWARE_LOOP_BUDGET) refuses a software
 // adapter a disc table that would overrun.
 
 // Keep in sync with OpticsParams in src/render/mod.rs.
@@ -131,18 +132,35 @@ fn clip_vertex(o: ptr<function, Poly>, poly: ptr<function, Poly>, i: u32, b: vec
         return;
     }
     let a = (*poly).v[i];
-    let c = (*poly).v[(i + 1u) % n];
+    // (*poly).v[(i + 1) % n] with constant indices only (i is a literal at every call).
+    var c = (*poly).v[0];
+    if i + 1u < n {
+        c = (*poly).v[min(i + 1u, 7u)];
+    }
     let da = edge_dist(a, b, e);
     let dc = edge_dist(c, b, e);
     if da >= 0.0 {
-        (*o).v[(*o).n] = a;
-        (*o).n += 1u;
+        append(o, a);
     }
     if (da >= 0.0) != (dc >= 0.0) {
         let t = da / (da - dc);
-        (*o).v[(*o).n] = vec2<f32>(a.x + t * (c.x - a.x), a.y + t * (c.y - a.y));
-        (*o).n += 1u;
+        append(o, vec2<f32>(a.x + t * (c.x - a.x), a.y + t * (c.y - a.y)));
     }
+}
+
+// Append vertex q to `o` (constant-index stores).
+fn append(o: ptr<function, Poly>, q: vec2<f32>) {
+    switch (*o).n {
+        case 0u: { (*o).v[0] = q; }
+        case 1u: { (*o).v[1] = q; }
+        case 2u: { (*o).v[2] = q; }
+        case 3u: { (*o).v[3] = q; }
+        case 4u: { (*o).v[4] = q; }
+        case 5u: { (*o).v[5] = q; }
+        case 6u: { (*o).v[6] = q; }
+        default: { (*o).v[7] = q; }
+    }
+    (*o).n += 1u;
 }
 
 // `poly` clipped against edge e of box b (the twin's loop over i < n, unrolled).
@@ -167,7 +185,10 @@ fn shoelace_term(poly: ptr<function, Poly>, i: u32) -> f32 {
         return 0.0;
     }
     let a = (*poly).v[i];
-    let c = (*poly).v[(i + 1u) % n];
+    var c = (*poly).v[0];
+    if i + 1u < n {
+        c = (*poly).v[min(i + 1u, 7u)];
+    }
     return a.x * c.y - c.x * a.y;
 }
 
@@ -213,7 +234,7 @@ fn misses(b: vec4<f32>, e: vec2<f32>) -> bool {
     return b.y < -e.x || b.x > e.x || b.w < -e.y || b.z > e.y;
 }
 
-// The x box i, x boxes crossed by y box j, and their intersection.
+// The intersection of an x strip's box and a y strip's box (empty when min >= max).
 fn crossing(bx: vec4<f32>, by: vec4<f32>) -> vec4<f32> {
     return vec4<f32>(max(bx.x, by.x), min(bx.y, by.y), max(bx.z, by.z), min(bx.w, by.w));
 }
@@ -232,6 +253,10 @@ fn lit_area(rect: array<vec2<f32>, 4>, c: vec2<f32>, e: vec2<f32>, ray: vec4<f32
     let y1 = vec4<f32>(ox - l, ox + l, p.d_y + oy - w, p.d_y + oy + w);
     let y0_hits = !misses(y0, e);
     let y1_hits = !misses(y1, e);
+    // The twin's sum of no terms; skipping the loop saves most of the time on SIMD adapters.
+    if !(y0_hits || y1_hits) && misses(x0, e) && misses(x1, e) {
+        return 0.0;
+    }
     var area = 0.0;
     for (var k = 0u; k < 8u; k++) {
         var b: vec4<f32>;

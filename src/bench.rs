@@ -2,7 +2,7 @@
 
 use crate::cpu::detector::detector_pixel;
 use crate::cpu::forward::forward as twin;
-use crate::cpu::render::render_pixel;
+use crate::cpu::render::{frame_rays, pixel_from_rays};
 use crate::gpu::forward::{pack_suns, ForwardJob, ForwardKernel, ForwardOut};
 use crate::gpu::Gpu;
 use crate::render::pack_suns as pack_render_suns;
@@ -154,9 +154,13 @@ pub fn peak_rss_note() -> String {
     }
 }
 
-fn frame_line(report: &mut String, what: &str, n: usize, t: Duration, base: Option<Duration>) {
+/// One timing line, with its speed-up over or cost relative to a reference time.
+fn frame_line(report: &mut String, what: &str, n: usize, t: Duration, ratio: Ratio) {
     let secs = t.as_secs_f64().max(1e-9);
-    let ratio = base.map_or(String::new(), |b| format!("{:>8.2}x", b.as_secs_f64() / secs));
+    let ratio = match ratio {
+        Ratio::Speed(b) => format!("{:>8.2}x", b.as_secs_f64() / secs),
+        Ratio::Cost(b) => format!("{:>8.2}x the x1 cost", secs / b.as_secs_f64().max(1e-12)),
+    };
     let _ = writeln!(
         report,
         "  {what:<42} {:>10.3} ms {:>10.1} frames/s {:>9.3} ms/frame {ratio}",
@@ -166,14 +170,26 @@ fn frame_line(report: &mut String, what: &str, n: usize, t: Duration, base: Opti
     );
 }
 
-/// The simplest honest renderer: one thread, frame after frame, pixel after pixel through
-/// [`render_pixel`] and [`detector_pixel`]; returns the sum of the counts.
+/// How a [`frame_line`] compares with a reference time.
+enum Ratio {
+    /// Speed-up over the reference (same frames).
+    Speed(Duration),
+    /// Cost relative to the reference (same frames).
+    Cost(Duration),
+}
+
+/// The simplest honest renderer: one thread, frame after frame, the frame's rays once
+/// ([`frame_rays`], as the shader's workgroup does), then pixel after pixel through
+/// [`pixel_from_rays`] and [`detector_pixel`]; returns the sum of the counts. (A loop over
+/// [`crate::cpu::render::render_pixel`] alone would recompute the rays for every pixel, about 4x
+/// slower: a straw man.)
 fn render_scalar(r: &Renderer, suns: &[[f32; 4]]) -> u64 {
     let (o, d) = r.params(0, suns.len());
     let mut total = 0u64;
     for (f, &sun) in suns.iter().enumerate() {
+        let rays = frame_rays(&o, &r.disc, sun);
         for m in 0..o.pixels {
-            let e = render_pixel(&o, &r.disc, sun, m);
+            let e = rays.as_ref().map_or(0.0, |(s, rays)| pixel_from_rays(&o, s[2], rays, m));
             total += detector_pixel(&d, r.gain[m as usize], e, f as u32, m).0 as u64;
         }
     }
@@ -181,11 +197,11 @@ fn render_scalar(r: &Renderer, suns: &[[f32; 4]]) -> u64 {
 }
 
 /// Time the frame renderer (optics + detector, noise on, default quality) on `n` frames spread
-/// over the field of view: a single-thread scalar loop over the CPU twin's per-pixel functions,
-/// the CPU twin (rayon), and the GPU end to end (upload, both stages, readback) when an adapter
-/// exists; ratios are against the scalar loop. Then the cost per frame as
-/// `sample_scale` grows (1, 2, 3: 1x, 4x, 9x disc samples), on a quarter of the frames.
-/// Returns the report text.
+/// over the field of view: a single-thread scalar loop over the CPU twin's functions (rays once
+/// per frame, then per pixel optics and detector), the CPU twin (rayon), and the GPU end to end
+/// (upload, both stages, readback) when an adapter exists; ratios are against the scalar loop.
+/// Then the cost per frame as `sample_scale` grows (1, 2, 3: 1x, 4x, 9x disc samples), on the
+/// first quarter of the frames. Ends with the process's peak RSS. Returns the report text.
 pub fn bench_render(n: usize) -> String {
     let n = n.max(1);
     let sensor = Sensor::ss411();
@@ -202,11 +218,11 @@ pub fn bench_render(n: usize) -> String {
         sensor.field.fov_half_angle_deg
     );
     let scalar = best_of(|| render_scalar(&r, &packed));
-    frame_line(&mut report, "cpu f32 scalar loop (1 thread)", n, scalar, Some(scalar));
+    frame_line(&mut report, "cpu f32 scalar loop (1 thread)", n, scalar, Ratio::Speed(scalar));
     let threads = rayon::current_num_threads();
     let mut cpu = None;
     let t = best_of(|| cpu = Some(r.render_cpu(0, &suns)));
-    frame_line(&mut report, &format!("cpu twin f32 (rayon, {threads} threads)"), n, t, Some(scalar));
+    frame_line(&mut report, &format!("cpu twin f32 (rayon, {threads} threads)"), n, t, Ratio::Speed(scalar));
     let cpu = cpu.unwrap_or_else(|| r.render_cpu(0, &suns));
 
     let gpu = match Gpu::new() {
@@ -231,8 +247,7 @@ pub fn bench_render(n: usize) -> String {
         let what = format!("x{scale}: {} disc samples", rs.disc.len());
         let t = best_of(|| rs.render_cpu(0, &suns[..m]));
         let b = *base_cpu.get_or_insert(t);
-        frame_line(&mut report, &format!("{what}, cpu twin"), m, t, None);
-        let _ = writeln!(report, "{:>48}{:.2}x the x1 cost", "", t.as_secs_f64() / b.as_secs_f64().max(1e-12));
+        frame_line(&mut report, &format!("{what}, cpu twin"), m, t, Ratio::Cost(b));
         if let Some(gpu) = &gpu {
             let mut failure = None;
             let t = best_of(|| {
@@ -245,8 +260,7 @@ pub fn bench_render(n: usize) -> String {
                 continue;
             }
             let b = *base_gpu.get_or_insert(t);
-            frame_line(&mut report, &format!("{what}, gpu"), m, t, None);
-            let _ = writeln!(report, "{:>48}{:.2}x the x1 cost", "", t.as_secs_f64() / b.as_secs_f64().max(1e-12));
+            frame_line(&mut report, &format!("{what}, gpu"), m, t, Ratio::Cost(b));
         }
     }
     let _ = writeln!(report, "  {}", peak_rss_note());
@@ -274,7 +288,7 @@ fn bench_render_gpu(
     if let Some(e) = failure {
         return Err(e);
     }
-    frame_line(report, "gpu f32 upload+optics+detector+readback", n, t, Some(scalar));
+    frame_line(report, "gpu f32 upload+optics+detector+readback", n, t, Ratio::Speed(scalar));
     let Some(g) = out else { anyhow::bail!("no frames came back") };
     let full = ((1u32 << r.sensor.detector.adc_bits) - 1) as f64;
     let max_d = g.ideal.iter().zip(&cpu.ideal).map(|(&a, &b)| (a as f64 - b as f64).abs()).fold(0.0, f64::max);

@@ -100,9 +100,17 @@ fn noise_free_frames_match_the_cpu_twin() {
 fn noisy_counts_match_the_cpu_twin_but_for_rare_rounding() {
     let Some(gpu) = gpu_or_skip("noisy_counts_match_the_cpu_twin_but_for_rare_rounding") else { return };
     let (mut off, mut total) = (0usize, 0usize);
-    for (name, sensor) in sensors() {
+    // Optics only: no dark charge or stray light, so the dim flanks draw from the exact
+    // small-mean Poisson branch.
+    let optics_only = RenderOptions { optics_only: true, ..RenderOptions::default() };
+    let cases = [
+        ("default", Sensor::ss411(), RenderOptions::default()),
+        ("perturbed", perturbed(), RenderOptions::default()),
+        ("perturbed, optics only", perturbed(), optics_only),
+    ];
+    for (name, sensor, opts) in cases {
         let suns = field(&sensor, 160, 2);
-        let r = Renderer::new(&sensor, RenderOptions::default(), 99);
+        let r = Renderer::new(&sensor, opts, 99);
         let first = 123_456;
         let (cpu, g) = (r.render_cpu(first, &suns), gpu_frames(&gpu, &r, first, &suns));
         assert_eq!(g.counts.len(), cpu.counts.len());
@@ -114,14 +122,15 @@ fn noisy_counts_match_the_cpu_twin_but_for_rare_rounding() {
         }
         let fs = full_scale(&sensor);
         eprintln!(
-            "{name} sensor, noisy: {n_off} of {} pixels off by one ADU ({:.4}%); max |d ideal| = {:.3e} FS",
+            "{name}, noisy: {n_off} of {} pixels off by one ADU ({:.4}%); max |d ideal| = {:.3e} FS",
             g.counts.len(),
             100.0 * n_off as f64 / g.counts.len() as f64,
             max_ideal_diff(&g, &cpu, fs)
         );
         // The noise is real: counts scatter about the ideal frame.
+        let lit = g.ideal.iter().filter(|&&x| x > 50.0).count();
         let scatter = g.counts.iter().zip(&g.ideal).filter(|(&c, &x)| (c as f32 - x).abs() > 1.0).count();
-        assert!(scatter > g.counts.len() / 4, "{name}: only {scatter} noisy pixels");
+        assert!(scatter > lit / 4, "{name}: only {scatter} noisy pixels of {lit}");
         off += n_off;
         total += g.counts.len();
     }
