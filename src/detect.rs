@@ -67,11 +67,21 @@ pub struct DetectConfig {
     pub merge_px: f64,
     /// Two consistent assignments whose logical positions differ by more than this are ambiguous [px].
     pub ambiguity_px: f64,
+    /// An x and a y logical peak closer than this are *blended* (merged into one maximum, or
+    /// resolved but overlapping): the estimators locate both pairs from their other members [px].
+    pub blend_px: f64,
 }
 
 impl Default for DetectConfig {
     fn default() -> Self {
-        DetectConfig { k_sigma: 8.0, rel_height: 0.1, spacing_tol_px: 1.5, merge_px: 2.5, ambiguity_px: 1.0 }
+        DetectConfig {
+            k_sigma: 8.0,
+            rel_height: 0.1,
+            spacing_tol_px: 1.5,
+            merge_px: 2.5,
+            ambiguity_px: 1.0,
+            blend_px: 3.0,
+        }
     }
 }
 
@@ -275,6 +285,9 @@ pub struct Match {
     pub physical: [usize; 4],
     /// The x and y logical peaks (indices into `[x1, x2, y1, y2]`) that share one physical peak.
     pub shared: Option<(usize, usize)>,
+    /// The x and y logical peaks that are blended: the shared pair, or two resolved peaks
+    /// closer than `blend_px` (at most one x/y pair can be: the spacings differ).
+    pub blended: Option<(usize, usize)>,
     /// Eq 2.14 of the chosen assignment [px^2].
     pub phi: f64,
     /// Physical peaks the assignment explains (4, or 3 with an overlap).
@@ -285,6 +298,12 @@ impl Match {
     /// Whether logical peak `k` is one half of a merged physical peak.
     pub fn is_shared(&self, k: usize) -> bool {
         self.shared.is_some_and(|(i, j)| i == k || j == k)
+    }
+
+    /// Whether logical peak `k` is blended with a peak of the other family (estimators then
+    /// take its position from its pair partner and the spacing).
+    pub fn is_blended(&self, k: usize) -> bool {
+        self.blended.is_some_and(|(i, j)| i == k || j == k)
     }
 
     /// Coarse pixel coordinates `[m_x1, m_x2, m_y1, m_y2]` (a peak predicted in the gap keeps
@@ -341,7 +360,10 @@ pub fn match_peaks(layout: &Layout, det: &Detection, cfg: &DetectConfig) -> Resu
     if rival {
         return Err(Failure::AmbiguousMatch);
     }
-    Ok(Match { u: b.u, physical: b.idx, shared: b.shared, phi: b.phi, used: b.used })
+    let blended = b.shared.or_else(|| {
+        (0..2).flat_map(|i| (2..4).map(move |j| (i, j))).find(|&(i, j)| (b.u[i] - b.u[j]).abs() < cfg.blend_px)
+    });
+    Ok(Match { u: b.u, physical: b.idx, shared: b.shared, blended, phi: b.phi, used: b.used })
 }
 
 /// Ordered index pairs `(i, j)`, `i < j < n`.
@@ -350,7 +372,13 @@ fn pairs(n: usize) -> impl Iterator<Item = (usize, usize)> {
 }
 
 /// Evaluate one assignment (positions into `order`); `None` unless it is consistent.
-fn candidate(layout: &Layout, det: &Detection, order: &[usize], pos: [usize; 4], cfg: &DetectConfig) -> Option<Candidate> {
+fn candidate(
+    layout: &Layout,
+    det: &Detection,
+    order: &[usize],
+    pos: [usize; 4],
+    cfg: &DetectConfig,
+) -> Option<Candidate> {
     let [x1, x2, y1, y2] = pos;
     if (x1, x2) == (y1, y2) {
         return None;
@@ -419,7 +447,8 @@ mod tests {
     #[test]
     fn threshold_ignores_ghosts_and_noise() {
         // Peaks of 2000 ADU, a 10 ADU ghost bump, background 70: only the four peaks.
-        let f = gauss_frame(&[(40.0, 2000.0), (73.4, 2000.0), (150.0, 10.0), (100.0, 2000.0), (111.1, 2000.0)], 256, 70.0);
+        let f =
+            gauss_frame(&[(40.0, 2000.0), (73.4, 2000.0), (150.0, 10.0), (100.0, 2000.0), (111.1, 2000.0)], 256, 70.0);
         let d = detect(&f, &DetectConfig::default(), &mut Vec::new()).unwrap();
         assert_eq!(d.count, 4);
         assert!((d.background.level - 70.0).abs() < 1e-3);

@@ -27,7 +27,10 @@ fn gapped() -> Sensor {
 }
 
 fn quartic_widths() -> WidthModel {
-    WidthModel { x: Quartic { a: 1.3e-8, b: 7.24e-5, c: 0.974, x0: 120.42 }, y: Quartic { a: 1.0e-8, b: 5e-5, c: 1.05, x0: 110.0 } }
+    WidthModel {
+        x: Quartic { a: 1.3e-8, b: 7.24e-5, c: 0.974, x0: 120.42 },
+        y: Quartic { a: 1.0e-8, b: 5e-5, c: 1.05, x0: 110.0 },
+    }
 }
 
 /// Model-matched noisy frames (quartic widths, a few clipped to show saturation handling).
@@ -38,7 +41,7 @@ fn synthetic(sensor: &Sensor, width: WidthModel, n: usize, seed: u64) -> Vec<f32
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut frames = Vec::new();
     for (i, p) in annulus_points(n, 12, 70f64.to_radians()).unwrap().iter().enumerate() {
-        let t = synth::truth(sensor, &spec, p.s0).unwrap();
+        let Ok(t) = synth::truth(sensor, &spec, p.s0) else { continue };
         let mut amp = t.amp;
         if i % 17 == 0 {
             amp = amp.map(|a| a * 1.8); // these frames clip at 4095
@@ -169,4 +172,3 @@ fn empty_batch_and_chunking() {
     let chunked = kernel.run(&gpu, &nlsq.params, &setups, &packed, 7).unwrap();
     assert_eq!(whole, chunked);
 }
-

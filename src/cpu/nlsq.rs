@@ -226,7 +226,9 @@ pub const TRUST_STEP: f64 = 1e-3;
 
 /// Whether a step is within [`TRUST_STEP`].
 pub fn is_trusted(theta: &[f64; NP], step: &[f64; NP]) -> bool {
-    step[4].abs() < TRUST_STEP && step[5].abs() < TRUST_STEP && (0..4).all(|i| step[i].abs() < TRUST_STEP * theta[i].abs().max(1.0))
+    step[4].abs() < TRUST_STEP
+        && step[5].abs() < TRUST_STEP
+        && (0..4).all(|i| step[i].abs() < TRUST_STEP * theta[i].abs().max(1.0))
 }
 
 /// The damped step: Jacobi-scale `JᵀWJ` to unit diagonal, add `lambda I`, Cholesky-solve,
@@ -391,7 +393,9 @@ mod tests {
     fn damped_step_solves_the_normal_equations() {
         // A random SPD matrix: with lambda = 0 the step satisfies A x = g.
         let mut a = [0.0; NT];
-        let m: [[f64; NP]; NP] = std::array::from_fn(|i| std::array::from_fn(|j| ((i * 7 + j * 3) % 5) as f64 + if i == j { 9.0 } else { 0.5 }));
+        let m: [[f64; NP]; NP] = std::array::from_fn(|i| {
+            std::array::from_fn(|j| ((i * 7 + j * 3) % 5) as f64 + if i == j { 9.0 } else { 0.5 })
+        });
         for i in 0..NP {
             for j in i..NP {
                 a[tri(i, j)] = (0..NP).map(|k| m[k][i] * m[k][j]).sum::<f64>() * 10f64.powi(i as i32);
@@ -416,8 +420,7 @@ mod tests {
         f.lo = [95, 0, 0, 0];
         f.hi = [156, 0, 0, 0];
         let fam = families(&c, &f, &truth);
-        let frame: Vec<f32> =
-            (0..256).map(|k| (70.0 + model_value(&c, &f, &fam, &truth, k)) as f32).collect();
+        let frame: Vec<f32> = (0..256).map(|k| (70.0 + model_value(&c, &f, &fam, &truth, k)) as f32).collect();
         let p = NlsqParams {
             width_x: [1.3e-8, 7.24e-5, 0.974, 120.42],
             width_y: [0.0, 0.0, 1.15, 0.0],

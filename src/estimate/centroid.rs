@@ -6,12 +6,14 @@
 //! `window_sigmas × sigma` (at least 2 px) either side; it stops half-way to a neighbouring
 //! peak of the other family, and is re-centred (at most twice) when the centroid moves to
 //! another pixel. Pixel positions are chip-1 coordinates, so a window that crosses the chip gap
-//! stays metric. A logical peak merged with another (the 3-peak case) takes its pair partner's
-//! position plus or minus the spacing, as §2.3.3 does for linear-phase.
+//! stays metric. A logical peak blended with one of the other family (merged into one maximum,
+//! the 3-peak case, or closer than `blend_px`) takes its pair partner's position plus or minus
+//! the spacing, as §2.3.3 does for linear-phase.
 //!
-//! Known bias: the window truncates the peak's tails (for a sampled Gaussian of sigma 1.15 px
-//! and ±3 px, the tail beyond the window pulls the centroid toward the window centre by at most
-//! ~0.01 px) and a nearby peak of the other family leaks in when closer than ~5 px.
+//! Known bias: the window truncates the peak's tails (sampled Gaussians of sigma 1.15 px in ±3 px
+//! windows: 0.009 px rms, 0.07 px at worst over the field), a neighbour's tail leaks in, and both
+//! grow with the width (with Table 3.1's quartic, 4.7 px wide at the array ends, 0.02 px rms and
+//! 0.17 px at worst): the centroid does not model the peak shape.
 
 use super::{Estimator, FrameContext, Refined, Status, Workspace};
 use crate::detect::Layout;
@@ -56,11 +58,12 @@ impl Centroid {
     }
 
     /// The window `[lo, hi]` around pixel `c` for logical peak `k`, cut half-way to the other
-    /// family's peaks (`m` holds the current pixel coordinates of all four).
-    fn window(&self, k: usize, c: usize, half: usize, m: &[f64; 4], same: &[bool; 4], len: usize) -> (usize, usize) {
+    /// family's peaks (`m` holds the current pixel coordinates of all four; `skip` marks the
+    /// same family's, a spacing apart).
+    fn window(&self, k: usize, c: usize, half: usize, m: &[f64; 4], skip: &[bool; 4], len: usize) -> (usize, usize) {
         let (mut lo, mut hi) = (c.saturating_sub(half) as f64, (c + half).min(len - 1) as f64);
         for (j, &mj) in m.iter().enumerate() {
-            if j == k || same[j] {
+            if j == k || skip[j] {
                 continue;
             }
             let mid = 0.5 * (m[k] + mj);
@@ -81,17 +84,16 @@ impl Estimator for Centroid {
         let mut u = mt.u;
         let mut m = mt.m(&self.layout);
         for k in 0..4 {
-            if mt.is_shared(k) {
+            if mt.is_blended(k) {
                 continue;
             }
             let f = Layout::family(k);
             let sigma = self.width.family(f).sigma(mt.u[2 * f]);
             let half = (self.config.window_sigmas * sigma).ceil().max(2.0) as usize;
-            // Peaks of the same family never need cutting off: they are a spacing apart.
-            let same: [bool; 4] = std::array::from_fn(|j| Layout::family(j) == f);
+            let skip: [bool; 4] = std::array::from_fn(|j| Layout::family(j) == f);
             let mut c = m[k].round().clamp(0.0, (frame.len() - 1) as f64) as usize;
             for _ in 0..3 {
-                let (lo, hi) = self.window(k, c, half, &m, &same, frame.len());
+                let (lo, hi) = self.window(k, c, half, &m, &skip, frame.len());
                 let uk = self.window_centroid(frame, bg, f, lo, hi).ok_or(Status::Diverged)?;
                 u[k] = uk;
                 m[k] = self.layout.m_of_u(f, uk).unwrap_or(uk);
@@ -105,7 +107,7 @@ impl Estimator for Centroid {
                 return Err(Status::Diverged);
             }
         }
-        if let Some((i, j)) = mt.shared {
+        if let Some((i, j)) = mt.blended {
             for k in [i, j] {
                 let s = self.layout.spacing[Layout::family(k)];
                 u[k] = if k % 2 == 0 { u[k + 1] - s } else { u[k - 1] + s };

@@ -45,8 +45,21 @@ pub struct EstimateArgs {
 }
 
 /// The columns of the output CSV.
-pub const COLUMNS: [&str; 13] =
-    ["id", "status", "peaks", "m_x1", "m_x2", "m_y1", "m_y2", "s0x", "s0y", "s0z", "err_rad", "iterations", "residual_rms"];
+pub const COLUMNS: [&str; 13] = [
+    "id",
+    "status",
+    "peaks",
+    "m_x1",
+    "m_x2",
+    "m_y1",
+    "m_y2",
+    "s0x",
+    "s0y",
+    "s0z",
+    "err_rad",
+    "iterations",
+    "residual_rms",
+];
 
 /// A dataset read for estimation.
 #[derive(Debug, Clone)]
@@ -181,7 +194,12 @@ fn row(id: usize, r: &FrameEstimate, err: Option<f64>) -> Vec<String> {
 }
 
 /// Estimate every frame of a loaded dataset.
-pub fn estimate_dataset(ds: &Dataset, algorithm: Algorithm, width: WidthModel, engine: &Engine) -> Result<Vec<FrameEstimate>> {
+pub fn estimate_dataset(
+    ds: &Dataset,
+    algorithm: Algorithm,
+    width: WidthModel,
+    engine: &Engine,
+) -> Result<Vec<FrameEstimate>> {
     let mut opts = EstimateOptions::new(&ds.sensor, algorithm);
     opts.width = width;
     opts.noise.quantised = ds.dtype == Dtype::U16;

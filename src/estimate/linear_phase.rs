@@ -9,7 +9,8 @@
 //! shift). The reference is the model pair — Gaussians of the width model's sigma at the current
 //! estimate, `spacing` apart in chip-1 coordinates (so a pair straddling the chip gap keeps its
 //! metric), with amplitudes fitted by linear least squares so unequal peaks do not bias the phase —
-//! under the same window. Cross spectrum `C[k] = D[k] conj(R[k])`, phase
+//! under the same window (both members always: a blended member's tail still reaches the other's
+//! window, at its partner's amplitude). Cross spectrum `C[k] = D[k] conj(R[k])`, phase
 //! `psi[k] = -2 pi k alpha / N` (eq 2.30), weights `|R[k]|^2` (the phase noise of bin k scales as
 //! `1 / |R[k]|^2` under white noise), unwrapped against the running estimate. The estimate moves
 //! by alpha (eq 2.31), and the two pairs take turns (up to `iterations` rounds, until both move
@@ -19,12 +20,13 @@
 //!
 //! Overlap (3-peak case), as §2.3.3 says: the merged physical peak belongs to both sub-images
 //! and is used by neither; each pair is located from its other, non-overlapping member alone.
+//! The same holds for two resolved peaks closer than `blend_px` (blended).
 
 use super::{Estimator, FrameContext, Refined, Status, Workspace};
 use crate::detect::Layout;
 use crate::estimate::width_model::WidthModel;
 use rustfft::num_complex::Complex;
-use rustfft::{FftPlanner, Fft};
+use rustfft::{Fft, FftPlanner};
 use std::sync::Arc;
 
 /// Settings of the linear-phase estimator.
@@ -42,7 +44,7 @@ pub struct LinearPhaseConfig {
 
 impl Default for LinearPhaseConfig {
     fn default() -> Self {
-        LinearPhaseConfig { window_sigmas: 4.0, iterations: 8, tol_px: 1e-6, min_power: 1e-4 }
+        LinearPhaseConfig { window_sigmas: 4.0, iterations: 8, tol_px: 1e-6, min_power: 0.1 }
     }
 }
 
@@ -82,7 +84,6 @@ pub struct LinearPhase {
 /// One member's window on the frame, `lo..=hi`.
 #[derive(Debug, Clone, Copy)]
 struct Window {
-    k: usize,
     lo: usize,
     hi: usize,
 }
@@ -182,42 +183,62 @@ impl LinearPhase {
         let half = (self.config.window_sigmas * sigma).ceil();
         let mut n = 0;
         for k in [2 * f, 2 * f + 1] {
-            if mt.is_shared(k) {
+            if mt.is_blended(k) {
                 continue;
             }
             let c = m[k].round().clamp(0.0, last);
-            out[n] = Window { k, lo: (c - half).max(0.0) as usize, hi: (c + half).min(last) as usize };
+            out[n] = Window { lo: (c - half).max(0.0) as usize, hi: (c + half).min(last) as usize };
             n += 1;
         }
         n
     }
 
-    /// Linear least-squares amplitudes of family `f`'s clean members on the sub-image (frame
-    /// minus background minus the other family); a merged member takes its partner's.
+    /// Linear least-squares amplitudes of both members of family `f` on its sub-image (frame
+    /// minus background minus the other family) over the union of its windows: a 2×2 system,
+    /// or one amplitude for both when a member is blended (its light still reaches the windows,
+    /// so the model keeps it, at its partner's amplitude).
     fn amplitudes(&self, ctx: &FrameContext<'_>, st: &mut PairState, f: usize, wins: &[Window]) {
         let (frame, bg) = (ctx.frame, ctx.background());
-        for w in wins {
-            let j = w.k % 2;
-            let (mut sdg, mut sgg) = (0.0, 0.0);
-            for p in w.lo..=w.hi {
-                let g = Self::shape(self.layout.u_of_pixel(f, p), self.centre(st, f, j), st.sigma[f]);
-                sdg += (frame[p] as f64 - bg - self.other_model(st, f, p)) * g;
-                sgg += g * g;
+        let (lo, hi) = (wins.iter().map(|w| w.lo).min().unwrap_or(0), wins.iter().map(|w| w.hi).max().unwrap_or(0));
+        let (mut a, mut b) = ([[0.0; 2]; 2], [0.0; 2]);
+        for p in (lo..=hi).filter(|p| wins.iter().any(|w| (w.lo..=w.hi).contains(p))) {
+            let up = self.layout.u_of_pixel(f, p);
+            let g = [0, 1].map(|j| Self::shape(up, self.centre(st, f, j), st.sigma[f]));
+            let d = frame[p] as f64 - bg - self.other_model(st, f, p);
+            for i in 0..2 {
+                b[i] += d * g[i];
+                for j in 0..2 {
+                    a[i][j] += g[i] * g[j];
+                }
             }
-            st.amp[f][j] = if sgg > 0.0 { sdg / sgg } else { 0.0 };
         }
-        if wins.len() == 1 {
-            let j = wins[0].k % 2;
-            st.amp[f][1 - j] = st.amp[f][j];
+        let det = a[0][0] * a[1][1] - a[0][1] * a[1][0];
+        if wins.len() == 2 && det > 1e-9 * a[0][0] * a[1][1] {
+            st.amp[f] = [(b[0] * a[1][1] - b[1] * a[0][1]) / det, (b[1] * a[0][0] - b[0] * a[1][0]) / det];
+        } else {
+            let s2 = a[0][0] + 2.0 * a[0][1] + a[1][1];
+            let one = if s2 > 0.0 { (b[0] + b[1]) / s2 } else { 0.0 };
+            st.amp[f] = [one; 2];
         }
     }
 
     /// One linear-phase step for family `f`: sub-image and reference on the union of the
     /// windows, FFT, phase slope; moves `st.u1[f]` by alpha and returns the phase rms.
-    fn step(&self, ctx: &FrameContext<'_>, st: &mut PairState, f: usize, wins: &[Window], fft: &mut FftScratch) -> Result<f64, Status> {
+    fn step(
+        &self,
+        ctx: &FrameContext<'_>,
+        st: &mut PairState,
+        f: usize,
+        wins: &[Window],
+        fft: &mut FftScratch,
+    ) -> Result<f64, Status> {
         let (frame, bg) = (ctx.frame, ctx.background());
+        // The width model follows the current estimate (eq 3.4 at the first peak's position).
+        for g in 0..2 {
+            st.sigma[g] = self.width.family(g).sigma(st.u1[g]);
+        }
         self.amplitudes(ctx, st, f, wins);
-        if wins.iter().any(|w| !(st.amp[f][w.k % 2] > 0.0)) {
+        if st.amp[f].iter().any(|a| !(*a > 0.0)) {
             return Err(Status::Diverged);
         }
         let n0 = wins.iter().map(|w| w.lo).min().unwrap_or(0);
@@ -232,7 +253,7 @@ impl LinearPhase {
                 continue;
             }
             let up = self.layout.u_of_pixel(f, p);
-            let r: f64 = wins.iter().map(|w| st.amp[f][w.k % 2] * Self::shape(up, self.centre(st, f, w.k % 2), st.sigma[f])).sum();
+            let r: f64 = (0..2).map(|j| st.amp[f][j] * Self::shape(up, self.centre(st, f, j), st.sigma[f])).sum();
             fft.data[p - n0] = Complex::new(frame[p] as f64 - bg - self.other_model(st, f, p), 0.0);
             fft.reference[p - n0] = Complex::new(r, 0.0);
         }
@@ -249,7 +270,7 @@ impl Estimator for LinearPhase {
         let mt = &ctx.prep.matched;
         let sigma = [0, 1].map(|f| self.width.family(f).sigma(mt.u[2 * f]));
         let mut st = PairState { u1: [mt.u[0], mt.u[2]], amp: [[0.0; 2]; 2], sigma };
-        let mut wins = [[Window { k: 0, lo: 0, hi: 0 }; 2]; 2];
+        let mut wins = [[Window { lo: 0, hi: 0 }; 2]; 2];
         let mut nw = [0; 2];
         for f in 0..2 {
             nw[f] = self.windows(ctx, f, sigma[f], &mut wins[f]);

@@ -5,6 +5,7 @@
 //! [`linear_phase`] (eq 2.28–2.34). Every frame gets a [`Status`]; a frame that cannot be
 //! trusted says why instead of returning a wrong answer. Decisions: `docs/estimate.md`.
 
+pub mod bench;
 pub mod centroid;
 pub mod cli;
 pub mod crlb;
@@ -187,20 +188,31 @@ pub struct EstimateOptions {
     pub noise: NoiseModel,
     /// Pixels at or above this value are saturated [ADU]; by default the ADC's full scale.
     pub saturation_adu: f64,
+    /// An x and a y peak closer than `max(detect.blend_px, blend_sigmas × sigma)` are blended
+    /// (sigma: the wider of the two peaks' widths); 0 leaves only `blend_px`.
+    pub blend_sigmas: f64,
 }
 
 impl EstimateOptions {
-    /// Defaults for `sensor` with `algorithm`.
+    /// Defaults for `sensor` with `algorithm`. The blend distance depends on the estimator:
+    /// centroid and linear-phase windows reach ±3–5 px (±4.35 sigma), so a peak of the other
+    /// family closer than that leaks in; NLSQ models its neighbour and only fails once the
+    /// strips overlap (3 px).
     pub fn new(sensor: &Sensor, algorithm: Algorithm) -> EstimateOptions {
+        let (blend_px, blend_sigmas) = match algorithm {
+            Algorithm::Nlsq => (3.0, 0.0),
+            Algorithm::Centroid | Algorithm::LinearPhase => (5.0, 4.35),
+        };
         EstimateOptions {
             algorithm,
             width: WidthModel::default(),
-            detect: DetectConfig::default(),
+            detect: DetectConfig { blend_px, ..DetectConfig::default() },
             nlsq: nlsq::NlsqConfig::default(),
             centroid: centroid::CentroidConfig::default(),
             linear_phase: linear_phase::LinearPhaseConfig::default(),
             noise: NoiseModel::from_sensor(sensor),
             saturation_adu: ((1u64 << sensor.detector.adc_bits) - 1) as f64,
+            blend_sigmas,
         }
     }
 }
@@ -288,7 +300,14 @@ pub fn prepare(
 ) -> Result<Prepared, (Failure, usize)> {
     let det = find_peaks(frame, &opts.detect, scratch).map_err(|f| (f, 0))?;
     count_check(&det).map_err(|f| (f, det.count))?;
-    let matched = match_peaks(layout, &det, &opts.detect).map_err(|f| (f, det.count))?;
+    let mut matched = match_peaks(layout, &det, &opts.detect).map_err(|f| (f, det.count))?;
+    if matched.blended.is_none() && opts.blend_sigmas > 0.0 {
+        let sigma = |k: usize| opts.width.family(Layout::family(k)).sigma(matched.u[2 * Layout::family(k)]);
+        let near = |i: usize, j: usize| {
+            (matched.u[i] - matched.u[j]).abs() < opts.detect.blend_px.max(opts.blend_sigmas * sigma(i).max(sigma(j)))
+        };
+        matched.blended = (0..2).flat_map(|i| (2..4).map(move |j| (i, j))).find(|&(i, j)| near(i, j));
+    }
     let saturated = matched.m(layout).iter().any(|&m| {
         let c = m.round() as isize;
         (c - 2..=c + 2).any(|k| k >= 0 && (k as usize) < frame.len() && frame[k as usize] as f64 >= opts.saturation_adu)
@@ -299,7 +318,14 @@ pub fn prepare(
 /// Refined chip-1 coordinates → pixel coordinates → sun vector, with the frame's status.
 pub fn finalize(sensor: &Sensor, layout: &Layout, prep: &Prepared, r: Refined) -> FrameEstimate {
     let peaks = prep.det.count;
-    let mut est = FrameEstimate { status: Status::Ok, peaks, m: None, s0: None, iterations: r.iterations, residual_rms: r.residual_rms };
+    let mut est = FrameEstimate {
+        status: Status::Ok,
+        peaks,
+        m: None,
+        s0: None,
+        iterations: r.iterations,
+        residual_rms: r.residual_rms,
+    };
     let mut m = [0.0; 4];
     for k in 0..4 {
         match layout.m_of_u(Layout::family(k), r.u[k]) {
@@ -317,7 +343,9 @@ pub fn finalize(sensor: &Sensor, layout: &Layout, prep: &Prepared, r: Refined) -
             est.status = match e {
                 GeometryError::OffArray { .. } => Status::OffArray,
                 GeometryError::InGap { .. } => Status::InGap,
-                GeometryError::OutOfFov { .. } | GeometryError::NoRefraction | GeometryError::BehindSensor => Status::OutOfFov,
+                GeometryError::OutOfFov { .. } | GeometryError::NoRefraction | GeometryError::BehindSensor => {
+                    Status::OutOfFov
+                }
                 GeometryError::NotFinite | GeometryError::ZeroVector => Status::Diverged,
             };
             return est;

@@ -77,9 +77,13 @@ impl Nlsq {
     }
 
     /// Starting point and windows of one prepared frame: integer references at the rounded
-    /// coarse `u_x1`, `u_y1`; amplitudes from the pixel nearest each coarse peak (a merged
-    /// peak's two logical peaks take their partners' amplitudes, tied); a window of `window_sigmas` sigmas either side of every logical
-    /// peak, merged into at most four disjoint pixel ranges.
+    /// coarse `u_x1`, `u_y1`; amplitudes from the pixel nearest each coarse peak; a window of
+    /// `window_sigmas` sigmas either side of every logical peak, merged into at most four
+    /// disjoint pixel ranges. A blended x/y pair (merged into one maximum, the 3-peak case, or
+    /// closer than `blend_px`) is left out, as §2.3.3 does for linear-phase: each pair is then
+    /// fitted on its other member, the spacing fixed (two overlapping flat-topped strips are a
+    /// shape no pair of Gaussians fits, and the misfit would pull both pairs); the blended
+    /// peaks keep their partners' amplitudes (tied).
     pub fn setup(&self, ctx: &FrameContext<'_>) -> NlsqFrame {
         let (frame, mt) = (ctx.frame, &ctx.prep.matched);
         let bg = ctx.background();
@@ -91,14 +95,16 @@ impl Nlsq {
             let f = Layout::family(k);
             let sigma = self.width.family(f).sigma(mt.u[2 * f]);
             let c = m[k].round().clamp(0.0, (frame.len() - 1) as f64) as usize;
-            let share = if mt.is_shared(k) { 0.5 } else { 1.0 };
+            let share = if mt.is_blended(k) { 0.5 } else { 1.0 };
             amp[k] = ((frame[c] as f64 - bg) * share).max(1.0) as f32;
             let half = (self.config.window_sigmas * sigma).ceil() as usize;
-            ranges[k] = (c.saturating_sub(half), (c + half + 1).min(frame.len()));
+            if !mt.is_blended(k) {
+                ranges[k] = (c.saturating_sub(half), (c + half + 1).min(frame.len()));
+            }
         }
         let (lo, hi) = merge_ranges(ranges);
         let mut tie = [0, 1, 2, 3];
-        if let Some((i, j)) = mt.shared {
+        if let Some((i, j)) = mt.blended {
             for k in [i, j] {
                 let partner = k ^ 1;
                 tie[k] = partner as u32;
@@ -124,7 +130,11 @@ impl Nlsq {
         let ux = setup.pos[2] as f64 + out.pos[0] as f64;
         let uy = setup.pos[3] as f64 + out.pos[1] as f64;
         let s = self.layout.spacing;
-        Ok(Refined { u: [ux, ux + s[0], uy, uy + s[1]], iterations: out.iterations(), residual_rms: Some(out.pos[2] as f64) })
+        Ok(Refined {
+            u: [ux, ux + s[0], uy, uy + s[1]],
+            iterations: out.iterations(),
+            residual_rms: Some(out.pos[2] as f64),
+        })
     }
 }
 
@@ -169,7 +179,12 @@ enum Stage {
 
 /// NLSQ of every frame on the GPU: [`prepare`] and [`Nlsq::setup`] over rayon, the fits in
 /// the WGSL kernel, [`finalize`] over rayon.
-pub fn estimate_gpu(gpu: &Gpu, sensor: &Sensor, frames: &[f32], opts: &EstimateOptions) -> Result<Vec<FrameEstimate>, GpuError> {
+pub fn estimate_gpu(
+    gpu: &Gpu,
+    sensor: &Sensor,
+    frames: &[f32],
+    opts: &EstimateOptions,
+) -> Result<Vec<FrameEstimate>, GpuError> {
     let px = sensor.pixels as usize;
     let layout = Layout::new(sensor);
     let nlsq = Nlsq::new(layout, opts);

@@ -97,7 +97,13 @@ pub fn accuracy(algorithm: &str, results: &[FrameEstimate], truth: &[[f64; 3]]) 
             AngleBin { zeta_lo_deg: lo, zeta_hi_deg: hi, stats: error_stats(&e) }
         })
         .collect();
-    AccuracyReport { algorithm: algorithm.to_string(), frames: results.len(), statuses, overall: error_stats(&ok), by_angle }
+    AccuracyReport {
+        algorithm: algorithm.to_string(),
+        frames: results.len(),
+        statuses,
+        overall: error_stats(&ok),
+        by_angle,
+    }
 }
 
 impl AccuracyReport {
@@ -145,7 +151,8 @@ pub fn write_report(dir: &Path, rep: &AccuracyReport, results: &[FrameEstimate],
     let name = |suffix: &str| dir.join(format!("{}_{suffix}", rep.algorithm));
     let write = |path: std::path::PathBuf, text: String| -> Result<()> {
         let mut f = crate::io::AtomicFile::create(&path.display().to_string())?;
-        std::io::Write::write_all(&mut f, text.as_bytes()).with_context(|| format!("{}: cannot write", path.display()))?;
+        std::io::Write::write_all(&mut f, text.as_bytes())
+            .with_context(|| format!("{}: cannot write", path.display()))?;
         f.commit()?;
         Ok(())
     };
@@ -169,7 +176,10 @@ pub fn write_report(dir: &Path, rep: &AccuracyReport, results: &[FrameEstimate],
     crate::io::write_csv(&name("by_angle.csv").display().to_string(), &header, rows)?;
     fov_map(&name("fov_error_map.png"), rep, results, truth)?;
     let series = |f: fn(&ErrorStats) -> f64| -> Vec<(f64, f64)> {
-        rep.by_angle.iter().filter_map(|b| b.stats.as_ref().map(|s| (0.5 * (b.zeta_lo_deg + b.zeta_hi_deg), f(s)))).collect()
+        rep.by_angle
+            .iter()
+            .filter_map(|b| b.stats.as_ref().map(|s| (0.5 * (b.zeta_lo_deg + b.zeta_hi_deg), f(s))))
+            .collect()
     };
     let lines = [
         ("mean", series(|s| s.mean_mrad)),
@@ -178,7 +188,14 @@ pub fn write_report(dir: &Path, rep: &AccuracyReport, results: &[FrameEstimate],
         ("max", series(|s| s.max_mrad)),
     ];
     let title = format!("{}: sun-vector error by off-boresight angle", rep.algorithm);
-    crate::plot::line_plot(name("error_vs_angle.png"), &title, "off-boresight angle zeta [deg]", "error [mrad]", &lines, true)
+    crate::plot::line_plot(
+        name("error_vs_angle.png"),
+        &title,
+        "off-boresight angle zeta [deg]",
+        "error [mrad]",
+        &lines,
+        true,
+    )
 }
 
 /// The field-of-view error map: every ok frame at `(zeta cos az, zeta sin az)` [deg], coloured

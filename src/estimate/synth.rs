@@ -95,7 +95,8 @@ mod tests {
 
     #[test]
     fn draws_have_the_model_variance() {
-        let noise = NoiseModel { e_per_adu: 15.0, read_noise_e: 30.0, bias_adu: 40.0, shot_noise: true, quantised: false };
+        let noise =
+            NoiseModel { e_per_adu: 15.0, read_noise_e: 30.0, bias_adu: 40.0, shot_noise: true, quantised: false };
         let mut rng = rand::rngs::StdRng::seed_from_u64(3);
         for mu in [60.0, 500.0, 2700.0] {
             let n = 20_000;

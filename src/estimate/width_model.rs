@@ -171,14 +171,19 @@ impl WidthModel {
             };
             WidthModelError::Parse { file: file.to_string(), message }
         })?;
-        m.validate(pixels).map_err(|(family, message)| WidthModelError::Invalid { file: file.into(), family, message })?;
+        m.validate(pixels).map_err(|(family, message)| WidthModelError::Invalid {
+            file: file.into(),
+            family,
+            message,
+        })?;
         Ok(m)
     }
 
     /// Read and validate a width-model file.
     pub fn load(path: &Path, pixels: u32) -> Result<WidthModel, WidthModelError> {
         let file = path.display().to_string();
-        let text = std::fs::read_to_string(path).map_err(|source| WidthModelError::Io { file: file.clone(), source })?;
+        let text =
+            std::fs::read_to_string(path).map_err(|source| WidthModelError::Io { file: file.clone(), source })?;
         WidthModel::parse(&text, &file, pixels)
     }
 

@@ -56,7 +56,13 @@ pub struct NlsqParams {
 
 impl NlsqParams {
     /// Fold the layout, width model, noise model and solver settings into the uniform block.
-    pub fn new(layout: &Layout, width: &WidthModel, noise: &NoiseModel, sat_level: f64, cfg: &NlsqConfig) -> NlsqParams {
+    pub fn new(
+        layout: &Layout,
+        width: &WidthModel,
+        noise: &NoiseModel,
+        sat_level: f64,
+        cfg: &NlsqConfig,
+    ) -> NlsqParams {
         let f = |v: f64| v as f32;
         NlsqParams {
             width_x: width.x.to_f32(),
@@ -64,7 +70,12 @@ impl NlsqParams {
             geom: [f(layout.spacing[0]), f(layout.spacing[1]), f(layout.delta[0]), f(layout.delta[1])],
             noise: [f(1.0 / noise.e_per_adu), f(noise.floor_variance()), f(noise.bias_adu), f(sat_level)],
             solver: [f(cfg.tol_px), f(cfg.tol_rel), f(cfg.max_shift_px), f(cfg.lambda0)],
-            counts: [layout.pixels as u32, layout.chip as u32, cfg.max_iter, if cfg.weighted { FLAG_WEIGHTED } else { 0 }],
+            counts: [
+                layout.pixels as u32,
+                layout.chip as u32,
+                cfg.max_iter,
+                if cfg.weighted { FLAG_WEIGHTED } else { 0 },
+            ],
         }
     }
 }
@@ -219,7 +230,12 @@ impl NlsqJob {
         gpu.scoped("nlsq buffers", || {
             let device = &gpu.device;
             let buffer = |label, size: usize, usage| {
-                device.create_buffer(&wgpu::BufferDescriptor { label: Some(label), size: size as u64, usage, mapped_at_creation: false })
+                device.create_buffer(&wgpu::BufferDescriptor {
+                    label: Some(label),
+                    size: size as u64,
+                    usage,
+                    mapped_at_creation: false,
+                })
             };
             use wgpu::BufferUsages as U;
             let px = params.counts[0] as usize;
@@ -245,16 +261,23 @@ impl NlsqJob {
     }
 
     /// Upload one chunk, fit it, and append its results to `out`.
-    fn dispatch(&self, gpu: &Gpu, setups: &[NlsqFrame], frames: &[f32], out: &mut Vec<NlsqOut>) -> Result<(), GpuError> {
+    fn dispatch(
+        &self,
+        gpu: &Gpu,
+        setups: &[NlsqFrame],
+        frames: &[f32],
+        out: &mut Vec<NlsqOut>,
+    ) -> Result<(), GpuError> {
         let n = setups.len();
         let bytes = (n * size_of::<NlsqOut>()) as u64;
         let submission = gpu.scoped("nlsq dispatch", || {
             gpu.queue.write_buffer(&self.setups, 0, bytemuck::cast_slice(setups));
             gpu.queue.write_buffer(&self.frames, 0, bytemuck::cast_slice(frames));
-            let mut encoder = gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("nlsq") });
+            let mut encoder =
+                gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("nlsq") });
             {
-                let mut pass =
-                    encoder.begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("nlsq"), timestamp_writes: None });
+                let mut pass = encoder
+                    .begin_compute_pass(&wgpu::ComputePassDescriptor { label: Some("nlsq"), timestamp_writes: None });
                 pass.set_pipeline(&self.pipeline);
                 pass.set_bind_group(0, &self.bind_group, &[]);
                 pass.dispatch_workgroups(n as u32, 1, 1);

@@ -1,0 +1,123 @@
+//! Throughput of the estimators (for `suncal bench`): frames per second and pixel-fits per
+//! second (frames × pixels an estimator reads), on noisy rendered frames of the default sensor
+//! (an 800-point field set tiled to the batch size), for 10^4, 10^5 and 10^6 frames up to `n`.
+//! NLSQ on the CPU twin and, when an adapter exists, on the GPU both end to end (detection,
+//! matching, fit, inverse) and kernel only (upload, fits, readback of prepared setups).
+
+use super::nlsq::Nlsq;
+use super::{estimate_frames, prepare, Algorithm, EstimateOptions, FrameContext};
+use crate::detect::Layout;
+use crate::gpu::nlsq::NlsqKernel;
+use crate::gpu::{Engine, Gpu};
+use crate::render::run::Renderer;
+use crate::render::RenderOptions;
+use crate::Sensor;
+use std::fmt::Write;
+use std::time::Instant;
+
+/// `n` frames: 800 noisy renders of the field tiled (rows repeat every 800).
+pub fn bench_frames(sensor: &Sensor, n: usize) -> Vec<f32> {
+    let suns: Vec<[f64; 3]> = crate::fieldpoints::annulus_points(800, 12, 70f64.to_radians())
+        .map(|p| p.iter().map(|q| q.s0).collect())
+        .unwrap_or_default();
+    let base = Renderer::new(sensor, RenderOptions::default(), 1).render_cpu(0, &suns).counts;
+    let base: Vec<f32> = base.iter().map(|&c| c as f32).collect();
+    let px = sensor.pixels as usize;
+    (0..n).flat_map(|i| base[(i % 800) * px..(i % 800 + 1) * px].iter().copied()).collect()
+}
+
+/// Pixels an estimator reads per frame (NLSQ: its fit windows, measured; centroid and
+/// linear-phase: their windows at sigma 1.15, four peaks).
+fn pixels_used(sensor: &Sensor, alg: Algorithm, frames: &[f32]) -> f64 {
+    let px = sensor.pixels as usize;
+    match alg {
+        Algorithm::Centroid => 4.0 * 7.0,
+        Algorithm::LinearPhase => 4.0 * 11.0,
+        Algorithm::Nlsq => {
+            let o = EstimateOptions::new(sensor, alg);
+            let layout = Layout::new(sensor);
+            let nlsq = Nlsq::new(layout, &o);
+            let (mut sum, mut n) = (0usize, 0usize);
+            for f in frames.chunks(px).take(800) {
+                if let Ok(prep) = prepare(f, &layout, &o, &mut Vec::new()) {
+                    let s = nlsq.setup(&FrameContext { frame: f, prep: &prep });
+                    sum += (0..4).map(|r| (s.hi[r] - s.lo[r]) as usize).sum::<usize>();
+                    n += 1;
+                }
+            }
+            sum as f64 / n.max(1) as f64
+        }
+    }
+}
+
+fn line(report: &mut String, what: &str, n: usize, secs: f64, pixels: f64) {
+    let fps = n as f64 / secs.max(1e-9);
+    let _ = writeln!(
+        report,
+        "  {what:<40} {n:>8} frames {:>9.3} s {fps:>12.0} frames/s {:>10.3e} pixel-fits/s",
+        secs,
+        fps * pixels
+    );
+}
+
+/// The throughput report for batches of 10^4, 10^5, 10^6 frames (those up to `n`); the GPU
+/// lines when `engine` is a GPU.
+pub fn bench_estimate(n: usize, engine: &Engine) -> String {
+    let sensor = Sensor::ss411();
+    let sizes: Vec<usize> = [10_000usize, 100_000, 1_000_000].into_iter().filter(|&s| s <= n.max(10_000)).collect();
+    let top = *sizes.last().unwrap_or(&10_000);
+    let frames = bench_frames(&sensor, top);
+    let px = sensor.pixels as usize;
+    let mut report = String::new();
+    let threads = rayon::current_num_threads();
+    let _ = writeln!(report, "suncal bench estimate: default sensor, noisy rendered frames, {threads} CPU threads");
+    for &size in &sizes {
+        let batch = &frames[..size * px];
+        for alg in Algorithm::ALL {
+            let o = EstimateOptions::new(&sensor, alg);
+            let pixels = pixels_used(&sensor, alg, batch);
+            let t = Instant::now();
+            let r = estimate_frames(&sensor, batch, &o, &Engine::Cpu);
+            let secs = t.elapsed().as_secs_f64();
+            std::hint::black_box(r.ok());
+            line(&mut report, &format!("{} (cpu)", alg.name()), size, secs, pixels);
+        }
+        if let Engine::Gpu(gpu) = engine {
+            gpu_lines(&mut report, &sensor, gpu, engine, batch, size);
+        }
+    }
+    report
+}
+
+/// NLSQ on the GPU: end to end, and the kernel alone on prepared setups.
+fn gpu_lines(report: &mut String, sensor: &Sensor, gpu: &Gpu, engine: &Engine, batch: &[f32], size: usize) {
+    let px = sensor.pixels as usize;
+    let o = EstimateOptions::new(sensor, Algorithm::Nlsq);
+    let pixels = pixels_used(sensor, Algorithm::Nlsq, batch);
+    let t = Instant::now();
+    let r = estimate_frames(sensor, batch, &o, engine);
+    let secs = t.elapsed().as_secs_f64();
+    match r {
+        Ok(_) => line(report, &format!("nlsq (gpu {}, end to end)", gpu.info.name), size, secs, pixels),
+        Err(e) => {
+            let _ = writeln!(report, "  nlsq (gpu): {e}");
+            return;
+        }
+    }
+    let layout = Layout::new(sensor);
+    let nlsq = Nlsq::new(layout, &o);
+    let (mut setups, mut packed) = (Vec::with_capacity(size), Vec::with_capacity(batch.len()));
+    for f in batch.chunks(px) {
+        if let Ok(prep) = prepare(f, &layout, &o, &mut Vec::new()) {
+            setups.push(nlsq.setup(&FrameContext { frame: f, prep: &prep }));
+            packed.extend_from_slice(f);
+        }
+    }
+    let Ok(kernel) = NlsqKernel::new(gpu) else { return };
+    let t = Instant::now();
+    let r = kernel.run(gpu, &nlsq.params, &setups, &packed, usize::MAX);
+    let secs = t.elapsed().as_secs_f64();
+    if r.is_ok() {
+        line(report, "nlsq (gpu kernel: upload, fit, readback)", setups.len(), secs, pixels);
+    }
+}
