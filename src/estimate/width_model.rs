@@ -32,8 +32,8 @@ use thiserror::Error;
 #[derive(Debug, Error)]
 pub enum WidthModelError {
     /// The file could not be read.
-    #[error("{file}: cannot read: {source}")]
-    Io { file: String, source: std::io::Error },
+    #[error("{file}: cannot read: {error}")]
+    Io { file: String, error: std::io::Error },
     /// TOML syntax error, unknown or missing key.
     #[error("{file}: {message}")]
     Parse { file: String, message: String },
@@ -183,7 +183,7 @@ impl WidthModel {
     pub fn load(path: &Path, pixels: u32) -> Result<WidthModel, WidthModelError> {
         let file = path.display().to_string();
         let text =
-            std::fs::read_to_string(path).map_err(|source| WidthModelError::Io { file: file.clone(), source })?;
+            std::fs::read_to_string(path).map_err(|source| WidthModelError::Io { file: file.clone(), error: source })?;
         WidthModel::parse(&text, &file, pixels)
     }
 
