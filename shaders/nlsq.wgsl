@@ -58,7 +58,7 @@ const TRUST_STEP: f32 = 1e-3;
 const NP: u32 = 6u;
 // Partial sums per invocation: 21 packed J^T W J, 6 J^T W r, cost, rss, pixel count.
 const NS: u32 = 30u;
-const WG: u32 = 64u;
+const WG: u32 = 32u;
 
 // What the workgroup does next.
 const PHASE_SYSTEM: u32 = 0u;
@@ -71,7 +71,7 @@ const PHASE_DONE: u32 = 3u;
 @group(0) @binding(2) var<storage, read> frames: array<f32>;
 @group(0) @binding(3) var<storage, read_write> out: array<NlsqOut>;
 
-var<workgroup> red: array<f32, 1920>; // WG * NS
+var<workgroup> red: array<f32, 960>; // WG * NS
 var<workgroup> theta: array<f32, 6>;
 var<workgroup> trial: array<f32, 6>;
 var<workgroup> sys: array<f32, 30>;
@@ -92,6 +92,16 @@ struct Family {
 struct Row {
     model: f32,
     j: array<f32, 6>,
+}
+
+// exp(-q) for q = e^2 / (2 sigma^2), 0 beyond CUTOFF (gauss in the twin).
+const CUTOFF: f32 = 32.0;
+
+fn gauss(q: f32) -> f32 {
+    if q > CUTOFF {
+        return 0.0;
+    }
+    return exp(-q);
 }
 
 fn is_finite(x: f32) -> bool {
@@ -137,8 +147,8 @@ fn model_row(s: NlsqFrame, fx: Family, fy: Family, th: array<f32, 6>, k: u32) ->
         let t = (f32(k) - s.pos[2u + i]) + gap;
         let e1 = t - fam.d;
         let e2 = e1 - params.geom[i];
-        let g1 = exp(-0.5 * e1 * e1 * fam.inv_s2);
-        let g2 = exp(-0.5 * e2 * e2 * fam.inv_s2);
+        let g1 = gauss(0.5 * e1 * e1 * fam.inv_s2);
+        let g2 = gauss(0.5 * e2 * e2 * fam.inv_s2);
         let dg1 = g1 * e1 * fam.inv_s2 * (1.0 + e1 * fam.rel_slope);
         let dg2 = g2 * e2 * fam.inv_s2 * (1.0 + e2 * fam.rel_slope);
         let t1 = s.tie[2u * i];
@@ -166,7 +176,7 @@ fn model_value(s: NlsqFrame, fx: Family, fy: Family, th: array<f32, 6>, k: u32) 
         }
         let e1 = (f32(k) - s.pos[2u + i]) + gap - fam.d;
         let e2 = e1 - params.geom[i];
-        m += th[s.tie[2u * i]] * exp(-0.5 * e1 * e1 * fam.inv_s2) + th[s.tie[2u * i + 1u]] * exp(-0.5 * e2 * e2 * fam.inv_s2);
+        m += th[s.tie[2u * i]] * gauss(0.5 * e1 * e1 * fam.inv_s2) + th[s.tie[2u * i + 1u]] * gauss(0.5 * e2 * e2 * fam.inv_s2);
     }
     return m;
 }
@@ -337,7 +347,7 @@ fn solve_step() -> bool {
     return true;
 }
 
-@compute @workgroup_size(64)
+@compute @workgroup_size(32)
 fn main(@builtin(workgroup_id) wid: vec3<u32>, @builtin(local_invocation_index) lid: u32) {
     let fi = wid.x;
     let s = setups[fi];

@@ -82,8 +82,14 @@ fn model_frames_are_recovered() {
             (Algorithm::Centroid, centroid.0, centroid.1),
         ] {
             let r = estimate_frames(&sensor, &frames, &opts(&sensor, alg, width, false), &Engine::Cpu).unwrap();
-            let (mut worst, mut ss, mut n, mut three) = (0.0f64, 0.0, 0usize, 0usize);
+            let (mut worst, mut ss, mut n, mut three, mut cut) = (0.0f64, 0.0, 0usize, 0usize, 0usize);
             for (e, t) in r.iter().zip(&truth) {
+                // The centroid leaves a pair to its other member when a peak is cut by the chip
+                // gap or an array end; with no usable member the frame says so.
+                if alg == Algorithm::Centroid && matches!(e.status, Status::InGap | Status::OffArray) {
+                    cut += 1;
+                    continue;
+                }
                 assert_eq!(e.status, Status::Ok, "{name} {}: {e:?}", alg.name());
                 three += (e.peaks == 3) as usize;
                 let m = e.m.unwrap();
@@ -94,9 +100,10 @@ fn model_frames_are_recovered() {
                     n += 1;
                 }
             }
+            assert!(cut * 20 < r.len(), "{name} {}: {cut} frames cut", alg.name());
             let rms = (ss / n as f64).sqrt();
             eprintln!(
-                "{name:<22} {:<12} {} frames ({three} with 3 peaks): rms {rms:.2e} px, max {worst:.2e} px",
+                "{name:<22} {:<12} {} frames ({three} with 3 peaks, {cut} in_gap/off_array): rms {rms:.2e} px, max {worst:.2e} px",
                 alg.name(),
                 r.len()
             );
@@ -263,10 +270,12 @@ fn every_status_is_reachable() {
     let in_gap =
         synth::expected_frame(&lg, &WidthModel::default(), [128.2 - sx, 128.2, 60.0, 60.0 + sy], [2500.0; 4], 70.0);
     let in_gap: Vec<f32> = in_gap.iter().map(|&v| v as f32).collect();
-    assert_eq!(one(&g, Algorithm::Nlsq, &in_gap).status, Status::InGap);
+    for (a, st) in Algorithm::ALL.iter().zip(statuses(&g, &in_gap)) {
+        assert_eq!(st, Status::InGap, "{}", a.name());
+    }
     // off_array: a peak centred just past pixel 0.
     let edge = model_frame(&s, [-0.8, -0.8 + sx, 150.0, 150.0 + sy], 2500.0);
-    assert_eq!(one(&s, Algorithm::Nlsq, &edge).status, Status::OffArray);
+    all(Status::OffArray, &edge, "peak past pixel 0");
     // out_of_fov: a sun at 75 deg (rendered with a wider field), estimated with the 70 deg sensor.
     let mut wide = s.clone();
     wide.field.fov_half_angle_deg = 85.0;

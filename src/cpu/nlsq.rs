@@ -1,6 +1,6 @@
 //! CPU twin of `shaders/nlsq.wgsl`: the NLSQ fit of eq 2.17–2.27, same bindings in the same
 //! order (params, setups, frames, out), same [`NlsqFrame`] / [`NlsqOut`] layouts, written in the
-//! shader's shape but in f64. Where the shader splits a loop over its 64 invocations and reduces,
+//! shader's shape but in f64. Where the shader splits a loop over its 32 invocations and reduces,
 //! the twin runs the loop serially; everything else is step for step the same.
 //!
 //! The model (eq 2.17–2.19, generalised to the split array and the width model): for pixel `k`
@@ -106,6 +106,19 @@ pub fn families(c: &Consts, f: &NlsqFrame, theta: &[f64; NP]) -> [Family; 2] {
     })
 }
 
+/// Beyond this many sigmas (squared, halved: `e^2 / (2 sigma^2)`) a Gaussian term is taken as 0:
+/// `exp(-32) = 1e-14` of the peak, and most pixels then evaluate one family only.
+pub const CUTOFF: f64 = 32.0;
+
+/// `exp(-q)` for `q = e^2 / (2 sigma^2)`, 0 beyond [`CUTOFF`].
+pub fn gauss(q: f64) -> f64 {
+    if q > CUTOFF {
+        0.0
+    } else {
+        (-q).exp()
+    }
+}
+
 /// Model value and Jacobian row at pixel `k` (eq 2.18, 2.19, 2.23–2.26).
 pub fn model_row(c: &Consts, f: &NlsqFrame, fam: &[Family; 2], theta: &[f64; NP], k: usize) -> (f64, [f64; NP]) {
     let mut row = [0.0; NP];
@@ -115,8 +128,8 @@ pub fn model_row(c: &Consts, f: &NlsqFrame, fam: &[Family; 2], theta: &[f64; NP]
         let t = (k as f64 - f.pos[2 + i] as f64) + gap;
         let e1 = t - fam[i].d;
         let e2 = e1 - c.spacing[i];
-        let g1 = (-0.5 * e1 * e1 * fam[i].inv_s2).exp();
-        let g2 = (-0.5 * e2 * e2 * fam[i].inv_s2).exp();
+        let g1 = gauss(0.5 * e1 * e1 * fam[i].inv_s2);
+        let g2 = gauss(0.5 * e2 * e2 * fam[i].inv_s2);
         let dg1 = g1 * e1 * fam[i].inv_s2 * (1.0 + e1 * fam[i].rel_slope);
         let dg2 = g2 * e2 * fam[i].inv_s2 * (1.0 + e2 * fam[i].rel_slope);
         let (t1, t2) = (f.tie[2 * i] as usize, f.tie[2 * i + 1] as usize);
@@ -136,8 +149,8 @@ pub fn model_value(c: &Consts, f: &NlsqFrame, fam: &[Family; 2], theta: &[f64; N
         let gap = if k >= c.chip { c.delta[i] } else { 0.0 };
         let e1 = (k as f64 - f.pos[2 + i] as f64) + gap - fam[i].d;
         let e2 = e1 - c.spacing[i];
-        model += theta[f.tie[2 * i] as usize] * (-0.5 * e1 * e1 * fam[i].inv_s2).exp()
-            + theta[f.tie[2 * i + 1] as usize] * (-0.5 * e2 * e2 * fam[i].inv_s2).exp();
+        model += theta[f.tie[2 * i] as usize] * gauss(0.5 * e1 * e1 * fam[i].inv_s2)
+            + theta[f.tie[2 * i + 1] as usize] * gauss(0.5 * e2 * e2 * fam[i].inv_s2);
     }
     model
 }

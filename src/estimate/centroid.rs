@@ -7,11 +7,13 @@
 //! peak of the other family, and is re-centred (at most twice) when the centroid moves to
 //! another pixel. Pixel positions are chip-1 coordinates, so a window that crosses the chip gap
 //! stays metric. A logical peak blended with one of the other family (merged into one maximum,
-//! the 3-peak case, or closer than `blend_px`) takes its pair partner's position plus or minus
-//! the spacing, as §2.3.3 does for linear-phase.
+//! the 3-peak case, or closer than `blend_px`), or cut by a non-negligible chip gap or an array
+//! end (part of its light falls between the chips or off the array), takes its pair partner's
+//! position plus or minus the spacing, as §2.3.3 does for linear-phase; a pair with neither member
+//! usable is `in_gap`, `off_array` or `diverged`.
 //!
 //! Known bias: the window truncates the peak's tails (sampled Gaussians of sigma 1.15 px in ±3 px
-//! windows: 0.009 px rms, 0.07 px at worst over the field), a neighbour's tail leaks in, and both
+//! windows: 0.0085 px rms, 0.073 px at worst over the field), a neighbour's tail leaks in, and both
 //! grow with the width (with Table 3.1's quartic, 4.7 px wide at the array ends, 0.02 px rms and
 //! 0.17 px at worst): the centroid does not model the peak shape.
 
@@ -84,7 +86,7 @@ impl Estimator for Centroid {
         let mut u = mt.u;
         let mut m = mt.m(&self.layout);
         for k in 0..4 {
-            if mt.is_blended(k) {
+            if ctx.prep.excluded[k] {
                 continue;
             }
             let f = Layout::family(k);
@@ -107,11 +109,12 @@ impl Estimator for Centroid {
                 return Err(Status::Diverged);
             }
         }
-        if let Some((i, j)) = mt.blended {
-            for k in [i, j] {
-                let s = self.layout.spacing[Layout::family(k)];
-                u[k] = if k % 2 == 0 { u[k + 1] - s } else { u[k - 1] + s };
+        for k in (0..4).filter(|&k| ctx.prep.excluded[k]) {
+            if ctx.prep.excluded[k ^ 1] {
+                return Err(ctx.prep.unusable());
             }
+            let s = self.layout.spacing[Layout::family(k)];
+            u[k] = if k % 2 == 0 { u[k + 1] - s } else { u[k - 1] + s };
         }
         Ok(Refined { u, iterations: 0, residual_rms: None })
     }

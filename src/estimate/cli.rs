@@ -73,7 +73,7 @@ pub struct Dataset {
     pub sensor: Sensor,
     /// Where the sensor came from (for messages).
     pub sensor_from: String,
-    /// Truth sun vector of every frame (row order), when truth.csv exists.
+    /// Truth sun vector of every frame (row order) in the sensor frame, when truth.csv exists.
     pub truth: Option<Vec<[f64; 3]>>,
 }
 
@@ -96,7 +96,7 @@ pub fn load_dataset(dir: &Path, sensor: Option<&Path>) -> Result<Dataset> {
     if npy.rows == 0 {
         bail!("{}: no frames", frames_file.display());
     }
-    let truth = read_truth(dir, npy.rows)?;
+    let truth = read_truth(dir, npy.rows, &sensor)?;
     Ok(Dataset { n_frames: npy.rows, dtype: npy.dtype, frames: npy.data, frames_file, sensor, sensor_from, truth })
 }
 
@@ -136,8 +136,11 @@ fn dataset_sensor(dir: &Path, file: Option<&Path>) -> Result<(Sensor, String)> {
     Ok((sensor, name))
 }
 
-/// `truth.csv`'s sun vectors in frame order: ids must be exactly `0..n` (the frame rows).
-fn read_truth(dir: &Path, n: usize) -> Result<Option<Vec<[f64; 3]>>> {
+/// `truth.csv`'s sun vectors in frame order and in the sensor frame: ids must be exactly `0..n`
+/// (the frame rows). A lab set (platform columns `a1_deg..`) already holds the sun the sensor
+/// sees; a sun-vector set holds truth-frame vectors, taken into the sensor frame through the
+/// sensor's `[boresight]` alignment (zero by default: the frames coincide).
+fn read_truth(dir: &Path, n: usize, sensor: &Sensor) -> Result<Option<Vec<[f64; 3]>>> {
     let path = dir.join("truth.csv");
     if !path.exists() {
         return Ok(None);
@@ -151,9 +154,10 @@ fn read_truth(dir: &Path, n: usize) -> Result<Option<Vec<[f64; 3]>>> {
     if ids.len() != n {
         bail!("{}: {} rows but frames.npy has {n} frames: the ids do not match the frames", t.file, ids.len());
     }
+    let lab = t.has_column("a1_deg");
     let mut out = vec![[0.0; 3]; n];
     for (&id, s) in ids.iter().zip(suns) {
-        out[id as usize] = s;
+        out[id as usize] = if lab { s } else { sensor.boresight.apply(s) };
     }
     Ok(Some(out))
 }

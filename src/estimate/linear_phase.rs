@@ -20,7 +20,8 @@
 //!
 //! Overlap (3-peak case), as §2.3.3 says: the merged physical peak belongs to both sub-images
 //! and is used by neither; each pair is located from its other, non-overlapping member alone.
-//! The same holds for two resolved peaks closer than `blend_px` (blended).
+//! The same holds for two resolved peaks closer than `blend_px` (blended). A peak cut by the chip
+//! gap or an array end needs nothing special: the reference is sampled at the same pixels.
 
 use super::{Estimator, FrameContext, Refined, Status, Workspace};
 use crate::detect::Layout;
@@ -175,7 +176,8 @@ impl LinearPhase {
         (0..2).map(|j| st.amp[g][j] * Self::shape(p, self.centre(st, g, j), st.sigma[g])).sum()
     }
 
-    /// Windows `lo..=hi` of the non-merged members of family `f`, `window_sigmas` sigmas wide.
+    /// Windows `lo..=hi` of the usable (not blended) members of family `f`, `window_sigmas`
+    /// sigmas wide.
     fn windows(&self, ctx: &FrameContext<'_>, f: usize, sigma: f64, out: &mut [Window; 2]) -> usize {
         let mt = &ctx.prep.matched;
         let m = mt.m(&self.layout);
@@ -183,7 +185,7 @@ impl LinearPhase {
         let half = (self.config.window_sigmas * sigma).ceil();
         let mut n = 0;
         for k in [2 * f, 2 * f + 1] {
-            if mt.is_blended(k) {
+            if ctx.prep.excluded[k] {
                 continue;
             }
             let c = m[k].round().clamp(0.0, last);
@@ -275,7 +277,7 @@ impl Estimator for LinearPhase {
         for f in 0..2 {
             nw[f] = self.windows(ctx, f, sigma[f], &mut wins[f]);
             if nw[f] == 0 {
-                return Err(Status::Diverged);
+                return Err(ctx.prep.unusable());
             }
         }
         // Start from the raw frame: amplitudes of both families with the other one absent.

@@ -191,6 +191,11 @@ pub struct EstimateOptions {
     /// An x and a y peak closer than `max(detect.blend_px, blend_sigmas × sigma)` are blended
     /// (sigma: the wider of the two peaks' widths); 0 leaves only `blend_px`.
     pub blend_sigmas: f64,
+    /// A peak within `3 sigma + 1 px` of the chip boundary is left to its pair partner when the
+    /// family's gap offset `|delta|` exceeds this [px], and one that close to an array end
+    /// always when finite: the centroid cannot see the light that falls into the gap or off the
+    /// array (NLSQ and linear-phase model it: infinite).
+    pub gap_tolerance_px: f64,
 }
 
 impl EstimateOptions {
@@ -199,9 +204,10 @@ impl EstimateOptions {
     /// family closer than that leaks in; NLSQ models its neighbour and only fails once the
     /// strips overlap (3 px).
     pub fn new(sensor: &Sensor, algorithm: Algorithm) -> EstimateOptions {
-        let (blend_px, blend_sigmas) = match algorithm {
-            Algorithm::Nlsq => (3.0, 0.0),
-            Algorithm::Centroid | Algorithm::LinearPhase => (5.0, 4.35),
+        let (blend_px, blend_sigmas, gap_tolerance_px) = match algorithm {
+            Algorithm::Nlsq => (3.0, 0.0, f64::INFINITY),
+            Algorithm::LinearPhase => (5.0, 4.35, f64::INFINITY),
+            Algorithm::Centroid => (5.0, 4.35, 0.25),
         };
         EstimateOptions {
             algorithm,
@@ -213,6 +219,7 @@ impl EstimateOptions {
             noise: NoiseModel::from_sensor(sensor),
             saturation_adu: ((1u64 << sensor.detector.adc_bits) - 1) as f64,
             blend_sigmas,
+            gap_tolerance_px,
         }
     }
 }
@@ -224,6 +231,18 @@ pub struct Prepared {
     pub matched: Match,
     /// A pixel within 2 px of a matched peak is at or above the saturation level.
     pub saturated: bool,
+    /// Logical peaks a window estimator must not use: blended, or cut by a chip gap or an
+    /// array end (`gap_tolerance_px`); their positions follow from their pair partners.
+    pub excluded: [bool; 4],
+    /// Why a peak was cut (`in_gap` or `off_array`), if it was.
+    pub cut: [Option<Status>; 4],
+}
+
+impl Prepared {
+    /// The status of a family left without a usable member.
+    pub fn unusable(&self) -> Status {
+        self.cut.iter().flatten().next().copied().unwrap_or(Status::Diverged)
+    }
 }
 
 /// What an estimator sees of one frame.
@@ -308,11 +327,27 @@ pub fn prepare(
         };
         matched.blended = (0..2).flat_map(|i| (2..4).map(move |j| (i, j))).find(|&(i, j)| near(i, j));
     }
-    let saturated = matched.m(layout).iter().any(|&m| {
+    let m = matched.m(layout);
+    let saturated = m.iter().any(|&m| {
         let c = m.round() as isize;
         (c - 2..=c + 2).any(|k| k >= 0 && (k as usize) < frame.len() && frame[k as usize] as f64 >= opts.saturation_adu)
     });
-    Ok(Prepared { det, matched, saturated })
+    let cut: [Option<Status>; 4] = std::array::from_fn(|k| {
+        let f = Layout::family(k);
+        let reach = 3.0 * opts.width.family(f).sigma(matched.u[2 * f]) + 1.0;
+        let end = layout.pixels as f64 - 0.5;
+        if !opts.gap_tolerance_px.is_finite() {
+            None
+        } else if layout.delta[f].abs() > opts.gap_tolerance_px && (m[k] - layout.edge()).abs() < reach {
+            Some(Status::InGap)
+        } else if m[k] - reach < -0.5 || m[k] + reach > end {
+            Some(Status::OffArray)
+        } else {
+            None
+        }
+    });
+    let excluded = std::array::from_fn(|k| matched.is_blended(k) || cut[k].is_some());
+    Ok(Prepared { det, matched, saturated, excluded, cut })
 }
 
 /// Refined chip-1 coordinates → pixel coordinates → sun vector, with the frame's status.

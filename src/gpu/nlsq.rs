@@ -17,8 +17,10 @@ use bytemuck::{Pod, Zeroable};
 /// WGSL source of the NLSQ kernel.
 pub const NLSQ_WGSL: &str = include_str!("../../shaders/nlsq.wgsl");
 
-/// Invocations per workgroup (one workgroup per frame), `@workgroup_size` in the shader.
-pub const WORKGROUP_SIZE: u32 = 64;
+/// Invocations per workgroup (one workgroup per frame), `@workgroup_size` in the shader: one
+/// NVIDIA warp; a frame's windows hold ~40 pixels, so wider groups only add idle lanes and
+/// barrier cost (64 was half as fast on lavapipe).
+pub const WORKGROUP_SIZE: u32 = 32;
 
 /// Fit status codes; keep in sync with shaders/nlsq.wgsl.
 /// The step fell below the tolerances.
