@@ -171,6 +171,8 @@ pub enum BenchTarget {
     Forward,
     /// Renderer: frames per second, and cost as the sample counts grow.
     Render,
+    /// Estimators: frames per second of centroid, NLSQ (CPU twin and GPU) and linear phase.
+    Estimate,
 }
 
 /// The sensor from a file, or the embedded default.
@@ -204,6 +206,9 @@ pub fn run(cli: Cli) -> Result<()> {
             let report = match what {
                 BenchTarget::Forward => crate::bench::bench_forward(n),
                 BenchTarget::Render => crate::bench::bench_render(n),
+                BenchTarget::Estimate => {
+                    crate::estimate::bench::bench_estimate(n, &crate::render::cli::resolve_engine(Backend::Auto)?)
+                }
             };
             println!("{report}");
             Ok(())

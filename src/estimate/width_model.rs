@@ -182,8 +182,8 @@ impl WidthModel {
     /// Read and validate a width-model file.
     pub fn load(path: &Path, pixels: u32) -> Result<WidthModel, WidthModelError> {
         let file = path.display().to_string();
-        let text =
-            std::fs::read_to_string(path).map_err(|source| WidthModelError::Io { file: file.clone(), error: source })?;
+        let text = std::fs::read_to_string(path)
+            .map_err(|source| WidthModelError::Io { file: file.clone(), error: source })?;
         WidthModel::parse(&text, &file, pixels)
     }
 
