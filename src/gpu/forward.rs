@@ -227,19 +227,6 @@ pub struct ForwardKernel {
     layout: wgpu::BindGroupLayout,
 }
 
-fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
-    wgpu::BindGroupLayoutEntry {
-        binding,
-        visibility: wgpu::ShaderStages::COMPUTE,
-        ty: wgpu::BindingType::Buffer {
-            ty: wgpu::BufferBindingType::Storage { read_only },
-            has_dynamic_offset: false,
-            min_binding_size: None,
-        },
-        count: None,
-    }
-}
-
 impl ForwardKernel {
     /// Compile `shaders/forward.wgsl` on `gpu` (use [`Gpu::forward_kernel`] for a cached one).
     pub fn new(gpu: &Gpu) -> Result<ForwardKernel, GpuError> {
@@ -249,19 +236,10 @@ impl ForwardKernel {
                 label: Some("forward.wgsl"),
                 source: wgpu::ShaderSource::Wgsl(FORWARD_WGSL.into()),
             });
-            let params = wgpu::BindGroupLayoutEntry {
-                binding: 0,
-                visibility: wgpu::ShaderStages::COMPUTE,
-                ty: wgpu::BindingType::Buffer {
-                    ty: wgpu::BufferBindingType::Uniform,
-                    has_dynamic_offset: false,
-                    min_binding_size: wgpu::BufferSize::new(size_of::<ForwardParams>() as u64),
-                },
-                count: None,
-            };
+            let params = super::uniform_entry(0, size_of::<ForwardParams>());
             let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
                 label: Some("forward"),
-                entries: &[params, storage_entry(1, true), storage_entry(2, false)],
+                entries: &[params, super::storage_entry(1, true), super::storage_entry(2, false)],
             });
             let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
                 label: Some("forward"),
@@ -428,16 +406,7 @@ impl ForwardJob {
         }
         let bytes = (self.len * size_of::<ForwardOut>()) as u64;
         let slice = self.readback.slice(..bytes);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        gpu.device.poll(wgpu::PollType::wait_indefinitely())?;
-        match rx.recv() {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => return Err(GpuError::Map(e.to_string())),
-            Err(_) => return Err(GpuError::Map("map callback never ran".into())),
-        }
+        super::map_read(gpu, &slice)?;
         {
             let view = slice.get_mapped_range().map_err(|e| GpuError::Map(e.to_string()))?;
             match bytemuck::try_cast_slice::<u8, ForwardOut>(&view[..]) {

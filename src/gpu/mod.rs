@@ -259,3 +259,40 @@ impl Backend {
         Ok(engine)
     }
 }
+
+/// Bind-group layout entry of a compute-stage storage buffer.
+pub fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
+    buffer_entry(binding, wgpu::BufferBindingType::Storage { read_only }, None)
+}
+
+/// Bind-group layout entry of a compute-stage uniform block of `size` bytes.
+pub fn uniform_entry(binding: u32, size: usize) -> wgpu::BindGroupLayoutEntry {
+    buffer_entry(binding, wgpu::BufferBindingType::Uniform, wgpu::BufferSize::new(size as u64))
+}
+
+fn buffer_entry(
+    binding: u32,
+    ty: wgpu::BufferBindingType,
+    min: Option<wgpu::BufferSize>,
+) -> wgpu::BindGroupLayoutEntry {
+    wgpu::BindGroupLayoutEntry {
+        binding,
+        visibility: wgpu::ShaderStages::COMPUTE,
+        ty: wgpu::BindingType::Buffer { ty, has_dynamic_offset: false, min_binding_size: min },
+        count: None,
+    }
+}
+
+/// Map a readback slice for reading and block until it is mapped.
+pub fn map_read(gpu: &Gpu, slice: &wgpu::BufferSlice<'_>) -> Result<(), GpuError> {
+    let (tx, rx) = std::sync::mpsc::channel();
+    slice.map_async(wgpu::MapMode::Read, move |r| {
+        let _ = tx.send(r);
+    });
+    gpu.device.poll(wgpu::PollType::wait_indefinitely())?;
+    match rx.recv() {
+        Ok(Ok(())) => Ok(()),
+        Ok(Err(e)) => Err(GpuError::Map(e.to_string())),
+        Err(_) => Err(GpuError::Map("map callback never ran".into())),
+    }
+}

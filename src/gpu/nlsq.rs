@@ -289,16 +289,7 @@ impl NlsqJob {
         })?;
         gpu.device.poll(wgpu::PollType::Wait { submission_index: Some(submission), timeout: None })?;
         let slice = self.readback.slice(..bytes);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        gpu.device.poll(wgpu::PollType::wait_indefinitely())?;
-        match rx.recv() {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => return Err(GpuError::Map(e.to_string())),
-            Err(_) => return Err(GpuError::Map("map callback never ran".into())),
-        }
+        super::map_read(gpu, &slice)?;
         {
             let view = slice.get_mapped_range().map_err(|e| GpuError::Map(e.to_string()))?;
             out.extend(view.chunks_exact(size_of::<NlsqOut>()).map(bytemuck::pod_read_unaligned::<NlsqOut>));

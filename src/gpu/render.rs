@@ -65,32 +65,6 @@ pub fn grid(n: u32, max: u32) -> (u32, u32) {
     (x, n.div_ceil(x))
 }
 
-fn uniform_entry(binding: u32, size: usize) -> wgpu::BindGroupLayoutEntry {
-    wgpu::BindGroupLayoutEntry {
-        binding,
-        visibility: wgpu::ShaderStages::COMPUTE,
-        ty: wgpu::BindingType::Buffer {
-            ty: wgpu::BufferBindingType::Uniform,
-            has_dynamic_offset: false,
-            min_binding_size: wgpu::BufferSize::new(size as u64),
-        },
-        count: None,
-    }
-}
-
-fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
-    wgpu::BindGroupLayoutEntry {
-        binding,
-        visibility: wgpu::ShaderStages::COMPUTE,
-        ty: wgpu::BindingType::Buffer {
-            ty: wgpu::BufferBindingType::Storage { read_only },
-            has_dynamic_offset: false,
-            min_binding_size: None,
-        },
-        count: None,
-    }
-}
-
 fn entry(binding: u32, b: &wgpu::Buffer) -> wgpu::BindGroupEntry<'_> {
     wgpu::BindGroupEntry { binding, resource: b.as_entire_binding() }
 }
@@ -149,10 +123,10 @@ impl RenderKernel {
                 "render.wgsl",
                 render_wgsl,
                 &[
-                    uniform_entry(0, size_of::<OpticsParams>()),
-                    storage_entry(1, true),
-                    storage_entry(2, true),
-                    storage_entry(3, false),
+                    super::uniform_entry(0, size_of::<OpticsParams>()),
+                    super::storage_entry(1, true),
+                    super::storage_entry(2, true),
+                    super::storage_entry(3, false),
                 ],
             );
             let (detector, detector_layout) = pipeline(
@@ -160,11 +134,11 @@ impl RenderKernel {
                 "detector.wgsl",
                 detector_wgsl,
                 &[
-                    uniform_entry(0, size_of::<DetectorParams>()),
-                    storage_entry(1, true),
-                    storage_entry(2, true),
-                    storage_entry(3, false),
-                    storage_entry(4, false),
+                    super::uniform_entry(0, size_of::<DetectorParams>()),
+                    super::storage_entry(1, true),
+                    super::storage_entry(2, true),
+                    super::storage_entry(3, false),
+                    super::storage_entry(4, false),
                 ],
             );
             RenderKernel { optics, optics_layout, detector, detector_layout, spare: Mutex::new(None) }
@@ -421,16 +395,7 @@ impl RenderJob {
         }
         let bytes = self.len * self.pixels as usize * 4;
         let slice = self.readback.slice(..2 * bytes as u64);
-        let (tx, rx) = std::sync::mpsc::channel();
-        slice.map_async(wgpu::MapMode::Read, move |r| {
-            let _ = tx.send(r);
-        });
-        gpu.device.poll(wgpu::PollType::wait_indefinitely())?;
-        match rx.recv() {
-            Ok(Ok(())) => {}
-            Ok(Err(e)) => return Err(GpuError::Map(e.to_string())),
-            Err(_) => return Err(GpuError::Map("map callback never ran".into())),
-        }
+        super::map_read(gpu, &slice)?;
         {
             let view = slice.get_mapped_range().map_err(|e| GpuError::Map(e.to_string()))?;
             let (counts, ideal) = view.split_at(bytes);
