@@ -169,7 +169,7 @@ fn image_domain_recovers_geometry_from_noisy_frames() {
     start.rho_x += 5e-5;
     start.h -= 4e-5;
     start.gap_long = 0.0;
-    let r = calibrate_image(&CalState::new(start), &specs, &obs, &check, &suncal::gpu::Engine::Cpu, false).unwrap();
+    let r = calibrate_image(&CalState::new(start), &specs, &obs, &check, &suncal::engine::Engine::Cpu, false).unwrap();
     let s = &r.state.sensor;
     // Shot and read noise leave a scatter of the order of the reported standard errors.
     for (k, (got, want)) in

@@ -189,21 +189,20 @@ fn render_calibrate_width_fit_end_to_end() {
             "--out",
             &d("cal.toml"),
             "--report",
-            &d("report.json"),
-            "--plots",
-            &d("plots"),
+            &d("report"),
         ],
         None,
     );
     assert!(c.status.success(), "{}", String::from_utf8_lossy(&c.stderr));
-    let rep: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("report.json")).unwrap()).unwrap();
+    let rep: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d("report/report.json")).unwrap()).unwrap();
     let (before, after) =
         (rep["mean_error_rad_before"].as_f64().unwrap(), rep["mean_error_rad_after"].as_f64().unwrap());
     assert!(after < 0.1 * before, "{before} -> {after}");
     let h = &rep["parameters"]["h"];
     assert!((h["value"].as_f64().unwrap() - 4.05e-3).abs() < 5e-6, "{h}");
     assert!(h["std_error"].as_f64().unwrap() > 0.0);
-    assert!(dir.path().join("plots/fov_error_after.png").exists());
+    assert!(dir.path().join("report/fov_error_after.png").exists());
     // The calibrated file is a sensor file every command accepts.
     let f =
         suncal(&["forward", "--sensor", &d("cal.toml"), "--sun", "-", "--out", "-"], Some("id,s0x,s0y,s0z\n0,0,0,1\n"));

@@ -3,7 +3,11 @@
 use nalgebra::Rotation3;
 use rand::rngs::StdRng;
 use rand::{Rng, SeedableRng};
-use suncal::ekf::cli::{run, EkfArgs};
+use suncal::cli::ekf::{run as run_cli, EkfArgs};
+
+fn run(a: &EkfArgs) -> anyhow::Result<()> {
+    run_cli(a, true)
+}
 use suncal::ekf::dynamics::{
     derivative, exact_axisymmetric, propagate, rates, state, steps_for, sun, RigidBody, State, Vec3,
 };

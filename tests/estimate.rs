@@ -4,16 +4,17 @@
 
 use rand::SeedableRng;
 use std::path::Path;
+use suncal::cli::estimate::{run as run_cli, EstimateArgs, COLUMNS};
+use suncal::dataset::npy::{Dtype, NpyWriter};
+use suncal::dataset::Dataset;
 use suncal::detect::Layout;
-use suncal::estimate::cli::{load_dataset, run, EstimateArgs, COLUMNS};
+use suncal::engine::{Backend, Engine};
 use suncal::estimate::crlb::{self, configs, model_matched_study, rendered_study};
 use suncal::estimate::report::accuracy;
 use suncal::estimate::synth::{self, SynthSpec};
 use suncal::estimate::width_model::{Quartic, WidthModel};
 use suncal::estimate::{estimate_frames, Algorithm, EstimateOptions, FrameEstimate, NoiseModel, Status};
 use suncal::fieldpoints::annulus_points;
-use suncal::gpu::{Backend, Engine};
-use suncal::render::dataset::{Dtype, NpyWriter};
 use suncal::render::run::Renderer;
 use suncal::render::RenderOptions;
 use suncal::sensor::geometry::sun_from_angles;
@@ -323,6 +324,11 @@ fn dataset(dir: &Path, n: usize) {
     std::fs::write(dir.join("manifest.json"), serde_json::json!({ "sensor": s }).to_string()).unwrap();
 }
 
+/// The command as a test drives it: outputs are replaced between runs.
+fn run(a: &EstimateArgs) -> anyhow::Result<()> {
+    run_cli(a, true)
+}
+
 fn args(dir: &Path, out: &Path) -> EstimateArgs {
     EstimateArgs {
         dataset: dir.to_path_buf(),
@@ -386,7 +392,7 @@ fn float_frames_without_manifest_or_truth() {
     let mut w = NpyWriter::create(&dir.join("frames_ideal.npy"), Dtype::F32, 40, 256).unwrap();
     w.write_f32(&ideal).unwrap();
     w.finish().unwrap();
-    let ds = load_dataset(dir, None).unwrap();
+    let ds = Dataset::load(dir, None).unwrap();
     assert_eq!((ds.n_frames, ds.dtype, ds.truth.is_none()), (40, Dtype::F32, true));
     let out = dir.join("o.csv");
     run(&args(dir, &out)).unwrap();
@@ -507,5 +513,5 @@ fn bench_throughput() {
         Ok("1") => suncal::gpu::Gpu::new().map(Engine::Gpu).unwrap_or(Engine::Cpu),
         _ => Engine::Cpu,
     };
-    eprintln!("{}", suncal::estimate::bench::bench_estimate(n, &engine));
+    eprintln!("{}", suncal::bench::estimate::bench_estimate(n, &engine));
 }

@@ -4,9 +4,9 @@
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use suncal::cpu::forward::forward as twin;
-use suncal::gpu::forward::{pack_sun, ForwardOut};
 use suncal::gpu::{gpu_or_skip, Gpu};
 use suncal::sensor::geometry::sun_from_angles;
+use suncal::stages::forward::{pack_sun, ForwardOut};
 use suncal::Sensor;
 
 /// Largest allowed |m_gpu - m_cpu| on an ok peak [px].

@@ -4,15 +4,17 @@
 use rand::SeedableRng;
 use suncal::cpu::nlsq::nlsq_main;
 use suncal::detect::Layout;
+use suncal::engine::Engine;
 use suncal::estimate::nlsq::Nlsq;
 use suncal::estimate::synth::{self, SynthSpec};
 use suncal::estimate::width_model::{Quartic, WidthModel};
 use suncal::estimate::{estimate_frames, prepare, Algorithm, EstimateOptions, FrameContext, NoiseModel, Status};
 use suncal::fieldpoints::annulus_points;
-use suncal::gpu::nlsq::{NlsqFrame, NlsqKernel, NlsqOut, NLSQ_CONVERGED};
-use suncal::gpu::{gpu_or_skip, Engine, Gpu};
+use suncal::gpu::nlsq::NlsqKernel;
+use suncal::gpu::{gpu_or_skip, Gpu};
 use suncal::render::run::Renderer;
 use suncal::render::RenderOptions;
+use suncal::stages::nlsq::{NlsqFrame, NlsqOut, NLSQ_CONVERGED};
 use suncal::Sensor;
 
 /// Largest allowed |position_gpu - position_cpu| of a converged fit [px].

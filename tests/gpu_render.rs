@@ -3,7 +3,7 @@
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use suncal::gpu::render::{render, RenderJob};
+use suncal::gpu::render::RenderJob;
 use suncal::gpu::{gpu_or_skip, Gpu};
 use suncal::render::run::{Frames, Renderer};
 use suncal::render::{pack_suns, RenderOptions};
@@ -65,6 +65,10 @@ fn sensors() -> [(&'static str, Sensor); 2] {
 fn max_ideal_diff(a: &Frames, b: &Frames, fs: f64) -> f64 {
     assert_eq!(a.ideal.len(), b.ideal.len());
     a.ideal.iter().zip(&b.ideal).map(|(&x, &y)| (x as f64 - y as f64).abs() / fs).fold(0.0, f64::max)
+}
+
+fn render(gpu: &Gpu, r: &Renderer, first_id: u32, suns: &[[f64; 3]]) -> Result<Frames, suncal::gpu::GpuError> {
+    gpu.render_kernel()?.run(gpu, &r.setup(), first_id, &pack_suns(suns))
 }
 
 fn gpu_frames(gpu: &Gpu, r: &Renderer, first_id: u32, suns: &[[f64; 3]]) -> Frames {
@@ -163,14 +167,14 @@ fn gpu_frames_do_not_depend_on_batching() {
     let kernel = gpu.render_kernel().unwrap();
     let packed = pack_suns(&suns);
     for chunk in [1, 7, 50] {
-        let c = kernel.run_chunked(&gpu, &r, first, &packed, chunk).unwrap();
+        let c = kernel.run_chunked(&gpu, &r.setup(), first, &packed, chunk).unwrap();
         assert_eq!(c, whole, "chunks of {chunk}");
     }
 
     // A 2-D workgroup grid (width 7: 15 rows, the last one partly past the batch).
-    let mut job = RenderJob::new(&gpu, &kernel, &r, suns.len()).unwrap();
+    let mut job = RenderJob::new(&gpu, &kernel, &r.setup(), suns.len()).unwrap();
     job.limit_grid_width(7);
-    job.set_renderer(&gpu, &r).unwrap();
+    job.set_renderer(&gpu, &r.setup()).unwrap();
     job.upload(&gpu, first, &packed).unwrap();
     job.dispatch(&gpu, true).unwrap();
     let mut out = Frames { counts: vec![], ideal: vec![] };
@@ -178,7 +182,7 @@ fn gpu_frames_do_not_depend_on_batching() {
     assert_eq!(out, whole, "2-D grid");
 
     // The same frames through the engine dispatch the dataset writer uses.
-    let engine = suncal::gpu::Engine::Gpu(gpu);
+    let engine = suncal::engine::Engine::Gpu(gpu);
     assert_eq!(r.render(&engine, first, &suns).unwrap(), whole);
 }
 
@@ -192,7 +196,7 @@ fn finer_disc_sampling_matches_too() {
     // x3: 576 samples in workgroup memory; x4: 1024, beyond it, read from storage.
     for scale in [3, 4] {
         let r = Renderer::new(&sensor, RenderOptions { noise: false, optics_only: false, sample_scale: scale }, 1);
-        assert_eq!(r.disc.len() > suncal::render::MAX_DISC_SAMPLES as usize, scale == 4);
+        assert_eq!(r.disc.len() > suncal::stages::render::MAX_DISC_SAMPLES as usize, scale == 4);
         let worst = max_ideal_diff(&gpu_frames(&gpu, &r, 0, suns), &r.render_cpu(0, suns), full_scale(&sensor));
         eprintln!("sample_scale {scale} ({} disc samples): max |d ideal| = {worst:.3e} FS", r.disc.len());
         assert!(worst <= TOL_FS, "{worst:e}");

@@ -10,7 +10,7 @@
 use super::params::{CalState, ParamSpec};
 use super::solve::{statistics, CalibrationResult};
 use super::{error_stats, Observation, Truth};
-use crate::gpu::Engine;
+use crate::engine::Engine;
 use crate::render::run::Renderer;
 use crate::render::RenderOptions;
 use argmin::core::{Error, Executor, Jacobian, Operator, State};

@@ -4,7 +4,6 @@
 //! fminsearch, or Gauss–Newton on the angular-error components); standard errors and correlations
 //! come from the Jacobian at the optimum. See docs/calibrate.md.
 
-pub mod cli;
 pub mod image;
 pub mod params;
 pub mod solve;
@@ -12,15 +11,9 @@ pub mod solve;
 pub use params::{CalState, ParamSpec, PARAMS};
 pub use solve::{calibrate, CalibrationResult, Cost, SolverKind};
 
-use crate::mounting::PlatformCommand;
-use crate::sensor::geometry::angle_between;
-
-/// What a frame's truth is: a sun vector in the truth frame, or a lab platform command.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Truth {
-    Sun([f64; 3]),
-    Platform(PlatformCommand),
-}
+pub use crate::dataset::Truth;
+use crate::engine::Engine;
+use crate::sensor::geometry::{angle_between, tangent_basis};
 
 /// One calibration observation: measured peak positions and the truth they belong to.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -38,10 +31,7 @@ pub const NO_SOLUTION_PENALTY: f64 = 0.1;
 impl CalState {
     /// The sun vector the sensor should see for `truth` under this state's mounting.
     pub fn true_sun(&self, truth: &Truth) -> [f64; 3] {
-        match truth {
-            Truth::Sun(s) => self.boresight.apply(*s),
-            Truth::Platform(c) => self.sensor.mounting.sun_vector(*c),
-        }
+        truth.seen_through(&self.boresight, &self.sensor.mounting)
     }
 
     /// Angular error of one observation (eq 2.40 as `atan2(|a×b|, a·b)`), `None` without solution.
@@ -73,15 +63,6 @@ impl CalState {
         let (e1, e2) = tangent_basis(anchor);
         [k * dot(c, e1), k * dot(c, e2)]
     }
-}
-
-/// Two unit vectors perpendicular to unit `t` and to each other.
-pub fn tangent_basis(t: [f64; 3]) -> ([f64; 3], [f64; 3]) {
-    let a = if t[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
-    let e1 = cross(t, a);
-    let n = norm(e1);
-    let e1 = e1.map(|c| c / n);
-    (e1, cross(t, e1))
 }
 
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
@@ -140,4 +121,28 @@ mod tests {
             assert!((r[0].hypot(r[1]) - a).abs() < 1e-15 + 1e-12 * a, "{r:?} {a}");
         }
     }
+}
+
+/// Peak positions of every frame under `sensor` (frames whose estimate failed are left out).
+pub fn observations(
+    ds: &crate::dataset::Dataset,
+    truths: &[Truth],
+    sensor: &crate::sensor::Sensor,
+    algorithm: crate::estimate::Algorithm,
+    width: &crate::estimate::width_model::WidthModel,
+    engine: &Engine,
+) -> Result<(Vec<Observation>, Vec<crate::estimate::FrameEstimate>), crate::gpu::GpuError> {
+    let mut opts = crate::estimate::EstimateOptions::new(sensor, algorithm);
+    opts.width = *width;
+    let est = crate::estimate::estimate_frames(sensor, &ds.frames, &opts, engine)?;
+    let obs = est
+        .iter()
+        .zip(truths)
+        .enumerate()
+        .filter_map(|(i, (e, t))| match (e.status, e.m) {
+            (crate::estimate::Status::Ok, Some(m)) => Some(Observation { id: i as u64, m, truth: *t }),
+            _ => None,
+        })
+        .collect();
+    Ok((obs, est))
 }

@@ -115,7 +115,8 @@ pub fn fd_jacobian(f: &ResidualFn, x: &DVector<f64>) -> DMatrix<f64> {
     DMatrix::from_columns(&cols)
 }
 
-/// Progress on stderr: iteration, cost, best cost.
+/// Progress through the `log` facade (the command line shows it on stderr): iteration, cost,
+/// best cost.
 pub(crate) struct Progress;
 
 impl<I: State> Observe<I> for Progress
@@ -123,7 +124,7 @@ where
     I::Float: std::fmt::LowerExp,
 {
     fn observe_iter(&mut self, state: &I, _kv: &KV) -> Result<(), Error> {
-        eprintln!(
+        log::info!(
             "calibrate: iter {:>5}  cost {:.6e}  best {:.6e}",
             state.get_iter(),
             state.get_cost(),
@@ -134,7 +135,7 @@ where
 }
 
 /// Fit `specs` of `start` to the observations with `solver`, minimising `cost` (Nelder–Mead) or
-/// the sum of squares (Gauss–Newton). `progress` prints every few iterations on stderr.
+/// the sum of squares (Gauss–Newton). `progress` logs every few iterations (`log::info!`).
 pub fn calibrate(
     start: &CalState,
     specs: &[ParamSpec],

@@ -7,7 +7,7 @@
 //! Draws are Philox4x32-10 keyed by (seed; frame id, pixel, draw): independent of batching.
 
 use crate::philox::{box_muller, philox4x32, uniform};
-use crate::render::{DetectorParams, FLAG_READ, FLAG_SHOT};
+use crate::stages::detector::{DetectorParams, FLAG_READ, FLAG_SHOT};
 use rayon::prelude::*;
 
 /// Below this mean the Poisson draw is exact inversion (`e^-lambda` stays a normal f32, and the

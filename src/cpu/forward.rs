@@ -1,11 +1,11 @@
 //! CPU twin of `shaders/forward.wgsl`: same bindings in the same order (params, suns, out) and
 //! the same [`ForwardOut`] layout, computed with the f64 [`Sensor::forward`] over rayon.
 //!
-//! Binding 0 is the [`Sensor`] itself: the shader's [`ForwardParams`](crate::gpu::forward::ForwardParams)
+//! Binding 0 is the [`Sensor`] itself: the shader's [`ForwardParams`](crate::stages::forward::ForwardParams)
 //! are its f32 digest, and the twin uses the full-precision original.
 
-use crate::gpu::forward::ForwardOut;
 use crate::sensor::Sensor;
+use crate::stages::forward::ForwardOut;
 use rayon::prelude::*;
 
 /// Forward model of each packed sun vector `[x, y, z, _]` into `out` (the shorter of the two
@@ -20,8 +20,8 @@ pub fn forward(params: &Sensor, suns: &[[f32; 4]], out: &mut [ForwardOut]) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::gpu::forward::{pack_sun, STATUS_OK};
     use crate::sensor::geometry::sun_from_angles;
+    use crate::stages::forward::{pack_sun, STATUS_OK};
 
     fn sensors() -> Vec<Sensor> {
         let mut perturbed = Sensor::ss411();

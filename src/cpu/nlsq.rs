@@ -20,7 +20,7 @@
 //! [`ACCEPT_REL`] of the cost, or without the test when it is below f32's resolution
 //! ([`TRUST_STEP`]); converged when the proposed step is below the tolerances.
 
-use crate::gpu::nlsq::{
+use crate::stages::nlsq::{
     NlsqFrame, NlsqOut, NlsqParams, FLAG_WEIGHTED, NLSQ_CONVERGED, NLSQ_MAX_ITER, NLSQ_MOVED, NLSQ_NOT_FINITE,
     NLSQ_NO_PIXELS,
 };

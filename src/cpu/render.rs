@@ -7,7 +7,7 @@
 //! (inclusion–exclusion, the mask's openings are a union). The disc is summed over stratified
 //! samples, each weighted by its cosine of incidence and Fresnel transmission.
 
-use crate::render::{DiscSample, OpticsParams};
+use crate::stages::render::{DiscSample, Frames, OpticsParams, RenderSetup};
 use rayon::prelude::*;
 
 /// A direction's contribution: glass slopes `(s_x/s_z, s_y/s_z)` and relative irradiance.
@@ -204,6 +204,18 @@ pub fn render_main(p: &OpticsParams, disc: &[DiscSample], suns: &[[f32; 4]], out
         }
         None => frame.fill(0.0),
     });
+}
+
+/// Both render stages on the CPU twins: the optics over a batch, then the detector; the twin of
+/// GPU host's `RenderKernel::run`.
+pub fn render_frames(setup: &RenderSetup, first_id: u32, suns: &[[f32; 4]]) -> Frames {
+    let (o, d) = setup.params(first_id, suns.len());
+    let n = suns.len() * o.pixels as usize;
+    let mut electrons = vec![0.0f32; n];
+    render_main(&o, &setup.disc, suns, &mut electrons);
+    let (mut counts, mut ideal) = (vec![0u32; n], vec![0.0f32; n]);
+    crate::cpu::detector::detector_main(&d, &setup.gain, &electrons, &mut counts, &mut ideal);
+    Frames { counts, ideal }
 }
 
 #[cfg(test)]

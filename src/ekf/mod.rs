@@ -11,7 +11,6 @@
 //!
 //! The choices the thesis leaves open, and how the results compare with it, are in `docs/ekf.md`.
 
-pub mod cli;
 pub mod dynamics;
 pub mod filter;
 pub mod observe;

@@ -327,7 +327,7 @@ pub fn rendered_study(
     let results: Vec<Vec<super::FrameEstimate>> = configs
         .iter()
         .map(|(_, o)| {
-            super::estimate_frames(sensor, &noisy, o, &crate::gpu::Engine::Cpu).expect("the CPU engine cannot fail")
+            super::estimate_frames(sensor, &noisy, o, &crate::engine::Engine::Cpu).expect("the CPU engine cannot fail")
         })
         .collect();
     let noise = NoiseModel::from_sensor(sensor);

@@ -5,9 +5,7 @@
 //! [`linear_phase`] (eq 2.28–2.34). Every frame gets a [`Status`]; a frame that cannot be
 //! trusted says why instead of returning a wrong answer. Decisions: `docs/estimate.md`.
 
-pub mod bench;
 pub mod centroid;
-pub mod cli;
 pub mod crlb;
 pub mod linear_phase;
 pub mod nlsq;
@@ -16,7 +14,8 @@ pub mod synth;
 pub mod width_model;
 
 use crate::detect::{count_check, find_peaks, match_peaks, DetectConfig, Detection, Failure, Layout, Match};
-use crate::gpu::{Engine, GpuError};
+use crate::engine::Engine;
+use crate::gpu::GpuError;
 use crate::sensor::{GeometryError, Sensor};
 use rayon::prelude::*;
 use width_model::WidthModel;
@@ -123,56 +122,7 @@ impl Algorithm {
     }
 }
 
-/// The detector's noise model in ADU, for the NLSQ weights and the Cramér–Rao bound:
-/// `var(I) = max(I - bias, 0) / g + (read / g)^2 (+ 1/12 for integer frames)`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct NoiseModel {
-    /// Conversion gain g [e- per ADU].
-    pub e_per_adu: f64,
-    /// Read noise [e- rms].
-    pub read_noise_e: f64,
-    /// Electrical offset [ADU] (carries no shot noise).
-    pub bias_adu: f64,
-    /// Photon and dark shot noise present.
-    pub shot_noise: bool,
-    /// Frames are rounded to integer counts (adds 1/12 ADU² of quantisation noise).
-    pub quantised: bool,
-}
-
-impl NoiseModel {
-    /// The noise model of a sensor's `[detector]` section (integer frames).
-    pub fn from_sensor(s: &Sensor) -> NoiseModel {
-        let d = &s.detector;
-        NoiseModel {
-            e_per_adu: d.e_per_adu,
-            read_noise_e: if d.read_noise { d.read_noise_e } else { 0.0 },
-            bias_adu: d.bias_adu,
-            shot_noise: d.shot_noise,
-            quantised: true,
-        }
-    }
-
-    /// ADU² of shot variance per ADU of signal, `1 / g` (0 without shot noise).
-    pub fn inv_gain(&self) -> f64 {
-        if self.shot_noise {
-            1.0 / self.e_per_adu
-        } else {
-            0.0
-        }
-    }
-
-    /// Variance that does not depend on the signal: read noise and quantisation [ADU²],
-    /// never below 1e-3 ADU² so that weights stay finite on noise-free frames.
-    pub fn floor_variance(&self) -> f64 {
-        let read = self.read_noise_e / self.e_per_adu;
-        (read * read + if self.quantised { 1.0 / 12.0 } else { 0.0 }).max(1e-3)
-    }
-
-    /// Variance of a pixel whose expected value is `mean` [ADU²].
-    pub fn variance(&self, mean: f64) -> f64 {
-        (mean - self.bias_adu).max(0.0) * self.inv_gain() + self.floor_variance()
-    }
-}
+pub use crate::sensor::NoiseModel;
 
 /// Everything the per-frame pipeline is configured by.
 #[derive(Debug, Clone, PartialEq)]
@@ -432,8 +382,8 @@ pub fn estimate_frames(
 ) -> Result<Vec<FrameEstimate>, GpuError> {
     let px = sensor.pixels as usize;
     assert_eq!(frames.len() % px.max(1), 0, "frames must hold whole rows of sensor.pixels");
-    if let (Algorithm::Nlsq, Engine::Gpu(gpu)) = (opts.algorithm, engine) {
-        return nlsq::estimate_gpu(gpu, sensor, frames, opts);
+    if opts.algorithm == Algorithm::Nlsq && engine.gpu().is_some() {
+        return nlsq::estimate_batched(engine, sensor, frames, opts);
     }
     let layout = Layout::new(sensor);
     let est = estimator(sensor, opts);
@@ -441,4 +391,18 @@ pub fn estimate_frames(
         .par_chunks(px)
         .map_init(Workspace::default, |ws, f| estimate_frame(sensor, &layout, est.as_ref(), opts, f, ws))
         .collect())
+}
+
+/// Estimate every frame of a loaded dataset with `algorithm` and `width` (integer frames get
+/// the quantisation term of the noise model).
+pub fn estimate_dataset(
+    ds: &crate::dataset::Dataset,
+    algorithm: Algorithm,
+    width: WidthModel,
+    engine: &Engine,
+) -> Result<Vec<FrameEstimate>, GpuError> {
+    let mut opts = EstimateOptions::new(&ds.sensor, algorithm);
+    opts.width = width;
+    opts.noise.quantised = ds.dtype == crate::dataset::npy::Dtype::U16;
+    estimate_frames(&ds.sensor, &ds.frames, &opts, engine)
 }

@@ -9,10 +9,11 @@
 
 use super::{finalize, prepare, EstimateOptions, Estimator, FrameContext, FrameEstimate, Refined, Status, Workspace};
 use crate::detect::Layout;
+use crate::engine::Engine;
 use crate::estimate::width_model::WidthModel;
-use crate::gpu::nlsq::{NlsqFrame, NlsqKernel, NlsqOut, NlsqParams, NLSQ_CONVERGED};
-use crate::gpu::{Gpu, GpuError};
-use crate::sensor::Sensor;
+use crate::gpu::GpuError;
+use crate::sensor::{NoiseModel, Sensor};
+use crate::stages::nlsq::{NlsqFrame, NlsqOut, NlsqParams, FLAG_WEIGHTED, NLSQ_CONVERGED};
 use rayon::prelude::*;
 
 /// Solver settings of the NLSQ fit.
@@ -60,6 +61,33 @@ impl NlsqConfig {
     }
 }
 
+// The kernel's uniform block is built here, where its domain types live (the contract in
+// `stages::nlsq` stays below the estimator).
+impl NlsqParams {
+    /// Fold the layout, width model, noise model and solver settings into the uniform block.
+    pub fn new(
+        layout: &Layout,
+        width: &WidthModel,
+        noise: &NoiseModel,
+        sat_level: f64,
+        cfg: &NlsqConfig,
+    ) -> NlsqParams {
+        let f = |v: f64| v as f32;
+        NlsqParams {
+            width_x: width.x.to_f32(),
+            width_y: width.y.to_f32(),
+            geom: [f(layout.spacing[0]), f(layout.spacing[1]), f(layout.delta[0]), f(layout.delta[1])],
+            noise: [f(1.0 / noise.e_per_adu), f(noise.floor_variance()), f(noise.bias_adu), f(sat_level)],
+            solver: [f(cfg.tol_px), f(cfg.tol_rel), f(cfg.max_shift_px), f(cfg.lambda0)],
+            counts: [
+                layout.pixels as u32,
+                layout.chip as u32,
+                cfg.max_iter,
+                if cfg.weighted { FLAG_WEIGHTED } else { 0 },
+            ],
+        }
+    }
+}
 /// The NLSQ estimator: layout, width model and the kernel's uniform block.
 #[derive(Debug, Clone)]
 pub struct Nlsq {
@@ -177,10 +205,10 @@ enum Stage {
     Fit(Box<super::Prepared>, NlsqFrame),
 }
 
-/// NLSQ of every frame on the GPU: [`prepare`] and [`Nlsq::setup`] over rayon, the fits in
-/// the WGSL kernel, [`finalize`] over rayon.
-pub fn estimate_gpu(
-    gpu: &Gpu,
+/// NLSQ of every frame as one batch per block: [`prepare`] and [`Nlsq::setup`] over rayon, the
+/// fits by the engine's `nlsq` stage (the WGSL kernel on a GPU), [`finalize`] over rayon.
+pub fn estimate_batched(
+    engine: &Engine,
     sensor: &Sensor,
     frames: &[f32],
     opts: &EstimateOptions,
@@ -188,7 +216,6 @@ pub fn estimate_gpu(
     let px = sensor.pixels as usize;
     let layout = Layout::new(sensor);
     let nlsq = Nlsq::new(layout, opts);
-    let kernel = NlsqKernel::new(gpu)?;
     let mut out = Vec::with_capacity(frames.len() / px.max(1));
     for block in frames.chunks(GPU_BLOCK * px) {
         let stages: Vec<Stage> = block
@@ -208,7 +235,7 @@ pub fn estimate_gpu(
         for &i in &fit {
             packed.extend_from_slice(&block[i * px..(i + 1) * px]);
         }
-        let mut results = kernel.run(gpu, &nlsq.params, &setups, &packed, usize::MAX)?.into_iter();
+        let mut results = engine.nlsq(&nlsq.params, &setups, &packed)?.into_iter();
         let mut done = Vec::with_capacity(stages.len());
         for st in stages {
             done.push(match st {

@@ -1,274 +1,36 @@
 //! Host side of `shaders/forward.wgsl`: the forward model for a batch of sun vectors in f32.
-//!
-//! Bindings: 0 = [`ForwardParams`] (uniform), 1 = sun vectors `[f32; 4]` (storage, read),
-//! 2 = [`ForwardOut`] (storage, read_write). The CPU twin is [`crate::cpu::forward::forward`].
+//! The contract (blocks, status codes, workgroup size) is [`crate::stages::forward`]; the CPU
+//! twin is [`crate::cpu::forward`].
 
-use super::{Engine, Gpu, GpuError};
-use crate::sensor::{GeometryError, PeakSet, Sensor};
-use bytemuck::{Pod, Zeroable};
-use rayon::prelude::*;
+use super::kernel::{self, Binding, Kernel, Pass, Usage};
+use super::{Gpu, GpuError};
+use crate::sensor::Sensor;
+use crate::stages::forward::{ForwardOut, ForwardParams, FORWARD_WGSL, MAX_CHUNK, WORKGROUP_SIZE};
 
-/// WGSL source of the forward kernel.
-pub const FORWARD_WGSL: &str = include_str!("../../shaders/forward.wgsl");
+/// The forward pipeline's bindings, in order.
+pub const BINDINGS: [Binding; 3] = [Binding::Uniform, Binding::Read, Binding::ReadWrite];
 
-/// Threads per workgroup, `@workgroup_size` in the shader.
-pub const WORKGROUP_SIZE: u32 = 64;
-
-/// Most sun vectors per dispatch: 32 MiB of output, well inside lavapipe's 128 MiB per binding.
-pub const MAX_CHUNK: usize = 1 << 20;
-
-/// Status codes written by the shader; keep in sync with shaders/forward.wgsl.
-pub const STATUS_OK: u32 = 0;
-/// [`GeometryError::NotFinite`] or [`GeometryError::ZeroVector`].
-pub const STATUS_INVALID_INPUT: u32 = 1;
-/// [`GeometryError::BehindSensor`].
-pub const STATUS_BEHIND_SENSOR: u32 = 2;
-/// [`GeometryError::OutOfFov`].
-pub const STATUS_OUT_OF_FOV: u32 = 3;
-/// [`GeometryError::OffArray`].
-pub const STATUS_OFF_ARRAY: u32 = 4;
-/// [`GeometryError::InGap`].
-pub const STATUS_IN_GAP: u32 = 5;
-/// [`GeometryError::NoRefraction`] (never produced by the forward model).
-pub const STATUS_NO_SOLUTION: u32 = 6;
-
-/// Status code of a forward-model error.
-pub fn status_code(e: &GeometryError) -> u32 {
-    match e {
-        GeometryError::NotFinite | GeometryError::ZeroVector => STATUS_INVALID_INPUT,
-        GeometryError::BehindSensor => STATUS_BEHIND_SENSOR,
-        GeometryError::OutOfFov { .. } => STATUS_OUT_OF_FOV,
-        GeometryError::OffArray { .. } => STATUS_OFF_ARRAY,
-        GeometryError::InGap { .. } => STATUS_IN_GAP,
-        GeometryError::NoRefraction => STATUS_NO_SOLUTION,
-    }
-}
-
-/// The CSV status word of a code: `"ok"` or the matching [`GeometryError::status`].
-pub fn status_name(code: u32) -> &'static str {
-    match code {
-        STATUS_OK => "ok",
-        STATUS_INVALID_INPUT => "invalid_input",
-        STATUS_BEHIND_SENSOR => "behind_sensor",
-        STATUS_OUT_OF_FOV => "out_of_fov",
-        STATUS_OFF_ARRAY => "off_array",
-        STATUS_IN_GAP => "in_gap",
-        STATUS_NO_SOLUTION => "no_solution",
-        _ => "unknown",
-    }
-}
-
-/// Uniform parameters of the forward kernel, derived from a [`Sensor`] in f64.
-/// Keep in sync with `struct ForwardParams` in shaders/forward.wgsl.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
-pub struct ForwardParams {
-    /// Rotation by phi folded with 1/n: `(cos/n, sin/n, -sin/n, cos/n)`.
-    pub rot: [f32; 4],
-    /// Per peak: pixels per unit glass slope, `-h / (pitch * along)`.
-    pub scale: [f32; 4],
-    /// Per peak: chip-1 pixel at zero slope.
-    pub offset1: [f32; 4],
-    /// Per peak: chip-2 pixel at zero slope, gaps included.
-    pub offset2: [f32; 4],
-    /// `(cos fov, sin fov, 0, 0)`.
-    pub fov: [f32; 4],
-    /// `(chip_pixels - 0.5, pixels - 0.5, overlap_px, 0)`.
-    pub limits: [f32; 4],
-    /// `(number of sun vectors in the dispatch, 0, 0, 0)`.
-    pub count: [u32; 4],
-}
-
-impl ForwardParams {
-    /// Fold the sensor into per-peak `m = scale * slope + offset` constants (computed in f64).
-    pub fn new(sensor: &Sensor, count: u32) -> ForwardParams {
-        let (sp, cp) = sensor.phi.sin_cos();
-        let inv_n = 1.0 / sensor.n_glass;
-        let (s, c) = sensor.psi.sin_cos();
-        let mut scale = [0.0; 4];
-        let mut offset1 = [0.0; 4];
-        let mut offset2 = [0.0; 4];
-        for k in 0..4 {
-            // Mirrors Sensor::strip_lines and Sensor::crossing: line = -h t + sign d.
-            let (rho, along, shift, d) = if k < 2 {
-                (sensor.rho_x, c, -sensor.gap_trans * s, sensor.d_x)
-            } else {
-                (sensor.rho_y, s, sensor.gap_trans * c, sensor.d_y)
-            };
-            let slit = if k % 2 == 0 { -d } else { d };
-            let per_px = sensor.pixel_pitch * along;
-            scale[k] = (-sensor.h / per_px) as f32;
-            offset1[k] = ((slit - rho) / per_px) as f32;
-            offset2[k] = (((slit - rho - shift) / along - sensor.gap_long) / sensor.pixel_pitch) as f32;
-        }
-        // The shader's test sin(zeta - fov) > 0 is exact for fov in (-pi/2, pi/2] since zeta < pi/2.
-        let fov = sensor.fov_half_angle().clamp(-1.0, std::f64::consts::FRAC_PI_2);
-        let (sf, cf) = fov.sin_cos();
-        ForwardParams {
-            rot: [cp * inv_n, sp * inv_n, -sp * inv_n, cp * inv_n].map(|v| v as f32),
-            scale,
-            offset1,
-            offset2,
-            fov: [cf as f32, sf as f32, 0.0, 0.0],
-            limits: [
-                (sensor.chip_pixels() as f64 - 0.5) as f32,
-                (sensor.pixels as f64 - 0.5) as f32,
-                sensor.field.overlap_px as f32,
-                0.0,
-            ],
-            count: [count, 0, 0, 0],
-        }
-    }
-}
-
-/// One sun vector's result. Keep in sync with `struct ForwardOut` in shaders/forward.wgsl.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
-pub struct ForwardOut {
-    /// Pixel positions `[m_x1, m_x2, m_y1, m_y2]`; zero on error, except the offending
-    /// position of an `off_array` peak.
-    pub m: [f32; 4],
-    /// Bit k set: peak k lies on chip 2 (0 on error).
-    pub chip: u32,
-    /// One of the `STATUS_*` codes.
-    pub status: u32,
-    /// Physical peak count (4, or 3 when peaks overlap); 0 on error.
-    pub count: u32,
-    /// Bits 0..3: overlapping pairs, bit `2 i + (j - 2)` for x peak i and y peak j;
-    /// bits 8..10: the failing peak of `off_array` / `in_gap`.
-    pub detail: u32,
-}
-
-impl ForwardOut {
-    /// Encode the f64 model's result in the shader's layout.
-    pub fn from_result(r: &Result<PeakSet, GeometryError>) -> ForwardOut {
-        let mut o = ForwardOut::zeroed();
-        match r {
-            Ok(p) => {
-                for (k, peak) in p.peaks.iter().enumerate() {
-                    o.m[k] = peak.m as f32;
-                    if peak.chip == 2 {
-                        o.chip |= 1 << k;
-                    }
-                }
-                for &(i, j) in p.overlaps.iter().flatten() {
-                    o.detail |= 1 << (2 * i + (j - 2));
-                }
-                o.count = p.physical_count() as u32;
-            }
-            Err(e) => {
-                o.status = status_code(e);
-                match *e {
-                    GeometryError::OffArray { peak, m } => {
-                        o.m[peak] = m as f32;
-                        o.detail = (peak as u32) << 8;
-                    }
-                    GeometryError::InGap { peak } => o.detail = (peak as u32) << 8,
-                    _ => {}
-                }
-            }
-        }
-        o
-    }
-
-    /// True when the peaks are valid.
-    pub fn is_ok(&self) -> bool {
-        self.status == STATUS_OK
-    }
-
-    /// The CSV status word.
-    pub fn status_name(&self) -> &'static str {
-        status_name(self.status)
-    }
-
-    /// Chip (1 or 2) of peak `k`.
-    pub fn chip_of(&self, k: usize) -> u8 {
-        1 + ((self.chip >> k) & 1) as u8
-    }
-
-    /// Overlapping `(x, y)` peak pairs, as in [`PeakSet::overlaps`].
-    pub fn overlaps(&self) -> [Option<(usize, usize)>; 2] {
-        let mut out = [None; 2];
-        let mut n = 0;
-        for i in 0..2 {
-            for j in 2..4 {
-                if self.detail & (1 << (2 * i + (j - 2))) != 0 && n < 2 {
-                    out[n] = Some((i, j));
-                    n += 1;
-                }
-            }
-        }
-        out
-    }
-
-    /// The peak that failed, for `off_array` and `in_gap`.
-    pub fn failing_peak(&self) -> Option<usize> {
-        matches!(self.status, STATUS_OFF_ARRAY | STATUS_IN_GAP).then_some(((self.detail >> 8) & 7) as usize)
-    }
-}
-
-/// Pack a sun vector for upload: scaled by its largest component in f64 (so no f32 overflow or
-/// underflow changes its direction), `w = 0`. Non-finite input stays non-finite.
-pub fn pack_sun(s: [f64; 3]) -> [f32; 4] {
-    let big = s.iter().fold(0.0_f64, |a, c| a.max(c.abs()));
-    let k = if big.is_finite() && big > 0.0 { big } else { 1.0 };
-    [(s[0] / k) as f32, (s[1] / k) as f32, (s[2] / k) as f32, 0.0]
-}
-
-/// [`pack_sun`] over a batch.
-pub fn pack_suns(suns: &[[f64; 3]]) -> Vec<[f32; 4]> {
-    suns.par_iter().map(|&s| pack_sun(s)).collect()
-}
-
-/// The compiled forward pipeline and its bind-group layout.
+/// The compiled forward pipeline.
 #[derive(Debug)]
 pub struct ForwardKernel {
-    pipeline: wgpu::ComputePipeline,
-    layout: wgpu::BindGroupLayout,
+    kernel: Kernel,
 }
 
 impl ForwardKernel {
     /// Compile `shaders/forward.wgsl` on `gpu` (use [`Gpu::forward_kernel`] for a cached one).
     pub fn new(gpu: &Gpu) -> Result<ForwardKernel, GpuError> {
-        gpu.scoped("forward pipeline", || {
-            let device = &gpu.device;
-            let module = device.create_shader_module(wgpu::ShaderModuleDescriptor {
-                label: Some("forward.wgsl"),
-                source: wgpu::ShaderSource::Wgsl(FORWARD_WGSL.into()),
-            });
-            let params = super::uniform_entry(0, size_of::<ForwardParams>());
-            let layout = device.create_bind_group_layout(&wgpu::BindGroupLayoutDescriptor {
-                label: Some("forward"),
-                entries: &[params, super::storage_entry(1, true), super::storage_entry(2, false)],
-            });
-            let pipeline_layout = device.create_pipeline_layout(&wgpu::PipelineLayoutDescriptor {
-                label: Some("forward"),
-                bind_group_layouts: &[Some(&layout)],
-                immediate_size: 0,
-            });
-            let pipeline = device.create_compute_pipeline(&wgpu::ComputePipelineDescriptor {
-                label: Some("forward"),
-                layout: Some(&pipeline_layout),
-                module: &module,
-                entry_point: Some("main"),
-                compilation_options: Default::default(),
-                cache: None,
-            });
-            ForwardKernel { pipeline, layout }
-        })
+        Ok(ForwardKernel { kernel: Kernel::new(gpu, "forward.wgsl", FORWARD_WGSL, &BINDINGS)? })
     }
 
     /// Sun vectors per dispatch on this device.
     pub fn chunk_len(gpu: &Gpu) -> usize {
-        let limits = gpu.device.limits();
-        let by_binding =
-            limits.max_storage_buffer_binding_size.min(limits.max_buffer_size) / size_of::<ForwardOut>() as u64;
-        let by_groups = limits.max_compute_workgroups_per_dimension as u64 * WORKGROUP_SIZE as u64;
+        let by_binding = kernel::items_per_binding(gpu, size_of::<ForwardOut>() as u64);
+        let by_groups = gpu.device.limits().max_compute_workgroups_per_dimension as u64 * WORKGROUP_SIZE as u64;
         (MAX_CHUNK as u64).min(by_binding).min(by_groups).max(1) as usize
     }
 
-    /// Evaluate every sun vector (packed with [`pack_sun`]): upload, dispatch and read back,
-    /// one chunk of at most [`ForwardKernel::chunk_len`] vectors at a time.
+    /// Evaluate every sun vector (packed with [`crate::stages::forward::pack_sun`]): upload,
+    /// dispatch and read back, one chunk of at most [`ForwardKernel::chunk_len`] vectors at a time.
     pub fn run(&self, gpu: &Gpu, sensor: &Sensor, suns: &[[f32; 4]]) -> Result<Vec<ForwardOut>, GpuError> {
         self.run_chunked(gpu, sensor, suns, Self::chunk_len(gpu))
     }
@@ -304,49 +66,31 @@ pub struct ForwardJob {
     suns_buf: wgpu::Buffer,
     out_buf: wgpu::Buffer,
     readback: wgpu::Buffer,
-    bind_group: wgpu::BindGroup,
-    pipeline: wgpu::ComputePipeline,
+    group: wgpu::BindGroup,
+    kernel: Kernel,
     capacity: usize,
     len: usize,
 }
 
 impl ForwardJob {
     /// Allocate buffers for up to `capacity` sun vectors (at most [`ForwardKernel::chunk_len`]).
-    pub fn new(gpu: &Gpu, kernel: &ForwardKernel, sensor: &Sensor, capacity: usize) -> Result<ForwardJob, GpuError> {
+    pub fn new(gpu: &Gpu, fk: &ForwardKernel, sensor: &Sensor, capacity: usize) -> Result<ForwardJob, GpuError> {
         let capacity = capacity.clamp(1, ForwardKernel::chunk_len(gpu));
         gpu.scoped("forward buffers", || {
-            let device = &gpu.device;
-            let buffer = |label, size: usize, usage| {
-                device.create_buffer(&wgpu::BufferDescriptor {
-                    label: Some(label),
-                    size: size as u64,
-                    usage,
-                    mapped_at_creation: false,
-                })
-            };
-            use wgpu::BufferUsages as U;
-            let params_buf = buffer("forward params", size_of::<ForwardParams>(), U::UNIFORM | U::COPY_DST);
-            let suns_buf = buffer("forward suns", capacity * size_of::<[f32; 4]>(), U::STORAGE | U::COPY_DST);
+            let params_buf = kernel::buffer(gpu, "forward params", size_of::<ForwardParams>(), Usage::Uniform);
+            let suns_buf = kernel::buffer(gpu, "forward suns", capacity * size_of::<[f32; 4]>(), Usage::Input);
             let out_bytes = capacity * size_of::<ForwardOut>();
-            let out_buf = buffer("forward out", out_bytes, U::STORAGE | U::COPY_SRC);
-            let readback = buffer("forward readback", out_bytes, U::MAP_READ | U::COPY_DST);
-            let bind_group = device.create_bind_group(&wgpu::BindGroupDescriptor {
-                label: Some("forward"),
-                layout: &kernel.layout,
-                entries: &[
-                    wgpu::BindGroupEntry { binding: 0, resource: params_buf.as_entire_binding() },
-                    wgpu::BindGroupEntry { binding: 1, resource: suns_buf.as_entire_binding() },
-                    wgpu::BindGroupEntry { binding: 2, resource: out_buf.as_entire_binding() },
-                ],
-            });
+            let out_buf = kernel::buffer(gpu, "forward out", out_bytes, Usage::Output);
+            let readback = kernel::buffer(gpu, "forward readback", out_bytes, Usage::Readback);
+            let group = fk.kernel.bind(gpu, &[&params_buf, &suns_buf, &out_buf]);
             ForwardJob {
                 params: ForwardParams::new(sensor, 0),
                 params_buf,
                 suns_buf,
                 out_buf,
                 readback,
-                bind_group,
-                pipeline: kernel.pipeline.clone(),
+                group,
+                kernel: fk.kernel.clone(),
                 capacity,
                 len: 0,
             }
@@ -364,10 +108,8 @@ impl ForwardJob {
         self.len = suns.len();
         self.params.count[0] = self.len as u32;
         gpu.scoped("forward upload", || {
-            gpu.queue.write_buffer(&self.params_buf, 0, bytemuck::bytes_of(&self.params));
-            if !suns.is_empty() {
-                gpu.queue.write_buffer(&self.suns_buf, 0, bytemuck::cast_slice(suns));
-            }
+            kernel::write(gpu, &self.params_buf, &[self.params]);
+            kernel::write(gpu, &self.suns_buf, suns);
         })
     }
 
@@ -377,26 +119,11 @@ impl ForwardJob {
         if self.len == 0 {
             return Ok(());
         }
-        let submission = gpu.scoped("forward dispatch", || {
-            let mut encoder =
-                gpu.device.create_command_encoder(&wgpu::CommandEncoderDescriptor { label: Some("forward") });
-            {
-                let mut pass = encoder.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("forward"),
-                    timestamp_writes: None,
-                });
-                pass.set_pipeline(&self.pipeline);
-                pass.set_bind_group(0, &self.bind_group, &[]);
-                pass.dispatch_workgroups((self.len as u32).div_ceil(WORKGROUP_SIZE), 1, 1);
-            }
-            if copy {
-                let bytes = (self.len * size_of::<ForwardOut>()) as u64;
-                encoder.copy_buffer_to_buffer(&self.out_buf, 0, &self.readback, 0, bytes);
-            }
-            gpu.queue.submit([encoder.finish()])
-        })?;
-        gpu.device.poll(wgpu::PollType::Wait { submission_index: Some(submission), timeout: None })?;
-        Ok(())
+        let pass =
+            Pass { kernel: &self.kernel, group: &self.group, groups: ((self.len as u32).div_ceil(WORKGROUP_SIZE), 1) };
+        let bytes = (self.len * size_of::<ForwardOut>()) as u64;
+        let copies = [(&self.out_buf, 0, &self.readback, 0, bytes)];
+        kernel::submit(gpu, "forward dispatch", &[pass], if copy { &copies } else { &[] })
     }
 
     /// Map the staged results and append them to `out`.
@@ -405,81 +132,6 @@ impl ForwardJob {
             return Ok(());
         }
         let bytes = (self.len * size_of::<ForwardOut>()) as u64;
-        let slice = self.readback.slice(..bytes);
-        super::map_read(gpu, &slice)?;
-        {
-            let view = slice.get_mapped_range().map_err(|e| GpuError::Map(e.to_string()))?;
-            match bytemuck::try_cast_slice::<u8, ForwardOut>(&view[..]) {
-                Ok(items) => out.extend_from_slice(items),
-                Err(_) => out
-                    .extend(view.chunks_exact(size_of::<ForwardOut>()).map(bytemuck::pod_read_unaligned::<ForwardOut>)),
-            }
-        }
-        self.readback.unmap();
-        Ok(())
-    }
-}
-
-/// Forward model for a batch on the resolved engine: the GPU kernel (f32, chunked) or the f64
-/// model over rayon. Both return the shader's [`ForwardOut`] layout.
-pub fn forward_batch(engine: &Engine, sensor: &Sensor, suns: &[[f64; 3]]) -> Result<Vec<ForwardOut>, GpuError> {
-    match engine {
-        Engine::Gpu(gpu) => gpu.forward_kernel()?.run(gpu, sensor, &pack_suns(suns)),
-        Engine::Cpu => Ok(suns.par_iter().map(|&s| ForwardOut::from_result(&sensor.forward(s))).collect()),
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn layouts_match_the_shader() {
-        assert_eq!(size_of::<ForwardParams>(), 112);
-        assert_eq!(size_of::<ForwardOut>(), 32);
-    }
-
-    #[test]
-    fn status_names_match_geometry_errors() {
-        let errors = [
-            GeometryError::NotFinite,
-            GeometryError::ZeroVector,
-            GeometryError::BehindSensor,
-            GeometryError::OutOfFov { zeta_deg: 80.0, limit_deg: 70.0 },
-            GeometryError::OffArray { peak: 2, m: -3.0 },
-            GeometryError::InGap { peak: 1 },
-            GeometryError::NoRefraction,
-        ];
-        for e in errors {
-            assert_eq!(status_name(status_code(&e)), e.status());
-            assert_eq!(ForwardOut::from_result(&Err(e)).status_name(), e.status());
-        }
-        assert_eq!(status_name(STATUS_OK), "ok");
-        let off = ForwardOut::from_result(&Err(GeometryError::OffArray { peak: 2, m: -3.0 }));
-        assert_eq!((off.failing_peak(), off.m[2]), (Some(2), -3.0));
-    }
-
-    #[test]
-    fn params_reproduce_the_crossings() {
-        let mut s = Sensor::ss411();
-        (s.phi, s.psi, s.gap_long, s.gap_trans) = (0.01, 0.8, 2e-5, 1e-5);
-        let p = ForwardParams::new(&s, 0);
-        let t = [0.3, -0.2];
-        let lines = [-s.h * t[0] - s.d_x, -s.h * t[0] + s.d_x, -s.h * t[1] - s.d_y, -s.h * t[1] + s.d_y];
-        for (k, &c) in lines.iter().enumerate() {
-            let tk = t[k / 2];
-            let m1 = p.scale[k] as f64 * tk + p.offset1[k] as f64;
-            let m2 = p.scale[k] as f64 * tk + p.offset2[k] as f64;
-            assert!((m1 - s.crossing(k, c, 1)).abs() < 1e-4, "peak {k} chip 1");
-            assert!((m2 - s.crossing(k, c, 2)).abs() < 1e-4, "peak {k} chip 2");
-        }
-    }
-
-    #[test]
-    fn pack_sun_keeps_direction() {
-        assert_eq!(pack_sun([0.0, 3e300, 4e300]), [0.0, 0.75, 1.0, 0.0]);
-        assert_eq!(pack_sun([1e-300, 0.0, 2e-300]), [0.5, 0.0, 1.0, 0.0]);
-        assert!(pack_sun([f64::NAN, 0.0, 1.0])[0].is_nan());
-        assert_eq!(pack_sun([0.0; 3]), [0.0; 4]);
+        kernel::read_back(gpu, &self.readback, bytes, |b| kernel::extend_from_bytes(out, b))
     }
 }

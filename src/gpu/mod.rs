@@ -1,11 +1,13 @@
-//! wgpu device selection and compute pipelines.
+//! wgpu device selection and the host side of every compute stage.
 //!
 //! [`Gpu::new`] picks a hardware adapter (discrete, integrated or virtual GPU) first and a
-//! software one (lavapipe, llvmpipe) only when no hardware adapter exists. Each pipeline has a
-//! CPU twin under [`crate::cpu`] with the same name and binding order. Every `shaders/*.wgsl` is
-//! parsed and validated with naga by `build.rs`, so a shader error fails the build.
+//! software one (lavapipe, llvmpipe) only when no hardware adapter exists; which one a command
+//! uses is the engine's rule ([`crate::engine`]). Every stage is built through [`kernel`] from
+//! its contract in [`crate::stages`]; each has a CPU twin under [`crate::cpu`] with the same name
+//! and binding order. Every `shaders/*.wgsl` is parsed and validated with naga by `build.rs`.
 
 pub mod forward;
+pub mod kernel;
 pub mod nlsq;
 pub mod render;
 
@@ -45,8 +47,25 @@ pub struct Gpu {
     pub queue: wgpu::Queue,
     /// Adapter name, type, backend and driver.
     pub info: wgpu::AdapterInfo,
-    forward: Mutex<Option<Arc<forward::ForwardKernel>>>,
-    render: Mutex<Option<Arc<render::RenderKernel>>>,
+    forward: KernelSlot<forward::ForwardKernel>,
+    render: KernelSlot<render::RenderKernel>,
+    nlsq: KernelSlot<nlsq::NlsqKernel>,
+    /// The first wgpu error raised outside an error scope (wgpu would otherwise panic on it).
+    uncaptured: Arc<Mutex<Option<String>>>,
+}
+
+/// A pipeline compiled on first use and shared afterwards.
+type KernelSlot<K> = Mutex<Option<Arc<K>>>;
+
+/// The cached kernel in `slot`, built by `make` the first time.
+fn cached<K>(slot: &KernelSlot<K>, make: impl FnOnce() -> Result<K, GpuError>) -> Result<Arc<K>, GpuError> {
+    let mut slot = slot.lock().unwrap_or_else(|p| p.into_inner());
+    if let Some(k) = slot.as_ref() {
+        return Ok(Arc::clone(k));
+    }
+    let k = Arc::new(make()?);
+    *slot = Some(Arc::clone(&k));
+    Ok(k)
 }
 
 impl std::fmt::Debug for Gpu {
@@ -116,9 +135,24 @@ impl Gpu {
         };
         let (device, queue) = pollster::block_on(adapter.request_device(&desc))
             .map_err(|source| GpuError::RequestDevice { adapter: describe(&info), source })?;
-        // Errors outside an error scope would otherwise panic inside wgpu.
-        device.on_uncaptured_error(Arc::new(|e| eprintln!("suncal: uncaptured wgpu error: {e}")));
-        Ok(Gpu { adapter, device, queue, info, forward: Mutex::new(None), render: Mutex::new(None) })
+        // Errors outside an error scope would otherwise panic inside wgpu; keep the first one and
+        // report it from the next scoped call (a library does not print).
+        let uncaptured = Arc::new(Mutex::new(None::<String>));
+        let sink = Arc::clone(&uncaptured);
+        device.on_uncaptured_error(Arc::new(move |e| {
+            let mut slot = sink.lock().unwrap_or_else(|p| p.into_inner());
+            slot.get_or_insert_with(|| e.to_string());
+        }));
+        Ok(Gpu {
+            adapter,
+            device,
+            queue,
+            info,
+            forward: Mutex::new(None),
+            render: Mutex::new(None),
+            nlsq: Mutex::new(None),
+            uncaptured,
+        })
     }
 
     /// One-line description of the adapter in use.
@@ -133,24 +167,17 @@ impl Gpu {
 
     /// The forward-model pipeline, built on first use and shared afterwards.
     pub fn forward_kernel(&self) -> Result<Arc<forward::ForwardKernel>, GpuError> {
-        let mut slot = self.forward.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(k) = slot.as_ref() {
-            return Ok(Arc::clone(k));
-        }
-        let k = Arc::new(forward::ForwardKernel::new(self)?);
-        *slot = Some(Arc::clone(&k));
-        Ok(k)
+        cached(&self.forward, || forward::ForwardKernel::new(self))
     }
 
     /// The renderer's optics and detector pipelines, built on first use and shared afterwards.
     pub fn render_kernel(&self) -> Result<Arc<render::RenderKernel>, GpuError> {
-        let mut slot = self.render.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(k) = slot.as_ref() {
-            return Ok(Arc::clone(k));
-        }
-        let k = Arc::new(render::RenderKernel::new(self)?);
-        *slot = Some(Arc::clone(&k));
-        Ok(k)
+        cached(&self.render, || render::RenderKernel::new(self))
+    }
+
+    /// The NLSQ pipeline, built on first use and shared afterwards.
+    pub fn nlsq_kernel(&self) -> Result<Arc<nlsq::NlsqKernel>, GpuError> {
+        cached(&self.nlsq, || nlsq::NlsqKernel::new(self))
     }
 
     /// Run `f` inside validation, out-of-memory and internal error scopes; any captured error
@@ -162,10 +189,13 @@ impl Gpu {
         let value = f();
         let errors =
             [pollster::block_on(validation.pop()), pollster::block_on(oom.pop()), pollster::block_on(internal.pop())];
-        match errors.into_iter().flatten().next() {
-            Some(e) => Err(GpuError::Wgpu { context, message: e.to_string() }),
-            None => Ok(value),
+        if let Some(e) = errors.into_iter().flatten().next() {
+            return Err(GpuError::Wgpu { context, message: e.to_string() });
         }
+        if let Some(message) = self.uncaptured.lock().unwrap_or_else(|p| p.into_inner()).take() {
+            return Err(GpuError::Wgpu { context, message });
+        }
+        Ok(value)
     }
 }
 
@@ -174,6 +204,7 @@ impl Gpu {
 ///
 /// # Panics
 /// When the environment sets `SUNCAL_REQUIRE_GPU=1` (CI does) and no GPU can be created.
+#[allow(clippy::print_stderr)] // a test helper: the skip reason must reach the test log
 pub fn gpu_or_skip(test_name: &str) -> Option<Gpu> {
     match Gpu::new() {
         Ok(gpu) => {
@@ -191,108 +222,5 @@ pub fn gpu_or_skip(test_name: &str) -> Option<Gpu> {
             eprintln!("no GPU adapter, skipping {test_name}: {reason}");
             None
         }
-    }
-}
-
-/// Which engine runs a batch kernel, as chosen on the command line.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
-pub enum Backend {
-    /// A hardware GPU when there is one, else the CPU twin (a software adapter is not used).
-    #[default]
-    Auto,
-    /// A GPU adapter, software (lavapipe) if no hardware one exists; an error if none.
-    Gpu,
-    /// The CPU twin (f64 model, rayon).
-    Cpu,
-}
-
-/// A resolved [`Backend`]: the engine that will actually run.
-// One per run, never stored in bulk: boxing the Gpu would buy nothing.
-#[allow(clippy::large_enum_variant)]
-#[derive(Debug)]
-pub enum Engine {
-    /// The GPU path.
-    Gpu(Gpu),
-    /// The CPU twin.
-    Cpu,
-}
-
-impl Engine {
-    /// `"gpu"` or `"cpu"`.
-    pub fn name(&self) -> &'static str {
-        match self {
-            Engine::Gpu(_) => "gpu",
-            Engine::Cpu => "cpu",
-        }
-    }
-}
-
-impl Backend {
-    /// Resolve to an [`Engine`] and say on stderr which one is used and why.
-    pub fn resolve(self) -> Result<Engine, GpuError> {
-        let engine = match self {
-            Backend::Cpu => {
-                eprintln!("suncal: backend cpu (requested)");
-                Engine::Cpu
-            }
-            Backend::Gpu => {
-                let gpu = Gpu::new()?;
-                eprintln!("suncal: backend gpu: {}", gpu.describe());
-                Engine::Gpu(gpu)
-            }
-            Backend::Auto => match Gpu::new() {
-                Ok(gpu) if !gpu.is_software() => {
-                    eprintln!("suncal: backend gpu (auto): {}", gpu.describe());
-                    Engine::Gpu(gpu)
-                }
-                Ok(gpu) => {
-                    let what = gpu.describe();
-                    eprintln!("suncal: backend cpu (auto: only a software adapter, {what})");
-                    Engine::Cpu
-                }
-                Err(e) => {
-                    eprintln!("suncal: backend cpu (auto: {e})");
-                    Engine::Cpu
-                }
-            },
-        };
-        Ok(engine)
-    }
-}
-
-/// Bind-group layout entry of a compute-stage storage buffer.
-pub fn storage_entry(binding: u32, read_only: bool) -> wgpu::BindGroupLayoutEntry {
-    buffer_entry(binding, wgpu::BufferBindingType::Storage { read_only }, None)
-}
-
-/// Bind-group layout entry of a compute-stage uniform block of `size` bytes.
-pub fn uniform_entry(binding: u32, size: usize) -> wgpu::BindGroupLayoutEntry {
-    buffer_entry(binding, wgpu::BufferBindingType::Uniform, wgpu::BufferSize::new(size as u64))
-}
-
-fn buffer_entry(
-    binding: u32,
-    ty: wgpu::BufferBindingType,
-    min: Option<wgpu::BufferSize>,
-) -> wgpu::BindGroupLayoutEntry {
-    wgpu::BindGroupLayoutEntry {
-        binding,
-        visibility: wgpu::ShaderStages::COMPUTE,
-        ty: wgpu::BindingType::Buffer { ty, has_dynamic_offset: false, min_binding_size: min },
-        count: None,
-    }
-}
-
-/// Map a readback slice for reading and block until it is mapped.
-pub fn map_read(gpu: &Gpu, slice: &wgpu::BufferSlice<'_>) -> Result<(), GpuError> {
-    let (tx, rx) = std::sync::mpsc::channel();
-    slice.map_async(wgpu::MapMode::Read, move |r| {
-        let _ = tx.send(r);
-    });
-    gpu.device.poll(wgpu::PollType::wait_indefinitely())?;
-    match rx.recv() {
-        Ok(Ok(())) => Ok(()),
-        Ok(Err(e)) => Err(GpuError::Map(e.to_string())),
-        Err(_) => Err(GpuError::Map("map callback never ran".into())),
     }
 }

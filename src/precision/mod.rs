@@ -2,11 +2,13 @@
 //! offsets around it, the motion-limit t-test, per-annulus best-rotation bias removal and the
 //! RMS / offset-normalised RMS precision curves. Decisions in docs/precision.md.
 
-pub mod cli;
 pub mod rotation;
 pub mod stats;
 
-use crate::render::run::FrameSpec;
+use crate::engine::Engine;
+use crate::estimate::{estimate_frames, Algorithm, EstimateOptions, Status};
+use crate::render::run::{FrameSpec, Renderer};
+use crate::render::RenderOptions;
 use crate::sensor::geometry::{angle_between, sun_from_angles};
 use crate::Sensor;
 use anyhow::{bail, Result};
@@ -84,7 +86,7 @@ pub struct PrecisionSet {
 
 /// The direction `offset` away from unit `c`, at angle `beta` round it.
 pub fn around(c: [f64; 3], offset: f64, beta: f64) -> [f64; 3] {
-    let (e1, e2) = crate::calibrate::tangent_basis(c);
+    let (e1, e2) = crate::sensor::geometry::tangent_basis(c);
     let (so, co) = offset.sin_cos();
     let (sb, cb) = beta.sin_cos();
     [0, 1, 2].map(|i| co * c[i] + so * (cb * e1[i] + sb * e2[i]))
@@ -389,4 +391,26 @@ mod tests {
         let e = build_set(&PrecisionConfig { center: (80f64.to_radians(), 0.0), ..cfg(0) }, &s).unwrap_err();
         assert!(e.to_string().contains("--center-deg"), "{e}");
     }
+}
+
+/// Render, estimate and analyse one precision test.
+pub fn run_test(
+    sensor: &Sensor,
+    cfg: &PrecisionConfig,
+    algorithm: Algorithm,
+    engine: &Engine,
+) -> Result<PrecisionSummary> {
+    let set = build_set(cfg, sensor)?;
+    let renderer = Renderer::new(sensor, RenderOptions::default(), cfg.seed);
+    let px = sensor.pixels as usize;
+    let mut frames = Vec::with_capacity(set.frames.len() * px);
+    for chunk in set.frames.chunks(crate::render::run::CHUNK) {
+        let suns: Vec<[f64; 3]> = chunk.iter().map(|f| f.s0).collect();
+        let out = renderer.render(engine, chunk[0].id, &suns)?;
+        frames.extend(out.counts.iter().map(|&c| c as f32));
+    }
+    let opts = EstimateOptions::new(sensor, algorithm);
+    let est = estimate_frames(sensor, &frames, &opts, engine)?;
+    let s0: Vec<Option<[f64; 3]>> = est.iter().map(|e| if e.status == Status::Ok { e.s0 } else { None }).collect();
+    analyse(cfg, &set, &s0)
 }

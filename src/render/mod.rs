@@ -5,157 +5,11 @@
 //! Both stages exist as WGSL (`shaders/render.wgsl`, `shaders/detector.wgsl`) and as CPU twins
 //! (`src/cpu/render.rs`, `src/cpu/detector.rs`) taking the same `#[repr(C)]` parameter blocks.
 
-pub mod cli;
-pub mod dataset;
 pub mod run;
 
-use crate::sensor::Sensor;
-use bytemuck::{Pod, Zeroable};
-use serde::{Deserialize, Serialize};
-
-/// The light source as the renderer samples it.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct Source {
-    /// Angular diameter of the disc [deg]: 0.533 deg, the mean solar diameter at 1 AU.
-    pub angular_diameter_deg: f64,
-    /// Linear limb-darkening coefficient u in `I(mu) = 1 - u (1 - mu)`; 0 is a uniform disc
-    /// (the lab's xenon lamp behind an iris), ~0.6 the visible sun.
-    pub limb_darkening: f64,
-    /// Equal-area rings of the stratified disc sampling.
-    pub rings: u32,
-    /// Sectors per ring.
-    pub sectors: u32,
-    /// Colour temperature of the source's blackbody spectrum [K] (the sun: 5778 K; a xenon arc
-    /// lamp is close to 6000 K in the visible).
-    pub temperature_k: f64,
-    /// Glass dispersion across the detected band: `"bk7"` (Sellmeier, the crown glass whose
-    /// index matches n_glass = 1.51) or `"none"` (monochromatic, pure geometry).
-    pub dispersion: String,
-}
-
-impl Default for Source {
-    fn default() -> Self {
-        Source {
-            angular_diameter_deg: 0.533,
-            limb_darkening: 0.0,
-            rings: 4,
-            sectors: 16,
-            temperature_k: 5778.0,
-            dispersion: "bk7".into(),
-        }
-    }
-}
-
-/// Detector and noise model; each effect switchable. Defaults: a TSL1401-class array behind a
-/// 12-bit converter, documented in `docs/render.md`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct Detector {
-    /// Electrons a pixel fully inside a strip collects at normal incidence, full sun, one exposure.
-    pub signal_e: f64,
-    /// Conversion gain [electrons per ADU].
-    pub e_per_adu: f64,
-    /// ADC bit depth; counts saturate at `2^bits - 1`.
-    pub adc_bits: u32,
-    /// Electrical offset [ADU].
-    pub bias_adu: f64,
-    /// Read noise [electrons rms].
-    pub read_noise_e: f64,
-    /// Mean dark charge per exposure [electrons].
-    pub dark_e: f64,
-    /// Fixed-pattern gain nonuniformity (PRNU), relative rms.
-    pub prnu: f64,
-    /// Serial seed of the gain pattern: one physical sensor keeps its pattern across datasets.
-    pub serial_seed: u64,
-    /// Stray light: smooth background as a fraction of `signal_e`, scaled by the sun's cosine.
-    pub stray_fraction: f64,
-    /// Internal-reflection ghost: array → mask underside → array, relative intensity.
-    pub ghost_fraction: f64,
-    /// Responsivity of the two pixels next to the chip gap (Fig 2.3 shows them warped).
-    pub edge_response: f64,
-    /// Shift of those two pixels' active areas away from the gap [m].
-    pub edge_shift: f64,
-    /// Photon and dark shot noise on/off.
-    pub shot_noise: bool,
-    /// Read noise on/off.
-    pub read_noise: bool,
-}
-
-impl Default for Detector {
-    fn default() -> Self {
-        Detector {
-            signal_e: 40_000.0,
-            e_per_adu: 15.0,
-            adc_bits: 12,
-            bias_adu: 40.0,
-            read_noise_e: 30.0,
-            dark_e: 300.0,
-            prnu: 0.01,
-            serial_seed: 411,
-            stray_fraction: 0.005,
-            ghost_fraction: 0.005,
-            edge_response: 0.9,
-            edge_shift: 0.0,
-            shot_noise: true,
-            read_noise: true,
-        }
-    }
-}
-
-/// Physical ranges of the source and detector sections, as (key, reason).
-pub fn validate(s: &Source, d: &Detector) -> Result<(), (String, String)> {
-    let bad = |k: &str, v: f64, rule: &str| Err((k.to_string(), format!("{v} is not physical: must be {rule}")));
-    if !(s.angular_diameter_deg >= 0.0 && s.angular_diameter_deg < 20.0) {
-        return bad("source.angular_diameter_deg", s.angular_diameter_deg, "in [0, 20) deg");
-    }
-    if !(0.0..=1.0).contains(&s.limb_darkening) {
-        return bad("source.limb_darkening", s.limb_darkening, "in [0, 1]");
-    }
-    if !(s.temperature_k > 500.0 && s.temperature_k < 50_000.0) {
-        return bad("source.temperature_k", s.temperature_k, "in (500, 50000) K");
-    }
-    if s.dispersion != "bk7" && s.dispersion != "none" {
-        return Err(("source.dispersion".into(), format!("'{}' is not one of \"bk7\", \"none\"", s.dispersion)));
-    }
-    if s.rings == 0 || s.sectors == 0 || s.rings * s.sectors > MAX_DISC_SAMPLES {
-        let msg = format!("rings * sectors must be in 1..={MAX_DISC_SAMPLES}");
-        return Err(("source.rings".into(), msg));
-    }
-    for (k, v) in [("detector.signal_e", d.signal_e), ("detector.e_per_adu", d.e_per_adu)] {
-        if !(v > 0.0 && v.is_finite()) {
-            return bad(k, v, "> 0");
-        }
-    }
-    if !(1..=16).contains(&d.adc_bits) {
-        return Err(("detector.adc_bits".into(), format!("{} must be in 1..=16 (frames are uint16)", d.adc_bits)));
-    }
-    let nonneg = [
-        ("detector.bias_adu", d.bias_adu),
-        ("detector.read_noise_e", d.read_noise_e),
-        ("detector.dark_e", d.dark_e),
-        ("detector.prnu", d.prnu),
-        ("detector.stray_fraction", d.stray_fraction),
-        ("detector.ghost_fraction", d.ghost_fraction),
-        ("detector.edge_response", d.edge_response),
-    ];
-    for (k, v) in nonneg {
-        if !(v >= 0.0 && v.is_finite()) {
-            return bad(k, v, ">= 0");
-        }
-    }
-    if d.prnu >= 0.2 {
-        return bad("detector.prnu", d.prnu, "< 0.2");
-    }
-    if !d.edge_shift.is_finite() {
-        return bad("detector.edge_shift", d.edge_shift, "finite");
-    }
-    Ok(())
-}
-
-/// Largest disc sample table a dispatch accepts: the shader keeps it in workgroup memory
-/// (16 bytes a sample within the 16352 bytes of downlevel limits).
-pub const MAX_DISC_SAMPLES: u32 = 1000;
+use crate::sensor::{Sensor, Source};
+use crate::stages::detector::{DetectorParams, FLAG_READ, FLAG_SHOT};
+use crate::stages::render::{DiscSample, OpticsParams};
 
 /// What to render: the physical switches of one run.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -172,45 +26,6 @@ impl Default for RenderOptions {
     fn default() -> Self {
         RenderOptions { noise: true, optics_only: false, sample_scale: 1 }
     }
-}
-
-// Keep in sync with `struct OpticsParams` in shaders/render.wgsl.
-/// Parameters of the optics stage, derived in f64 and stored as f32.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
-pub struct OpticsParams {
-    pub cos_phi: f32,
-    pub sin_phi: f32,
-    pub n_glass: f32,
-    pub h: f32,
-    pub d_x: f32,
-    pub d_y: f32,
-    pub slit_half_width: f32,
-    pub slit_half_length: f32,
-    pub rho_x: f32,
-    pub rho_y: f32,
-    pub cos_psi: f32,
-    pub sin_psi: f32,
-    pub pitch: f32,
-    pub gap_long: f32,
-    pub gap_trans: f32,
-    pub half_active_length: f32,
-    pub half_active_height: f32,
-    /// Electrons per unit lit fraction of the active area at normal incidence.
-    pub signal_e: f32,
-    /// Ghost intensity relative to the direct light (0 when off).
-    pub ghost_gain: f32,
-    /// Stray background as a fraction of `signal_e` (0 when off).
-    pub stray_fraction: f32,
-    pub edge_response: f32,
-    pub edge_shift: f32,
-    /// Normal-incidence Fresnel transmission, to normalise.
-    pub fresnel_t0: f32,
-    pub pixels: u32,
-    pub chip_pixels: u32,
-    pub n_disc: u32,
-    pub n_frames: u32,
-    pub _pad: u32,
 }
 
 impl OpticsParams {
@@ -254,31 +69,6 @@ impl OpticsParams {
     }
 }
 
-// Keep in sync with `struct DetectorParams` in shaders/detector.wgsl.
-/// Parameters of the detector stage.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
-pub struct DetectorParams {
-    pub inv_e_per_adu: f32,
-    pub bias_adu: f32,
-    pub read_noise_e: f32,
-    pub dark_e: f32,
-    pub full_scale: f32,
-    pub key0: u32,
-    pub key1: u32,
-    pub first_id: u32,
-    pub pixels: u32,
-    pub n_frames: u32,
-    /// Bit 0: shot noise, bit 1: read noise (both off: no random draws at all).
-    pub flags: u32,
-    pub _pad: u32,
-}
-
-/// Shot-noise flag of [`DetectorParams::flags`].
-pub const FLAG_SHOT: u32 = 1;
-/// Read-noise flag of [`DetectorParams::flags`].
-pub const FLAG_READ: u32 = 2;
-
 impl DetectorParams {
     /// The detector parameters of `sensor` for a run seeded `seed`, frames from `first_id`.
     pub fn new(sensor: &Sensor, opts: &RenderOptions, seed: u64, first_id: u32, n_frames: u32) -> DetectorParams {
@@ -307,18 +97,6 @@ impl DetectorParams {
             _pad: 0,
         }
     }
-}
-
-/// One stratified sample of the source: angular offsets along the tangent basis, weight, and the
-/// glass index at the sample's wavelength.
-/// Keep in sync with `disc: array<vec4<f32>>` in shaders/render.wgsl.
-#[repr(C)]
-#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
-pub struct DiscSample {
-    pub a: f32,
-    pub b: f32,
-    pub weight: f32,
-    pub n: f32,
 }
 
 /// Equal-area stratified disc samples: `rings` annuli of equal area (edges at `R sqrt(j/rings)`),
@@ -372,10 +150,7 @@ pub fn gain_pattern(sensor: &Sensor, optics_only: bool) -> Vec<f32> {
         .collect()
 }
 
-/// A frame batch's sun vectors as the shaders read them (xyz, w unused).
-pub fn pack_suns(suns: &[[f64; 3]]) -> Vec<[f32; 4]> {
-    suns.iter().map(|s| [s[0] as f32, s[1] as f32, s[2] as f32, 0.0]).collect()
-}
+pub use crate::stages::render::pack_suns;
 
 /// BK7 refraction index at `um` micrometres (Schott Sellmeier coefficients).
 pub fn n_bk7(um: f64) -> f64 {

@@ -1,16 +1,25 @@
 //! Rendering batches of frames on the chosen engine, and whole datasets in bounded memory.
 
-use super::dataset::{DatasetDir, Dtype, NpyWriter};
-use super::{disc_samples, gain_pattern, pack_suns, DetectorParams, DiscSample, OpticsParams, RenderOptions};
-use crate::gpu::Engine;
+use super::{disc_samples, gain_pattern, RenderOptions};
+use crate::dataset::npy::{Dtype, NpyWriter};
+use crate::dataset::DatasetDir;
+use crate::engine::Engine;
+use crate::progress::Progress;
 use crate::sensor::Sensor;
-use anyhow::Result;
+use crate::stages::detector::DetectorParams;
+pub use crate::stages::render::Frames;
+use crate::stages::render::{DiscSample, OpticsParams, RenderSetup};
+use thiserror::Error;
 
-/// Frames of one batch: ADC counts and the ideal expected value [ADU], row-major `[frame][pixel]`.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Frames {
-    pub counts: Vec<u32>,
-    pub ideal: Vec<f32>,
+/// What can stop a render.
+#[derive(Debug, Error)]
+pub enum RenderError {
+    /// The GPU path failed.
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
+    /// A dataset file could not be written.
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
 }
 
 /// A configured renderer: sensor, switches, seed, the disc table and the gain pattern.
@@ -37,23 +46,20 @@ impl Renderer {
         (o, d)
     }
 
+    /// What both stages read besides the sun vectors (batch fields zero).
+    pub fn setup(&self) -> RenderSetup {
+        let (optics, detector) = self.params(0, 0);
+        RenderSetup { optics, detector, disc: self.disc.clone(), gain: self.gain.clone() }
+    }
+
     /// Render frames `first_id ..` for the sun vectors `suns` on the CPU twins.
     pub fn render_cpu(&self, first_id: u32, suns: &[[f64; 3]]) -> Frames {
-        let (o, d) = self.params(first_id, suns.len());
-        let n = suns.len() * self.sensor.pixels as usize;
-        let mut electrons = vec![0.0f32; n];
-        crate::cpu::render::render_main(&o, &self.disc, &pack_suns(suns), &mut electrons);
-        let (mut counts, mut ideal) = (vec![0u32; n], vec![0.0f32; n]);
-        crate::cpu::detector::detector_main(&d, &self.gain, &electrons, &mut counts, &mut ideal);
-        Frames { counts, ideal }
+        crate::cpu::render::render_frames(&self.setup(), first_id, &crate::stages::render::pack_suns(suns))
     }
 
     /// Render on `engine` (the GPU pipelines or the CPU twins).
-    pub fn render(&self, engine: &Engine, first_id: u32, suns: &[[f64; 3]]) -> Result<Frames> {
-        match engine {
-            Engine::Cpu => Ok(self.render_cpu(first_id, suns)),
-            Engine::Gpu(gpu) => crate::gpu::render::render(gpu, self, first_id, suns),
-        }
+    pub fn render(&self, engine: &Engine, first_id: u32, suns: &[[f64; 3]]) -> Result<Frames, RenderError> {
+        Ok(engine.render(&self.setup(), first_id, suns)?)
     }
 }
 
@@ -76,19 +82,21 @@ pub fn render_dataset(
     dir: &DatasetDir,
     ideal_only: bool,
     mut png_rows: Option<&mut Vec<u16>>,
-) -> Result<u64> {
+    progress: &dyn Progress,
+) -> Result<u64, RenderError> {
     let px = renderer.sensor.pixels as usize;
     let full = (1u32 << renderer.sensor.detector.adc_bits) - 1;
     let mut counts_w =
         if ideal_only { None } else { Some(NpyWriter::create(&dir.file("frames.npy"), Dtype::U16, frames.len(), px)?) };
     let mut ideal_w = NpyWriter::create(&dir.file("frames_ideal.npy"), Dtype::F32, frames.len(), px)?;
-    let bar = crate::cli::progress(frames.len() as u64, "rendering");
+    progress.start(frames.len() as u64, "rendering");
+    let setup = renderer.setup();
     let mut saturated = 0u64;
     for chunk in frames.chunks(CHUNK) {
         // Frame ids are the dataset's row numbers, so a chunk's ids are consecutive.
         let first = chunk[0].id;
         let suns: Vec<[f64; 3]> = chunk.iter().map(|f| f.s0).collect();
-        let out = renderer.render(engine, first, &suns)?;
+        let out = engine.render(&setup, first, &suns)?;
         if let Some(w) = counts_w.as_mut() {
             let c16: Vec<u16> = out.counts.iter().map(|&c| c.min(u16::MAX as u32) as u16).collect();
             saturated += out.counts.iter().filter(|&&c| c >= full).count() as u64;
@@ -100,13 +108,12 @@ pub fn render_dataset(
             rows.extend(out.ideal.iter().map(|&v| ((v / full as f32).clamp(0.0, 1.0) * 65535.0) as u16));
         }
         ideal_w.write_f32(&out.ideal)?;
-        bar.inc(chunk.len() as u64);
+        progress.advance(chunk.len() as u64);
     }
-    bar.finish_and_clear();
+    progress.finish();
     if let Some(w) = counts_w {
         w.finish()?;
     }
     ideal_w.finish()?;
-    let _ = px;
     Ok(saturated)
 }

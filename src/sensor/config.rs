@@ -88,7 +88,7 @@ pub fn validate(s: &Sensor) -> Check {
     )?;
     require(p.active_height > 0.0, "pixel.active_height", p.active_height, "> 0 m")?;
     crate::mounting::validate(&s.mounting)?;
-    crate::render::validate(&s.source, &s.detector)
+    super::detector::validate(&s.source, &s.detector)
 }
 
 #[cfg(test)]

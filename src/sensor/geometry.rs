@@ -236,3 +236,16 @@ pub fn sun_from_angles(zeta: f64, azimuth: f64) -> [f64; 3] {
     let (sa, ca) = azimuth.sin_cos();
     [sz * ca, sz * sa, cz]
 }
+
+/// Two unit vectors perpendicular to unit `t` and to each other.
+pub fn tangent_basis(t: [f64; 3]) -> ([f64; 3], [f64; 3]) {
+    let a = if t[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
+    let e1 = cross3(t, a);
+    let n = (e1[0] * e1[0] + e1[1] * e1[1] + e1[2] * e1[2]).sqrt();
+    let e1 = e1.map(|c| c / n);
+    (e1, cross3(t, e1))
+}
+
+fn cross3(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
+    [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}

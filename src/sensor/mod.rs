@@ -6,10 +6,16 @@
 //! sensor toward the sun in the mounting frame, boresight +z, so a sun in view has `s0z > 0`.
 
 pub mod config;
+pub mod detector;
 pub mod geometry;
+pub mod noise;
+pub mod source;
 
 pub use config::{load_sensor, parse_sensor, ConfigError};
+pub use detector::Detector;
 pub use geometry::{GeometryError, Peak, PeakSet, PEAK_NAMES};
+pub use noise::NoiseModel;
+pub use source::Source;
 
 use serde::{Deserialize, Serialize};
 
@@ -65,10 +71,10 @@ pub struct Sensor {
     pub boresight: crate::mounting::BoresightMounting,
     /// The light source (solar disc or lamp) as the renderer samples it.
     #[serde(default)]
-    pub source: crate::render::Source,
+    pub source: Source,
     /// Detector and noise model of the renderer.
     #[serde(default)]
-    pub detector: crate::render::Detector,
+    pub detector: Detector,
 }
 
 /// Field-of-view limits and the 3-peak rule.

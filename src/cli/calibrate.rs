@@ -1,18 +1,19 @@
-//! `suncal calibrate` and `suncal width-fit`.
+//! `suncal calibrate`: a dataset with truth in, a calibrated sensor file out, and a report
+//! directory (report.json, FOV error maps before and after).
 
-use super::image::{calibrate_image, ImageObservation};
-use super::params::{parse_params, CalState, ParamSpec};
-use super::{calibrate, error_stats, CalibrationResult, Cost, Observation, SolverKind, Truth};
-use crate::estimate::cli::{load_dataset, Dataset};
+use super::check_outputs;
+use crate::calibrate::image::{calibrate_image, ImageObservation};
+use crate::calibrate::params::{parse_params, CalState, ParamSpec};
+use crate::calibrate::{calibrate, error_stats, observations, CalibrationResult, Cost, Observation, SolverKind, Truth};
+use crate::dataset::Dataset;
+use crate::engine::{Backend, Engine};
 use crate::estimate::width_model::WidthModel;
-use crate::estimate::{estimate_frames, Algorithm, EstimateOptions, FrameEstimate, Status};
-use crate::gpu::{Backend, Engine};
-use crate::io::{read_csv, AtomicFile};
-use crate::mounting::PlatformCommand;
-use crate::Sensor;
+use crate::estimate::Algorithm;
+use crate::io::AtomicFile;
+use crate::say;
 use anyhow::{bail, Context, Result};
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 
 /// Arguments of `suncal calibrate`.
 #[derive(clap::Args, Debug)]
@@ -20,7 +21,8 @@ pub struct CalibrateArgs {
     /// Dataset directory (frames.npy, truth.csv, manifest.json).
     #[arg(long)]
     pub dataset: PathBuf,
-    /// Starting sensor; by default the dataset manifest's.
+    /// Starting sensor (the nominal design). Required for a rendered set, whose manifest holds
+    /// the true sensor; a set without a rendered manifest starts from its manifest's sensor.
     #[arg(long)]
     pub sensor: Option<PathBuf>,
     /// Parameters to fit, sensor-file key names and the mounting's
@@ -51,12 +53,10 @@ pub struct CalibrateArgs {
     /// Calibrated sensor file (complete; every command accepts it).
     #[arg(long)]
     pub out: PathBuf,
-    /// Report (JSON): parameters with standard errors, correlations, error statistics, warnings.
+    /// Report directory: report.json (parameters with standard errors, correlations, error
+    /// statistics, warnings) and the FOV error maps before and after (PNG).
     #[arg(long)]
     pub report: PathBuf,
-    /// Also write FOV error maps before/after (PNG) into this directory.
-    #[arg(long)]
-    pub plots: Option<PathBuf>,
 }
 
 /// Where the calibration residuals live.
@@ -64,67 +64,6 @@ pub struct CalibrateArgs {
 pub enum Domain {
     Vector,
     Image,
-}
-
-/// Arguments of `suncal width-fit`.
-#[derive(clap::Args, Debug)]
-pub struct WidthFitArgs {
-    /// Dataset directory.
-    #[arg(long)]
-    pub dataset: PathBuf,
-    /// Sensor; by default the dataset manifest's.
-    #[arg(long)]
-    pub sensor: Option<PathBuf>,
-    /// Width-model TOML to write.
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Plot of widths by array position (PNG); beside --out when omitted.
-    #[arg(long)]
-    pub plot: Option<PathBuf>,
-}
-
-/// The truths of a dataset: platform commands when truth.csv has them, else sun vectors.
-pub fn dataset_truths(dir: &Path, ds: &Dataset) -> Result<Vec<Truth>> {
-    let path = dir.join("truth.csv");
-    let t = read_csv(path.to_str().unwrap_or_default())?;
-    if t.len() != ds.n_frames {
-        bail!("{}: {} rows for {} frames", t.file, t.len(), ds.n_frames);
-    }
-    if t.has_column("a1_deg") {
-        let c = t.f64_columns(["a1_deg", "a2_deg", "a3_deg"])?;
-        return Ok(c
-            .iter()
-            .map(|a| {
-                Truth::Platform(PlatformCommand { a1: a[0].to_radians(), a2: a[1].to_radians(), a3: a[2].to_radians() })
-            })
-            .collect());
-    }
-    let s = t.f64_columns(["s0x", "s0y", "s0z"])?;
-    Ok(s.into_iter().map(Truth::Sun).collect())
-}
-
-/// Peak positions of every frame under `sensor` (frames whose estimate failed are left out).
-pub fn observations(
-    ds: &Dataset,
-    truths: &[Truth],
-    sensor: &Sensor,
-    algorithm: Algorithm,
-    width: &WidthModel,
-    engine: &Engine,
-) -> Result<(Vec<Observation>, Vec<FrameEstimate>)> {
-    let mut opts = EstimateOptions::new(sensor, algorithm);
-    opts.width = *width;
-    let est = estimate_frames(sensor, &ds.frames, &opts, engine)?;
-    let obs = est
-        .iter()
-        .zip(truths)
-        .enumerate()
-        .filter_map(|(i, (e, t))| match (e.status, e.m) {
-            (Status::Ok, Some(m)) => Some(Observation { id: i as u64, m, truth: *t }),
-            _ => None,
-        })
-        .collect();
-    Ok((obs, est))
 }
 
 /// One calibration pass, re-estimating the peaks once more when a parameter that shapes the
@@ -169,12 +108,24 @@ fn stage_specs(lab: bool) -> Vec<(&'static str, String)> {
 }
 
 /// Run `suncal calibrate`.
-pub fn run(args: &CalibrateArgs) -> Result<()> {
-    let ds = load_dataset(&args.dataset, args.sensor.as_deref())?;
-    let truths = dataset_truths(&args.dataset, &ds)?;
-    let lab = truths.iter().any(|t| matches!(t, Truth::Platform(_)));
+pub fn run(args: &CalibrateArgs, force: bool) -> Result<()> {
     let specs = parse_params(&args.params)?;
-    let engine = crate::render::cli::resolve_engine(args.backend)?;
+    check_outputs(&[("--out", &args.out), ("--report", &args.report)], force)?;
+    let ds = Dataset::load(&args.dataset, args.sensor.as_deref())?;
+    for n in &ds.notes {
+        eprintln!("suncal: {n}");
+    }
+    if ds.sensor_is_manifest && crate::dataset::read_manifest(&args.dataset)?.is_some_and(|m| m.render.is_some()) {
+        bail!(
+            "{}: a rendered set's manifest holds its true sensor; give the starting (nominal) sensor with \
+             --sensor FILE (e.g. assets/ss411.toml)",
+            args.dataset.display()
+        );
+    }
+    let truths =
+        ds.truths.clone().with_context(|| format!("{}: no truth.csv to calibrate against", args.dataset.display()))?;
+    let lab = truths.iter().any(|t| matches!(t, Truth::Platform(_)));
+    let engine = super::engine(args.backend)?;
     let width = match &args.width_model {
         Some(p) => WidthModel::load(p, ds.sensor.pixels)?,
         None => WidthModel::default(),
@@ -264,16 +215,17 @@ fn write_outputs(
         "before": r.before,
         "after": r.after,
         "warnings": r.warnings,
-        "stages": stages,
+        "stages": &stages,
     });
     for w in &r.warnings {
         eprintln!("calibrate: warning: {w}");
     }
-    let mut f = AtomicFile::create(&args.report.display().to_string())?;
+    let dir = &args.report;
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let mut f = AtomicFile::create(&dir.join("report.json").display().to_string())?;
     f.write_all(serde_json::to_string_pretty(&report)?.as_bytes()).context("cannot write the report")?;
     f.commit()?;
-    if let Some(dir) = &args.plots {
-        std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    {
         for (name, state) in [("fov_error_before.png", start), ("fov_error_after.png", &r.state)] {
             let pts: Vec<(f64, f64, f64)> = obs.iter().filter_map(|o| fov_point(state, o)).collect();
             crate::plot::scatter_map(
@@ -286,13 +238,29 @@ fn write_outputs(
             )?;
         }
     }
-    eprintln!(
+    say!(
         "calibrate: mean error {:.4e} -> {:.4e} rad over {} frames ({} iterations)",
         r.before.mean,
         r.after.mean,
         obs.len(),
         r.iterations
     );
+    if !stages.is_empty() {
+        say!("  stage        mean error [rad]   rms error [rad]   frames");
+        for st in &stages {
+            say!(
+                "  {:<12} {:>16.4e}   {:>15.4e}   {:>6}",
+                st["stage"].as_str().unwrap_or(""),
+                st["mean_error_rad"].as_f64().unwrap_or(f64::NAN),
+                st["rms_error_rad"].as_f64().unwrap_or(f64::NAN),
+                st["frames"].as_u64().unwrap_or(0)
+            );
+        }
+    }
+    say!("  parameter         value          std error");
+    for (k, p) in r.specs.iter().enumerate() {
+        say!("  {:<12} {:>14.6e}   {:>12.3e}", p.name, r.state.get(p.name), r.std_errors[k]);
+    }
     Ok(())
 }
 
@@ -303,34 +271,4 @@ fn fov_point(state: &CalState, o: &Observation) -> Option<(f64, f64, f64)> {
     let zeta = t[0].hypot(t[1]).atan2(t[2]).to_degrees();
     let az = t[1].atan2(t[0]);
     Some((zeta * az.cos(), zeta * az.sin(), e))
-}
-
-/// Run `suncal width-fit`.
-pub fn width_fit(args: &WidthFitArgs) -> Result<()> {
-    let ds = load_dataset(&args.dataset, args.sensor.as_deref())?;
-    let engine = Engine::Cpu;
-    let opts = EstimateOptions::new(&ds.sensor, Algorithm::Centroid);
-    let est = estimate_frames(&ds.sensor, &ds.frames, &opts, &engine)?;
-    let samples = crate::widthfit::width_samples(&ds.sensor, &ds.frames, &est);
-    let model = crate::widthfit::fit_width_model(&samples)?;
-    let mut f = AtomicFile::create(&args.out.display().to_string())?;
-    f.write_all(model.to_toml().as_bytes()).context("cannot write the width model")?;
-    f.commit()?;
-    let plot = args.plot.clone().unwrap_or_else(|| args.out.with_extension("png"));
-    crate::widthfit::plot_widths(&plot, &samples, &model, ds.sensor.pixels)?;
-    eprintln!(
-        "width-fit: {} peaks; x: sigma = {:.3e}(x-{:.2})^4 + {:.3e}(x-{:.2})^2 + {:.4}; y: sigma = {:.3e}(x-{:.2})^4 + {:.3e}(x-{:.2})^2 + {:.4}",
-        samples.len(),
-        model.x.a,
-        model.x.x0,
-        model.x.b,
-        model.x.x0,
-        model.x.c,
-        model.y.a,
-        model.y.x0,
-        model.y.b,
-        model.y.x0,
-        model.y.c
-    );
-    Ok(())
 }

@@ -1,6 +1,4 @@
-//! Dataset directories: `manifest.json`, `truth.csv`, `frames.npy` (uint16 `[N, pixels]`),
-//! `frames_ideal.npy` (float32), optional `frames.png`. A dataset is built in a hidden temporary
-//! directory beside its target and renamed into place only when every file is complete.
+//! `.npy` files: the streaming writer of `frames.npy` / `frames_ideal.npy` and the reader.
 
 use crate::io::IoError;
 use std::fs::File;
@@ -156,54 +154,6 @@ fn parse_shape(header: &str) -> Option<(usize, usize)> {
     }
 }
 
-/// A dataset directory under construction: files go into a hidden sibling directory that is
-/// renamed to the target by [`DatasetDir::commit`]; dropped uncommitted, it is removed.
-pub struct DatasetDir {
-    tmp: PathBuf,
-    target: PathBuf,
-    done: bool,
-}
-
-impl DatasetDir {
-    /// Start building `target`; an existing target is an error unless `force`.
-    pub fn create(target: &Path, force: bool) -> Result<DatasetDir, IoError> {
-        let name = target.display().to_string();
-        if target.exists() && !force {
-            let e =
-                std::io::Error::new(std::io::ErrorKind::AlreadyExists, "already exists (use --force to replace it)");
-            return Err(IoError::Io { file: name, error: e });
-        }
-        let tmp = crate::io::temp_name(target);
-        let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir_all(&tmp).map_err(|source| IoError::Io { file: name, error: source })?;
-        Ok(DatasetDir { tmp, target: target.to_path_buf(), done: false })
-    }
-
-    /// Path of a file inside the directory being built.
-    pub fn file(&self, name: &str) -> PathBuf {
-        self.tmp.join(name)
-    }
-
-    /// Move the finished directory into place (replacing an old one when forced).
-    pub fn commit(mut self) -> Result<(), IoError> {
-        let err = |source| IoError::Io { file: self.target.display().to_string(), error: source };
-        if self.target.exists() {
-            std::fs::remove_dir_all(&self.target).map_err(err)?;
-        }
-        std::fs::rename(&self.tmp, &self.target).map_err(err)?;
-        self.done = true;
-        Ok(())
-    }
-}
-
-impl Drop for DatasetDir {
-    fn drop(&mut self) {
-        if !self.done {
-            let _ = std::fs::remove_dir_all(&self.tmp);
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -237,22 +187,5 @@ mod tests {
         let mut w = NpyWriter::create(&p, Dtype::F32, 2, 2).unwrap();
         w.write_f32(&[1.0, 2.0]).unwrap();
         assert!(w.finish().is_err(), "a short array must not pass as complete");
-    }
-
-    #[test]
-    fn dataset_dir_is_atomic() {
-        let dir = tempfile::tempdir().unwrap();
-        let target = dir.path().join("set");
-        {
-            let d = DatasetDir::create(&target, false).unwrap();
-            std::fs::write(d.file("x"), "1").unwrap();
-        }
-        assert!(!target.exists());
-        assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0);
-        let d = DatasetDir::create(&target, false).unwrap();
-        std::fs::write(d.file("x"), "1").unwrap();
-        d.commit().unwrap();
-        assert!(target.join("x").exists());
-        assert!(DatasetDir::create(&target, false).is_err());
     }
 }

@@ -1,13 +1,14 @@
 //! `suncal precision`: render the precision set, estimate, test, write CSVs, PNGs and summary.json;
 //! with `--map`, the same test at a grid of centres across the field of view.
 
-use super::{analyse, build_set, parse_rings, PrecisionConfig, PrecisionSummary, DEFAULT_RINGS};
-use crate::cli::sensor_or_default;
-use crate::estimate::{estimate_frames, Algorithm, EstimateOptions, Status};
-use crate::gpu::{Backend, Engine};
+use super::progress::Reporter;
+use super::sensor_or_default;
+use crate::engine::{Backend, Engine};
+use crate::estimate::Algorithm;
 use crate::io::{num, write_csv, AtomicFile};
-use crate::render::run::Renderer;
-use crate::render::RenderOptions;
+use crate::precision::{build_set, parse_rings, run_test, PrecisionConfig, PrecisionSummary, DEFAULT_RINGS};
+use crate::progress::Progress;
+use crate::say;
 use crate::Sensor;
 use anyhow::{bail, Context, Result};
 use std::io::Write;
@@ -69,30 +70,8 @@ fn parse_center(s: &str) -> Result<(f64, f64)> {
     Ok((v[0].to_radians(), v[1].to_radians()))
 }
 
-/// Render, estimate and analyse one precision test.
-pub fn run_test(
-    sensor: &Sensor,
-    cfg: &PrecisionConfig,
-    algorithm: Algorithm,
-    engine: &Engine,
-) -> Result<PrecisionSummary> {
-    let set = build_set(cfg, sensor)?;
-    let renderer = Renderer::new(sensor, RenderOptions::default(), cfg.seed);
-    let px = sensor.pixels as usize;
-    let mut frames = Vec::with_capacity(set.frames.len() * px);
-    for chunk in set.frames.chunks(crate::render::run::CHUNK) {
-        let suns: Vec<[f64; 3]> = chunk.iter().map(|f| f.s0).collect();
-        let out = renderer.render(engine, chunk[0].id, &suns)?;
-        frames.extend(out.counts.iter().map(|&c| c as f32));
-    }
-    let opts = EstimateOptions::new(sensor, algorithm);
-    let est = estimate_frames(sensor, &frames, &opts, engine)?;
-    let s0: Vec<Option<[f64; 3]>> = est.iter().map(|e| if e.status == Status::Ok { e.s0 } else { None }).collect();
-    analyse(cfg, &set, &s0)
-}
-
 /// Run `suncal precision`.
-pub fn run(args: &PrecisionArgs) -> Result<()> {
+pub fn run(args: &PrecisionArgs, force: bool) -> Result<()> {
     let sensor = sensor_or_default(&args.sensor)?;
     if !(args.platform_sigma_deg >= 0.0 && args.platform_sigma_deg < 1.0) {
         bail!("--platform-sigma-deg must be in [0, 1)");
@@ -108,7 +87,8 @@ pub fn run(args: &PrecisionArgs) -> Result<()> {
         seed: args.seed,
     };
     build_set(&cfg, &sensor)?; // validate before choosing an engine
-    let engine = crate::render::cli::resolve_engine(args.backend)?;
+    super::check_outputs(&[("--out", &args.out)], force)?;
+    let engine = super::engine(args.backend)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
     let sum = run_test(&sensor, &cfg, args.algorithm, &engine)?;
     write_rings(&args.out.join("rings.csv"), &sum)?;
@@ -124,13 +104,13 @@ pub fn run(args: &PrecisionArgs) -> Result<()> {
     f.write_all(serde_json::to_string_pretty(&summary)?.as_bytes()).context("summary.json")?;
     f.commit()?;
     match sum.motion_limit_rad {
-        Some(l) => eprintln!(
+        Some(l) => say!(
             "precision: motion limit {l:.3e} rad at {:.0}% confidence (interpolated {:.3e}); false alarms {:.1}%",
             100.0 * cfg.confidence,
             sum.motion_limit_interp_rad.unwrap_or(f64::NAN),
             100.0 * sum.false_alarm_rate.unwrap_or(f64::NAN)
         ),
-        None => eprintln!("precision: no ring detected motion at {:.0}% confidence", 100.0 * cfg.confidence),
+        None => say!("precision: no ring detected motion at {:.0}% confidence", 100.0 * cfg.confidence),
     }
     Ok(())
 }
@@ -169,7 +149,7 @@ fn write_rings(path: &std::path::Path, s: &PrecisionSummary) -> Result<()> {
 }
 
 fn plots(dir: &std::path::Path, s: &PrecisionSummary) -> Result<()> {
-    let pts = |f: &dyn Fn(&super::RingResult) -> f64| {
+    let pts = |f: &dyn Fn(&crate::precision::RingResult) -> f64| {
         s.rings.iter().map(|r| (r.offset_rad.log10(), f(r))).collect::<Vec<_>>()
     };
     let threshold =
@@ -222,10 +202,11 @@ fn precision_map(
         .map(|(k, _)| k)
         .unwrap_or(0);
     let mut cells = Vec::new();
-    let bar = crate::cli::progress((n * n) as u64, "precision map");
+    let bar = Reporter::new();
+    bar.start((n * n) as u64, "precision map");
     for i in 0..n {
         for j in 0..n {
-            bar.inc(1);
+            bar.advance(1);
             let (x, y) = (-lim + 2.0 * lim * i as f64 / (n - 1) as f64, -lim + 2.0 * lim * j as f64 / (n - 1) as f64);
             let zeta = x.hypot(y);
             if zeta > lim {
@@ -236,7 +217,7 @@ fn precision_map(
             cells.push((x, y, s.motion_limit_interp_rad.unwrap_or(f64::NAN), s.rings[k_at].rms_rad));
         }
     }
-    bar.finish_and_clear();
+    bar.finish();
     let out = &args.out;
     let ml: Vec<(f64, f64, f64)> = cells.iter().map(|c| (c.0, c.1, c.2)).collect();
     let rms: Vec<(f64, f64, f64)> = cells.iter().map(|c| (c.0, c.1, c.3)).collect();

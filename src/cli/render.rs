@@ -1,22 +1,83 @@
 //! `suncal render`: field points, sun vectors or platform commands in, a dataset directory out.
 
-use super::dataset::DatasetDir;
-use super::run::{render_dataset, FrameSpec, Renderer};
-use super::RenderOptions;
-use crate::cli::{sensor_or_default, OnOff, RenderArgs};
+use super::args::OnOff;
+use super::progress::Reporter;
+use super::{check_outputs, sensor_or_default};
+use crate::dataset::manifest::{Counts, Files, Manifest, RenderInfo};
+use crate::dataset::{DatasetDir, Truth};
+use crate::engine::{Backend, Engine};
 use crate::fieldpoints::annulus_points;
 use crate::io::{num, read_csv, write_csv};
 use crate::mounting::PlatformCommand;
+use crate::render::run::{render_dataset, FrameSpec, Renderer};
+use crate::render::RenderOptions;
 use crate::sensor::geometry::angle_between;
 use crate::sensor::Sensor;
 use anyhow::{bail, Context, Result};
+use std::path::PathBuf;
 use std::time::Instant;
 
-/// One truth point before repeats: where it came from and the sun the sensor sees.
+/// Arguments of `suncal render`.
+#[derive(clap::Args, Debug)]
+pub struct RenderArgs {
+    /// Sensor file (TOML); the embedded default SS-411 when omitted.
+    #[arg(long)]
+    pub sensor: Option<PathBuf>,
+    /// Annulus field points: total count M (with --annuli and --fov-deg).
+    #[arg(long, requires_all = ["annuli", "fov_deg"], conflicts_with_all = ["sun", "platform"])]
+    pub points: Option<usize>,
+    /// Annulus field points: number of annuli m.
+    #[arg(long, requires = "points")]
+    pub annuli: Option<usize>,
+    /// Annulus field points: zeta_max [deg].
+    #[arg(long = "fov-deg", requires = "points")]
+    pub fov_deg: Option<f64>,
+    /// Sun vectors in the truth frame: CSV id,s0x,s0y,s0z (seen through the sensor's [boresight]).
+    #[arg(long, conflicts_with = "platform")]
+    pub sun: Option<String>,
+    /// Lab platform commands: CSV id,a1_deg,a2_deg,a3_deg, seen through the sensor's [mounting].
+    #[arg(long)]
+    pub platform: Option<String>,
+    /// Frames per field point, each with independent noise.
+    #[arg(long, default_value_t = 1)]
+    pub repeats: usize,
+    /// Seed of the noise draws.
+    #[arg(long)]
+    pub seed: u64,
+    /// Random draws on or off (off writes only frames_ideal.npy).
+    #[arg(long, value_enum, default_value = "on")]
+    pub noise: OnOff,
+    /// Direct light only: no stray light, ghost, gain pattern, dark charge or bias.
+    #[arg(long = "optics-only")]
+    pub optics_only: bool,
+    /// Multiply the disc sample counts (convergence checks).
+    #[arg(long = "sample-scale", default_value_t = 1)]
+    pub sample_scale: u32,
+    /// Engine: a hardware GPU, else the CPU twins (auto); `gpu` also takes a software adapter.
+    #[arg(long, value_enum, default_value = "auto")]
+    pub backend: Backend,
+    /// Output dataset directory.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Also write frames.png (16-bit greyscale, one row per frame).
+    #[arg(long)]
+    pub png: bool,
+}
+
+/// One truth point before repeats: where it came from and what the sensor is shown.
 struct Point {
     source_id: u64,
     s0: [f64; 3],
     command: Option<PlatformCommand>,
+}
+
+impl Point {
+    fn truth(&self) -> Truth {
+        match self.command {
+            Some(c) => Truth::Platform(c),
+            None => Truth::Sun(self.s0),
+        }
+    }
 }
 
 fn points_of(args: &RenderArgs, sensor: &Sensor) -> Result<Vec<Point>> {
@@ -59,7 +120,16 @@ fn points_of(args: &RenderArgs, sensor: &Sensor) -> Result<Vec<Point>> {
 }
 
 /// Run `suncal render`.
-pub fn render(args: &RenderArgs) -> Result<()> {
+pub fn run(args: &RenderArgs, force: bool) -> Result<()> {
+    check_outputs(&[("--out", &args.out)], force)?;
+    let engine = super::engine(args.backend)?;
+    render(args, force, &engine)?;
+    Ok(())
+}
+
+/// Render the dataset of `args` on `engine` (an existing `--out` is replaced when `force`);
+/// returns its frame count.
+pub fn render(args: &RenderArgs, force: bool, engine: &Engine) -> Result<usize> {
     let t0 = Instant::now();
     let sensor = sensor_or_default(&args.sensor)?;
     if args.repeats == 0 {
@@ -85,13 +155,13 @@ pub fn render(args: &RenderArgs) -> Result<()> {
         sample_scale: args.sample_scale,
     };
     let renderer = Renderer::new(&sensor, opts, args.seed);
-    let engine = resolve_engine(args.backend)?;
     let frames: Vec<FrameSpec> =
-        (0..n).map(|i| FrameSpec { id: i as u32, s0: sensor_frame_sun(&sensor, &points[i / args.repeats]) }).collect();
+        (0..n).map(|i| FrameSpec { id: i as u32, s0: points[i / args.repeats].truth().sensor_sun(&sensor) }).collect();
 
-    let dir = DatasetDir::create(&args.out, args.force)?;
+    let dir = DatasetDir::create(&args.out, force)?;
     let mut png_rows = args.png.then(Vec::new);
-    let saturated = render_dataset(&renderer, &engine, &frames, &dir, !opts.noise, png_rows.as_mut())?;
+    let progress = Reporter::new();
+    let saturated = render_dataset(&renderer, engine, &frames, &dir, !opts.noise, png_rows.as_mut(), &progress)?;
     write_truth(&dir, &sensor, &points, args.repeats)?;
     if let Some(rows) = png_rows {
         let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(sensor.pixels, n as u32, rows)
@@ -99,25 +169,35 @@ pub fn render(args: &RenderArgs) -> Result<()> {
         let p = dir.file("frames.png");
         img.save(&p).with_context(|| format!("{}: cannot write", p.display()))?;
     }
-    let manifest = serde_json::json!({
-        "suncal_version": env!("CARGO_PKG_VERSION"),
-        "sensor": sensor,
-        "render": {
-            "seed": args.seed,
-            "noise": opts.noise,
-            "optics_only": opts.optics_only,
-            "repeats": args.repeats,
-            "sample_scale": opts.sample_scale,
-            "disc_samples": renderer.disc.len(),
-            "source": if args.points.is_some() { "annulus" } else if args.sun.is_some() { "sun" } else { "platform" },
-        },
-        "backend": engine.name(),
-        "counts": { "points": points.len(), "frames": n, "pixels": sensor.pixels, "saturated_pixels": saturated },
-        "files": { "frames": if opts.noise { Some("frames.npy") } else { None }, "ideal": "frames_ideal.npy", "truth": "truth.csv" },
-        "wall_time_s": t0.elapsed().as_secs_f64(),
-    });
-    let text = serde_json::to_string_pretty(&manifest)?;
-    std::fs::write(dir.file("manifest.json"), text).context("manifest.json: cannot write")?;
+    let source = if args.points.is_some() {
+        "annulus"
+    } else if args.sun.is_some() {
+        "sun"
+    } else {
+        "platform"
+    };
+    let manifest = Manifest {
+        suncal_version: Some(env!("CARGO_PKG_VERSION").to_string()),
+        sensor: sensor.clone(),
+        render: Some(RenderInfo {
+            seed: args.seed,
+            noise: opts.noise,
+            optics_only: opts.optics_only,
+            repeats: args.repeats,
+            sample_scale: opts.sample_scale,
+            disc_samples: renderer.disc.len(),
+            source: source.to_string(),
+        }),
+        backend: Some(engine.name().to_string()),
+        counts: Some(Counts { points: points.len(), frames: n, pixels: sensor.pixels, saturated_pixels: saturated }),
+        files: Some(Files {
+            frames: opts.noise.then(|| "frames.npy".to_string()),
+            ideal: "frames_ideal.npy".into(),
+            truth: "truth.csv".into(),
+        }),
+        wall_time_s: Some(t0.elapsed().as_secs_f64()),
+    };
+    std::fs::write(dir.file("manifest.json"), manifest.to_json()).context("manifest.json: cannot write")?;
     dir.commit()?;
     eprintln!(
         "suncal: rendered {n} frames into {} in {:.2} s ({})",
@@ -125,17 +205,7 @@ pub fn render(args: &RenderArgs) -> Result<()> {
         t0.elapsed().as_secs_f64(),
         engine.name()
     );
-    Ok(())
-}
-
-/// The sun the sensor sees for a truth point: platform commands already went through the lab
-/// mounting; truth-frame sun vectors go through the sensor's boresight alignment.
-fn sensor_frame_sun(sensor: &Sensor, p: &Point) -> [f64; 3] {
-    if p.command.is_some() {
-        p.s0
-    } else {
-        sensor.boresight.apply(p.s0)
-    }
+    Ok(n)
 }
 
 fn write_truth(dir: &DatasetDir, sensor: &Sensor, points: &[Point], repeats: usize) -> Result<()> {
@@ -162,7 +232,7 @@ fn write_truth(dir: &DatasetDir, sensor: &Sensor, points: &[Point], repeats: usi
     let rows = points.iter().enumerate().flat_map(|(k, p)| {
         let zeta = angle_between(p.s0, [0.0, 0.0, 1.0]).to_degrees();
         let az = p.s0[1].atan2(p.s0[0]).to_degrees();
-        let seen = sensor_frame_sun(sensor, p);
+        let seen = p.truth().sensor_sun(sensor);
         let mut tail = Vec::with_capacity(8);
         match sensor.forward(seen) {
             Ok(ps) => {
@@ -189,22 +259,4 @@ fn write_truth(dir: &DatasetDir, sensor: &Sensor, points: &[Point], repeats: usi
     let path = dir.file("truth.csv");
     write_csv(&path.display().to_string(), &header, rows)?;
     Ok(())
-}
-
-/// `auto`: a hardware GPU, else a software adapter (lavapipe), else the CPU twins; says which.
-pub fn resolve_engine(backend: crate::gpu::Backend) -> Result<crate::gpu::Engine> {
-    use crate::gpu::{Backend, Engine, Gpu};
-    if backend != Backend::Auto {
-        return Ok(backend.resolve()?);
-    }
-    match Gpu::new() {
-        Ok(gpu) => {
-            eprintln!("suncal: backend gpu (auto): {}", gpu.describe());
-            Ok(Engine::Gpu(gpu))
-        }
-        Err(e) => {
-            eprintln!("suncal: backend cpu (auto: {e})");
-            Ok(Engine::Cpu)
-        }
-    }
 }

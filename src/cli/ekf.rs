@@ -1,18 +1,19 @@
 //! `suncal ekf`: one case or the four-case study, with per-step CSV, `summary.json` and PNG
 //! plots (like thesis Figs 5.1–5.6) written atomically into `--out`.
 
-use super::dynamics::{rates, sun, Vec3};
-use super::observe::RelModel;
-use super::sensors::{SensorModel, GENERIC_SIGMA_DEG, SS411_SIGMA_DEG};
-use super::study::{
+use super::progress::Reporter;
+use crate::ekf::dynamics::{rates, sun, Vec3};
+use crate::ekf::observe::RelModel;
+use crate::ekf::sensors::{SensorModel, GENERIC_SIGMA_DEG, SS411_SIGMA_DEG};
+use crate::ekf::study::{
     four_cases, monte_carlo, paired_difference, summarize, sweep_variants, CaseSummary, FilterSettings, McStats,
     Scenario, DEFAULT_Q_W, DEFAULT_SUN_ZETA_DEG, THESIS,
 };
 use crate::io::{num, write_csv, AtomicFile};
 use crate::plot::{line_plot, scatter_map};
+use crate::progress::Progress;
 use crate::sensor::geometry::{angle_between, sun_from_angles};
 use anyhow::{bail, Context, Result};
-use indicatif::{ProgressBar, ProgressStyle};
 use serde_json::{json, Value};
 use std::io::Write;
 use std::path::PathBuf;
@@ -136,11 +137,12 @@ pub fn setup(args: &EkfArgs) -> Result<(Scenario, FilterSettings)> {
 }
 
 /// Run `suncal ekf`.
-pub fn run(args: &EkfArgs) -> Result<()> {
+pub fn run(args: &EkfArgs, force: bool) -> Result<()> {
     let (scn, fs) = setup(args)?;
     if !args.cases && args.sensor.is_none() {
         bail!("give --sensor generic|ss411|FILE, or --cases for the four-case study");
     }
+    super::check_outputs(&[("--out", &args.out)], force)?;
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("{}: cannot create the output directory", args.out.display()))?;
     let out = Out(args.out.clone());
@@ -170,14 +172,10 @@ impl Out {
     }
 }
 
-fn progress(total: u64, what: &str) -> ProgressBar {
-    let pb = ProgressBar::new(total);
-    let style = ProgressStyle::with_template("{msg} [{bar:40}] {pos}/{len} runs ({eta})")
-        .map(|s| s.progress_chars("=> "))
-        .unwrap_or_else(|_| ProgressStyle::default_bar());
-    pb.set_style(style);
-    pb.set_message(what.to_string());
-    pb
+fn progress(total: u64, what: &str) -> Reporter {
+    let r = Reporter::new();
+    r.start(total, what);
+    r
 }
 
 fn obs_name(relative: bool) -> &'static str {
@@ -207,10 +205,10 @@ fn run_single(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, out: &Out) ->
     };
     check_in_view(scn, &sensor)?;
     let pb = progress(args.runs as u64, "ekf");
-    let st = monte_carlo(scn, &sensor, fs, &[args.relative], args.runs, args.seed, &|| pb.inc(1))
+    let st = monte_carlo(scn, &sensor, fs, &[args.relative], args.runs, args.seed, &|| pb.advance(1))
         .context("Monte Carlo failed")?
         .remove(0);
-    pb.finish_and_clear();
+    pb.finish();
     let kind = sensor.kind();
     let case = summarize(scn, &st, thesis_value(kind, args.relative));
     write_case(out, scn, kind, args.relative, &st)?;
@@ -236,7 +234,7 @@ fn run_cases(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, out: &Out) -> 
     let variants = if args.no_sweep { Vec::new() } else { sweep_variants(scn, fs) };
     let total = 2 * args.runs + 2 * args.sweep_runs * variants.len();
     let pb = progress(total as u64, "ekf cases");
-    let tick = || pb.inc(1);
+    let tick = || pb.advance(1);
     let fc = four_cases(scn, fs, &generic, &ss411, args.runs, args.seed, &tick).context("four-case study failed")?;
     let mut cases = serde_json::Map::new();
     let mut table = Vec::new();
@@ -256,7 +254,7 @@ fn run_cases(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, out: &Out) -> 
     write_consistency_plots(out, scn, &fc)?;
     write_sensor_map(out, &ss411)?;
     let sweep = run_sweep(out, &variants, &generic, &ss411, args, &tick)?;
-    pb.finish_and_clear();
+    pb.finish();
     let nees_mean = cases["generic"]["vector"]["nees_mean"].clone();
     let summary = json!({
         "cases": cases,
@@ -443,7 +441,7 @@ fn write_steps_csv(path: &str, scn: &Scenario, st: &McStats) -> Result<()> {
 }
 
 /// `nees.png` and `nis.png`: the Monte Carlo mean against its 95% chi-square bounds.
-fn write_consistency_plots(out: &Out, scn: &Scenario, fc: &super::study::FourCases) -> Result<()> {
+fn write_consistency_plots(out: &Out, scn: &Scenario, fc: &crate::ekf::study::FourCases) -> Result<()> {
     let t = |k: usize| k as f64 * scn.dt;
     let all = [
         ("generic vector", &fc.generic[0]),
@@ -461,12 +459,12 @@ fn write_consistency_plots(out: &Out, scn: &Scenario, fc: &super::study::FourCas
             .collect();
         let st = &fc.generic[0];
         let dof = if dof_of.is_some() { 2 } else { 5 };
-        let b = super::study::chi2_mean_bounds(dof, st.runs.len());
+        let b = crate::ekf::study::chi2_mean_bounds(dof, st.runs.len());
         let (t0, t1) = (0.0, scn.duration);
         series.push((format!("95% bounds, {dof} dof"), vec![(t0, b[0]), (t1, b[0])]));
         series.push((String::new(), vec![(t0, b[1]), (t1, b[1])]));
         if dof_of.is_some() {
-            let b5 = super::study::chi2_mean_bounds(5, st.runs.len());
+            let b5 = crate::ekf::study::chi2_mean_bounds(5, st.runs.len());
             series.push(("95% bounds, 5 dof".into(), vec![(t0, b5[0]), (t1, b5[0])]));
             series.push((String::new(), vec![(t0, b5[1]), (t1, b5[1])]));
         }
@@ -503,7 +501,7 @@ fn write_sensor_map(out: &Out, sensor: &SensorModel) -> Result<()> {
 /// `sweep_dt.png`, `sweep_q.png`, `sweep_r.png`. Returns the JSON rows.
 fn run_sweep(
     out: &Out,
-    variants: &[super::study::Variant],
+    variants: &[crate::ekf::study::Variant],
     generic: &SensorModel,
     ss411: &SensorModel,
     args: &EkfArgs,

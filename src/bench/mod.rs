@@ -1,14 +1,19 @@
-//! Throughput benchmarks behind `suncal bench`.
+//! Throughput benchmarks behind `suncal bench`: every backend measured in one run, whatever the
+//! engine rule would pick (a software adapter included), with ratios against the simplest
+//! honest alternative.
+
+pub mod estimate;
 
 use crate::cpu::detector::detector_pixel;
 use crate::cpu::forward::forward as twin;
 use crate::cpu::render::{frame_rays, pixel_from_rays};
-use crate::gpu::forward::{pack_suns, ForwardJob, ForwardKernel, ForwardOut};
-use crate::gpu::Gpu;
+use crate::gpu::forward::{ForwardJob, ForwardKernel};
+use crate::gpu::{Gpu, GpuError};
 use crate::render::pack_suns as pack_render_suns;
 use crate::render::run::{Frames, Renderer};
 use crate::render::RenderOptions;
 use crate::sensor::geometry::sun_from_angles;
+use crate::stages::forward::{pack_suns, ForwardOut};
 use crate::Sensor;
 use std::fmt::Write;
 use std::hint::black_box;
@@ -251,7 +256,7 @@ pub fn bench_render(n: usize) -> String {
         if let Some(gpu) = &gpu {
             let mut failure = None;
             let t = best_of(|| {
-                if let Err(e) = crate::gpu::render::render(gpu, &rs, 0, &suns[..m]) {
+                if let Err(e) = gpu_render(gpu, &rs, &suns[..m]) {
                     failure = Some(e);
                 }
             });
@@ -267,6 +272,11 @@ pub fn bench_render(n: usize) -> String {
     report
 }
 
+/// Both render stages on `gpu` for `suns` (frames `0..`).
+fn gpu_render(gpu: &Gpu, r: &Renderer, suns: &[[f64; 3]]) -> Result<Frames, GpuError> {
+    gpu.render_kernel()?.run(gpu, &r.setup(), 0, &pack_render_suns(suns))
+}
+
 fn bench_render_gpu(
     report: &mut String,
     gpu: &Gpu,
@@ -274,14 +284,14 @@ fn bench_render_gpu(
     suns: &[[f64; 3]],
     cpu: &Frames,
     scalar: Duration,
-) -> anyhow::Result<()> {
+) -> Result<(), GpuError> {
     let n = suns.len();
     let t = Instant::now();
     gpu.render_kernel()?;
     let build = t.elapsed();
     let mut out = None;
     let mut failure = None;
-    let t = best_of(|| match crate::gpu::render::render(gpu, r, 0, suns) {
+    let t = best_of(|| match gpu_render(gpu, r, suns) {
         Ok(f) => out = Some(f),
         Err(e) => failure = Some(e),
     });
@@ -289,7 +299,7 @@ fn bench_render_gpu(
         return Err(e);
     }
     frame_line(report, "gpu f32 upload+optics+detector+readback", n, t, Ratio::Speed(scalar));
-    let Some(g) = out else { anyhow::bail!("no frames came back") };
+    let Some(g) = out else { return Err(GpuError::Map("no frames came back".into())) };
     let full = ((1u32 << r.sensor.detector.adc_bits) - 1) as f64;
     let max_d = g.ideal.iter().zip(&cpu.ideal).map(|(&a, &b)| (a as f64 - b as f64).abs()).fold(0.0, f64::max);
     let off = g.counts.iter().zip(&cpu.counts).filter(|(a, b)| a != b).count();
@@ -310,6 +320,7 @@ mod tests {
     /// `SUNCAL_BENCH_N=1000000 cargo test --release --lib print_bench -- --ignored --nocapture`
     #[test]
     #[ignore = "benchmark; run by hand in release"]
+    #[allow(clippy::print_stderr)]
     fn print_bench() {
         let n = std::env::var("SUNCAL_BENCH_N").ok().and_then(|v| v.parse().ok()).unwrap_or(1_000_000);
         eprintln!("{}", super::bench_forward(n));
@@ -318,6 +329,7 @@ mod tests {
     /// `SUNCAL_BENCH_FRAMES=2000 cargo test --release --lib print_render_bench -- --ignored --nocapture`
     #[test]
     #[ignore = "benchmark; run by hand in release"]
+    #[allow(clippy::print_stderr)]
     fn print_render_bench() {
         let n = std::env::var("SUNCAL_BENCH_FRAMES").ok().and_then(|v| v.parse().ok()).unwrap_or(2000);
         eprintln!("{}", super::bench_render(n));

@@ -4,11 +4,11 @@
 //! NLSQ on the CPU twin and, when an adapter exists, on the GPU both end to end (detection,
 //! matching, fit, inverse) and kernel only (upload, fits, readback of prepared setups).
 
-use super::nlsq::Nlsq;
-use super::{estimate_frames, prepare, Algorithm, EstimateOptions, FrameContext};
 use crate::detect::Layout;
-use crate::gpu::nlsq::NlsqKernel;
-use crate::gpu::{Engine, Gpu};
+use crate::engine::Engine;
+use crate::estimate::nlsq::Nlsq;
+use crate::estimate::{estimate_frames, prepare, Algorithm, EstimateOptions, FrameContext};
+use crate::gpu::Gpu;
 use crate::render::run::Renderer;
 use crate::render::RenderOptions;
 use crate::Sensor;
@@ -113,7 +113,7 @@ fn gpu_lines(report: &mut String, sensor: &Sensor, gpu: &Gpu, engine: &Engine, b
             packed.extend_from_slice(f);
         }
     }
-    let Ok(kernel) = NlsqKernel::new(gpu) else { return };
+    let Ok(kernel) = gpu.nlsq_kernel() else { return };
     let t = Instant::now();
     let r = kernel.run(gpu, &nlsq.params, &setups, &packed, usize::MAX);
     let secs = t.elapsed().as_secs_f64();

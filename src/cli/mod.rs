@@ -1,0 +1,231 @@
+//! The `suncal` command line: one file per command, the only layer that prints or draws
+//! progress. Conventions shared by every command:
+//! - results a user pipes (summary tables, final numbers) go to stdout, logs and progress to
+//!   stderr; when `--out -` puts the data itself on stdout, the summary goes to stderr;
+//! - `--out` is the main output, `--report` a directory of human-facing material (summary
+//!   files and figures); an existing output is never replaced without `--force`;
+//! - `--backend auto` is one rule ([`crate::engine`]), logged once;
+//! - errors are one line naming the file, key or row, with a non-zero exit; a closed pipe
+//!   (`| head`) ends quietly with exit 0.
+#![allow(clippy::print_stdout, clippy::print_stderr)]
+
+pub mod args;
+pub mod bench;
+pub mod calibrate;
+pub mod demo;
+pub mod ekf;
+pub mod estimate;
+pub mod fieldpoints;
+pub mod forward;
+pub mod inverse;
+pub mod precision;
+pub mod progress;
+pub mod render;
+pub mod widthfit;
+
+use crate::engine::{Backend, Engine};
+use crate::sensor::{load_sensor, Sensor};
+use anyhow::{bail, Result};
+use clap::{Parser, Subcommand};
+use std::io::Write;
+use std::path::{Path, PathBuf};
+
+/// Simulate, render and calibrate two-axis slit-mask digital sun sensors (SS-411 class).
+///
+/// --backend (render, estimate, calibrate, precision, demo): `auto` runs on a hardware GPU when
+/// there is one and on the CPU twins otherwise; a software adapter (lavapipe) only with `gpu`.
+#[derive(Parser, Debug)]
+#[command(name = "suncal", version, about, long_about = None)]
+pub struct Cli {
+    /// Replace outputs that already exist (without it, an existing output is an error).
+    #[arg(long, global = true)]
+    pub force: bool,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+pub enum Command {
+    /// Sun vectors → the four logical peak positions (forward model, f64).
+    Forward(forward::ForwardArgs),
+    /// Peak positions → sun vectors (inverse model, f64).
+    Inverse(inverse::InverseArgs),
+    /// Calibration field points over the field of view (eq 2.35–2.39).
+    Fieldpoints(fieldpoints::FieldpointsArgs),
+    /// Render a synthetic dataset: frames.npy, frames_ideal.npy, truth.csv, manifest.json.
+    Render(render::RenderArgs),
+    /// Frames → peaks → sun vectors (centroid, NLSQ, linear phase), with statuses and errors.
+    Estimate(estimate::EstimateArgs),
+    /// Fit the peak-width model of chapter 3 (eq 3.4 quartic per family) to a dataset.
+    WidthFit(widthfit::WidthFitArgs),
+    /// Calibrate sensor and mounting parameters against a dataset's truth (vector or image domain).
+    Calibrate(calibrate::CalibrateArgs),
+    /// Precision test (chapter 4): motion limit, RMS and normalised RMS curves, precision map.
+    Precision(precision::PrecisionArgs),
+    /// Rate-sensing EKF (chapter 5): one sensor, or the four-case study with --cases.
+    Ekf(ekf::EkfArgs),
+    /// The main job on the embedded default sensor (grows with every stage of the pipeline).
+    Demo(demo::DemoArgs),
+    /// Benchmarks (throughput of each backend, measured in one run).
+    Bench(bench::BenchArgs),
+}
+
+/// Run one parsed command line.
+pub fn run(cli: Cli) -> Result<()> {
+    let force = cli.force;
+    match cli.command {
+        Command::Forward(a) => forward::run(&a, force),
+        Command::Inverse(a) => inverse::run(&a, force),
+        Command::Fieldpoints(a) => fieldpoints::run(&a, force),
+        Command::Render(a) => render::run(&a, force),
+        Command::Estimate(a) => estimate::run(&a, force),
+        Command::WidthFit(a) => widthfit::run(&a, force),
+        Command::Calibrate(a) => calibrate::run(&a, force),
+        Command::Precision(a) => precision::run(&a, force),
+        Command::Ekf(a) => ekf::run(&a, force),
+        Command::Demo(a) => demo::run(&a, force),
+        Command::Bench(a) => bench::run(&a),
+    }
+}
+
+/// The sensor from a file, or the embedded default.
+pub fn sensor_or_default(path: &Option<PathBuf>) -> Result<Sensor> {
+    match path {
+        Some(p) => Ok(load_sensor(p)?),
+        None => Ok(Sensor::ss411()),
+    }
+}
+
+/// Resolve `--backend` by the engine's one rule and log the choice once.
+pub fn engine(backend: Backend) -> Result<Engine> {
+    quiet_mesa();
+    let (engine, choice) = Engine::resolve(backend)?;
+    eprintln!("suncal: {choice}");
+    Ok(engine)
+}
+
+/// Mesa's Vulkan loader warns on stderr when `XDG_RUNTIME_DIR` is unset (headless CI, Slurm);
+/// a compute-only run needs no runtime directory, so point it at a private one before wgpu starts.
+pub fn quiet_mesa() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
+            let dir = std::env::temp_dir().join(format!("suncal-runtime-{}", std::process::id()));
+            if std::fs::create_dir_all(&dir).is_ok() {
+                #[cfg(unix)]
+                {
+                    use std::os::unix::fs::PermissionsExt;
+                    let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700));
+                }
+                // SAFETY of the env write: called before any engine thread exists (first use).
+                std::env::set_var("XDG_RUNTIME_DIR", &dir);
+            }
+        }
+    });
+}
+
+/// Refuse to replace existing outputs unless `--force`, and refuse two outputs on one path.
+/// `-` (stdout) is never an existing output.
+pub fn check_outputs(outputs: &[(&str, &Path)], force: bool) -> Result<()> {
+    for (k, (name, p)) in outputs.iter().enumerate() {
+        if p.as_os_str() == "-" {
+            continue;
+        }
+        for (other, q) in &outputs[k + 1..] {
+            if same_path(p, q) {
+                bail!("{name} and {other} are the same path ({}): each output needs its own", p.display());
+            }
+        }
+        if !force && std::fs::symlink_metadata(p).is_ok() {
+            bail!("{}: {name} already exists (use --force to replace it)", p.display());
+        }
+    }
+    Ok(())
+}
+
+fn same_path(a: &Path, b: &Path) -> bool {
+    if a == b {
+        return true;
+    }
+    match (std::fs::canonicalize(a), std::fs::canonicalize(b)) {
+        (Ok(x), Ok(y)) => x == y,
+        _ => false,
+    }
+}
+
+/// Print a line of results on stdout; a closed pipe becomes an error [`main`] ends quietly on.
+#[macro_export]
+macro_rules! say {
+    ($($t:tt)*) => {
+        $crate::cli::emit(format_args!($($t)*))?
+    };
+}
+
+/// Write one line to stdout (see [`say!`]).
+pub fn emit(args: std::fmt::Arguments<'_>) -> std::io::Result<()> {
+    let mut out = std::io::stdout().lock();
+    out.write_fmt(args)?;
+    out.write_all(b"\n")
+}
+
+/// True when `e` (anywhere in its chain) is a write to a closed pipe.
+pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
+    e.chain().any(|c| {
+        if let Some(io) = c.downcast_ref::<std::io::Error>() {
+            return io.kind() == std::io::ErrorKind::BrokenPipe;
+        }
+        if let Some(crate::io::IoError::Io { error, .. }) = c.downcast_ref::<crate::io::IoError>() {
+            return error.kind() == std::io::ErrorKind::BrokenPipe;
+        }
+        false
+    })
+}
+
+/// The library's `log` lines (solver progress) on stderr; other crates' (wgpu's) only as errors.
+struct StderrLog;
+
+impl log::Log for StderrLog {
+    fn enabled(&self, m: &log::Metadata<'_>) -> bool {
+        if m.target().starts_with("suncal") {
+            m.level() <= log::Level::Info
+        } else {
+            m.level() <= log::Level::Error
+        }
+    }
+    fn log(&self, r: &log::Record<'_>) {
+        if self.enabled(r.metadata()) {
+            if r.target().starts_with("suncal") {
+                eprintln!("{}", r.args());
+            } else {
+                eprintln!("suncal: {}: {}", r.target(), r.args());
+            }
+        }
+    }
+    fn flush(&self) {}
+}
+
+/// The binary's entry point: parse, run, and turn any failure into one line and a non-zero exit.
+pub fn main() -> std::process::ExitCode {
+    // A bug must still read as one line, never a backtrace; a print into a closed pipe is not one.
+    std::panic::set_hook(Box::new(|info| {
+        let msg = info.to_string().replace('\n', " ");
+        if msg.contains("Broken pipe") || msg.contains("failed printing to stdout") {
+            std::process::exit(0);
+        }
+        eprintln!("suncal: internal error (please report): {msg}");
+    }));
+    quiet_mesa();
+    static LOG: StderrLog = StderrLog;
+    if log::set_logger(&LOG).is_ok() {
+        log::set_max_level(log::LevelFilter::Info);
+    }
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) if is_broken_pipe(&e) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
+            std::process::ExitCode::FAILURE
+        }
+    }
+}

@@ -1,0 +1,38 @@
+//! Contract of `shaders/detector.wgsl` (noise, gain pattern and ADC), shared by its CPU twin
+//! [`crate::cpu::detector`] and its host [`crate::gpu::render`].
+//!
+//! Bindings: 0 = [`DetectorParams`] (uniform), 1 = gain pattern `f32`, 2 = electrons `f32` (read),
+//! 3 = counts `u32`, 4 = ideal `f32` (read_write).
+
+use bytemuck::{Pod, Zeroable};
+
+/// WGSL source of the detector stage.
+pub const DETECTOR_WGSL: &str = include_str!("../../shaders/detector.wgsl");
+
+/// Threads per detector workgroup (`WG` in shaders/detector.wgsl); one workgroup per frame.
+pub const DETECTOR_WORKGROUP: u32 = 64;
+
+// Keep in sync with `struct DetectorParams` in shaders/detector.wgsl.
+/// Parameters of the detector stage.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
+pub struct DetectorParams {
+    pub inv_e_per_adu: f32,
+    pub bias_adu: f32,
+    pub read_noise_e: f32,
+    pub dark_e: f32,
+    pub full_scale: f32,
+    pub key0: u32,
+    pub key1: u32,
+    pub first_id: u32,
+    pub pixels: u32,
+    pub n_frames: u32,
+    /// Bit 0: shot noise, bit 1: read noise (both off: no random draws at all).
+    pub flags: u32,
+    pub _pad: u32,
+}
+
+/// Shot-noise flag of [`DetectorParams::flags`].
+pub const FLAG_SHOT: u32 = 1;
+/// Read-noise flag of [`DetectorParams::flags`].
+pub const FLAG_READ: u32 = 2;
