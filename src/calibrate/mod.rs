@@ -98,6 +98,30 @@ pub fn error_stats(state: &CalState, obs: &[Observation]) -> ErrorStats {
     ErrorStats { count: e.len(), failed, mean, rms, p95, max: e.last().copied().unwrap_or(0.0) }
 }
 
+/// Peak positions of every frame under `sensor` (frames whose estimate failed are left out).
+pub fn observations(
+    ds: &crate::dataset::Dataset,
+    truths: &[Truth],
+    sensor: &crate::sensor::Sensor,
+    algorithm: crate::estimate::Algorithm,
+    width: &crate::estimate::width_model::WidthModel,
+    engine: &Engine,
+) -> Result<(Vec<Observation>, Vec<crate::estimate::FrameEstimate>), crate::gpu::GpuError> {
+    let mut opts = crate::estimate::EstimateOptions::new(sensor, algorithm);
+    opts.width = *width;
+    let est = crate::estimate::estimate_frames(sensor, &ds.frames, &opts, engine)?;
+    let obs = est
+        .iter()
+        .zip(truths)
+        .enumerate()
+        .filter_map(|(i, (e, t))| match (e.status, e.m) {
+            (crate::estimate::Status::Ok, Some(m)) => Some(Observation { id: i as u64, m, truth: *t }),
+            _ => None,
+        })
+        .collect();
+    Ok((obs, est))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -121,28 +145,4 @@ mod tests {
             assert!((r[0].hypot(r[1]) - a).abs() < 1e-15 + 1e-12 * a, "{r:?} {a}");
         }
     }
-}
-
-/// Peak positions of every frame under `sensor` (frames whose estimate failed are left out).
-pub fn observations(
-    ds: &crate::dataset::Dataset,
-    truths: &[Truth],
-    sensor: &crate::sensor::Sensor,
-    algorithm: crate::estimate::Algorithm,
-    width: &crate::estimate::width_model::WidthModel,
-    engine: &Engine,
-) -> Result<(Vec<Observation>, Vec<crate::estimate::FrameEstimate>), crate::gpu::GpuError> {
-    let mut opts = crate::estimate::EstimateOptions::new(sensor, algorithm);
-    opts.width = *width;
-    let est = crate::estimate::estimate_frames(sensor, &ds.frames, &opts, engine)?;
-    let obs = est
-        .iter()
-        .zip(truths)
-        .enumerate()
-        .filter_map(|(i, (e, t))| match (e.status, e.m) {
-            (crate::estimate::Status::Ok, Some(m)) => Some(Observation { id: i as u64, m, truth: *t }),
-            _ => None,
-        })
-        .collect();
-    Ok((obs, est))
 }

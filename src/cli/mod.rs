@@ -181,24 +181,17 @@ pub fn is_broken_pipe(e: &anyhow::Error) -> bool {
     })
 }
 
-/// The library's `log` lines (solver progress) on stderr; other crates' (wgpu's) only as errors.
+/// The library's `log` lines (solver progress) on stderr; other crates' (wgpu's driver probing)
+/// are dropped: what fails reaches the user as the library's error.
 struct StderrLog;
 
 impl log::Log for StderrLog {
     fn enabled(&self, m: &log::Metadata<'_>) -> bool {
-        if m.target().starts_with("suncal") {
-            m.level() <= log::Level::Info
-        } else {
-            m.level() <= log::Level::Error
-        }
+        m.target().starts_with("suncal") && m.level() <= log::Level::Info
     }
     fn log(&self, r: &log::Record<'_>) {
         if self.enabled(r.metadata()) {
-            if r.target().starts_with("suncal") {
-                eprintln!("{}", r.args());
-            } else {
-                eprintln!("suncal: {}: {}", r.target(), r.args());
-            }
+            eprintln!("{}", r.args());
         }
     }
     fn flush(&self) {}

@@ -92,7 +92,9 @@ impl NpyWriter {
     }
 }
 
-/// A 2-D array read from `.npy`, converted to f32 (uint16 counts are exact in f32).
+/// A 2-D array read from `.npy`, converted to f32 (integer counts up to 2^24 are exact in f32).
+/// `dtype` says what the file held: [`Dtype::U16`] for any integer type (integer counts: the
+/// estimators add quantisation noise), [`Dtype::F32`] for any float type.
 #[derive(Debug, Clone, PartialEq)]
 pub struct NpyArray {
     pub dtype: Dtype,
@@ -101,7 +103,13 @@ pub struct NpyArray {
     pub data: Vec<f32>,
 }
 
-/// Read a C-ordered 2-D uint16 or float32 `.npy`; truncated, foreign or non-npy files are errors.
+/// Largest integer every value up to which f32 holds exactly.
+const F32_EXACT: f64 = 16_777_216.0;
+
+/// Read a 2-D (or 1-D: one frame) `.npy` of any integer, boolean or float dtype, in either byte
+/// order and in C or Fortran order (returned row-major); truncated, foreign or non-npy files and
+/// values that do not fit f32 (integers beyond 2^24, floats beyond f32's range) are errors that
+/// name the file and, for a value, its row and column.
 pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     let file = path.display().to_string();
     let bad = |m: &str| IoError::Csv { file: file.clone(), message: m.to_string() };
@@ -112,35 +120,84 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(bad("not an .npy file (bad magic)"));
     }
-    let (hlen, start) = match bytes[6] {
+    let (hlen, start): (usize, usize) = match bytes[6] {
         1 => (u16::from_le_bytes([bytes[8], bytes[9]]) as usize, 10),
         2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
         _ => return Err(bad("unsupported .npy version")),
     };
-    let header = bytes.get(start..start + hlen).ok_or_else(|| bad("truncated .npy header"))?;
+    let header = bytes.get(start..start.saturating_add(hlen)).ok_or_else(|| bad("truncated .npy header"))?;
     let header = String::from_utf8_lossy(header);
-    let dtype = if header.contains("'<u2'") || header.contains("'|u2'") {
-        Dtype::U16
-    } else if header.contains("'<f4'") {
-        Dtype::F32
-    } else {
-        return Err(bad("unsupported dtype: expected uint16 ('<u2') or float32 ('<f4')"));
-    };
-    if header.contains("'fortran_order': True") {
-        return Err(bad("Fortran-ordered arrays are not supported"));
-    }
+    // The shape is checked here, before any size is computed from it: a shape whose product
+    // wraps must be an error, not an allocation.
     let (rows, cols) = parse_shape(&header).ok_or_else(|| bad("expected a 2-D shape [N, pixels]"))?;
-    let body = &bytes[start + hlen..];
-    let need = rows * cols * dtype.size();
-    if body.len() < need {
-        return Err(bad(&format!("truncated: {} data bytes, the shape needs {need}", body.len())));
+    if rows.checked_mul(cols).is_none() {
+        return Err(bad(&format!("shape ({rows}, {cols}) is too large for memory")));
     }
-    let body = &body[..need];
-    let data = match dtype {
-        Dtype::U16 => body.chunks_exact(2).map(|c| u16::from_le_bytes([c[0], c[1]]) as f32).collect(),
-        Dtype::F32 => body.chunks_exact(4).map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])).collect(),
+    let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| bad(&format!("bad .npy header: {e}")))?;
+    let npyz::DType::Plain(ts) = npy.dtype() else {
+        return Err(bad("structured or nested dtype: expected a plain numeric array"));
     };
+    let item = ts.num_bytes().unwrap_or(0);
+    let need = rows.checked_mul(cols).and_then(|n| n.checked_mul(item.max(1)));
+    let Some(need) = need else {
+        return Err(bad(&format!("shape ({rows}, {cols}) is too large for memory")));
+    };
+    let body = bytes.len() - (start + hlen).min(bytes.len());
+    if body < need {
+        return Err(bad(&format!("truncated: {body} data bytes, the shape needs {need}")));
+    }
+    let fortran = header.contains("'fortran_order': True");
+    let mut data = vec![0.0f32; rows * cols];
+    let integer = read_values(npy, &ts, &mut data, (rows, cols, fortran)).map_err(|m| bad(&m))?;
+    let dtype = if integer { Dtype::U16 } else { Dtype::F32 };
     Ok(NpyArray { dtype, rows, cols, data })
+}
+
+/// Read every element into `data` (row-major `rows × cols`), converting to f32 with a check
+/// that the value fits; returns whether the dtype is an integer one.
+fn read_values(
+    npy: npyz::NpyFile<&[u8]>,
+    ts: &npyz::TypeStr,
+    data: &mut [f32],
+    (rows, cols, fortran): (usize, usize, bool),
+) -> Result<bool, String> {
+    use npyz::TypeChar as T;
+    let place =
+        |k: usize| if fortran { (k % rows.max(1), k / rows.max(1)) } else { (k / cols.max(1), k % cols.max(1)) };
+    let mut fill = |integer: bool, values: &mut dyn Iterator<Item = std::io::Result<f64>>| -> Result<bool, String> {
+        for (k, v) in values.enumerate().take(rows * cols) {
+            let v = v.map_err(|e| format!("cannot read the data: {e}"))?;
+            let (r, c) = place(k);
+            let fits = if integer { v.abs() <= F32_EXACT } else { !v.is_finite() || v.abs() <= f32::MAX as f64 };
+            if !fits {
+                let what = if integer { "is not exact in float32 (beyond 2^24)" } else { "is beyond float32's range" };
+                return Err(format!("row {r}, column {c}: value {v} {what}"));
+            }
+            data[r * cols + c] = v as f32;
+        }
+        Ok(integer)
+    };
+    fn each<'a, X: npyz::Deserialize + 'a>(
+        npy: npyz::NpyFile<&'a [u8]>,
+        f: impl Fn(X) -> f64 + 'a,
+    ) -> Result<Box<dyn Iterator<Item = std::io::Result<f64>> + 'a>, String> {
+        let r = npy.data::<X>().map_err(|e| format!("cannot read the data: {e}"))?;
+        Ok(Box::new(r.map(move |x| x.map(&f))))
+    }
+    match (ts.type_char(), ts.size_field()) {
+        (T::Uint, 1) => fill(true, &mut each::<u8>(npy, f64::from)?),
+        (T::Uint, 2) => fill(true, &mut each::<u16>(npy, f64::from)?),
+        (T::Uint, 4) => fill(true, &mut each::<u32>(npy, f64::from)?),
+        (T::Uint, 8) => fill(true, &mut each::<u64>(npy, |x| x as f64)?),
+        (T::Int, 1) => fill(true, &mut each::<i8>(npy, f64::from)?),
+        (T::Int, 2) => fill(true, &mut each::<i16>(npy, f64::from)?),
+        (T::Int, 4) => fill(true, &mut each::<i32>(npy, f64::from)?),
+        (T::Int, 8) => fill(true, &mut each::<i64>(npy, |x| x as f64)?),
+        (T::Bool, 1) => fill(true, &mut each::<bool>(npy, |x| if x { 1.0 } else { 0.0 })?),
+        (T::Float, 4) => fill(false, &mut each::<f32>(npy, f64::from)?),
+        (T::Float, 8) => fill(false, &mut each::<f64>(npy, |x| x)?),
+        _ => Err(format!("unsupported dtype '{ts}': expected an integer, boolean or float32/float64 array")),
+    }
 }
 
 fn parse_shape(header: &str) -> Option<(usize, usize)> {
@@ -150,6 +207,7 @@ fn parse_shape(header: &str) -> Option<(usize, usize)> {
         inner.split(',').map(str::trim).filter(|t| !t.is_empty()).map(|t| t.parse().ok()).collect::<Option<_>>()?;
     match dims[..] {
         [r, c] => Some((r, c)),
+        [n] => Some((1, n)),
         _ => None,
     }
 }
@@ -187,5 +245,79 @@ mod tests {
         let mut w = NpyWriter::create(&p, Dtype::F32, 2, 2).unwrap();
         w.write_f32(&[1.0, 2.0]).unwrap();
         assert!(w.finish().is_err(), "a short array must not pass as complete");
+    }
+
+    /// An `.npy` file with an arbitrary header dictionary and body, as numpy writes it.
+    fn npy_file(dict: &str, body: &[u8]) -> Vec<u8> {
+        let unpadded = 10 + dict.len() + 1;
+        let pad = (64 - unpadded % 64) % 64;
+        let mut h = b"\x93NUMPY\x01\x00".to_vec();
+        h.extend_from_slice(&((dict.len() + pad + 1) as u16).to_le_bytes());
+        h.extend_from_slice(dict.as_bytes());
+        h.extend(std::iter::repeat_n(b' ', pad));
+        h.push(b'\n');
+        h.extend_from_slice(body);
+        h
+    }
+
+    fn read_bytes(bytes: &[u8]) -> Result<NpyArray, IoError> {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("a.npy");
+        std::fs::write(&p, bytes).unwrap();
+        read_npy(&p)
+    }
+
+    #[test]
+    fn every_numeric_dtype_byte_order_and_layout_reads_the_same_matrix() {
+        // The matrix [[1, 2, 3], [4, 5, 6]] as numpy would store it.
+        let want = vec![1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let c_order = [1u64, 2, 3, 4, 5, 6];
+        let f_order = [1u64, 4, 2, 5, 3, 6];
+        let cases: Vec<(&str, Box<dyn Fn(u64) -> Vec<u8>>, bool)> = vec![
+            ("|u1", Box::new(|v| vec![v as u8]), true),
+            ("<u2", Box::new(|v| (v as u16).to_le_bytes().to_vec()), true),
+            (">u2", Box::new(|v| (v as u16).to_be_bytes().to_vec()), true),
+            ("<i4", Box::new(|v| (v as i32).to_le_bytes().to_vec()), true),
+            (">i8", Box::new(|v| (v as i64).to_be_bytes().to_vec()), true),
+            ("<u8", Box::new(|v| v.to_le_bytes().to_vec()), true),
+            ("<f4", Box::new(|v| (v as f32).to_le_bytes().to_vec()), false),
+            (">f4", Box::new(|v| (v as f32).to_be_bytes().to_vec()), false),
+            ("<f8", Box::new(|v| (v as f64).to_le_bytes().to_vec()), false),
+            (">f8", Box::new(|v| (v as f64).to_be_bytes().to_vec()), false),
+        ];
+        for (descr, enc, integer) in &cases {
+            for (fortran, order) in [(false, &c_order), (true, &f_order)] {
+                let body: Vec<u8> = order.iter().flat_map(|&v| enc(v)).collect();
+                let f = if fortran { "True" } else { "False" };
+                let dict = format!("{{'descr': '{descr}', 'fortran_order': {f}, 'shape': (2, 3), }}");
+                let a = read_bytes(&npy_file(&dict, &body)).unwrap_or_else(|e| panic!("{descr} {f}: {e}"));
+                assert_eq!((a.rows, a.cols), (2, 3), "{descr}");
+                assert_eq!(a.data, want, "{descr} fortran={f}");
+                assert_eq!(a.dtype == Dtype::U16, *integer, "{descr}");
+            }
+        }
+    }
+
+    #[test]
+    fn values_that_do_not_fit_float32_are_named() {
+        let body: Vec<u8> = [1u32, 20_000_000].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let e = read_bytes(&npy_file("{'descr': '<u4', 'fortran_order': False, 'shape': (1, 2), }", &body));
+        let e = e.unwrap_err().to_string();
+        assert!(e.contains("row 0, column 1") && e.contains("2^24"), "{e}");
+        let body: Vec<u8> = [1.0f64, 1e300].iter().flat_map(|v| v.to_le_bytes()).collect();
+        let e = read_bytes(&npy_file("{'descr': '<f8', 'fortran_order': False, 'shape': (2, 1), }", &body));
+        assert!(e.unwrap_err().to_string().contains("row 1, column 0"));
+    }
+
+    #[test]
+    fn hostile_headers_are_errors_not_allocations() {
+        let wraps = "{'descr': '<u2', 'fortran_order': False, 'shape': (9223372036854775807, 4), }";
+        assert!(read_bytes(&npy_file(wraps, &[0; 16])).unwrap_err().to_string().contains("too large"));
+        let huge = "{'descr': '<u2', 'fortran_order': False, 'shape': (1000000000, 256), }";
+        assert!(read_bytes(&npy_file(huge, &[0; 16])).unwrap_err().to_string().contains("truncated"));
+        let three_d = "{'descr': '<u2', 'fortran_order': False, 'shape': (1, 2, 3), }";
+        assert!(read_bytes(&npy_file(three_d, &[0; 12])).unwrap_err().to_string().contains("2-D"));
+        let text = "{'descr': '<U3', 'fortran_order': False, 'shape': (1, 1), }";
+        assert!(read_bytes(&npy_file(text, &[0; 12])).unwrap_err().to_string().contains("unsupported dtype"));
     }
 }

@@ -102,7 +102,12 @@ impl Gpu {
     /// Pick the best adapter (hardware first, then CPU-type) and create a device on it.
     /// Honours `WGPU_BACKEND` (e.g. `vulkan`, `gl`) to restrict the backends searched.
     pub fn new() -> Result<Gpu, GpuError> {
-        let desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
+        // Compute needs a native API; probing GL (EGL) costs a tenth of a second and logs driver
+        // errors on headless machines. WGPU_BACKEND=gl still asks for it.
+        if std::env::var_os("WGPU_BACKEND").is_none() {
+            desc.backends = wgpu::Backends::PRIMARY;
+        }
         let backends = desc.backends;
         let instance = wgpu::Instance::new(desc);
         let adapters = pollster::block_on(instance.enumerate_adapters(backends));

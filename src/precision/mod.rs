@@ -291,6 +291,28 @@ fn motion_limit(rings: &[RingResult], c: f64) -> (Option<f64>, Option<(f64, f64)
     (Some(hi), Some((lo, hi)), Some(interp))
 }
 
+/// Render, estimate and analyse one precision test.
+pub fn run_test(
+    sensor: &Sensor,
+    cfg: &PrecisionConfig,
+    algorithm: Algorithm,
+    engine: &Engine,
+) -> Result<PrecisionSummary> {
+    let set = build_set(cfg, sensor)?;
+    let renderer = Renderer::new(sensor, RenderOptions::default(), cfg.seed);
+    let px = sensor.pixels as usize;
+    let mut frames = Vec::with_capacity(set.frames.len() * px);
+    for chunk in set.frames.chunks(crate::render::run::CHUNK) {
+        let suns: Vec<[f64; 3]> = chunk.iter().map(|f| f.s0).collect();
+        let out = renderer.render(engine, chunk[0].id, &suns)?;
+        frames.extend(out.counts.iter().map(|&c| c as f32));
+    }
+    let opts = EstimateOptions::new(sensor, algorithm);
+    let est = estimate_frames(sensor, &frames, &opts, engine)?;
+    let s0: Vec<Option<[f64; 3]>> = est.iter().map(|e| if e.status == Status::Ok { e.s0 } else { None }).collect();
+    analyse(cfg, &set, &s0)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -350,7 +372,11 @@ mod tests {
             rates.push(sum.false_alarm_rate.unwrap());
         }
         let rate = rates.iter().sum::<f64>() / rates.len() as f64;
-        eprintln!("false-alarm rates {rates:?}");
+        // Shown with --nocapture: the rates behind the assertion below.
+        #[allow(clippy::print_stderr)]
+        {
+            eprintln!("false-alarm rates {rates:?}");
+        }
         // 2000 control rings at alpha = 5%: binomial sd 0.5%; the reference's own sampling
         // error is shared by the rings of one seed, so allow a little more.
         assert!(rate < 0.05 + 0.025, "false-alarm rate {rate} ({rates:?})");
@@ -391,26 +417,4 @@ mod tests {
         let e = build_set(&PrecisionConfig { center: (80f64.to_radians(), 0.0), ..cfg(0) }, &s).unwrap_err();
         assert!(e.to_string().contains("--center-deg"), "{e}");
     }
-}
-
-/// Render, estimate and analyse one precision test.
-pub fn run_test(
-    sensor: &Sensor,
-    cfg: &PrecisionConfig,
-    algorithm: Algorithm,
-    engine: &Engine,
-) -> Result<PrecisionSummary> {
-    let set = build_set(cfg, sensor)?;
-    let renderer = Renderer::new(sensor, RenderOptions::default(), cfg.seed);
-    let px = sensor.pixels as usize;
-    let mut frames = Vec::with_capacity(set.frames.len() * px);
-    for chunk in set.frames.chunks(crate::render::run::CHUNK) {
-        let suns: Vec<[f64; 3]> = chunk.iter().map(|f| f.s0).collect();
-        let out = renderer.render(engine, chunk[0].id, &suns)?;
-        frames.extend(out.counts.iter().map(|&c| c as f32));
-    }
-    let opts = EstimateOptions::new(sensor, algorithm);
-    let est = estimate_frames(sensor, &frames, &opts, engine)?;
-    let s0: Vec<Option<[f64; 3]>> = est.iter().map(|e| if e.status == Status::Ok { e.s0 } else { None }).collect();
-    analyse(cfg, &set, &s0)
 }
