@@ -135,7 +135,7 @@ pub fn line_plot(
                 .configure_mesh()
                 .x_desc(x_label)
                 .y_desc(y_label)
-                .y_label_formatter(&|v| format!("{v:.0e}"))
+                .y_label_formatter(&|v| decade_label(*v))
                 .label_style(("sans-serif", 15))
                 .draw()
                 .map_err(draw_err(path))?;
@@ -156,6 +156,25 @@ pub fn line_plot(
         root.present().map_err(draw_err(path))?;
     }
     write_png(path, &buf, SIZE)
+}
+
+/// Tick text of a log axis: `1e-3`-style at exact decades, the mantissa (2, 5) elsewhere.
+fn decade_label(v: f64) -> String {
+    if !(v > 0.0) {
+        return String::new();
+    }
+    let e = v.log10();
+    if (e - e.round()).abs() < 1e-6 {
+        format!("1e{}", e.round() as i32)
+    } else {
+        // Only 2 and 5 between decades: every minor tick labelled would be unreadable.
+        let m = (v / 10f64.powf(e.floor())).round();
+        if m == 2.0 || m == 5.0 {
+            format!("{m:.0}e{}", e.floor() as i32)
+        } else {
+            String::new()
+        }
+    }
 }
 
 /// Compact tick text: plain for ordinary magnitudes, exponent form for tiny or huge ones.
@@ -192,23 +211,66 @@ where
         }
     }
     if labelled {
+        let corner = emptiest_corner(chart.plotting_area(), series);
         chart
             .configure_series_labels()
             .background_style(WHITE.mix(0.85))
             .border_style(BLACK)
             .label_font(("sans-serif", 15))
-            .position(SeriesLabelPosition::UpperRight)
+            .position(corner)
             .draw()
             .map_err(draw_err(path))?;
     }
     Ok(())
 }
 
+/// The legend corner that covers the fewest data points (a legend must hide no curve).
+fn emptiest_corner<DB, CT>(area: &DrawingArea<DB, CT>, series: &[(&str, Vec<(f64, f64)>)]) -> SeriesLabelPosition
+where
+    DB: DrawingBackend,
+    CT: CoordTranslate<From = (f64, f64)>,
+{
+    let (xs, ys) = area.get_pixel_range();
+    let (w, h) = ((xs.end - xs.start) as f64, (ys.end - ys.start) as f64);
+    let corners = [
+        (SeriesLabelPosition::UpperRight, 0.62, 0.0),
+        (SeriesLabelPosition::UpperLeft, 0.0, 0.0),
+        (SeriesLabelPosition::LowerRight, 0.62, 0.62),
+        (SeriesLabelPosition::LowerLeft, 0.0, 0.62),
+    ];
+    let covered = |fx: f64, fy: f64| {
+        let (bx, by) = (xs.start as f64 + fx * w, ys.start as f64 + fy * h);
+        // Points along every segment, not only its ends: a line may cross a corner between samples.
+        let inside = |pt: (f64, f64)| {
+            let (px, py) = area.map_coordinate(&pt);
+            let (px, py) = (px as f64, py as f64);
+            px >= bx && px <= bx + 0.38 * w && py >= by && py <= by + 0.38 * h
+        };
+        series
+            .iter()
+            .flat_map(|(_, p)| p.windows(2))
+            .flat_map(|seg| {
+                (0..=16).map(move |k| {
+                    let f = k as f64 / 16.0;
+                    (seg[0].0 + f * (seg[1].0 - seg[0].0), seg[0].1 + f * (seg[1].1 - seg[0].1))
+                })
+            })
+            .filter(|&pt| inside(pt))
+            .count()
+    };
+    corners
+        .into_iter()
+        .min_by_key(|&(_, fx, fy)| covered(fx, fy))
+        .map(|c| c.0)
+        .unwrap_or(SeriesLabelPosition::UpperRight)
+}
+
 /// A colour-coded scatter map: every `(x, y, value)` drawn as a filled dot whose colour is
-/// `value` on the viridis scale between the smallest and largest finite value (both printed in
-/// the caption with `value_label`, e.g. "error [rad]"). Used for field-of-view error maps
-/// (x, y = zeta cos(azimuth), zeta sin(azimuth) in degrees) and any other 2-D field.
-/// Writes a square PNG atomically; the axes share one scale so circles stay round.
+/// `value` on the viridis scale between the smallest and largest finite value, with a colour
+/// bar labelled `value_label` (its unit included, e.g. "error [mrad]"). Points whose value is
+/// not finite (a failed centre, no detection) are drawn as grey crosses and counted on the bar.
+/// Used for field-of-view maps (x, y = zeta cos(azimuth), zeta sin(azimuth) in degrees).
+/// Writes a PNG atomically; the axes share one scale so circles stay round.
 pub fn scatter_map(
     path: impl AsRef<Path>,
     title: &str,
@@ -217,23 +279,45 @@ pub fn scatter_map(
     value_label: &str,
     points: &[(f64, f64, f64)],
 ) -> Result<()> {
+    scatter_map_on(path, title, x_label, y_label, value_label, points, None)
+}
+
+/// The colour range of [`scatter_map_on`]: the finite values' span, or `None`.
+pub fn value_range(points: &[(f64, f64, f64)]) -> Option<(f64, f64)> {
+    let (lo, hi) = points
+        .iter()
+        .filter(|p| p.2.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.2), b.max(p.2)));
+    (lo <= hi).then_some((lo, hi))
+}
+
+/// [`scatter_map`] on a given colour range (`None`: the points' own), so that sibling maps
+/// (before and after calibration) share one scale; values outside the range take its end colours.
+pub fn scatter_map_on(
+    path: impl AsRef<Path>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    value_label: &str,
+    points: &[(f64, f64, f64)],
+    range: Option<(f64, f64)>,
+) -> Result<()> {
     ensure_font();
     let path = path.as_ref();
-    let pts: Vec<(f64, f64, f64)> =
-        points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite() && p.2.is_finite()).collect();
-    if pts.is_empty() {
+    let pts: Vec<(f64, f64, f64)> = points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
+    let Some((vmin, vmax)) = range.or_else(|| value_range(&pts)) else {
         bail!("{}: nothing to plot (no finite points)", path.display());
-    }
-    let (vmin, vmax) = pts.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), p| (a.min(p.2), b.max(p.2)));
+    };
+    let missing = pts.iter().filter(|p| !p.2.is_finite()).count();
     let half = pts.iter().map(|p| p.0.abs().max(p.1.abs())).fold(0.0, f64::max).max(1e-12) * 1.05;
-    let size = (820u32, 820u32);
+    let size = (940u32, 820u32);
     let mut buf = vec![255u8; (size.0 * size.1 * 3) as usize];
     {
         let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
         root.fill(&WHITE).map_err(draw_err(path))?;
-        let caption = format!("{title} ({value_label}: {} .. {})", format_tick(vmin), format_tick(vmax));
-        let mut chart = ChartBuilder::on(&root)
-            .caption(caption, ("sans-serif", 20))
+        let (map_area, bar_area) = root.split_horizontally(size.0 - 130);
+        let mut chart = ChartBuilder::on(&map_area)
+            .caption(title, ("sans-serif", 20))
             .margin(14)
             .x_label_area_size(44)
             .y_label_area_size(60)
@@ -246,12 +330,97 @@ pub fn scatter_map(
             .label_style(("sans-serif", 15))
             .draw()
             .map_err(draw_err(path))?;
-        let span = if vmax > vmin { vmax - vmin } else { 1.0 };
-        let dots = pts.iter().map(|&(x, y, v)| Circle::new((x, y), 4, viridis((v - vmin) / span).filled()));
+        let scale = ColourScale::new(vmin, vmax);
+        let dots = pts
+            .iter()
+            .filter(|p| p.2.is_finite())
+            .map(|&(x, y, v)| Circle::new((x, y), 4, viridis(scale.t(v)).filled()));
         chart.draw_series(dots).map_err(draw_err(path))?;
+        let grey = RGBColor(150, 150, 150);
+        let crosses =
+            pts.iter().filter(|p| !p.2.is_finite()).map(|&(x, y, _)| Cross::new((x, y), 5, grey.stroke_width(2)));
+        chart.draw_series(crosses).map_err(draw_err(path))?;
+        colour_bar(&bar_area, value_label, &scale, missing, path)?;
         root.present().map_err(draw_err(path))?;
     }
     write_png(path, &buf, size)
+}
+
+/// Value → position on the colour bar: linear, or logarithmic when the values are positive and
+/// span more than two decades (errors before and after a calibration on one bar).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ColourScale {
+    pub lo: f64,
+    pub hi: f64,
+    pub log: bool,
+}
+
+impl ColourScale {
+    /// The scale for values in `[lo, hi]`.
+    pub fn new(lo: f64, hi: f64) -> ColourScale {
+        ColourScale { lo, hi, log: lo > 0.0 && hi / lo > 100.0 }
+    }
+
+    /// Position of `v` in [0, 1] (clamped).
+    pub fn t(&self, v: f64) -> f64 {
+        let t = if self.log {
+            (v.max(self.lo).ln() - self.lo.ln()) / (self.hi.ln() - self.lo.ln())
+        } else if self.hi > self.lo {
+            (v - self.lo) / (self.hi - self.lo)
+        } else {
+            0.5
+        };
+        t.clamp(0.0, 1.0)
+    }
+
+    /// The value at position `t`.
+    pub fn value(&self, t: f64) -> f64 {
+        if self.log {
+            (self.lo.ln() + t * (self.hi.ln() - self.lo.ln())).exp()
+        } else {
+            self.lo + t * (self.hi - self.lo)
+        }
+    }
+}
+
+/// A vertical viridis bar from the scale's low end (bottom) to its high end (top) with five
+/// labelled ticks, the quantity and unit above it (with "log scale" when it is one), and the
+/// count of points without a value below it.
+fn colour_bar<DB: DrawingBackend>(
+    area: &DrawingArea<DB, plotters::coord::Shift>,
+    label: &str,
+    scale: &ColourScale,
+    missing: usize,
+    path: &Path,
+) -> Result<()> {
+    let (w, h) = area.dim_in_pixel();
+    let (top, bottom) = (70i32, h as i32 - 90);
+    let (x0, x1) = (12i32, 40i32);
+    let font = ("sans-serif", 14).into_font();
+    area.draw(&Text::new(label.to_string(), (4, 30), font.clone())).map_err(draw_err(path))?;
+    if scale.log {
+        area.draw(&Text::new("log scale", (4, 48), font.clone())).map_err(draw_err(path))?;
+    }
+    let rows = (bottom - top).max(1);
+    for k in 0..rows {
+        let t = 1.0 - k as f64 / rows as f64;
+        let rect = Rectangle::new([(x0, top + k), (x1, top + k + 1)], viridis(t).filled());
+        area.draw(&rect).map_err(draw_err(path))?;
+    }
+    area.draw(&Rectangle::new([(x0, top), (x1, bottom)], BLACK.stroke_width(1))).map_err(draw_err(path))?;
+    for i in 0..5 {
+        let f = i as f64 / 4.0;
+        let y = bottom - (f * rows as f64).round() as i32;
+        let v = scale.value(f);
+        area.draw(&PathElement::new(vec![(x1, y), (x1 + 5, y)], BLACK)).map_err(draw_err(path))?;
+        area.draw(&Text::new(format_tick(v), (x1 + 8, y - 7), font.clone())).map_err(draw_err(path))?;
+    }
+    if missing > 0 {
+        let note = format!("x: {missing} without value");
+        area.draw(&Text::new(note, (4, bottom + 24), font.clone())).map_err(draw_err(path))?;
+    }
+    let _ = w;
+    Ok(())
 }
 
 #[cfg(test)]
@@ -275,6 +444,29 @@ mod tests {
         let r = padded_range([-1.0, 0.0, 1e-3, 1e-1].into_iter(), true).unwrap();
         assert!(r.0 < 1e-3 && r.0 > 5e-4 && r.1 > 1e-1 && r.1 < 2e-1, "{r:?}");
         assert!(padded_range([f64::NAN].into_iter(), false).is_none());
+    }
+
+    #[test]
+    fn log_ticks_name_their_decade() {
+        assert_eq!(decade_label(1e-3), "1e-3");
+        assert_eq!(decade_label(100.0), "1e2");
+        assert_eq!(decade_label(5e-4), "5e-4");
+        assert_eq!(decade_label(7e-4), "");
+        assert_eq!(decade_label(0.0), "");
+    }
+
+    #[test]
+    fn colour_scales_round_trip_and_go_log_over_two_decades() {
+        let lin = ColourScale::new(1.0, 5.0);
+        let log = ColourScale::new(1e-3, 1.0);
+        assert!(!lin.log && log.log);
+        for s in [lin, log] {
+            for t in [0.0, 0.25, 0.5, 1.0] {
+                assert!((s.t(s.value(t)) - t).abs() < 1e-12);
+            }
+        }
+        assert!((log.t(0.031_622_776_601_683_79) - 0.5).abs() < 1e-12, "a decade and a half is half way");
+        assert_eq!(lin.t(-3.0), 0.0);
     }
 
     #[test]

@@ -225,18 +225,25 @@ fn write_outputs(
     let mut f = AtomicFile::create(&dir.join("report.json").display().to_string())?;
     f.write_all(serde_json::to_string_pretty(&report)?.as_bytes()).context("cannot write the report")?;
     f.commit()?;
-    {
-        for (name, state) in [("fov_error_before.png", start), ("fov_error_after.png", &r.state)] {
-            let pts: Vec<(f64, f64, f64)> = obs.iter().filter_map(|o| fov_point(state, o)).collect();
-            crate::plot::scatter_map(
-                dir.join(name),
-                name.trim_end_matches(".png"),
-                "zeta cos(az) [deg]",
-                "zeta sin(az) [deg]",
-                "error [rad]",
-                &pts,
-            )?;
-        }
+    // Before and after on one colour scale (mrad, as every error figure), so they compare at a glance.
+    let maps: Vec<(&str, &str, Vec<(f64, f64, f64)>)> =
+        [("fov_error_before.png", "before", start), ("fov_error_after.png", "after", &r.state)]
+            .into_iter()
+            .map(|(file, when, state)| (file, when, obs.iter().filter_map(|o| fov_point(state, o)).collect()))
+            .collect();
+    let all: Vec<(f64, f64, f64)> = maps.iter().flat_map(|m| m.2.iter().copied()).collect();
+    let range = crate::plot::value_range(&all);
+    for (file, when, pts) in &maps {
+        let title = format!("Angular error over the FOV {when} calibration ({} frames)", pts.len());
+        crate::plot::scatter_map_on(
+            dir.join(file),
+            &title,
+            "zeta cos(azimuth) [deg]",
+            "zeta sin(azimuth) [deg]",
+            "error [mrad]",
+            pts,
+            range,
+        )?;
     }
     say!(
         "calibrate: mean error {:.4e} -> {:.4e} rad over {} frames ({} iterations)",
@@ -264,11 +271,11 @@ fn write_outputs(
     Ok(())
 }
 
-/// One FOV-map point: where the true sun is (zeta cos az, zeta sin az in degrees) and the error.
+/// One FOV-map point: where the true sun is (zeta cos az, zeta sin az in degrees) and the error [mrad].
 fn fov_point(state: &CalState, o: &Observation) -> Option<(f64, f64, f64)> {
     let t = state.true_sun(&o.truth);
     let e = state.angle_error(o)?;
     let zeta = t[0].hypot(t[1]).atan2(t[2]).to_degrees();
     let az = t[1].atan2(t[0]);
-    Some((zeta * az.cos(), zeta * az.sin(), e))
+    Some((zeta * az.cos(), zeta * az.sin(), e * 1e3))
 }

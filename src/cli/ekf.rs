@@ -371,7 +371,7 @@ fn write_case(out: &Out, scn: &Scenario, kind: &str, relative: bool, st: &McStat
         out.path(&format!("err_{tag}.png")),
         &format!("Error vector magnitude in s, {kind}, {} ({fig})", obs_name(relative)),
         "time [s]",
-        "|s_est - s|",
+        "|s_est - s| (small angle) [rad]",
         &[("run 0", run0), (&mean_label, mean)],
         true,
     )?;
@@ -555,7 +555,7 @@ fn run_sweep(
             out.path(file),
             &format!("Mean error after settling vs {param}"),
             xlabel,
-            "mean |s_est - s|",
+            "mean |s_est - s| (small angle) [rad]",
             &series,
             true,
         )?;

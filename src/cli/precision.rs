@@ -202,6 +202,7 @@ fn precision_map(
         .map(|(k, _)| k)
         .unwrap_or(0);
     let mut cells = Vec::new();
+    let mut failed = Vec::new();
     let bar = Reporter::new();
     bar.start((n * n) as u64, "precision map");
     for i in 0..n {
@@ -213,8 +214,17 @@ fn precision_map(
                 continue;
             }
             let cfg = PrecisionConfig { center: (zeta.to_radians(), y.atan2(x)), controls: 0, ..base.clone() };
-            let Ok(s) = run_test(sensor, &cfg, args.algorithm, engine) else { continue };
-            cells.push((x, y, s.motion_limit_interp_rad.unwrap_or(f64::NAN), s.rings[k_at].rms_rad));
+            // Every centre gets its own noise draws; a centre whose test fails stays on the map
+            // (as a grey cross) and is counted, never dropped silently.
+            let seed = base.seed.wrapping_add(1 + (i * n + j) as u64);
+            let cfg = PrecisionConfig { seed, ..cfg };
+            match run_test(sensor, &cfg, args.algorithm, engine) {
+                Ok(s) => cells.push((x, y, s.motion_limit_interp_rad.unwrap_or(f64::NAN), s.rings[k_at].rms_rad)),
+                Err(e) => {
+                    failed.push(serde_json::json!({"x_deg": x, "y_deg": y, "error": format!("{e:#}")}));
+                    cells.push((x, y, f64::NAN, f64::NAN));
+                }
+            }
         }
     }
     bar.finish();
@@ -223,21 +233,21 @@ fn precision_map(
     let rms: Vec<(f64, f64, f64)> = cells.iter().map(|c| (c.0, c.1, c.3)).collect();
     crate::plot::scatter_map(
         out.join("map_motion_limit.png"),
-        "Motion limit over the FOV",
+        "Smallest detectable motion over the FOV (interpolated)",
         "zeta cos(az) [deg]",
         "zeta sin(az) [deg]",
-        "limit [rad]",
+        "motion limit [rad]",
         &ml,
     )?;
     crate::plot::scatter_map(
         out.join("map_rms.png"),
-        "RMS error over the FOV",
+        &format!("RMS error at the {:.2e} rad offset over the FOV", base.rings[k_at]),
         "zeta cos(az) [deg]",
         "zeta sin(az) [deg]",
-        "RMS [rad]",
+        "RMS error [rad]",
         &rms,
     )?;
     let rows = cells.iter().map(|c| vec![num(c.0), num(c.1), num(c.2), num(c.3)]);
     write_csv(&out.join("map.csv").display().to_string(), &["x_deg", "y_deg", "motion_limit_rad", "rms_rad"], rows)?;
-    Ok(serde_json::json!({"grid": n, "centres": cells.len(), "rms_offset_rad": base.rings[k_at]}))
+    Ok(serde_json::json!({"grid": n, "centres": cells.len(), "failed": failed, "rms_offset_rad": base.rings[k_at]}))
 }

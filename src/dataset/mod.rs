@@ -7,6 +7,7 @@
 
 pub mod manifest;
 pub mod npy;
+pub mod save;
 pub mod truth;
 
 use crate::io::IoError;

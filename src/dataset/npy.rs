@@ -19,12 +19,6 @@ impl Dtype {
             Dtype::F32 => "<f4",
         }
     }
-    fn size(self) -> usize {
-        match self {
-            Dtype::U16 => 2,
-            Dtype::F32 => 4,
-        }
-    }
 }
 
 /// The NPY v1.0 header for a C-ordered 2-D array, padded to a multiple of 64 bytes.

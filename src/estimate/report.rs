@@ -218,7 +218,7 @@ fn fov_map(path: &Path, rep: &AccuracyReport, results: &[FrameEstimate], truth: 
             Some((z * az.cos(), z * az.sin(), (e * 1e3).min(clip)))
         })
         .collect();
-    let title = format!("{}: FOV error map, clipped at p99", rep.algorithm);
+    let title = format!("{}: sun-vector error over the FOV (colour clipped at the 99th percentile)", rep.algorithm);
     crate::plot::scatter_map(path, &title, "zeta cos(azimuth) [deg]", "zeta sin(azimuth) [deg]", "error [mrad]", &pts)
 }
 
