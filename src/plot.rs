@@ -9,11 +9,30 @@
 //! (nothing left to draw) is an error, not a blank image.
 
 use crate::io::AtomicFile;
-use anyhow::{anyhow, bail, Context, Result};
 use plotters::prelude::*;
 use plotters::style::{register_font, FontStyle};
 use std::path::Path;
 use std::sync::Once;
+use thiserror::Error;
+
+/// Why a plot could not be written; every message is one line naming the file.
+#[derive(Debug, Error)]
+pub enum PlotError {
+    /// No finite point (or, on a log axis, no positive one) was left to draw.
+    #[error("{0}: nothing to plot (no finite points)")]
+    Empty(String),
+    /// The plotting backend failed while drawing.
+    #[error("{file}: drawing failed: {message}")]
+    Draw { file: String, message: String },
+    /// The image could not be encoded as PNG.
+    #[error("{file}: PNG encoding failed: {message}")]
+    Encode { file: String, message: String },
+    /// The PNG file could not be written.
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
+}
+
+type Result<T> = std::result::Result<T, PlotError>;
 
 /// Default image size [px].
 pub const SIZE: (u32, u32) = (1000, 640);
@@ -90,14 +109,14 @@ fn write_png(path: &Path, buf: &[u8], (w, h): (u32, u32)) -> Result<()> {
     let mut file = AtomicFile::create(&name)?;
     image::codecs::png::PngEncoder::new(&mut file)
         .write_image(buf, w, h, image::ExtendedColorType::Rgb8)
-        .with_context(|| format!("{name}: PNG encoding failed"))?;
+        .map_err(|e| PlotError::Encode { file: name.clone(), message: e.to_string() })?;
     file.commit()?;
     Ok(())
 }
 
 /// Turn a plotters drawing error into one line.
-fn draw_err<E: std::fmt::Display>(path: &Path) -> impl Fn(E) -> anyhow::Error + '_ {
-    move |e| anyhow!("{}: drawing failed: {e}", path.display())
+fn draw_err<E: std::fmt::Display>(path: &Path) -> impl Fn(E) -> PlotError + '_ {
+    move |e| PlotError::Draw { file: path.display().to_string(), message: e.to_string() }
 }
 
 /// A line plot of one or more named series `(label, [(x, y)])`, linear or logarithmic y axis.
@@ -121,7 +140,7 @@ pub fn line_plot(
     let all = || clean.iter().flat_map(|(_, p)| p.iter());
     let (Some(xr), Some(yr)) = (padded_range(all().map(|p| p.0), false), padded_range(all().map(|p| p.1), log_y))
     else {
-        bail!("{}: nothing to plot (no finite points)", path.display());
+        return Err(PlotError::Empty(path.display().to_string()));
     };
     let mut buf = vec![255u8; (SIZE.0 * SIZE.1 * 3) as usize];
     {
@@ -306,7 +325,7 @@ pub fn scatter_map_on(
     let path = path.as_ref();
     let pts: Vec<(f64, f64, f64)> = points.iter().copied().filter(|p| p.0.is_finite() && p.1.is_finite()).collect();
     let Some((vmin, vmax)) = range.or_else(|| value_range(&pts)) else {
-        bail!("{}: nothing to plot (no finite points)", path.display());
+        return Err(PlotError::Empty(path.display().to_string()));
     };
     let missing = pts.iter().filter(|p| !p.2.is_finite()).count();
     let half = pts.iter().map(|p| p.0.abs().max(p.1.abs())).fold(0.0, f64::max).max(1e-12) * 1.05;
@@ -483,5 +502,12 @@ mod tests {
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2, "temporary file left behind");
         let e = line_plot(dir.path().join("e.png"), "t", "x", "y", &[("a", vec![(0.0, -1.0)])], true).unwrap_err();
         assert!(e.to_string().contains("nothing to plot"), "{e}");
+    }
+
+    #[test]
+    fn empty_maps_name_their_file() {
+        let e = scatter_map("dir/m.png", "t", "x", "y", "v", &[(f64::NAN, 0.0, 1.0)]).unwrap_err();
+        assert!(matches!(e, PlotError::Empty(_)), "{e:?}");
+        assert_eq!(e.to_string(), "dir/m.png: nothing to plot (no finite points)");
     }
 }

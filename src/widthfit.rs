@@ -7,7 +7,29 @@ use crate::estimate::width_model::{fit_quartic, Quartic, WidthModel};
 use crate::estimate::{FrameEstimate, Status};
 use crate::peakfit::fit_gaussian;
 use crate::Sensor;
-use anyhow::{bail, Result};
+use thiserror::Error;
+
+/// Why a width model could not be fitted or plotted.
+#[derive(Debug, Error)]
+pub enum WidthFitError {
+    /// Too few isolated peaks, or a singular quartic fit (the message names the family).
+    #[error("{0}")]
+    Invalid(String),
+    /// The plotting backend failed while drawing the width plot.
+    #[error(transparent)]
+    Plot(#[from] crate::plot::PlotError),
+    /// The drawing buffer does not match the image size (a bug).
+    #[error("image buffer")]
+    Buffer,
+    /// The PNG could not be encoded or saved (the message names the file).
+    #[error("{file}: {message}")]
+    Image { file: String, message: String },
+    /// The finished PNG could not be moved into place.
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
+}
+
+type Result<T> = std::result::Result<T, WidthFitError>;
 
 /// One fitted peak: family (0 = x, 1 = y), which of the pair, model coordinate, fitted sigma.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -65,13 +87,14 @@ pub fn fit_width_model(samples: &[WidthSample]) -> Result<WidthModel> {
     let fam = |f: usize| -> Result<Quartic> {
         let pts: Vec<(f64, f64)> = samples.iter().filter(|s| s.family == f).map(|s| (s.x, s.sigma)).collect();
         if pts.len() < 8 {
-            bail!(
+            return Err(WidthFitError::Invalid(format!(
                 "only {} isolated {} peaks could be fitted: the dataset is too small for a width model",
                 pts.len(),
                 ["x", "y"][f]
-            );
+            )));
         }
-        fit_quartic(&pts).ok_or_else(|| anyhow::anyhow!("the {} family's quartic fit is singular", ["x", "y"][f]))
+        fit_quartic(&pts)
+            .ok_or_else(|| WidthFitError::Invalid(format!("the {} family's quartic fit is singular", ["x", "y"][f])))
     };
     Ok(WidthModel { x: fam(0)?, y: fam(1)? })
 }
@@ -84,7 +107,10 @@ pub fn plot_widths(path: &std::path::Path, samples: &[WidthSample], model: &Widt
     let size = (1000u32, 640u32);
     let ymax = samples.iter().map(|s| s.sigma).fold(0.0, f64::max).max(model.x.sigma(0.0).min(5.0)) * 1.1;
     let mut buf = vec![255u8; (size.0 * size.1 * 3) as usize];
-    let err = |e: &dyn std::fmt::Display| anyhow::anyhow!("{}: drawing failed: {e}", path.display());
+    let file = path.display().to_string();
+    let err = |e: &dyn std::fmt::Display| {
+        WidthFitError::Plot(crate::plot::PlotError::Draw { file: file.clone(), message: e.to_string() })
+    };
     {
         let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
         root.fill(&WHITE).map_err(|e| err(&e))?;
@@ -123,9 +149,27 @@ pub fn plot_widths(path: &std::path::Path, samples: &[WidthSample], model: &Widt
             .map_err(|e| err(&e))?;
         root.present().map_err(|e| err(&e))?;
     }
-    let img = image::RgbImage::from_raw(size.0, size.1, buf).ok_or_else(|| anyhow::anyhow!("image buffer"))?;
+    let img = image::RgbImage::from_raw(size.0, size.1, buf).ok_or(WidthFitError::Buffer)?;
     let tmp = crate::io::temp_name(path);
-    img.save_with_format(&tmp, image::ImageFormat::Png).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
-    std::fs::rename(&tmp, path).map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+    img.save_with_format(&tmp, image::ImageFormat::Png)
+        .map_err(|e| WidthFitError::Image { file: file.clone(), message: e.to_string() })?;
+    std::fs::rename(&tmp, path).map_err(|e| crate::io::IoError::Io { file: file.clone(), error: e })?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn too_few_samples_say_which_family() {
+        let x: Vec<WidthSample> =
+            (0..8).map(|i| WidthSample { family: 0, second: false, x: i as f64 * 10.0, m: 0.0, sigma: 1.2 }).collect();
+        let e = fit_width_model(&x).unwrap_err();
+        assert!(matches!(e, WidthFitError::Invalid(_)), "{e:?}");
+        assert_eq!(
+            e.to_string(),
+            "only 0 isolated y peaks could be fitted: the dataset is too small for a width model"
+        );
+    }
 }

@@ -9,7 +9,7 @@
 
 use super::params::{CalState, ParamSpec};
 use super::solve::{statistics, CalibrationResult};
-use super::{error_stats, Observation, Truth};
+use super::{error_stats, CalibrateError, Observation, Truth};
 use crate::engine::Engine;
 use crate::render::run::Renderer;
 use crate::render::RenderOptions;
@@ -114,19 +114,19 @@ pub fn calibrate_image(
     vector_check: &[Observation],
     engine: &Engine,
     progress: bool,
-) -> anyhow::Result<CalibrationResult> {
+) -> Result<CalibrationResult, CalibrateError> {
     if obs.is_empty() {
-        anyhow::bail!("no frames to calibrate against");
+        return Err(CalibrateError::Invalid("no frames to calibrate against".into()));
     }
     let weights = noise_weights(start, obs);
     let problem = ImageProblem { base: start, specs, obs, weights: &weights, engine };
     let x0 = DVector::from_vec(start.to_scaled(specs));
-    let solver: GaussNewton<f64> = GaussNewton::new().with_tolerance(1e-10)?;
+    let solver: GaussNewton<f64> = GaussNewton::new().with_tolerance(1e-10).map_err(super::solve::solver_err)?;
     let mut exec = Executor::new(problem, solver).configure(|s| s.param(x0).max_iters(25));
     if progress {
         exec = exec.add_observer(super::solve::Progress, argmin::core::observers::ObserverMode::Always);
     }
-    let res = exec.run().map_err(|e| anyhow::anyhow!("image-domain Gauss–Newton failed: {e}"))?;
+    let res = exec.run().map_err(|e| CalibrateError::Solver(format!("image-domain Gauss–Newton failed: {e}")))?;
     let st = res.state();
     let x = st.get_best_param().cloned().unwrap_or_default();
     let state = start.with_scaled(specs, x.as_slice());

@@ -14,6 +14,18 @@ pub use solve::{calibrate, CalibrationResult, Cost, SolverKind};
 pub use crate::dataset::Truth;
 use crate::engine::Engine;
 use crate::sensor::geometry::{angle_between, tangent_basis};
+use thiserror::Error;
+
+/// Why a calibration could not be set up or run (shared by [`params`], [`solve`] and [`image`]).
+#[derive(Debug, Error)]
+pub enum CalibrateError {
+    /// Bad input: an unknown or empty `--params` list, too few observations, no frames.
+    #[error("{0}")]
+    Invalid(String),
+    /// The argmin solver failed (its error chain as text, with a hint where one helps).
+    #[error("{0}")]
+    Solver(String),
+}
 
 /// One calibration observation: measured peak positions and the truth they belong to.
 #[derive(Debug, Clone, Copy, PartialEq)]

@@ -1,8 +1,8 @@
 //! The calibratable parameters: sensor-file key names, the mounting's, and their scales.
 
+use super::CalibrateError;
 use crate::mounting::BoresightMounting;
 use crate::Sensor;
-use anyhow::{bail, Result};
 
 /// Everything a calibration can move: the sensor (with its lab mounting) and, for sets whose
 /// truth is a sun vector, the boresight alignment between truth frame and sensor frame.
@@ -72,7 +72,7 @@ fn canonical(name: &str) -> String {
 /// Parse a `--params` list: comma separated names; `r1` and `r2` expand to their free
 /// components, `tip_tilt` to eta1,eta2, `mounting` to all lab mounting parameters and
 /// `boresight` to rx,ry,rz.
-pub fn parse_params(list: &str) -> Result<Vec<ParamSpec>> {
+pub fn parse_params(list: &str) -> Result<Vec<ParamSpec>, CalibrateError> {
     let mut out: Vec<ParamSpec> = Vec::new();
     for raw in list.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         let names: Vec<String> = match raw {
@@ -90,7 +90,10 @@ pub fn parse_params(list: &str) -> Result<Vec<ParamSpec>> {
         for n in names {
             let Some(spec) = PARAMS.iter().find(|p| p.name == n) else {
                 let known: Vec<&str> = PARAMS.iter().map(|p| p.name).collect();
-                bail!("--params: unknown parameter `{raw}` (known: {})", known.join(","));
+                return Err(CalibrateError::Invalid(format!(
+                    "--params: unknown parameter `{raw}` (known: {})",
+                    known.join(",")
+                )));
             };
             if !out.iter().any(|p| p.name == spec.name) {
                 out.push(*spec);
@@ -98,7 +101,7 @@ pub fn parse_params(list: &str) -> Result<Vec<ParamSpec>> {
         }
     }
     if out.is_empty() {
-        bail!("--params: no parameter named");
+        return Err(CalibrateError::Invalid("--params: no parameter named".into()));
     }
     Ok(out)
 }
@@ -215,6 +218,8 @@ mod tests {
         );
         let e = parse_params("rho_x,hh").unwrap_err().to_string();
         assert!(e.contains("`hh`"), "{e}");
-        assert!(parse_params(" , ").is_err());
+        let e = parse_params(" , ").unwrap_err();
+        assert!(matches!(e, CalibrateError::Invalid(_)), "{e:?}");
+        assert_eq!(e.to_string(), "--params: no parameter named");
     }
 }

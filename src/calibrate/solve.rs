@@ -1,13 +1,18 @@
 //! The outer optimisation (argmin) and the statistics at the optimum.
 
 use super::params::{CalState, ParamSpec};
-use super::{error_stats, ErrorStats, Observation, NO_SOLUTION_PENALTY};
+use super::{error_stats, CalibrateError, ErrorStats, Observation, NO_SOLUTION_PENALTY};
 use argmin::core::observers::{Observe, ObserverMode};
 use argmin::core::{CostFunction, Error, Executor, Jacobian, Operator, State, KV};
 use argmin::solver::gaussnewton::GaussNewton;
 use argmin::solver::neldermead::NelderMead;
 use nalgebra::{DMatrix, DVector};
 use rayon::prelude::*;
+
+/// An argmin error as [`CalibrateError::Solver`], its whole chain on one line.
+pub(crate) fn solver_err(e: Error) -> CalibrateError {
+    CalibrateError::Solver(format!("{e:#}"))
+}
 
 /// What is minimised.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum, serde::Serialize)]
@@ -143,9 +148,13 @@ pub fn calibrate(
     cost: Cost,
     solver: SolverKind,
     progress: bool,
-) -> anyhow::Result<CalibrationResult> {
+) -> Result<CalibrationResult, CalibrateError> {
     if obs.len() * 2 <= specs.len() {
-        anyhow::bail!("{} observations cannot determine {} parameters", obs.len(), specs.len());
+        return Err(CalibrateError::Invalid(format!(
+            "{} observations cannot determine {} parameters",
+            obs.len(),
+            specs.len()
+        )));
     }
     let problem = Problem { base: start, specs, obs, cost };
     let x0 = DVector::from_vec(start.to_scaled(specs));
@@ -169,7 +178,7 @@ pub fn calibrate(
     })
 }
 
-fn nelder_mead(problem: Problem, x0: DVector<f64>, progress: bool) -> anyhow::Result<(DVector<f64>, u64, f64)> {
+fn nelder_mead(problem: Problem, x0: DVector<f64>, progress: bool) -> Result<(DVector<f64>, u64, f64), CalibrateError> {
     // Restart from the best vertex with a fresh simplex: the simplex collapses on long valleys.
     let mut x = x0;
     let mut total = 0;
@@ -181,13 +190,13 @@ fn nelder_mead(problem: Problem, x0: DVector<f64>, progress: bool) -> anyhow::Re
             v[k] += 1.0;
             simplex.push(v);
         }
-        let solver = NelderMead::new(simplex).with_sd_tolerance(1e-12)?;
+        let solver = NelderMead::new(simplex).with_sd_tolerance(1e-12).map_err(solver_err)?;
         let max = 500 * (x.len() as u64 + 1);
         let mut exec = Executor::new(problem, solver).configure(|s| s.max_iters(max));
         if progress {
             exec = exec.add_observer(Progress, ObserverMode::Every(200));
         }
-        let res = exec.run()?;
+        let res = exec.run().map_err(solver_err)?;
         let st = res.state();
         total += st.get_iter();
         let c = st.get_best_cost();
@@ -203,13 +212,19 @@ fn nelder_mead(problem: Problem, x0: DVector<f64>, progress: bool) -> anyhow::Re
     Ok((x, total, best))
 }
 
-fn gauss_newton(problem: Problem, x0: DVector<f64>, progress: bool) -> anyhow::Result<(DVector<f64>, u64, f64)> {
-    let solver: GaussNewton<f64> = GaussNewton::new().with_tolerance(1e-14)?;
+fn gauss_newton(
+    problem: Problem,
+    x0: DVector<f64>,
+    progress: bool,
+) -> Result<(DVector<f64>, u64, f64), CalibrateError> {
+    let solver: GaussNewton<f64> = GaussNewton::new().with_tolerance(1e-14).map_err(solver_err)?;
     let mut exec = Executor::new(problem, solver).configure(|s| s.param(x0).max_iters(60));
     if progress {
         exec = exec.add_observer(Progress, ObserverMode::Always);
     }
-    let res = exec.run().map_err(|e| anyhow::anyhow!("Gauss–Newton failed ({e}); try --solver nelder-mead"))?;
+    let res = exec
+        .run()
+        .map_err(|e| CalibrateError::Solver(format!("Gauss–Newton failed ({e}); try --solver nelder-mead")))?;
     let st = res.state();
     let x = st.get_best_param().cloned().unwrap_or_else(|| st.get_param().cloned().unwrap_or_default());
     Ok((x, st.get_iter(), st.get_best_cost()))

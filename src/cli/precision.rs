@@ -177,7 +177,8 @@ fn plots(dir: &std::path::Path, s: &PrecisionSummary) -> Result<()> {
         "RMS / offset",
         &[("normalised RMS", pts(&|r| r.nrms))],
         true,
-    )
+    )?;
+    Ok(())
 }
 
 /// The precision map: the test at an n×n grid over the field of view (points outside it are

@@ -32,3 +32,21 @@ pub enum EkfError {
     #[error("the sun never gives a measurement (outside the sensor's field of view throughout)")]
     NoMeasurement,
 }
+
+/// Why a sensor model or its bias map could not be built, read or written.
+#[derive(Debug, Error)]
+pub enum SensorModelError {
+    /// Bad input: an option's value, or a bias map's columns, rows or samples (the message names
+    /// the option, file and row).
+    #[error("{0}")]
+    Invalid(String),
+    /// A bias-map CSV could not be read.
+    #[error("bias map {0}")]
+    BiasMapRead(crate::io::IoError),
+    /// A column of a bias-map CSV could not be used, or the map could not be written.
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
+    /// A sensor file could not be loaded.
+    #[error(transparent)]
+    Config(#[from] crate::sensor::config::ConfigError),
+}

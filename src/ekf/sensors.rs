@@ -21,10 +21,17 @@
 
 use super::dynamics::Vec3;
 use super::observe::tangent_basis;
+use super::SensorModelError;
 use crate::io::{num, read_csv, write_csv};
 use crate::sensor::geometry::sun_from_angles;
 use crate::Sensor;
-use anyhow::{bail, Context, Result};
+
+type Result<T> = std::result::Result<T, SensorModelError>;
+
+/// `return Err(SensorModelError::Invalid(format!(...)))`.
+macro_rules! invalid {
+    ($($t:tt)*) => { return Err(SensorModelError::Invalid(format!($($t)*))) };
+}
 use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 use std::sync::Arc;
@@ -117,7 +124,7 @@ impl SensorModel {
         };
         if let Some(d) = sigma_deg {
             if !(d.is_finite() && d >= 0.0) {
-                bail!("--sigma-deg must be a finite angle >= 0, got {d}");
+                invalid!("--sigma-deg must be a finite angle >= 0, got {d}");
             }
             match &mut model {
                 SensorModel::Generic { sigma } | SensorModel::Biased { sigma, .. } => *sigma = d.to_radians(),
@@ -130,7 +137,7 @@ impl SensorModel {
     /// `nominal` the model the estimator inverts (the embedded SS-411 when `None`), e.g. a
     /// manufactured sensor and its calibration. Noise 0.005°.
     pub fn from_sensor_files(truth: &str, nominal: Option<&str>) -> Result<SensorModel> {
-        let load = |p: &str| crate::sensor::load_sensor(std::path::Path::new(p)).map_err(|e| anyhow::anyhow!("{e}"));
+        let load = |p: &str| crate::sensor::load_sensor(std::path::Path::new(p));
         let t = load(truth)?;
         let (n, nname) = match nominal {
             Some(p) => (load(p)?, p.to_string()),
@@ -295,7 +302,7 @@ impl BiasMap {
     /// samples are collinear. Needs at least 3 samples.
     pub fn from_scattered(samples: &[(Vec3, Vec3)], fov: f64, step: f64) -> Result<BiasMap> {
         if samples.len() < 3 {
-            bail!("a bias map needs at least 3 samples, got {}", samples.len());
+            invalid!("a bias map needs at least 3 samples, got {}", samples.len());
         }
         let pts: Vec<([f64; 2], Vec3)> = samples.iter().map(|(s, e)| (fov_coords(s), *e)).collect();
         Ok(BiasMap::from_fn(fov, step, |s| Some(mls_fit(&pts, fov_coords(s), 12))))
@@ -307,7 +314,7 @@ impl BiasMap {
     /// the file. Resampled with [`BiasMap::from_scattered`] at `step` [rad].
     pub fn load_csv(path: &str, step: f64) -> Result<BiasMap> {
         // One line: the I/O error already names the file and its cause.
-        let t = read_csv(path).map_err(|e| anyhow::anyhow!("bias map {e}"))?;
+        let t = read_csv(path).map_err(SensorModelError::BiasMapRead)?;
         let dirs: Vec<Vec3> = if t.has_column("s0x") {
             t.f64_columns(["s0x", "s0y", "s0z"])?.into_iter().map(|v| Vec3::new(v[0], v[1], v[2])).collect()
         } else if t.has_column("zeta_deg") {
@@ -319,21 +326,22 @@ impl BiasMap {
                 })
                 .collect()
         } else {
-            bail!("{path}: a bias map needs columns s0x,s0y,s0z or zeta_deg,azimuth_deg (and ex,ey,ez)");
+            invalid!("{path}: a bias map needs columns s0x,s0y,s0z or zeta_deg,azimuth_deg (and ex,ey,ez)");
         };
         let errs = t.f64_columns(["ex", "ey", "ez"])?;
         let mut samples = Vec::with_capacity(dirs.len());
         for (row, (d, e)) in dirs.iter().zip(errs).enumerate() {
             if d.norm() == 0.0 || d.z <= 0.0 {
-                bail!("{path}: row {}: direction must point ahead of the sensor (s0z > 0)", row + 1);
+                invalid!("{path}: row {}: direction must point ahead of the sensor (s0z > 0)", row + 1);
             }
             samples.push((d.normalize(), Vec3::new(e[0], e[1], e[2])));
         }
         let fov = samples.iter().map(|(s, _)| s.x.hypot(s.y).atan2(s.z)).fold(0.0, f64::max);
         if fov <= 0.0 {
-            bail!("{path}: all directions are on the boresight; the map has no extent");
+            invalid!("{path}: all directions are on the boresight; the map has no extent");
         }
-        BiasMap::from_scattered(&samples, fov, step).with_context(|| format!("{path}: building the bias map"))
+        BiasMap::from_scattered(&samples, fov, step)
+            .map_err(|e| SensorModelError::Invalid(format!("{path}: building the bias map: {e}")))
     }
 
     /// Write the map's nodes inside the field of view as CSV:
@@ -512,5 +520,19 @@ mod tests {
             let back = fov_direction(fov_coords(&v));
             assert!((back - v).norm() < 1e-15, "{z} {a}");
         }
+    }
+
+    #[test]
+    fn bias_map_errors_name_their_file() {
+        let dir = tempfile::tempdir().unwrap();
+        let missing = dir.path().join("none.csv");
+        let e = BiasMap::load_csv(missing.to_str().unwrap(), 0.05).unwrap_err();
+        assert!(matches!(e, SensorModelError::BiasMapRead(_)), "{e:?}");
+        assert!(e.to_string().starts_with(&format!("bias map {}: ", missing.display())), "{e}");
+        let few = dir.path().join("few.csv");
+        std::fs::write(&few, "zeta_deg,azimuth_deg,ex,ey,ez\n10,0,0,0,0\n20,90,0,0,0\n").unwrap();
+        let f = few.to_str().unwrap();
+        let e = BiasMap::load_csv(f, 0.05).unwrap_err().to_string();
+        assert_eq!(e, format!("{f}: building the bias map: a bias map needs at least 3 samples, got 2"));
     }
 }

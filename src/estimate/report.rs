@@ -4,10 +4,35 @@
 
 use super::FrameEstimate;
 use crate::sensor::geometry::angle_between;
-use anyhow::{Context, Result};
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
+use thiserror::Error;
+
+/// Why an accuracy report could not be written; every message is one line naming the file.
+#[derive(Debug, Error)]
+pub enum ReportError {
+    /// The report directory could not be created.
+    #[error("{dir}: cannot create the report directory: {error}")]
+    CreateDir { dir: String, error: std::io::Error },
+    /// A report file could not be written.
+    #[error("{file}: cannot write: {error}")]
+    Write { file: String, error: std::io::Error },
+    /// No frame has an estimate, so the field-of-view map has nothing to show.
+    #[error("{0}: no ok frame to map")]
+    NoOkFrame(String),
+    /// The JSON summary could not be serialised.
+    #[error(transparent)]
+    Json(#[from] serde_json::Error),
+    /// A file could not be created or committed.
+    #[error(transparent)]
+    Io(#[from] crate::io::IoError),
+    /// A plot could not be drawn or written.
+    #[error(transparent)]
+    Plot(#[from] crate::plot::PlotError),
+}
+
+type Result<T> = std::result::Result<T, ReportError>;
 
 /// Statistics of a set of angular errors.
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -147,12 +172,12 @@ impl AccuracyReport {
 /// Write `ALG_summary.txt`, `ALG_summary.json`, `ALG_by_angle.csv`, `ALG_fov_error_map.png` and
 /// `ALG_error_vs_angle.png` into `dir` (created if needed).
 pub fn write_report(dir: &Path, rep: &AccuracyReport, results: &[FrameEstimate], truth: &[[f64; 3]]) -> Result<()> {
-    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create the report directory", dir.display()))?;
+    std::fs::create_dir_all(dir).map_err(|error| ReportError::CreateDir { dir: dir.display().to_string(), error })?;
     let name = |suffix: &str| dir.join(format!("{}_{suffix}", rep.algorithm));
     let write = |path: std::path::PathBuf, text: String| -> Result<()> {
         let mut f = crate::io::AtomicFile::create(&path.display().to_string())?;
         std::io::Write::write_all(&mut f, text.as_bytes())
-            .with_context(|| format!("{}: cannot write", path.display()))?;
+            .map_err(|error| ReportError::Write { file: path.display().to_string(), error })?;
         f.commit()?;
         Ok(())
     };
@@ -195,7 +220,8 @@ pub fn write_report(dir: &Path, rep: &AccuracyReport, results: &[FrameEstimate],
         "error [mrad]",
         &lines,
         true,
-    )
+    )?;
+    Ok(())
 }
 
 /// The field-of-view error map: every ok frame at `(zeta cos az, zeta sin az)` [deg], coloured
@@ -205,7 +231,7 @@ fn fov_map(path: &Path, rep: &AccuracyReport, results: &[FrameEstimate], truth: 
     let errs = frame_errors(results, truth);
     let mut mrad: Vec<f64> = errs.iter().flatten().map(|e| e * 1e3).collect();
     if mrad.is_empty() {
-        anyhow::bail!("{}: no ok frame to map", path.display());
+        return Err(ReportError::NoOkFrame(path.display().to_string()));
     }
     mrad.sort_by(f64::total_cmp);
     let clip = mrad[((0.99 * mrad.len() as f64).ceil() as usize).clamp(1, mrad.len()) - 1];
@@ -219,7 +245,8 @@ fn fov_map(path: &Path, rep: &AccuracyReport, results: &[FrameEstimate], truth: 
         })
         .collect();
     let title = format!("{}: sun-vector error over the FOV (colour clipped at the 99th percentile)", rep.algorithm);
-    crate::plot::scatter_map(path, &title, "zeta cos(azimuth) [deg]", "zeta sin(azimuth) [deg]", "error [mrad]", &pts)
+    crate::plot::scatter_map(path, &title, "zeta cos(azimuth) [deg]", "zeta sin(azimuth) [deg]", "error [mrad]", &pts)?;
+    Ok(())
 }
 
 #[cfg(test)]
@@ -234,5 +261,15 @@ mod tests {
         assert!((s.mean_mrad - 50.5).abs() < 1e-9);
         assert!((s.rms_mrad - (338_350.0f64 / 100.0).sqrt()).abs() < 1e-9);
         assert!(error_stats(&[]).is_none());
+    }
+
+    #[test]
+    fn a_report_without_ok_frames_names_its_map() {
+        let dir = tempfile::tempdir().unwrap();
+        let rep = accuracy("alg", &[], &[]);
+        let e = write_report(dir.path(), &rep, &[], &[]).unwrap_err();
+        assert!(matches!(e, ReportError::NoOkFrame(_)), "{e:?}");
+        let map = dir.path().join("alg_fov_error_map.png");
+        assert_eq!(e.to_string(), format!("{}: no ok frame to map", map.display()));
     }
 }

@@ -11,10 +11,34 @@ use crate::render::run::{FrameSpec, Renderer};
 use crate::render::RenderOptions;
 use crate::sensor::geometry::{angle_between, sun_from_angles};
 use crate::Sensor;
-use anyhow::{bail, Result};
 use rand::SeedableRng;
 use rand_distr::{Distribution, Normal};
 use stats::{welch_one_sided, Welch};
+use thiserror::Error;
+
+/// Why a precision test could not be set up or run.
+#[derive(Debug, Error)]
+pub enum PrecisionError {
+    /// Bad input: a ring specification, count, confidence or centre (the message names the option).
+    #[error("{0}")]
+    Invalid(String),
+    /// Too few frames of the reference set or of a ring gave an estimate.
+    #[error("{0}")]
+    TooFew(String),
+    /// Rendering the frames failed.
+    #[error(transparent)]
+    Render(#[from] crate::render::run::RenderError),
+    /// Estimating the frames on the GPU failed.
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
+}
+
+type Result<T> = std::result::Result<T, PrecisionError>;
+
+/// `Err(PrecisionError::Invalid(format!(...)))`.
+macro_rules! invalid {
+    ($($t:tt)*) => { return Err(PrecisionError::Invalid(format!($($t)*))) };
+}
 
 /// What to render and test.
 #[derive(Debug, Clone, PartialEq)]
@@ -46,21 +70,21 @@ pub fn parse_rings(spec: &str) -> Result<Vec<f64>> {
     let mut start = 0.0f64;
     for seg in spec.split(',').map(str::trim).filter(|s| !s.is_empty()) {
         let Some((step, max)) = seg.split_once('/') else {
-            bail!("--rings: segment `{seg}` is not STEP/MAX (degrees)")
+            invalid!("--rings: segment `{seg}` is not STEP/MAX (degrees)")
         };
         let (step, max): (f64, f64) = match (step.trim().parse(), max.trim().parse()) {
             (Ok(a), Ok(b)) => (a, b),
-            _ => bail!("--rings: segment `{seg}` is not two numbers STEP/MAX"),
+            _ => invalid!("--rings: segment `{seg}` is not two numbers STEP/MAX"),
         };
         if !(step > 0.0 && max > start && step.is_finite() && max.is_finite() && max < 60.0) {
-            bail!("--rings: segment `{seg}` needs 0 < STEP and {start} < MAX < 60 deg");
+            invalid!("--rings: segment `{seg}` needs 0 < STEP and {start} < MAX < 60 deg");
         }
         let n = ((max - start) / step + 1e-9).floor() as usize;
         out.extend((1..=n).map(|i| (start + i as f64 * step).to_radians()));
         start = max;
     }
     if out.is_empty() {
-        bail!("--rings: no ring");
+        invalid!("--rings: no ring");
     }
     Ok(out)
 }
@@ -95,17 +119,17 @@ pub fn around(c: [f64; 3], offset: f64, beta: f64) -> [f64; 3] {
 /// Build the frames of the test; the centre must have peaks on the array.
 pub fn build_set(cfg: &PrecisionConfig, sensor: &Sensor) -> Result<PrecisionSet> {
     if cfg.repeats < 2 {
-        bail!("--repeats must be at least 2 (the reference set needs a variance), got {}", cfg.repeats);
+        invalid!("--repeats must be at least 2 (the reference set needs a variance), got {}", cfg.repeats);
     }
     if cfg.ring_points < 2 {
-        bail!("--ring-points must be at least 2, got {}", cfg.ring_points);
+        invalid!("--ring-points must be at least 2, got {}", cfg.ring_points);
     }
     if !(cfg.confidence > 0.5 && cfg.confidence < 1.0) {
-        bail!("--confidence must be in (0.5, 1), got {}", cfg.confidence);
+        invalid!("--confidence must be in (0.5, 1), got {}", cfg.confidence);
     }
     let c = sun_from_angles(cfg.center.0, cfg.center.1);
     if let Err(e) = sensor.forward(c) {
-        bail!(
+        invalid!(
             "--center-deg {:.4},{:.4}: the centre has no peak set ({e})",
             cfg.center.0.to_degrees(),
             cfg.center.1.to_degrees()
@@ -125,7 +149,8 @@ pub fn build_set(cfg: &PrecisionConfig, sensor: &Sensor) -> Result<PrecisionSet>
         group.extend(std::iter::repeat_n(Group::Control(j), cfg.ring_points));
     }
     let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
-    let wander = Normal::new(0.0, cfg.platform_sigma.max(0.0)).map_err(|e| anyhow::anyhow!("platform sigma: {e}"))?;
+    let wander = Normal::new(0.0, cfg.platform_sigma.max(0.0))
+        .map_err(|e| PrecisionError::Invalid(format!("platform sigma: {e}")))?;
     let frames = truth
         .iter()
         .enumerate()
@@ -211,7 +236,11 @@ pub fn analyse(cfg: &PrecisionConfig, set: &PrecisionSet, est: &[Option<[f64; 3]
     };
     let reference: Vec<[f64; 3]> = pick(Group::Reference).into_iter().map(|(e, _)| e).collect();
     if reference.len() < 2 {
-        bail!("only {} of {} reference frames gave a sun vector", reference.len(), cfg.repeats);
+        return Err(PrecisionError::TooFew(format!(
+            "only {} of {} reference frames gave a sun vector",
+            reference.len(),
+            cfg.repeats
+        )));
     }
     let m0 = mean_direction(&reference);
     // The reference's own spread: each estimate against the mean of the others, so that a
@@ -229,7 +258,7 @@ pub fn analyse(cfg: &PrecisionConfig, set: &PrecisionSet, est: &[Option<[f64; 3]
     for (k, &off) in cfg.rings.iter().enumerate() {
         let pts = pick(Group::Ring(k));
         if pts.len() < 2 {
-            bail!("ring {k} ({off:.3e} rad): only {} estimates", pts.len());
+            return Err(PrecisionError::TooFew(format!("ring {k} ({off:.3e} rad): only {} estimates", pts.len())));
         }
         let theta: Vec<f64> = pts.iter().map(|(e, _)| angle_between(*e, m0)).collect();
         let welch = welch_one_sided(&theta0, &theta);
@@ -348,6 +377,9 @@ mod tests {
         assert!((r[39] - 0.1f64.to_radians()).abs() < 1e-12);
         assert!((r[57] - 10f64.to_radians()).abs() < 1e-12);
         assert!(parse_rings("1/0.5").is_err() && parse_rings("x").is_err() && parse_rings("").is_err());
+        let e = parse_rings("x").unwrap_err();
+        assert!(matches!(e, PrecisionError::Invalid(_)), "{e:?}");
+        assert_eq!(e.to_string(), "--rings: segment `x` is not STEP/MAX (degrees)");
     }
 
     #[test]
