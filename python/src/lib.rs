@@ -31,6 +31,7 @@ use suncal::mounting::PlatformCommand;
 use suncal::render::run::{Renderer, CHUNK};
 use suncal::render::RenderOptions;
 use suncal::sensor::config::validate;
+use suncal::sensor::geometry::unit;
 use suncal::sensor::{load_sensor, parse_sensor, ConfigError};
 use suncal::Sensor;
 
@@ -471,7 +472,8 @@ fn width_arg(sigma: Option<f64>, width_model: Option<PathBuf>, pixels: u32) -> P
     }
 }
 
-/// Truth-frame sun vectors, normalised; zero-length and non-finite rows are errors.
+/// Sun vectors as unit vectors, by the library's rule ([`unit`]: what `suncal render` does to its
+/// `--sun` rows and the dataset reader to `truth.csv`); zero-length and non-finite rows are errors.
 fn unit_suns(suns: Vec<[f64; 3]>, name: &str) -> PyResult<Vec<[f64; 3]>> {
     suns.into_iter()
         .enumerate()
@@ -479,11 +481,7 @@ fn unit_suns(suns: Vec<[f64; 3]>, name: &str) -> PyResult<Vec<[f64; 3]>> {
             if s.iter().any(|c| !c.is_finite()) {
                 return Err(bad(format!("{name}[{i}]: {s:?} is not a finite vector")));
             }
-            let n = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
-            if n == 0.0 {
-                return Err(bad(format!("{name}[{i}]: sun vector has zero length")));
-            }
-            Ok(s.map(|c| c / n))
+            unit(s).ok_or_else(|| bad(format!("{name}[{i}]: sun vector has zero length")))
         })
         .collect()
 }
@@ -535,7 +533,9 @@ fn forward<'py>(
         let mut m = Vec::with_capacity(4 * n);
         let mut status = Vec::with_capacity(n);
         for s in &suns {
-            match sensor.forward(*s) {
+            // As `suncal forward`: any finite non-zero length is a direction; the others keep
+            // their status.
+            match sensor.forward(unit(*s).unwrap_or(*s)) {
                 Ok(p) => {
                     m.extend(p.positions());
                     status.push("ok");

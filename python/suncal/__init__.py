@@ -155,7 +155,8 @@ def save_dataset(
             an existing one is an error unless ``force``).
         frames: ``[N, pixels]`` counts [ADU] -> ``frames.npy`` (integers as uint16, floats as
             float32). A ``Dataset`` may be passed here instead: all its parts are written.
-        truth: ``[N, 3]`` sun vectors in the truth frame (normalised on writing) -> ``truth.csv``.
+        truth: ``[N, 3]`` sun vectors in the truth frame -> ``truth.csv`` (written as given; read
+            back as unit vectors).
         sensor: the dataset's sensor (``manifest.json``); the default SS-411 when None.
         ideal: ``float32[N, pixels]`` noise-free frames [ADU] -> ``frames_ideal.npy``.
         platform_deg: ``[N, 3]`` lab platform commands a1, a2, a3 [deg], instead of ``truth``.
