@@ -10,6 +10,7 @@ set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 root="$(dirname "$here")"
 cd "$root"
+export PYTHONDONTWRITEBYTECODE=1
 
 PY="${PYTHON:-python3}"
 profile="${SUNCAL_PY_PROFILE:-dev}"

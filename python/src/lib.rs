@@ -593,6 +593,9 @@ fn fieldpoints<'py>(py: Python<'py>, count: usize, annuli: usize, fov_deg: f64) 
     Ok(array2(py, pts.into_iter().flat_map(|p| p.s0).collect(), n, 3))
 }
 
+/// What `render` returns: counts and noise-free frames.
+type RenderedFrames<'py> = (Bound<'py, PyArray2<u16>>, Bound<'py, PyArray2<f32>>);
+
 /// Render frames: uint16 counts [ADU] and float32 noise-free frames [ADU], `[N, pixels]`.
 #[pyfunction]
 #[pyo3(signature = (sensor, s0, seed, noise = true, first_id = 0, backend = "auto", optics_only = false, sample_scale = 1))]
@@ -607,7 +610,7 @@ fn render<'py>(
     backend: &str,
     optics_only: bool,
     sample_scale: u32,
-) -> PyResult<(Bound<'py, PyArray2<u16>>, Bound<'py, PyArray2<f32>>)> {
+) -> PyResult<RenderedFrames<'py>> {
     let sensor = sensor_arg(sensor)?;
     let suns = unit_suns(rows::<3>(&s0, "s0")?, "s0")?;
     if sample_scale == 0 || sample_scale > 8 {
