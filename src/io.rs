@@ -47,6 +47,12 @@ pub fn read_csv(path: &str) -> Result<CsvTable, IoError> {
     if header.iter().all(|h| h.is_empty()) {
         return Err(IoError::Csv { file, message: "empty file: no header row".into() });
     }
+    // A duplicated column would let one of two different values win silently.
+    for (k, h) in header.iter().enumerate() {
+        if !h.is_empty() && header[..k].contains(h) {
+            return Err(IoError::Csv { file, message: format!("duplicate column `{h}` in the header") });
+        }
+    }
     let rows = rd.records().collect::<Result<Vec<_>, _>>().map_err(csv_err)?;
     Ok(CsvTable { file, header, rows })
 }
@@ -153,6 +159,7 @@ impl AtomicFile {
         let final_path = PathBuf::from(path);
         let tmp = temp_name(&final_path);
         let f = File::create(&tmp).map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
+        temps::track(&tmp);
         let out: Box<dyn Write> = Box::new(BufWriter::new(f));
         Ok(AtomicFile { target: Some((tmp, final_path)), out: Some(out), name: path.to_string() })
     }
@@ -171,6 +178,7 @@ impl AtomicFile {
         if let Some((tmp, fin)) = self.target.take() {
             File::open(&tmp).and_then(|f| f.sync_all()).map_err(io)?;
             std::fs::rename(&tmp, &fin).map_err(io)?;
+            temps::untrack(&tmp);
         }
         Ok(())
     }
@@ -189,8 +197,34 @@ impl Drop for AtomicFile {
     fn drop(&mut self) {
         if let Some((tmp, _)) = self.target.take() {
             self.out.take();
-            let _ = std::fs::remove_file(tmp);
+            let _ = std::fs::remove_file(&tmp);
+            temps::untrack(&tmp);
         }
+    }
+}
+
+/// The temporaries of this process that are not yet renamed into place, so that a signal handler
+/// (the command line's) can remove them before the process exits.
+pub mod temps {
+    use std::path::{Path, PathBuf};
+    use std::sync::Mutex;
+
+    static TEMPS: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+
+    /// Remember `p` (a file or a directory) as a temporary of this process.
+    pub fn track(p: &Path) {
+        TEMPS.lock().unwrap_or_else(|e| e.into_inner()).push(p.to_path_buf());
+    }
+
+    /// Forget `p` (renamed into place or removed).
+    pub fn untrack(p: &Path) {
+        TEMPS.lock().unwrap_or_else(|e| e.into_inner()).retain(|q| q != p);
+    }
+
+    /// Remove every tracked temporary (best effort); returns how many were removed.
+    pub fn remove_all() -> usize {
+        let list = std::mem::take(&mut *TEMPS.lock().unwrap_or_else(|e| e.into_inner()));
+        list.iter().filter(|p| std::fs::remove_dir_all(p).or_else(|_| std::fs::remove_file(p)).is_ok()).count()
     }
 }
 
@@ -208,12 +242,21 @@ where
     let file = AtomicFile::create(path)?;
     let name = file.name().to_string();
     let mut w = csv::Writer::from_writer(file);
-    let err = |e: csv::Error| IoError::Csv { file: name.clone(), message: e.to_string() };
+    // An I/O failure stays an I/O error (a closed pipe must be recognisable as one).
+    let err = |e: csv::Error| {
+        if e.is_io_error() {
+            if let csv::ErrorKind::Io(error) = e.into_kind() {
+                return IoError::Io { file: name.clone(), error };
+            }
+            unreachable!("is_io_error guarantees ErrorKind::Io");
+        }
+        IoError::Csv { file: name.clone(), message: e.to_string() }
+    };
     w.write_record(header).map_err(err)?;
     for r in rows {
         w.write_record(&r).map_err(err)?;
     }
-    let file = w.into_inner().map_err(|e| IoError::Csv { file: name.clone(), message: e.to_string() })?;
+    let file = w.into_inner().map_err(|e| IoError::Io { file: name.clone(), error: e.into_error() })?;
     file.commit()
 }
 
@@ -231,6 +274,15 @@ mod tests {
         let p = dir.path().join("t.csv");
         std::fs::write(&p, text).unwrap();
         read_csv(p.to_str().unwrap()).unwrap()
+    }
+
+    #[test]
+    fn duplicate_columns_are_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("d.csv");
+        std::fs::write(&p, "id,s0x,s0y,s0z,s0x\n0,1,0,0,0\n").unwrap();
+        let e = read_csv(p.to_str().unwrap()).err().unwrap().to_string();
+        assert!(e.contains("duplicate column `s0x`"), "{e}");
     }
 
     #[test]

@@ -268,3 +268,101 @@ fn precision_writes_summary_and_rejects_bad_centres() {
     fails_cleanly(&["precision", "--center-deg", "10,0", "--repeats", "0", "--out", o], None, "--repeats");
     fails_cleanly(&["precision", "--center-deg", "ten", "--out", o], None, "--center-deg");
 }
+
+#[test]
+fn existing_outputs_need_force_and_two_outputs_need_two_paths() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("pts.csv");
+    let o = out.to_str().unwrap();
+    let args = ["fieldpoints", "--points", "20", "--annuli", "2", "--fov-deg", "60", "--out", o];
+    assert!(suncal(&args, None).status.success());
+    std::fs::write(&out, "mine").unwrap();
+    fails_cleanly(&args, None, "already exists (use --force");
+    assert_eq!(std::fs::read_to_string(&out).unwrap(), "mine", "a refused run must not touch the file");
+    let mut forced = vec!["--force"];
+    forced.extend(args);
+    assert!(suncal(&forced, None).status.success());
+    assert!(std::fs::read_to_string(&out).unwrap().starts_with("id,"));
+    // One path for two outputs is refused before any work.
+    let p = dir.path().join("both.csv");
+    let p = p.to_str().unwrap();
+    fails_cleanly(
+        &["fieldpoints", "--points", "20", "--annuli", "2", "--fov-deg", "60", "--out", p, "--platform-out", p],
+        None,
+        "same path",
+    );
+}
+
+#[test]
+fn a_closed_pipe_ends_quietly() {
+    // `suncal fieldpoints ... --out - | head -1`: the reader goes away after one line.
+    let mut child = Command::new(env!("CARGO_BIN_EXE_suncal"))
+        .args(["fieldpoints", "--points", "200000", "--annuli", "100", "--fov-deg", "60", "--out", "-"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut first = [0u8; 16];
+    std::io::Read::read_exact(child.stdout.as_mut().unwrap(), &mut first).unwrap();
+    drop(child.stdout.take());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "exit {:?}: {err}", out.status);
+    assert!(err.trim().is_empty(), "{err}");
+    assert!(first.starts_with(b"id,"));
+}
+
+#[test]
+fn logs_on_stderr_results_on_stdout_and_one_backend_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = dir.path().join("set");
+    let r = suncal(
+        &[
+            "render",
+            "--points",
+            "40",
+            "--annuli",
+            "3",
+            "--fov-deg",
+            "60",
+            "--seed",
+            "1",
+            "--out",
+            set.to_str().unwrap(),
+        ],
+        None,
+    );
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(r.status.success(), "{err}");
+    assert!(r.stdout.is_empty(), "render prints no results");
+    assert_eq!(err.matches("suncal: backend").count(), 1, "the engine choice is logged once: {err}");
+    assert!(!err.contains("XDG_RUNTIME_DIR"), "{err}");
+    // Not a terminal: progress as log lines with count, rate and ETA.
+    assert!(err.contains("rendering 40/40 (100%)") && err.contains("/s,"), "{err}");
+    if !err.contains("backend gpu") {
+        assert!(err.contains("backend cpu (auto"), "auto takes no software adapter: {err}");
+    }
+    let csv = dir.path().join("est.csv");
+    let e = suncal(
+        &["estimate", "--dataset", set.to_str().unwrap(), "--algorithm", "centroid", "--out", csv.to_str().unwrap()],
+        None,
+    );
+    let summary = stdout(&e);
+    assert!(summary.contains("centroid") && summary.contains("mrad"), "the accuracy summary is a result: {summary}");
+    // A rendered set holds its true sensor: calibrating from it needs the nominal one named.
+    fails_cleanly(
+        &[
+            "calibrate",
+            "--dataset",
+            set.to_str().unwrap(),
+            "--params",
+            "h",
+            "--out",
+            dir.path().join("c.toml").to_str().unwrap(),
+            "--report",
+            dir.path().join("rep").to_str().unwrap(),
+        ],
+        None,
+        "--sensor",
+    );
+}

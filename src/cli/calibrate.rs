@@ -226,7 +226,7 @@ fn write_outputs(
     f.write_all(serde_json::to_string_pretty(&report)?.as_bytes()).context("cannot write the report")?;
     f.commit()?;
     // Before and after on one colour scale (mrad, as every error figure), so they compare at a glance.
-    let maps: Vec<(&str, &str, Vec<(f64, f64, f64)>)> =
+    let maps: Vec<(&str, &str, MapPoints)> =
         [("fov_error_before.png", "before", start), ("fov_error_after.png", "after", &r.state)]
             .into_iter()
             .map(|(file, when, state)| (file, when, obs.iter().filter_map(|o| fov_point(state, o)).collect()))
@@ -270,6 +270,9 @@ fn write_outputs(
     }
     Ok(())
 }
+
+/// The points of one FOV map: `(x_deg, y_deg, error_mrad)`.
+type MapPoints = Vec<(f64, f64, f64)>;
 
 /// One FOV-map point: where the true sun is (zeta cos az, zeta sin az in degrees) and the error [mrad].
 fn fov_point(state: &CalState, o: &Observation) -> Option<(f64, f64, f64)> {

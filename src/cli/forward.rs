@@ -30,7 +30,9 @@ fn forward(sensor: &Sensor, sun: &str, out: &str) -> Result<()> {
     let t = read_csv(sun)?;
     let ids = t.ids()?;
     let suns = t.f64_columns(["s0x", "s0y", "s0z"])?;
-    let rows = ids.iter().zip(&suns).map(|(id, &s)| forward_row(*id, sensor.forward(s)));
+    // Any finite non-zero length is a direction; zero and non-finite rows keep their status.
+    let unit = |s: [f64; 3]| crate::sensor::geometry::unit(s).unwrap_or(s);
+    let rows = ids.iter().zip(&suns).map(|(id, &s)| forward_row(*id, sensor.forward(unit(s))));
     write_csv(out, &["id", "m_x1", "m_x2", "m_y1", "m_y2", "peaks", "status"], rows)?;
     Ok(())
 }

@@ -136,8 +136,18 @@ pub fn check_outputs(outputs: &[(&str, &Path)], force: bool) -> Result<()> {
                 bail!("{name} and {other} are the same path ({}): each output needs its own", p.display());
             }
         }
-        if !force && std::fs::symlink_metadata(p).is_ok() {
-            bail!("{}: {name} already exists (use --force to replace it)", p.display());
+        if let Ok(meta) = std::fs::symlink_metadata(p) {
+            // Renaming onto a link would replace the link, not what it points to; writing onto a
+            // device or a pipe is never what an output means. Both are refused, even with --force.
+            if meta.file_type().is_symlink() {
+                bail!("{}: {name} is a symbolic link: give the real path", p.display());
+            }
+            if !meta.is_file() && !meta.is_dir() {
+                bail!("{}: {name} is not a regular file or directory: refusing to replace it", p.display());
+            }
+            if !force {
+                bail!("{}: {name} already exists (use --force to replace it)", p.display());
+            }
         }
     }
     Ok(())
@@ -197,6 +207,20 @@ impl log::Log for StderrLog {
     fn flush(&self) {}
 }
 
+/// SIGINT, SIGTERM (Slurm's time limit) and SIGHUP remove this run's temporaries (hidden
+/// `.NAME.tmp-PID` files and dataset directories, and write locks) and exit with 128 + the signal.
+fn clean_up_on_signals() {
+    use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
+    let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP]) else { return };
+    std::thread::spawn(move || {
+        if let Some(sig) = signals.forever().next() {
+            let n = crate::io::temps::remove_all();
+            eprintln!("suncal: interrupted by signal {sig}; removed {n} temporaries of this run");
+            std::process::exit(128 + sig);
+        }
+    });
+}
+
 /// The binary's entry point: parse, run, and turn any failure into one line and a non-zero exit.
 pub fn main() -> std::process::ExitCode {
     // A bug must still read as one line, never a backtrace; a print into a closed pipe is not one.
@@ -208,6 +232,7 @@ pub fn main() -> std::process::ExitCode {
         eprintln!("suncal: internal error (please report): {msg}");
     }));
     quiet_mesa();
+    clean_up_on_signals();
     static LOG: StderrLog = StderrLog;
     if log::set_logger(&LOG).is_ok() {
         log::set_max_level(log::LevelFilter::Info);

@@ -95,11 +95,10 @@ fn points_of(args: &RenderArgs, sensor: &Sensor) -> Result<Vec<Point>> {
         let suns = t.f64_columns(["s0x", "s0y", "s0z"])?;
         let mut out = Vec::with_capacity(ids.len());
         for (row, (&id, s)) in ids.iter().zip(suns).enumerate() {
-            let n = (s[0] * s[0] + s[1] * s[1] + s[2] * s[2]).sqrt();
-            if n == 0.0 {
+            let Some(u) = crate::sensor::geometry::unit(s) else {
                 bail!("{}: row {}: sun vector has zero length", t.file, row + 1);
-            }
-            out.push(Point { source_id: id, s0: s.map(|c| c / n), command: None });
+            };
+            out.push(Point { source_id: id, s0: u, command: None });
         }
         return Ok(out);
     }
@@ -159,6 +158,12 @@ pub fn render(args: &RenderArgs, force: bool, engine: &Engine) -> Result<usize> 
         (0..n).map(|i| FrameSpec { id: i as u32, s0: points[i / args.repeats].truth().sensor_sun(&sensor) }).collect();
 
     let dir = DatasetDir::create(&args.out, force)?;
+    for p in &dir.stale {
+        eprintln!(
+            "suncal: {} is left from an interrupted run (its process is gone); remove it with `rm -r`",
+            p.display()
+        );
+    }
     let mut png_rows = args.png.then(Vec::new);
     let progress = Reporter::new();
     let saturated = render_dataset(&renderer, engine, &frames, &dir, !opts.noise, png_rows.as_mut(), &progress)?;

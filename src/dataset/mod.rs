@@ -81,6 +81,9 @@ impl Dataset {
         if npy.rows == 0 {
             return Err(invalid(format!("{}: no frames", frames_file.display())));
         }
+        if let Some(m) = read_manifest(dir)? {
+            check_manifest(dir, &m, &frames_file, npy.rows, npy.cols)?;
+        }
         let truths = truth::read_truths(dir, npy.rows)?;
         let truth = truths.as_ref().map(|t| t.iter().map(|t| t.sensor_sun(&sensor)).collect());
         Ok(Dataset {
@@ -150,6 +153,42 @@ pub fn read_manifest(dir: &Path) -> Result<Option<Manifest>, DatasetError> {
     Ok(Some(m))
 }
 
+/// A manifest must agree with the files it describes: frame and pixel counts, and which frame
+/// file a noisy or a noise-off render wrote.
+fn check_manifest(dir: &Path, m: &Manifest, frames_file: &Path, rows: usize, cols: usize) -> Result<(), DatasetError> {
+    let name = dir.join("manifest.json").display().to_string();
+    let used = frames_file.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    if let Some(c) = &m.counts {
+        if c.frames != rows {
+            return Err(invalid(format!("{name}: says {} frames but {used} holds {rows}", c.frames)));
+        }
+        if c.pixels as usize != cols {
+            return Err(invalid(format!("{name}: says {} pixels a frame but {used} has {cols}", c.pixels)));
+        }
+    }
+    if let Some(f) = &m.files {
+        let named = f.frames.as_deref().unwrap_or(&f.ideal);
+        if named != used {
+            return Err(invalid(format!("{name}: names {named} as the frames but the directory's frames are {used}")));
+        }
+        for file in [Some(&f.ideal), f.frames.as_ref()].into_iter().flatten() {
+            if !dir.join(file).exists() {
+                return Err(invalid(format!("{name}: names {file}, which is not in {}", dir.display())));
+            }
+        }
+    }
+    if let (Some(r), Some(f)) = (&m.render, &m.files) {
+        if r.noise != f.frames.is_some() {
+            return Err(invalid(format!(
+                "{name}: the noise flag ({}) disagrees with the frame files ({})",
+                r.noise,
+                if f.frames.is_some() { "frames.npy" } else { "ideal frames only" }
+            )));
+        }
+    }
+    Ok(())
+}
+
 /// The sensor: `--sensor`, else the manifest's `"sensor"`, else the embedded default.
 fn dataset_sensor(
     dir: &Path,
@@ -170,25 +209,139 @@ fn dataset_sensor(
 
 /// A dataset directory under construction: files go into a hidden sibling directory that is
 /// renamed to the target by [`DatasetDir::commit`]; dropped uncommitted, it is removed.
+///
+/// What it will and will not do to the target:
+/// - an existing target is replaced only with `force`, and only if it is a suncal dataset (a
+///   directory with `manifest.json`), never `/`, `.`, `..` or an ancestor of the working
+///   directory, never through a symbolic link;
+/// - the replacement is crash-safe: the old dataset is renamed aside, the new one renamed in, and
+///   only then is the old one deleted, so a kill at any moment leaves a complete dataset under
+///   the final name (or, between the two renames, the old one under `.NAME.old-PID`);
+/// - a second writer to the same target is refused while the first runs (`.NAME.lock`, created
+///   exclusively, holding the writer's pid; a lock whose process is gone is taken over).
 pub struct DatasetDir {
     tmp: PathBuf,
     target: PathBuf,
+    lock: PathBuf,
     done: bool,
+    /// Temporaries of earlier runs that were killed (their process is gone), for the caller to report.
+    pub stale: Vec<PathBuf>,
+}
+
+fn io_err(target: &Path, error: std::io::Error) -> IoError {
+    IoError::Io { file: target.display().to_string(), error }
+}
+
+fn refuse(target: &Path, why: &str) -> IoError {
+    io_err(target, std::io::Error::other(why.to_string()))
+}
+
+/// True when a process with this pid runs on this machine (Linux `/proc`; elsewhere assumed alive).
+fn pid_alive(pid: u32) -> bool {
+    if !Path::new("/proc/self").exists() {
+        return true;
+    }
+    Path::new("/proc").join(pid.to_string()).exists()
+}
+
+/// The pid in a `.NAME.tmp-PID` / `.NAME.old-PID` name.
+fn pid_of(name: &str) -> Option<u32> {
+    name.rsplit('-').next()?.parse().ok()
 }
 
 impl DatasetDir {
-    /// Start building `target`; an existing target is an error unless `force`.
+    /// Start building `target`; an existing target is an error unless `force` (see the type's rules).
     pub fn create(target: &Path, force: bool) -> Result<DatasetDir, IoError> {
-        let name = target.display().to_string();
-        if target.exists() && !force {
-            let e =
-                std::io::Error::new(std::io::ErrorKind::AlreadyExists, "already exists (use --force to replace it)");
-            return Err(IoError::Io { file: name, error: e });
+        if let Ok(meta) = std::fs::symlink_metadata(target) {
+            if meta.file_type().is_symlink() {
+                return Err(refuse(target, "is a symbolic link: give the real directory"));
+            }
+            if !force {
+                return Err(io_err(
+                    target,
+                    std::io::Error::new(
+                        std::io::ErrorKind::AlreadyExists,
+                        "already exists (use --force to replace it)",
+                    ),
+                ));
+            }
+            Self::check_replaceable(target, &meta)?;
         }
+        let parent = match target.parent() {
+            Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+            _ => PathBuf::from("."),
+        };
+        let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+        let lock = parent.join(format!(".{name}.lock"));
+        Self::take_lock(target, &lock)?;
+        let stale = Self::stale_temporaries(&parent, &name);
         let tmp = crate::io::temp_name(target);
         let _ = std::fs::remove_dir_all(&tmp);
-        std::fs::create_dir_all(&tmp).map_err(|source| IoError::Io { file: name, error: source })?;
-        Ok(DatasetDir { tmp, target: target.to_path_buf(), done: false })
+        if let Err(e) = std::fs::create_dir_all(&tmp) {
+            let _ = std::fs::remove_file(&lock);
+            return Err(io_err(target, e));
+        }
+        crate::io::temps::track(&tmp);
+        crate::io::temps::track(&lock);
+        Ok(DatasetDir { tmp, target: target.to_path_buf(), lock, done: false, stale })
+    }
+
+    /// `--force` replaces only a dataset, and never a directory the user stands in.
+    fn check_replaceable(target: &Path, meta: &std::fs::Metadata) -> Result<(), IoError> {
+        let name = target.file_name().map(|n| n.to_string_lossy().into_owned());
+        if name.is_none() || matches!(name.as_deref(), Some(".") | Some("..")) {
+            return Err(refuse(target, "is not a directory --force may replace (., .. or /)"));
+        }
+        if let (Ok(t), Ok(cwd)) = (std::fs::canonicalize(target), std::env::current_dir()) {
+            if cwd.starts_with(&t) {
+                return Err(refuse(target, "contains the working directory: refusing to replace it"));
+            }
+        }
+        if !meta.is_dir() || !target.join("manifest.json").is_file() {
+            return Err(refuse(target, "is not a suncal dataset (no manifest.json): --force replaces only datasets"));
+        }
+        Ok(())
+    }
+
+    /// Create the lock exclusively; take over a lock whose writer is gone.
+    fn take_lock(target: &Path, lock: &Path) -> Result<(), IoError> {
+        use std::io::Write as _;
+        for _ in 0..2 {
+            match std::fs::OpenOptions::new().write(true).create_new(true).open(lock) {
+                Ok(mut f) => {
+                    let _ = write!(f, "{}", std::process::id());
+                    return Ok(());
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+                    let holder = std::fs::read_to_string(lock).ok().and_then(|t| t.trim().parse::<u32>().ok());
+                    match holder {
+                        Some(pid) if pid_alive(pid) && pid != std::process::id() => {
+                            let why =
+                                format!("is being written by another suncal (pid {pid}, lock {})", lock.display());
+                            return Err(refuse(target, &why));
+                        }
+                        _ => {
+                            let _ = std::fs::remove_file(lock);
+                        }
+                    }
+                }
+                Err(e) => return Err(io_err(target, e)),
+            }
+        }
+        Err(refuse(target, "cannot take the write lock"))
+    }
+
+    /// `.NAME.tmp-PID` / `.NAME.old-PID` beside the target whose process is gone.
+    fn stale_temporaries(parent: &Path, name: &str) -> Vec<PathBuf> {
+        let (tmp, old) = (format!(".{name}.tmp-"), format!(".{name}.old-"));
+        let Ok(rd) = std::fs::read_dir(parent) else { return Vec::new() };
+        rd.filter_map(|e| e.ok())
+            .map(|e| e.path())
+            .filter(|p| {
+                let n = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+                (n.starts_with(&tmp) || n.starts_with(&old)) && pid_of(&n).is_some_and(|pid| !pid_alive(pid))
+            })
+            .collect()
     }
 
     /// Path of a file inside the directory being built.
@@ -196,14 +349,28 @@ impl DatasetDir {
         self.tmp.join(name)
     }
 
-    /// Move the finished directory into place (replacing an old one when forced).
+    /// Move the finished directory into place, crash-safe (see the type's rules).
     pub fn commit(mut self) -> Result<(), IoError> {
-        let err = |source| IoError::Io { file: self.target.display().to_string(), error: source };
-        if self.target.exists() {
-            std::fs::remove_dir_all(&self.target).map_err(err)?;
+        let target = self.target.clone();
+        let aside = {
+            let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+            target.with_file_name(format!(".{name}.old-{}", std::process::id()))
+        };
+        let had_old = std::fs::symlink_metadata(&target).is_ok();
+        if had_old {
+            std::fs::rename(&target, &aside).map_err(|e| io_err(&target, e))?;
         }
-        std::fs::rename(&self.tmp, &self.target).map_err(err)?;
+        if let Err(e) = std::fs::rename(&self.tmp, &target) {
+            if had_old {
+                let _ = std::fs::rename(&aside, &target);
+            }
+            return Err(io_err(&target, e));
+        }
+        crate::io::temps::untrack(&self.tmp);
         self.done = true;
+        if had_old {
+            let _ = std::fs::remove_dir_all(&aside);
+        }
         Ok(())
     }
 }
@@ -212,7 +379,10 @@ impl Drop for DatasetDir {
     fn drop(&mut self) {
         if !self.done {
             let _ = std::fs::remove_dir_all(&self.tmp);
+            crate::io::temps::untrack(&self.tmp);
         }
+        let _ = std::fs::remove_file(&self.lock);
+        crate::io::temps::untrack(&self.lock);
     }
 }
 
@@ -235,5 +405,48 @@ mod tests {
         d.commit().unwrap();
         assert!(target.join("x").exists());
         assert!(DatasetDir::create(&target, false).is_err());
+        // Not a dataset (no manifest.json): even --force leaves it alone.
+        let e = DatasetDir::create(&target, true).err().unwrap().to_string();
+        assert!(e.contains("not a suncal dataset"), "{e}");
+        assert!(target.join("x").exists());
+        // A dataset is replaced, and the old one is gone only after the new one is in place.
+        std::fs::write(target.join("manifest.json"), "{}").unwrap();
+        let d = DatasetDir::create(&target, true).unwrap();
+        std::fs::write(d.file("y"), "2").unwrap();
+        d.commit().unwrap();
+        assert!(target.join("y").exists() && !target.join("x").exists());
+        let left: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(left.len(), 1, "nothing but the dataset: {left:?}");
+    }
+
+    #[test]
+    fn dot_dotdot_and_links_are_never_replaced() {
+        let dir = tempfile::tempdir().unwrap();
+        for bad in [Path::new("."), Path::new("..")] {
+            let e = DatasetDir::create(bad, true).err().unwrap().to_string();
+            assert!(e.contains("--force") || e.contains("working directory"), "{e}");
+        }
+        let link = dir.path().join("link");
+        #[cfg(unix)]
+        {
+            std::os::unix::fs::symlink(dir.path(), &link).unwrap();
+            let e = DatasetDir::create(&link, true).err().unwrap().to_string();
+            assert!(e.contains("symbolic link"), "{e}");
+        }
+    }
+
+    #[test]
+    fn a_lock_held_by_a_live_process_is_respected() {
+        let dir = tempfile::tempdir().unwrap();
+        let target = dir.path().join("set");
+        // pid 1 is always alive on Linux.
+        std::fs::write(dir.path().join(".set.lock"), "1").unwrap();
+        if Path::new("/proc/1").exists() {
+            let e = DatasetDir::create(&target, false).err().unwrap().to_string();
+            assert!(e.contains("another suncal (pid 1"), "{e}");
+        }
+        // A lock of a process that is gone is taken over.
+        std::fs::write(dir.path().join(".set.lock"), "4294967").unwrap();
+        assert!(DatasetDir::create(&target, false).is_ok());
     }
 }

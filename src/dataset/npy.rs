@@ -267,7 +267,8 @@ mod tests {
         let want = vec![1.0f32, 2.0, 3.0, 4.0, 5.0, 6.0];
         let c_order = [1u64, 2, 3, 4, 5, 6];
         let f_order = [1u64, 4, 2, 5, 3, 6];
-        let cases: Vec<(&str, Box<dyn Fn(u64) -> Vec<u8>>, bool)> = vec![
+        type Encode = Box<dyn Fn(u64) -> Vec<u8>>;
+        let cases: Vec<(&str, Encode, bool)> = vec![
             ("|u1", Box::new(|v| vec![v as u8]), true),
             ("<u2", Box::new(|v| (v as u16).to_le_bytes().to_vec()), true),
             (">u2", Box::new(|v| (v as u16).to_be_bytes().to_vec()), true),

@@ -193,7 +193,9 @@ mod tests {
         let sensor = Sensor::ss411();
         let px = sensor.pixels as usize;
         let frames: Vec<u16> = (0..3 * px).map(|i| (i % 4096) as u16).collect();
-        let truths = [Truth::Sun([0.0, 0.0, 1.0]), Truth::Sun([0.1, 0.0, 1.0]), Truth::Sun([0.0, 0.2, 1.0])];
+        // Unit vectors: a truth row of any other length is normalised on loading.
+        let u = |s: [f64; 3]| crate::sensor::geometry::unit(s).unwrap();
+        let truths = [Truth::Sun([0.0, 0.0, 1.0]), Truth::Sun(u([0.1, 0.0, 1.0])), Truth::Sun(u([0.0, 0.2, 1.0]))];
         let c = DatasetContents {
             sensor: &sensor,
             frames: Some(FrameData::U16(&frames)),

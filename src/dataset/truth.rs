@@ -69,7 +69,19 @@ pub fn read_truths(dir: &Path, n: usize) -> Result<Option<Vec<Truth>>, DatasetEr
             })
             .collect()
     } else {
-        t.f64_columns(["s0x", "s0y", "s0z"])?.into_iter().map(Truth::Sun).collect()
+        let suns = t.f64_columns(["s0x", "s0y", "s0z"])?;
+        let mut v = Vec::with_capacity(suns.len());
+        for (row, s) in suns.into_iter().enumerate() {
+            let Some(u) = crate::sensor::geometry::unit(s) else {
+                return Err(DatasetError::Invalid(format!(
+                    "{}: row {}: the truth sun vector has zero length",
+                    t.file,
+                    row + 1
+                )));
+            };
+            v.push(Truth::Sun(u));
+        }
+        v
     };
     let mut out = vec![Truth::Sun([0.0; 3]); n];
     for (&id, tr) in ids.iter().zip(truths) {

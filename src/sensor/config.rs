@@ -49,20 +49,34 @@ fn require(ok: bool, key: &str, value: f64, rule: &str) -> Check {
     }
 }
 
-/// Physical ranges of every parameter. Returns (key, reason) of the first violation.
+/// Most pixels a sensor may have: far beyond any linear array of the class (the SS-411 has 256),
+/// small enough that a frame and its per-pixel tables never strain memory.
+pub const MAX_PIXELS: u32 = 65_536;
+
+/// Physical ranges of every parameter, wide enough for any sensor of the SS-256/SS-411 class and
+/// narrow enough that a unit slip (mm written as m, µm as mm: a factor of 1000) is caught rather
+/// than rendered. Returns (key, reason) of the first violation; the reason carries the unit.
 pub fn validate(s: &Sensor) -> Check {
     use std::f64::consts::{FRAC_PI_2, PI};
-    require(s.phi.abs() <= PI, "phi", s.phi, "finite, in [-pi, pi]")?;
-    require(s.psi > 0.0 && s.psi < FRAC_PI_2, "psi", s.psi, "in (0, pi/2)")?;
-    require(s.rho_x.abs() < 1.0, "rho_x", s.rho_x, "finite, |rho_x| < 1 m")?;
-    require(s.rho_y.abs() < 1.0, "rho_y", s.rho_y, "finite, |rho_y| < 1 m")?;
-    require(s.h > 0.0 && s.h < 1.0, "h", s.h, "in (0, 1) m")?;
-    require(s.d_x > 0.0 && s.d_x < 1.0, "d_x", s.d_x, "in (0, 1) m")?;
-    require(s.d_y > 0.0 && s.d_y < 1.0, "d_y", s.d_y, "in (0, 1) m")?;
+    require(s.phi.abs() <= PI, "phi", s.phi, "finite, in [-pi, pi] rad")?;
+    require(s.psi > 0.0 && s.psi < FRAC_PI_2, "psi", s.psi, "in (0, pi/2) rad")?;
+    require(s.rho_x.abs() < 0.1, "rho_x", s.rho_x, "finite, |rho_x| < 0.1 m")?;
+    require(s.rho_y.abs() < 0.1, "rho_y", s.rho_y, "finite, |rho_y| < 0.1 m")?;
+    require(s.h >= 1e-4 && s.h <= 5e-2, "h", s.h, "in [1e-4, 5e-2] m (0.1 to 50 mm of glass)")?;
+    require(s.d_x >= 1e-5 && s.d_x <= 5e-2, "d_x", s.d_x, "in [1e-5, 5e-2] m")?;
+    require(s.d_y >= 1e-5 && s.d_y <= 5e-2, "d_y", s.d_y, "in [1e-5, 5e-2] m")?;
     require(s.n_glass >= 1.0 && s.n_glass < 5.0, "n_glass", s.n_glass, "in [1, 5)")?;
-    require(s.pixel_pitch > 0.0 && s.pixel_pitch < 1e-2, "pixel_pitch", s.pixel_pitch, "in (0, 1 cm)")?;
-    if s.pixels < 2 || s.pixels % 2 != 0 {
-        return Err(("pixels".into(), format!("{} is not physical: must be an even count >= 2 (two chips)", s.pixels)));
+    require(
+        s.pixel_pitch >= 1e-6 && s.pixel_pitch <= 1e-3,
+        "pixel_pitch",
+        s.pixel_pitch,
+        "in [1e-6, 1e-3] m (1 um to 1 mm)",
+    )?;
+    if s.pixels < 2 || s.pixels % 2 != 0 || s.pixels > MAX_PIXELS {
+        return Err((
+            "pixels".into(),
+            format!("{} is not physical: must be an even count in 2..={MAX_PIXELS} (two chips)", s.pixels),
+        ));
     }
     let g = s.gap_long / s.pixel_pitch;
     require(g > -1.0 && g < s.pixels as f64, "gap_long", s.gap_long, "finite, > -pixel_pitch")?;
@@ -78,7 +92,7 @@ pub fn validate(s: &Sensor) -> Check {
     require(f.overlap_px >= 0.0, "field.overlap_px", f.overlap_px, ">= 0 px")?;
     require(s.slits.width > 0.0, "slits.width", s.slits.width, "> 0 m")?;
     require(s.slits.width < 2.0 * s.d_y.min(s.d_x), "slits.width", s.slits.width, "narrower than the slit spacing")?;
-    require(s.slits.length > 0.0, "slits.length", s.slits.length, "> 0 m")?;
+    require(s.slits.length > 0.0 && s.slits.length <= 1.0, "slits.length", s.slits.length, "in (0, 1] m")?;
     let p = &s.pixel;
     require(
         p.active_length > 0.0 && p.active_length <= s.pixel_pitch,
@@ -86,7 +100,16 @@ pub fn validate(s: &Sensor) -> Check {
         p.active_length,
         "in (0, pixel_pitch]",
     )?;
-    require(p.active_height > 0.0, "pixel.active_height", p.active_height, "> 0 m")?;
+    require(
+        p.active_height > 0.0 && p.active_height <= 1e-2,
+        "pixel.active_height",
+        p.active_height,
+        "in (0, 1e-2] m",
+    )?;
+    for (k, v) in [("boresight.rx", s.boresight.rx), ("boresight.ry", s.boresight.ry), ("boresight.rz", s.boresight.rz)]
+    {
+        require(v.abs() <= PI, k, v, "finite, in [-pi, pi] rad")?;
+    }
     crate::mounting::validate(&s.mounting)?;
     super::detector::validate(&s.source, &s.detector)
 }
@@ -146,9 +169,30 @@ mod tests {
             ("pixels = 256", "pixels = 255", "`pixels`"),
             ("d_x = 7.5e-4", "d_x = nan", "`d_x`"),
             ("rho_x = -5.7e-3", "rho_x = inf", "`rho_x`"),
+            // Unit slips: mm written as m would be 4 um of glass; 1e-300 is no glass at all.
+            ("h = 4.0e-3", "h = 4.0e-6", "`h`"),
+            ("h = 4.0e-3", "h = 1e-300", "`h`"),
+            ("h = 4.0e-3", "h = 4.0", "`h`"),
+            ("pixel_pitch = 63.5e-6", "pixel_pitch = 63.5e-9", "`pixel_pitch`"),
+            ("pixels = 256", "pixels = 1000000000", "`pixels`"),
         ] {
             let e = err(&TWELVE.replace(from, to));
             assert!(e.contains(key), "{to}: {e}");
+        }
+    }
+
+    #[test]
+    fn every_section_float_is_checked() {
+        for (section, bad, key) in [
+            ("[boresight]\nrx = nan\n", "boresight.rx", "rad"),
+            ("[boresight]\nry = 1e300\n", "boresight.ry", "rad"),
+            ("[boresight]\nrz = inf\n", "boresight.rz", "rad"),
+            ("[detector]\nedge_response = 1e300\n", "detector.edge_response", ""),
+            ("[detector]\nsignal_e = 1e300\n", "detector.signal_e", ""),
+            ("[source]\nrings = 4294967295\nsectors = 4294967295\n", "source.rings", ""),
+        ] {
+            let e = err(&format!("{TWELVE}{section}"));
+            assert!(e.contains(bad) && e.contains(key), "{section}: {e}");
         }
     }
 

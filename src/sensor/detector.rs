@@ -75,13 +75,13 @@ pub fn validate(s: &Source, d: &Detector) -> Result<(), (String, String)> {
     if s.dispersion != "bk7" && s.dispersion != "none" {
         return Err(("source.dispersion".into(), format!("'{}' is not one of \"bk7\", \"none\"", s.dispersion)));
     }
-    if s.rings == 0 || s.sectors == 0 || s.rings * s.sectors > MAX_DISC_SAMPLES {
+    if s.rings == 0 || s.sectors == 0 || s.rings.checked_mul(s.sectors).is_none_or(|n| n > MAX_DISC_SAMPLES) {
         let msg = format!("rings * sectors must be in 1..={MAX_DISC_SAMPLES}");
         return Err(("source.rings".into(), msg));
     }
-    for (k, v) in [("detector.signal_e", d.signal_e), ("detector.e_per_adu", d.e_per_adu)] {
-        if !(v > 0.0 && v.is_finite()) {
-            return bad(k, v, "> 0");
+    for (k, v, max) in [("detector.signal_e", d.signal_e, 1e9), ("detector.e_per_adu", d.e_per_adu, 1e6)] {
+        if !(v > 0.0 && v <= max) {
+            return bad(k, v, &format!("in (0, {max:e}] electrons"));
         }
     }
     if !(1..=16).contains(&d.adc_bits) {
@@ -101,11 +101,24 @@ pub fn validate(s: &Source, d: &Detector) -> Result<(), (String, String)> {
             return bad(k, v, ">= 0");
         }
     }
+    // Upper ends: a charge or a fraction beyond these is a slip, not a detector.
+    for (k, v, max) in [
+        ("detector.bias_adu", d.bias_adu, 65_535.0),
+        ("detector.read_noise_e", d.read_noise_e, 1e6),
+        ("detector.dark_e", d.dark_e, 1e9),
+        ("detector.stray_fraction", d.stray_fraction, 1.0),
+        ("detector.ghost_fraction", d.ghost_fraction, 1.0),
+        ("detector.edge_response", d.edge_response, 10.0),
+    ] {
+        if v > max {
+            return bad(k, v, &format!("<= {max}"));
+        }
+    }
     if d.prnu >= 0.2 {
         return bad("detector.prnu", d.prnu, "< 0.2");
     }
-    if !d.edge_shift.is_finite() {
-        return bad("detector.edge_shift", d.edge_shift, "finite");
+    if !(d.edge_shift.abs() <= 1e-3) {
+        return bad("detector.edge_shift", d.edge_shift, "finite, |edge_shift| <= 1e-3 m");
     }
     Ok(())
 }

@@ -237,6 +237,23 @@ pub fn sun_from_angles(zeta: f64, azimuth: f64) -> [f64; 3] {
     [sz * ca, sz * sa, cz]
 }
 
+/// `s` scaled to unit length without overflow or underflow (by its largest component first, so
+/// 1e200 or 1e-170 long vectors keep their direction); `None` for a zero or non-finite vector.
+/// A vector already of unit length to 1e-15 is returned unchanged.
+pub fn unit(s: [f64; 3]) -> Option<[f64; 3]> {
+    let big = s.iter().fold(0.0_f64, |a, c| a.max(c.abs()));
+    if !(big.is_finite() && big > 0.0) || s.iter().any(|c| !c.is_finite()) {
+        return None;
+    }
+    let n2 = s[0] * s[0] + s[1] * s[1] + s[2] * s[2];
+    if (n2 - 1.0).abs() < 1e-15 {
+        return Some(s);
+    }
+    let t = s.map(|c| c / big);
+    let n = (t[0] * t[0] + t[1] * t[1] + t[2] * t[2]).sqrt();
+    Some(t.map(|c| c / n))
+}
+
 /// Two unit vectors perpendicular to unit `t` and to each other.
 pub fn tangent_basis(t: [f64; 3]) -> ([f64; 3], [f64; 3]) {
     let a = if t[0].abs() < 0.9 { [1.0, 0.0, 0.0] } else { [0.0, 1.0, 0.0] };
@@ -248,4 +265,21 @@ pub fn tangent_basis(t: [f64; 3]) -> ([f64; 3], [f64; 3]) {
 
 fn cross3(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
     [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+}
+
+#[cfg(test)]
+mod unit_tests {
+    use super::*;
+
+    #[test]
+    fn unit_keeps_direction_at_any_scale() {
+        let d = [0.6, 0.0, 0.8];
+        for k in [1e200, 1e-170, 3.0, 1.0] {
+            let u = unit(d.map(|c| c * k)).unwrap();
+            assert!(angle_between(u, d) < 1e-15 && ((u[0] * u[0] + u[2] * u[2]) - 1.0).abs() < 1e-15, "{k}");
+        }
+        assert_eq!(unit([0.0; 3]), None);
+        assert_eq!(unit([f64::NAN, 0.0, 1.0]), None);
+        assert_eq!(unit([f64::INFINITY, 0.0, 1.0]), None);
+    }
 }
