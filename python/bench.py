@@ -12,12 +12,22 @@ Compare a wheel and a CLI built with the same cargo profile. Prints a Markdown t
 import argparse
 import os
 import subprocess
+import sys
 import tempfile
 import time
 
 import numpy as np
 
-import suncal
+# Run from the source tree, python/ (this file's folder) would shadow the installed package.
+_here = os.path.dirname(os.path.abspath(__file__))
+sys.path = [p for p in sys.path if os.path.abspath(p or ".") != _here]
+import suncal  # noqa: E402
+
+
+def run(cmd):
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        raise SystemExit(f"{' '.join(cmd)} failed:\n{p.stderr}")
 
 
 def best(f, repeat):
@@ -48,7 +58,7 @@ def main():
             with open(sun, "w") as f:
                 f.write("id,s0x,s0y,s0z\n")
                 for i, s in enumerate(s0):
-                    f.write(f"{i},{s[0]!r},{s[1]!r},{s[2]!r}\n")
+                    f.write(f"{i},{float(s[0])!r},{float(s[1])!r},{float(s[2])!r}\n")
             out = os.path.join(tmp, f"set{n}")
             frames = None
 
@@ -57,16 +67,14 @@ def main():
                 frames, _ = suncal.render(sensor, s0, seed=1, backend=a.backend)
 
             def cli_render():
-                subprocess.run([a.cli, "--force", "render", "--sun", sun, "--seed", "1", "--backend", a.backend,
-                                "--out", out], check=True, capture_output=True)  # fmt: skip
+                run([a.cli, "--force", "render", "--sun", sun, "--seed", "1", "--backend", a.backend, "--out", out])
 
             def py_estimate():
                 suncal.estimate(sensor, frames, a.algorithm, backend=a.backend)
 
             def cli_estimate():
-                subprocess.run([a.cli, "--force", "estimate", "--dataset", out, "--algorithm", a.algorithm,
-                                "--backend", a.backend, "--out", os.path.join(tmp, "e.csv")],
-                               check=True, capture_output=True)  # fmt: skip
+                run([a.cli, "--force", "estimate", "--dataset", out, "--algorithm", a.algorithm,
+                     "--backend", a.backend, "--out", os.path.join(tmp, "e.csv")])  # fmt: skip
 
             py_render()  # warm: engine resolved, pages touched
             for stage, py, cli in (("render", py_render, cli_render), ("estimate", py_estimate, cli_estimate)):
@@ -74,7 +82,7 @@ def main():
                 rows.append((stage, n, 1 / tp, n / tp, 1 / tc, n / tc))
                 print(f"{stage:8s} N={n:>7d}: python {tp:8.3f} s ({n / tp:10.0f} frames/s), "
                       f"cli {tc:8.3f} s ({n / tc:10.0f} frames/s)", flush=True)  # fmt: skip
-        one = suncal.fieldpoints(1, 1, 10.0)
+        one = np.array([[0.0, 0.0, 1.0]])
         f1, _ = suncal.render(sensor, one, seed=1, backend=a.backend)
         k = a.small_calls
         tr = best(lambda: [suncal.render(sensor, one, seed=1, backend=a.backend) for _ in range(k)], 1) / k
@@ -84,10 +92,10 @@ def main():
             f.write("id,s0x,s0y,s0z\n0,0.0,0.0,1.0\n")
         out1 = os.path.join(tmp, "set1")
         c1 = [a.cli, "--force", "render", "--sun", sun1, "--seed", "1", "--backend", a.backend, "--out", out1]
-        tcr = best(lambda: subprocess.run(c1, check=True, capture_output=True), 10)
+        tcr = best(lambda: run(c1), 10)
         c2 = [a.cli, "--force", "estimate", "--dataset", out1, "--algorithm", a.algorithm, "--backend", a.backend,
               "--out", os.path.join(tmp, "e1.csv")]  # fmt: skip
-        tce = best(lambda: subprocess.run(c2, check=True, capture_output=True), 10)
+        tce = best(lambda: run(c2), 10)
     print()
     print("| stage | frames per call | python calls/s | python frames/s | CLI calls/s | CLI frames/s |")
     print("|---|---:|---:|---:|---:|---:|")
