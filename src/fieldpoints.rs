@@ -27,7 +27,12 @@ pub enum FieldPointError {
     Fov(f64),
     #[error("{points} points cannot fill {annuli} annuli with at least one point each")]
     TooFew { points: usize, annuli: usize },
+    #[error("--points {0} is beyond the {MAX_POINTS} field points one set may hold")]
+    TooMany(usize),
 }
+
+/// Most field points of one set (about 0.6 GB of points; a million-point set is 200 MB of truth).
+pub const MAX_POINTS: usize = 10_000_000;
 
 /// Ribbon width of eq 2.37: a half-width cap round the centre plus `m` ribbons reach `zeta_max`.
 pub fn ribbon_width(zeta_max: f64, annuli: usize) -> f64 {
@@ -64,6 +69,12 @@ pub fn annulus_points(points: usize, annuli: usize, zeta_max: f64) -> Result<Vec
     }
     if annuli < 1 {
         return Err(FieldPointError::Annuli(annuli));
+    }
+    if points > MAX_POINTS {
+        return Err(FieldPointError::TooMany(points));
+    }
+    if annuli >= points {
+        return Err(FieldPointError::TooFew { points, annuli });
     }
     if !(zeta_max > 0.0 && zeta_max < std::f64::consts::FRAC_PI_2) {
         return Err(FieldPointError::Fov(zeta_max.to_degrees()));

@@ -366,3 +366,69 @@ fn logs_on_stderr_results_on_stdout_and_one_backend_line() {
         "--sensor",
     );
 }
+
+#[test]
+fn sizes_beyond_memory_are_errors_not_aborts() {
+    let dir = tempfile::tempdir().unwrap();
+    let o = dir.path().join("x");
+    let o = o.to_str().unwrap();
+    fails_cleanly(
+        &["fieldpoints", "--points", "100000000000", "--annuli", "3", "--fov-deg", "60", "--out", "-"],
+        None,
+        "--points",
+    );
+    fails_cleanly(
+        &["fieldpoints", "--points", "10", "--annuli", "1000000000", "--fov-deg", "60", "--out", "-"],
+        None,
+        "annuli",
+    );
+    fails_cleanly(
+        &[
+            "render",
+            "--points",
+            "1000",
+            "--annuli",
+            "5",
+            "--fov-deg",
+            "60",
+            "--repeats",
+            "4000000000",
+            "--seed",
+            "1",
+            "--out",
+            o,
+        ],
+        None,
+        "--repeats",
+    );
+    fails_cleanly(&["precision", "--center-deg", "10,0", "--rings", "1e-9/1", "--out", o], None, "--rings");
+    fails_cleanly(&["ekf", "--sensor", "generic", "--seed", "1", "--dt", "1e-7", "--out", o], None, "steps");
+    fails_cleanly(&["ekf", "--sensor", "generic", "--seed", "1", "--runs", "10000000", "--out", o], None, "--runs");
+    fails_cleanly(&["bench", "--n", "1000000000000"], None, "--n");
+    let text = include_str!("../assets/ss411.toml").replace("pixels = 256", "pixels = 1000000000");
+    let s = dir.path().join("big.toml");
+    std::fs::write(&s, text).unwrap();
+    fails_cleanly(
+        &["forward", "--sensor", s.to_str().unwrap(), "--sun", "-", "--out", "-"],
+        Some("id,s0x,s0y,s0z\n"),
+        "pixels",
+    );
+    assert!(!std::path::Path::new(o).exists(), "a refused run writes nothing");
+}
+
+#[test]
+fn scaled_sun_vectors_keep_their_answer() {
+    let unit = stdout(&suncal(&["forward", "--sun", "-", "--out", "-"], Some("id,s0x,s0y,s0z\n0,0.1,0.2,0.97\n")));
+    for k in ["1e200", "1e-170"] {
+        let v: f64 = k.parse().unwrap();
+        let input = format!("id,s0x,s0y,s0z\n0,{:e},{:e},{:e}\n", 0.1 * v, 0.2 * v, 0.97 * v);
+        let scaled = stdout(&suncal(&["forward", "--sun", "-", "--out", "-"], Some(&input)));
+        let row = |t: &str| t.lines().nth(1).unwrap().split(',').map(str::to_string).collect::<Vec<_>>();
+        let (a, b) = (row(&unit), row(&scaled));
+        assert_eq!(b[6], "ok", "{k}: {scaled}");
+        for c in 1..5 {
+            let (x, y): (f64, f64) = (a[c].parse().unwrap(), b[c].parse().unwrap());
+            assert!((x - y).abs() < 1e-9, "{k}: column {c}: {x} vs {y}");
+        }
+    }
+}

@@ -30,8 +30,8 @@ pub struct BenchArgs {
 /// Run `suncal bench`. Every adapter is measured, a software one included: a benchmark compares
 /// backends, it does not pick one.
 pub fn run(args: &BenchArgs) -> Result<()> {
-    if args.n == 0 {
-        bail!("--n must be at least 1");
+    if args.n == 0 || args.n > 100_000_000 {
+        bail!("--n must be in 1..=100000000 (got {})", args.n);
     }
     super::quiet_mesa();
     let report = match args.what {

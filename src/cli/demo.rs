@@ -79,7 +79,7 @@ pub fn run(args: &DemoArgs, force: bool) -> Result<()> {
         out: dir.clone(),
         png: true,
     };
-    super::render::render(&args, true, &engine)?;
+    super::render::render(&args, true, Some(&engine))?;
     say!("  rendered an 800-point calibration set of a manufactured sensor into {}", dir.display());
     demo_estimate_and_calibrate(&dir, &root, &truth, &engine)
 }

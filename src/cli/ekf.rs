@@ -119,6 +119,21 @@ pub fn setup(args: &EkfArgs) -> Result<(Scenario, FilterSettings)> {
     if !args.bias_scale.is_finite() {
         bail!("--bias-scale must be finite, got {}", args.bias_scale);
     }
+    // Bounds on the work: steps per run and runs × steps (about a microsecond a filter step).
+    let steps = args.duration / args.dt;
+    if steps > 1e7 {
+        bail!("--duration / --dt is {steps:.3e} steps a run; at most 1e7");
+    }
+    if args.runs > 100_000 || args.runs as f64 * steps > 2e8 {
+        bail!("--runs {} x {steps:.3e} steps is beyond 2e8 filter steps (at most 100000 runs)", args.runs);
+    }
+    if args.q > 1.0 || args.truth_q > 1.0 {
+        bail!(
+            "--q and --truth-q are rate process noise [rad^2/s^3]; beyond 1 is no spacecraft (got {}, {})",
+            args.q,
+            args.truth_q
+        );
+    }
     if args.cases && !args.no_sweep && args.sweep_runs == 0 {
         bail!("--sweep-runs must be at least 1 (or pass --no-sweep)");
     }

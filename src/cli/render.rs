@@ -17,6 +17,11 @@ use anyhow::{bail, Context, Result};
 use std::path::PathBuf;
 use std::time::Instant;
 
+/// Most frames one `render` writes: 50 million (12.8 GB of frames.npy at 256 pixels, 25.6 GB of
+/// frames_ideal.npy); the frame list it keeps is 32 bytes a frame. Far below the 2^32 frame ids
+/// of the noise generator.
+pub const MAX_FRAMES: usize = 50_000_000;
+
 /// Arguments of `suncal render`.
 #[derive(clap::Args, Debug)]
 pub struct RenderArgs {
@@ -121,14 +126,13 @@ fn points_of(args: &RenderArgs, sensor: &Sensor) -> Result<Vec<Point>> {
 /// Run `suncal render`.
 pub fn run(args: &RenderArgs, force: bool) -> Result<()> {
     check_outputs(&[("--out", &args.out)], force)?;
-    let engine = super::engine(args.backend)?;
-    render(args, force, &engine)?;
+    render(args, force, None)?;
     Ok(())
 }
 
-/// Render the dataset of `args` on `engine` (an existing `--out` is replaced when `force`);
-/// returns its frame count.
-pub fn render(args: &RenderArgs, force: bool, engine: &Engine) -> Result<usize> {
+/// Render the dataset of `args` on `engine` (resolved from `--backend` after the arguments are
+/// checked when `None`; an existing `--out` is replaced when `force`); returns its frame count.
+pub fn render(args: &RenderArgs, force: bool, engine: Option<&Engine>) -> Result<usize> {
     let t0 = Instant::now();
     let sensor = sensor_or_default(&args.sensor)?;
     if args.repeats == 0 {
@@ -141,9 +145,13 @@ pub fn render(args: &RenderArgs, force: bool, engine: &Engine) -> Result<usize> 
     if points.is_empty() {
         bail!("no field points to render");
     }
-    let n = points.len() * args.repeats;
-    if n > u32::MAX as usize {
-        bail!("{n} frames exceed the 2^32 frame ids of the noise generator");
+    let n = points.len().saturating_mul(args.repeats);
+    if n > MAX_FRAMES {
+        bail!(
+            "--repeats {} x {} points is {n} frames; one dataset holds at most {MAX_FRAMES} (split it with --sun files)",
+            args.repeats,
+            points.len()
+        );
     }
     if args.png && n > 65_535 {
         bail!("--png writes one image row per frame: at most 65535 frames ({n} requested)");
@@ -154,6 +162,14 @@ pub fn render(args: &RenderArgs, force: bool, engine: &Engine) -> Result<usize> 
         sample_scale: args.sample_scale,
     };
     let renderer = Renderer::new(&sensor, opts, args.seed);
+    let resolved;
+    let engine = match engine {
+        Some(e) => e,
+        None => {
+            resolved = super::engine(args.backend)?;
+            &resolved
+        }
+    };
     let frames: Vec<FrameSpec> =
         (0..n).map(|i| FrameSpec { id: i as u32, s0: points[i / args.repeats].truth().sensor_sun(&sensor) }).collect();
 

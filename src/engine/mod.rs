@@ -62,13 +62,17 @@ impl Engine {
                 let c = choice("gpu", format!("requested: {}", gpu.describe()));
                 (Engine::Gpu(gpu), c)
             }
-            Backend::Auto => match Gpu::new() {
-                Ok(gpu) if !gpu.is_software() => {
+            // The adapter's type is known before a device exists: a software one is declined
+            // without paying for its device.
+            Backend::Auto => match Gpu::best_adapter() {
+                Ok(a) if a.get_info().device_type != wgpu::DeviceType::Cpu => {
+                    let gpu = Gpu::from_adapter(a)?;
                     let c = choice("gpu", format!("auto: {}", gpu.describe()));
                     (Engine::Gpu(gpu), c)
                 }
-                Ok(gpu) => {
-                    let reason = format!("auto: only a software adapter, {}; --backend gpu uses it", gpu.describe());
+                Ok(a) => {
+                    let what = crate::gpu::describe(&a.get_info());
+                    let reason = format!("auto: only a software adapter, {what}; --backend gpu uses it");
                     (Engine::Cpu, choice("cpu", reason))
                 }
                 Err(e) => (Engine::Cpu, choice("cpu", format!("auto: {e}"))),

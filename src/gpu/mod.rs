@@ -102,6 +102,12 @@ impl Gpu {
     /// Pick the best adapter (hardware first, then CPU-type) and create a device on it.
     /// Honours `WGPU_BACKEND` (e.g. `vulkan`, `gl`) to restrict the backends searched.
     pub fn new() -> Result<Gpu, GpuError> {
+        Gpu::from_adapter(Gpu::best_adapter()?)
+    }
+
+    /// The adapter [`Gpu::new`] would use, without creating a device on it (cheap: lets a caller
+    /// decline a software adapter before paying for its device).
+    pub fn best_adapter() -> Result<wgpu::Adapter, GpuError> {
         let mut desc = wgpu::InstanceDescriptor::new_without_display_handle_from_env();
         // Compute needs a native API; probing GL (EGL) costs a tenth of a second and logs driver
         // errors on headless machines. WGPU_BACKEND=gl still asks for it.
@@ -127,7 +133,7 @@ impl Gpu {
             };
             return Err(GpuError::NoAdapter(reason));
         };
-        Gpu::from_adapter(adapter)
+        Ok(adapter)
     }
 
     /// Create a device on `adapter` with WebGPU's downlevel limits (ample for these kernels).

@@ -79,7 +79,11 @@ pub fn parse_rings(spec: &str) -> Result<Vec<f64>> {
         if !(step > 0.0 && max > start && step.is_finite() && max.is_finite() && max < 60.0) {
             invalid!("--rings: segment `{seg}` needs 0 < STEP and {start} < MAX < 60 deg");
         }
-        let n = ((max - start) / step + 1e-9).floor() as usize;
+        let n = ((max - start) / step + 1e-9).floor();
+        if n + out.len() as f64 > MAX_RINGS as f64 {
+            invalid!("--rings: segment `{seg}` makes more than {MAX_RINGS} rings (a STEP that small is not a test)");
+        }
+        let n = n as usize;
         out.extend((1..=n).map(|i| (start + i as f64 * step).to_radians()));
         start = max;
     }
@@ -88,6 +92,13 @@ pub fn parse_rings(spec: &str) -> Result<Vec<f64>> {
     }
     Ok(out)
 }
+
+/// Most rings one precision test may have (the thesis' default has 147).
+pub const MAX_RINGS: usize = 10_000;
+
+/// Most frames one precision test may render (reference, rings and controls together): about
+/// 2.5 GB of frames at 256 pixels, rendered and held for the analysis.
+pub const MAX_FRAMES: usize = 2_500_000;
 
 /// The default ring specification of §4.3.2.
 pub const DEFAULT_RINGS: &str = "0.0025/0.1,0.1/1,1/10";
@@ -123,6 +134,12 @@ pub fn build_set(cfg: &PrecisionConfig, sensor: &Sensor) -> Result<PrecisionSet>
     }
     if cfg.ring_points < 2 {
         invalid!("--ring-points must be at least 2, got {}", cfg.ring_points);
+    }
+    let frames = (cfg.rings.len() as u128 + cfg.controls as u128) * cfg.ring_points as u128 + cfg.repeats as u128;
+    if frames > MAX_FRAMES as u128 {
+        invalid!(
+            "--repeats, --rings, --ring-points and --controls ask for {frames} frames; at most {MAX_FRAMES} per test"
+        );
     }
     if !(cfg.confidence > 0.5 && cfg.confidence < 1.0) {
         invalid!("--confidence must be in (0.5, 1), got {}", cfg.confidence);
