@@ -432,3 +432,38 @@ fn scaled_sun_vectors_keep_their_answer() {
         }
     }
 }
+
+#[test]
+#[cfg(unix)]
+fn sigterm_removes_the_runs_temporaries() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = dir.path().join("set");
+    let child = Command::new(env!("CARGO_BIN_EXE_suncal"))
+        .args(["render", "--points", "60000", "--annuli", "60", "--fov-deg", "60", "--seed", "1", "--backend", "cpu"])
+        .arg("--out")
+        .arg(&set)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Wait until the hidden dataset directory exists, then interrupt as Slurm's time limit does.
+    let hidden = |d: &std::path::Path| {
+        std::fs::read_dir(d)
+            .unwrap()
+            .filter(|e| e.as_ref().unwrap().file_name().to_string_lossy().starts_with(".set."))
+            .count()
+    };
+    let t0 = std::time::Instant::now();
+    while hidden(dir.path()) == 0 && t0.elapsed().as_secs() < 60 {
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    std::thread::sleep(std::time::Duration::from_millis(300));
+    let killed = Command::new("kill").args(["-TERM", &child.id().to_string()]).status().unwrap();
+    assert!(killed.success());
+    let out = child.wait_with_output().unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(128 + 15), "{err}");
+    assert!(err.contains("interrupted by signal 15"), "{err}");
+    assert_eq!(hidden(dir.path()), 0, "temporaries or lock left behind");
+    assert!(!set.exists(), "an interrupted render leaves no dataset");
+}

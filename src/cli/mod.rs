@@ -214,12 +214,16 @@ fn clean_up_on_signals() {
     let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP]) else { return };
     std::thread::spawn(move || {
         if let Some(sig) = signals.forever().next() {
+            INTERRUPTED.store(true, std::sync::atomic::Ordering::SeqCst);
             let n = crate::io::temps::remove_all();
             eprintln!("suncal: interrupted by signal {sig}; removed {n} temporaries of this run");
             std::process::exit(128 + sig);
         }
     });
 }
+
+/// Set by the signal thread: the run's own failures from here on are the interruption's doing.
+static INTERRUPTED: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
 
 /// The binary's entry point: parse, run, and turn any failure into one line and a non-zero exit.
 pub fn main() -> std::process::ExitCode {
@@ -241,6 +245,10 @@ pub fn main() -> std::process::ExitCode {
     match run(cli) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) if is_broken_pipe(&e) => std::process::ExitCode::SUCCESS,
+        Err(_) if INTERRUPTED.load(std::sync::atomic::Ordering::SeqCst) => loop {
+            // The signal thread is removing the temporaries and will exit with 128 + signal.
+            std::thread::sleep(std::time::Duration::from_millis(50));
+        },
         Err(e) => {
             eprintln!("error: {}", format!("{e:#}").replace('\n', " "));
             std::process::ExitCode::FAILURE

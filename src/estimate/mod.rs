@@ -323,6 +323,11 @@ pub fn finalize(sensor: &Sensor, layout: &Layout, prep: &Prepared, r: Refined) -
     }
     est.m = Some(m);
     match sensor.inverse(m) {
+        // `ok` never carries a NaN: a non-finite answer is a failed fit.
+        Ok(s) if s.iter().any(|c| !c.is_finite()) => {
+            est.status = Status::Diverged;
+            return est;
+        }
         Ok(s) => est.s0 = Some(s),
         Err(e) => {
             est.status = match e {
