@@ -518,7 +518,11 @@ fn truths_arg(
 // ---------------------------------------------------------------------------------------------
 // Functions
 
-/// The forward model: sun vectors → the four logical peak positions [px] and a status per row.
+/// forward(sensor, s0) -> (m, status)
+///
+/// The forward model (f64), as `suncal forward`: `s0` `[N, 3]` sun vectors (sensor frame) to
+/// `m` `float64[N, 4]` logical peak positions `m_x1, m_x2, m_y1, m_y2` [px] (NaN where there is
+/// none) and one status per row (`ok`, `behind_sensor`, `out_of_fov`, `off_array`, `in_gap`, ...).
 #[pyfunction]
 #[pyo3(signature = (sensor, s0))]
 fn forward<'py>(
@@ -551,7 +555,11 @@ fn forward<'py>(
     Ok((array2(py, m, n, 4), status))
 }
 
-/// The inverse model: peak positions [px] → unit sun vectors and a status per row.
+/// inverse(sensor, m) -> (s0, status)
+///
+/// The inverse model (f64), as `suncal inverse`: `m` `[N, 4]` peak positions [px] to `s0`
+/// `float64[N, 3]` unit sun vectors in the sensor frame (NaN where there is none) and a status
+/// per row.
 #[pyfunction]
 #[pyo3(signature = (sensor, m))]
 fn inverse<'py>(
@@ -582,7 +590,10 @@ fn inverse<'py>(
     Ok((array2(py, s, n, 3), status))
 }
 
-/// The annulus field points (eq 2.35–2.39): `count` unit sun vectors, `annuli` rings out to `fov_deg`.
+/// fieldpoints(count, annuli, fov_deg) -> s0
+///
+/// The annulus field points (eq 2.35–2.39), as `suncal fieldpoints`: `count` unit sun vectors
+/// `float64[count, 3]`, the centre and `annuli` rings out to `fov_deg` [deg].
 #[pyfunction]
 fn fieldpoints<'py>(py: Python<'py>, count: usize, annuli: usize, fov_deg: f64) -> PyResult<Bound<'py, PyArray2<f64>>> {
     if !fov_deg.is_finite() {
@@ -596,7 +607,14 @@ fn fieldpoints<'py>(py: Python<'py>, count: usize, annuli: usize, fov_deg: f64) 
 /// What `render` returns: counts and noise-free frames.
 type RenderedFrames<'py> = (Bound<'py, PyArray2<u16>>, Bound<'py, PyArray2<f32>>);
 
-/// Render frames: uint16 counts [ADU] and float32 noise-free frames [ADU], `[N, pixels]`.
+/// render(sensor, s0, seed, noise=True, first_id=0, backend="auto", optics_only=False, sample_scale=1)
+///     -> (frames, ideal)
+///
+/// Render one frame per sun vector, as `suncal render --sun`: `s0` `[N, 3]` sun vectors in the
+/// truth frame, each seen through the sensor's `[boresight]` alignment (zero by default).
+/// Returns `frames` `uint16[N, pixels]` counts [ADU] (clamped to 65535) and `ideal`
+/// `float32[N, pixels]` noise-free frames [ADU]. Frame `i` has id `first_id + i`: its noise
+/// depends only on (seed, id), so the CLI's frames are reproduced bit for bit.
 #[pyfunction]
 #[pyo3(signature = (sensor, s0, seed, noise = true, first_id = 0, backend = "auto", optics_only = false, sample_scale = 1))]
 #[allow(clippy::too_many_arguments)]
@@ -647,7 +665,14 @@ fn render<'py>(
     Ok((array2(py, counts, n, px), array2(py, ideal, n, px)))
 }
 
-/// Estimate every frame: a dict of arrays with the columns of `suncal estimate`'s CSV.
+/// estimate(sensor, frames, algorithm="nlsq", sigma=None, width_model=None, backend="auto",
+///          truth=None, quantised=None) -> dict
+///
+/// Frames `[N, pixels]` [ADU] to peaks and sun vectors, as `suncal estimate`: a dict of arrays
+/// with the CSV's columns (`id, status, peaks, m_x1..m_y2` [px], `s0x..s0z` (sensor frame),
+/// `err_rad` [rad], `iterations, residual_rms`; NaN for empty cells) plus `m` `[N, 4]` and `s0`
+/// `[N, 3]`. `sigma` [px] or `width_model` (TOML) set the peak widths; `truth` `[N, 3]`
+/// truth-frame sun vectors give `err_rad`. Integer frames get the quantisation noise term.
 #[pyfunction]
 #[pyo3(signature = (sensor, frames, algorithm = "nlsq", sigma = None, width_model = None, backend = "auto", truth = None, quantised = None))]
 #[allow(clippy::too_many_arguments)]
