@@ -71,7 +71,8 @@ impl CsvTable {
         self.header.iter().position(|h| h == name).ok_or_else(|| IoError::MissingColumn {
             file: self.file.clone(),
             column: name.to_string(),
-            header: self.header.join(","),
+            // Escaped: a quoted header cell may hold a newline, and an error is one line.
+            header: self.header.iter().map(|h| h.escape_debug().to_string()).collect::<Vec<_>>().join(","),
         })
     }
     /// Whether a column is present.
@@ -96,7 +97,7 @@ impl CsvTable {
             Ok(v) if v.is_finite() => Ok(v),
             Ok(v) => Err(self.cell_error(row, col, format!("{v} is not a finite number"))),
             Err(_) if t.is_empty() => Err(self.cell_error(row, col, "empty cell".into())),
-            Err(_) => Err(self.cell_error(row, col, format!("'{t}' is not a number"))),
+            Err(_) => Err(self.cell_error(row, col, format!("'{}' is not a number", t.escape_debug()))),
         }
     }
 

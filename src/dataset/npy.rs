@@ -127,7 +127,11 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     if rows.checked_mul(cols).is_none() {
         return Err(bad(&format!("shape ({rows}, {cols}) is too large for memory")));
     }
-    let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| bad(&format!("bad .npy header: {e}")))?;
+    let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| {
+        // npyz reports a parse error over several lines (with a caret); one line is the rule.
+        let msg = e.to_string().split_whitespace().collect::<Vec<_>>().join(" ");
+        bad(&format!("bad .npy header: {msg}"))
+    })?;
     let npyz::DType::Plain(ts) = npy.dtype() else {
         return Err(bad("structured or nested dtype: expected a plain numeric array"));
     };
@@ -196,7 +200,10 @@ fn read_values(
 
 fn parse_shape(header: &str) -> Option<(usize, usize)> {
     let s = &header[header.find("'shape':")? + 8..];
-    let inner = &s[s.find('(')? + 1..s.find(')')?];
+    // The tuple right after the key: '(' first, then the first ')' after it (a garbled header
+    // may hold a ')' before its '(').
+    let open = s.find('(')? + 1;
+    let inner = &s[open..open + s[open..].find(')')?];
     let dims: Vec<usize> =
         inner.split(',').map(str::trim).filter(|t| !t.is_empty()).map(|t| t.parse().ok()).collect::<Option<_>>()?;
     match dims[..] {
@@ -312,6 +319,9 @@ mod tests {
         assert!(read_bytes(&npy_file(huge, &[0; 16])).unwrap_err().to_string().contains("truncated"));
         let three_d = "{'descr': '<u2', 'fortran_order': False, 'shape': (1, 2, 3), }";
         assert!(read_bytes(&npy_file(three_d, &[0; 12])).unwrap_err().to_string().contains("2-D"));
+        // Found by tests/fuzz.rs: a ')' before the shape's '(' once sliced backwards.
+        let garbled = "{'descr': '<u2', 'fortran_order': False, 'shape': \u{1}2, 4), }  hape': (2, 4), }";
+        assert!(read_bytes(&npy_file(garbled, &[0; 16])).is_err());
         let text = "{'descr': '<U3', 'fortran_order': False, 'shape': (1, 1), }";
         assert!(read_bytes(&npy_file(text, &[0; 12])).unwrap_err().to_string().contains("unsupported dtype"));
     }
