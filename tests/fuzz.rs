@@ -146,7 +146,7 @@ fn dataset_and_manifest_readers_never_panic() {
     frames.extend(std::iter::repeat_n(0u8, 2 * 256 * 2));
     let truth = b"id,s0x,s0y,s0z\n0,0,0,1\n1,0,0.1,1\n".to_vec();
     for (what, seed) in [("manifest", &manifest), ("truth", &truth)] {
-        fuzz(what, &[seed.clone()], |b| {
+        fuzz(what, std::slice::from_ref(seed), |b| {
             write(dir.path(), "frames.npy", &frames);
             write(dir.path(), "manifest.json", if what == "manifest" { b } else { &manifest });
             write(dir.path(), "truth.csv", if what == "truth" { b } else { &truth });
