@@ -1084,7 +1084,7 @@ fn _suncal(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(_save_dataset, m)?)?;
     m.add_function(wrap_pyfunction!(backend_info, m)?)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
-    m.add("ESTIMATE_COLUMNS", suncal::cli::estimate::COLUMNS.to_vec())?;
+    m.add("ESTIMATE_COLUMNS", suncal::estimate::COLUMNS.to_vec())?;
     m.add("CALIBRATION_PARAMS", PARAMS.iter().map(|p| p.name).collect::<Vec<_>>())?;
     m.add("PEAK_NAMES", suncal::sensor::PEAK_NAMES.to_vec())?;
     m.add("ESTIMATE_STATUSES", suncal::estimate::Status::ALL.iter().map(|s| s.as_str()).collect::<Vec<_>>())?;

@@ -45,22 +45,7 @@ pub struct EstimateArgs {
     pub report: Option<PathBuf>,
 }
 
-/// The columns of the output CSV.
-pub const COLUMNS: [&str; 13] = [
-    "id",
-    "status",
-    "peaks",
-    "m_x1",
-    "m_x2",
-    "m_y1",
-    "m_y2",
-    "s0x",
-    "s0y",
-    "s0z",
-    "err_rad",
-    "iterations",
-    "residual_rms",
-];
+pub use crate::estimate::COLUMNS;
 
 /// The width model of the command line: `--width-model FILE` or a constant `--sigma`.
 pub fn width_of(args: &EstimateArgs, pixels: u32) -> Result<WidthModel> {

@@ -124,6 +124,24 @@ impl Algorithm {
 
 pub use crate::sensor::NoiseModel;
 
+/// The columns of a per-frame estimate table (the CSV of `suncal estimate`, the dict of the
+/// Python bindings), in order.
+pub const COLUMNS: [&str; 13] = [
+    "id",
+    "status",
+    "peaks",
+    "m_x1",
+    "m_x2",
+    "m_y1",
+    "m_y2",
+    "s0x",
+    "s0y",
+    "s0z",
+    "err_rad",
+    "iterations",
+    "residual_rms",
+];
+
 /// Everything the per-frame pipeline is configured by.
 #[derive(Debug, Clone, PartialEq)]
 pub struct EstimateOptions {
