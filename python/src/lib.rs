@@ -817,6 +817,7 @@ fn _calibrate<'py>(
         sensor: start_sensor.clone(),
         sensor_from: "argument".into(),
         sensor_is_manifest: false,
+        manifest: None,
         truth: Some(truths.iter().map(|t| t.sensor_sun(&start_sensor)).collect()),
         truths: Some(truths.clone()),
         notes: Vec::new(),
@@ -977,8 +978,7 @@ fn _load_dataset<'py>(
     d.set_item("sensor_from", ds.sensor_from.clone())?;
     d.set_item("sensor_is_manifest", ds.sensor_is_manifest)?;
     d.set_item("notes", ds.notes.clone())?;
-    let manifest = suncal::dataset::read_manifest(&ds.dir).map_err(value_err)?;
-    d.set_item("manifest", manifest.map(|m| m.to_json()))?;
+    d.set_item("manifest", ds.manifest.as_ref().map(|m| m.to_json()))?;
     Ok(d)
 }
 

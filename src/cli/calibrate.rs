@@ -115,7 +115,7 @@ pub fn run(args: &CalibrateArgs, force: bool) -> Result<()> {
     for n in &ds.notes {
         eprintln!("suncal: {n}");
     }
-    if ds.sensor_is_manifest && crate::dataset::read_manifest(&args.dataset)?.is_some_and(|m| m.render.is_some()) {
+    if ds.sensor_is_manifest && ds.manifest.as_ref().is_some_and(|m| m.render.is_some()) {
         bail!(
             "{}: a rendered set's manifest holds its true sensor; give the starting (nominal) sensor with \
              --sensor FILE (e.g. assets/ss411.toml)",

@@ -52,6 +52,8 @@ pub struct Dataset {
     pub sensor_from: String,
     /// True when the sensor is the dataset's own (its manifest's): for a synthetic set, the truth.
     pub sensor_is_manifest: bool,
+    /// `manifest.json`, when the directory has one (checked against the files).
+    pub manifest: Option<Manifest>,
     /// The truth of every frame (row order), when truth.csv exists.
     pub truths: Option<Vec<Truth>>,
     /// Truth sun vector of every frame in the sensor frame (the [`Truth::sensor_sun`] rule).
@@ -69,7 +71,9 @@ impl Dataset {
         let mut notes = Vec::new();
         let frames_file = frames_path(dir, &mut notes)?;
         let npy = read_npy(&frames_file)?;
-        let (sensor, sensor_from, from_manifest) = dataset_sensor(dir, sensor, &mut notes)?;
+        // Read once: the sensor may come from it, and it must agree with the files.
+        let manifest = read_manifest(dir)?;
+        let (sensor, sensor_from, from_manifest) = dataset_sensor(dir, manifest.as_ref(), sensor, &mut notes)?;
         if npy.cols != sensor.pixels as usize {
             return Err(invalid(format!(
                 "{}: frames are {} pixels wide but the sensor ({sensor_from}) has {} pixels",
@@ -81,8 +85,8 @@ impl Dataset {
         if npy.rows == 0 {
             return Err(invalid(format!("{}: no frames", frames_file.display())));
         }
-        if let Some(m) = read_manifest(dir)? {
-            check_manifest(dir, &m, &frames_file, npy.rows, npy.cols)?;
+        if let Some(m) = &manifest {
+            check_manifest(dir, m, &frames_file, npy.rows, npy.cols)?;
         }
         let truths = truth::read_truths(dir, npy.rows)?;
         let truth = truths.as_ref().map(|t| t.iter().map(|t| t.sensor_sun(&sensor)).collect());
@@ -95,6 +99,7 @@ impl Dataset {
             sensor,
             sensor_from,
             sensor_is_manifest: from_manifest,
+            manifest,
             truths,
             truth,
             notes,
@@ -192,14 +197,15 @@ fn check_manifest(dir: &Path, m: &Manifest, frames_file: &Path, rows: usize, col
 /// The sensor: `--sensor`, else the manifest's `"sensor"`, else the embedded default.
 fn dataset_sensor(
     dir: &Path,
+    manifest: Option<&Manifest>,
     file: Option<&Path>,
     notes: &mut Vec<String>,
 ) -> Result<(Sensor, String, bool), DatasetError> {
     if let Some(p) = file {
         return Ok((load_sensor(p)?, p.display().to_string(), false));
     }
-    match read_manifest(dir)? {
-        Some(m) => Ok((m.sensor, dir.join("manifest.json").display().to_string(), true)),
+    match manifest {
+        Some(m) => Ok((m.sensor.clone(), dir.join("manifest.json").display().to_string(), true)),
         None => {
             notes.push(format!("{} has no manifest.json; using the embedded default sensor", dir.display()));
             Ok((Sensor::ss411(), "embedded default".into(), false))

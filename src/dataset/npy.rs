@@ -24,6 +24,11 @@ impl Dtype {
 /// The NPY v1.0 header for a C-ordered 2-D array, padded to a multiple of 64 bytes.
 pub fn npy_header(dtype: Dtype, rows: usize, cols: usize) -> Vec<u8> {
     let dict = format!("{{'descr': '{}', 'fortran_order': False, 'shape': ({rows}, {cols}), }}", dtype.descr());
+    header_from_dict(&dict)
+}
+
+/// Magic, version 1.0, length and the header dictionary padded with spaces to a 64-byte boundary.
+fn header_from_dict(dict: &str) -> Vec<u8> {
     let unpadded = 10 + dict.len() + 1;
     let pad = (64 - unpadded % 64) % 64;
     let mut h = b"\x93NUMPY\x01\x00".to_vec();
@@ -250,13 +255,7 @@ mod tests {
 
     /// An `.npy` file with an arbitrary header dictionary and body, as numpy writes it.
     fn npy_file(dict: &str, body: &[u8]) -> Vec<u8> {
-        let unpadded = 10 + dict.len() + 1;
-        let pad = (64 - unpadded % 64) % 64;
-        let mut h = b"\x93NUMPY\x01\x00".to_vec();
-        h.extend_from_slice(&((dict.len() + pad + 1) as u16).to_le_bytes());
-        h.extend_from_slice(dict.as_bytes());
-        h.extend(std::iter::repeat_n(b' ', pad));
-        h.push(b'\n');
+        let mut h = header_from_dict(dict);
         h.extend_from_slice(body);
         h
     }
