@@ -12,6 +12,9 @@
 //! 7. [`dataset`] (directories, manifest, npy, truth) and the sensor: [`sensor`], [`mounting`],
 //!    [`fieldpoints`].
 //! 8. Base: [`io`], [`plot`], [`philox`], [`progress`].
+//!
+//! Studies ([`sweep`]) sit between the command line and the workflows: a sweep point renders,
+//! estimates and calibrates.
 #![warn(clippy::print_stdout, clippy::print_stderr)]
 
 pub mod io;
@@ -42,6 +45,8 @@ pub mod calibrate;
 pub mod ekf;
 pub mod precision;
 pub mod widthfit;
+
+pub mod sweep;
 
 pub mod cli;
 

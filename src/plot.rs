@@ -132,8 +132,31 @@ pub fn line_plot(
     series: &[(&str, Vec<(f64, f64)>)],
     log_y: bool,
 ) -> Result<()> {
+    xy_plot(path.as_ref(), title, (x_label, y_label), series, log_y, true)
+}
+
+/// [`line_plot`] with every point a dot and no lines: scattered designs (Monte Carlo draws,
+/// the points of a multi-key grid against one key).
+pub fn scatter_plot(
+    path: impl AsRef<Path>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    series: &[(&str, Vec<(f64, f64)>)],
+    log_y: bool,
+) -> Result<()> {
+    xy_plot(path.as_ref(), title, (x_label, y_label), series, log_y, false)
+}
+
+fn xy_plot(
+    path: &Path,
+    title: &str,
+    (x_label, y_label): (&str, &str),
+    series: &[(&str, Vec<(f64, f64)>)],
+    log_y: bool,
+    lines: bool,
+) -> Result<()> {
     ensure_font();
-    let path = path.as_ref();
     let keep = |&(x, y): &(f64, f64)| x.is_finite() && y.is_finite() && (!log_y || y > 0.0);
     let clean: Vec<(&str, Vec<(f64, f64)>)> =
         series.iter().map(|(n, pts)| (*n, pts.iter().copied().filter(keep).collect())).collect();
@@ -158,7 +181,7 @@ pub fn line_plot(
                 .label_style(("sans-serif", 15))
                 .draw()
                 .map_err(draw_err(path))?;
-            draw_series_lines(&mut chart, &clean, path)?;
+            draw_series_lines(&mut chart, &clean, path, lines)?;
         } else {
             let mut chart = cb.build_cartesian_2d(xr.0..xr.1, yr.0..yr.1).map_err(draw_err(path))?;
             let zero = 1e-9 * yr.0.abs().max(yr.1.abs());
@@ -170,7 +193,7 @@ pub fn line_plot(
                 .label_style(("sans-serif", 15))
                 .draw()
                 .map_err(draw_err(path))?;
-            draw_series_lines(&mut chart, &clean, path)?;
+            draw_series_lines(&mut chart, &clean, path, lines)?;
         }
         root.present().map_err(draw_err(path))?;
     }
@@ -210,6 +233,7 @@ fn draw_series_lines<'a, DB, CT>(
     chart: &mut ChartContext<'a, DB, CT>,
     series: &[(&str, Vec<(f64, f64)>)],
     path: &Path,
+    lines: bool,
 ) -> Result<()>
 where
     DB: DrawingBackend + 'a,
@@ -223,14 +247,18 @@ where
         }
         let color = PALETTE[slot % PALETTE.len()];
         let style = ShapeStyle { color: color.to_rgba(), filled: false, stroke_width: 2 };
-        let drawn = chart.draw_series(LineSeries::new(pts.iter().copied(), style)).map_err(draw_err(path))?;
+        let drawn = if lines {
+            chart.draw_series(LineSeries::new(pts.iter().copied(), style)).map_err(draw_err(path))?
+        } else {
+            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, color.filled()))).map_err(draw_err(path))?
+        };
         if !name.is_empty() {
             labelled = true;
             drawn.label(*name).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 22, y)], color.stroke_width(3)));
         }
     }
     if labelled {
-        let corner = emptiest_corner(chart.plotting_area(), series);
+        let corner = emptiest_corner(chart.plotting_area(), series, lines);
         chart
             .configure_series_labels()
             .background_style(WHITE.mix(0.85))
@@ -244,7 +272,11 @@ where
 }
 
 /// The legend corner that covers the fewest data points (a legend must hide no curve).
-fn emptiest_corner<DB, CT>(area: &DrawingArea<DB, CT>, series: &[(&str, Vec<(f64, f64)>)]) -> SeriesLabelPosition
+fn emptiest_corner<DB, CT>(
+    area: &DrawingArea<DB, CT>,
+    series: &[(&str, Vec<(f64, f64)>)],
+    lines: bool,
+) -> SeriesLabelPosition
 where
     DB: DrawingBackend,
     CT: CoordTranslate<From = (f64, f64)>,
@@ -265,8 +297,10 @@ where
             let (px, py) = (px as f64, py as f64);
             px >= bx && px <= bx + 0.38 * w && py >= by && py <= by + 0.38 * h
         };
+        let dots = series.iter().filter(|_| !lines).flat_map(|(_, p)| p.iter().copied());
         series
             .iter()
+            .filter(|_| lines)
             .flat_map(|(_, p)| p.windows(2))
             .flat_map(|seg| {
                 (0..=16).map(move |k| {
@@ -274,6 +308,7 @@ where
                     (seg[0].0 + f * (seg[1].0 - seg[0].0), seg[0].1 + f * (seg[1].1 - seg[0].1))
                 })
             })
+            .chain(dots)
             .filter(|&pt| inside(pt))
             .count()
     };
@@ -359,6 +394,91 @@ pub fn scatter_map_on(
         let crosses =
             pts.iter().filter(|p| !p.2.is_finite()).map(|&(x, y, _)| Cross::new((x, y), 5, grey.stroke_width(2)));
         chart.draw_series(crosses).map_err(draw_err(path))?;
+        colour_bar(&bar_area, value_label, &scale, missing, path)?;
+        root.present().map_err(draw_err(path))?;
+    }
+    write_png(path, &buf, size)
+}
+
+/// A heat map of a two-key grid: cell `z[ix][iy]` coloured on the viridis scale over the
+/// rectangle around `(xs[ix], ys[iy])` (edges half way to the neighbours), with a colour bar
+/// labelled `value_label` (unit included) and, on grids up to 12 × 12, each cell's value written
+/// in it. Non-finite cells are grey and counted on the bar. Writes a PNG atomically.
+#[allow(clippy::too_many_arguments)]
+pub fn heat_map(
+    path: impl AsRef<Path>,
+    title: &str,
+    x_label: &str,
+    y_label: &str,
+    value_label: &str,
+    xs: &[f64],
+    ys: &[f64],
+    z: &[Vec<f64>],
+) -> Result<()> {
+    ensure_font();
+    let path = path.as_ref();
+    let vals: Vec<(f64, f64, f64)> =
+        xs.iter().enumerate().flat_map(|(i, &x)| ys.iter().enumerate().map(move |(j, &y)| (x, y, z[i][j]))).collect();
+    let Some((vmin, vmax)) = value_range(&vals) else {
+        return Err(PlotError::Empty(path.display().to_string()));
+    };
+    let edges = |v: &[f64]| -> Vec<f64> {
+        let n = v.len();
+        let half = |a: f64, b: f64| 0.5 * (a + b);
+        let step = if n > 1 { v[1] - v[0] } else { v[0].abs().max(1e-12) * 0.1 };
+        let last = if n > 1 { v[n - 1] - v[n - 2] } else { step };
+        let mut e = vec![v[0] - 0.5 * step];
+        e.extend(v.windows(2).map(|w| half(w[0], w[1])));
+        e.push(v[n - 1] + 0.5 * last);
+        e
+    };
+    let (ex, ey) = (edges(xs), edges(ys));
+    let (xr, yr) = ((ex[0], ex[ex.len() - 1]), (ey[0], ey[ey.len() - 1]));
+    let missing = vals.iter().filter(|v| !v.2.is_finite()).count();
+    let size = (1040u32, 780u32);
+    let mut buf = vec![255u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut buf, size).into_drawing_area();
+        root.fill(&WHITE).map_err(draw_err(path))?;
+        let (map_area, bar_area) = root.split_horizontally(size.0 - 150);
+        let mut chart = ChartBuilder::on(&map_area)
+            .caption(title, ("sans-serif", 20))
+            .margin(14)
+            .x_label_area_size(48)
+            .y_label_area_size(90)
+            .build_cartesian_2d(xr.0.min(xr.1)..xr.0.max(xr.1), yr.0.min(yr.1)..yr.0.max(yr.1))
+            .map_err(draw_err(path))?;
+        chart
+            .configure_mesh()
+            .disable_mesh()
+            .x_desc(x_label)
+            .y_desc(y_label)
+            .x_label_formatter(&|v| format_tick(*v))
+            .y_label_formatter(&|v| format_tick(*v))
+            .label_style(("sans-serif", 15))
+            .draw()
+            .map_err(draw_err(path))?;
+        let scale = ColourScale::new(vmin, vmax);
+        let grey = RGBColor(190, 190, 190);
+        let cells = (0..xs.len()).flat_map(|i| (0..ys.len()).map(move |j| (i, j)));
+        let rects = cells.clone().map(|(i, j)| {
+            let v = z[i][j];
+            let c = if v.is_finite() { viridis(scale.t(v)) } else { grey };
+            Rectangle::new([(ex[i], ey[j]), (ex[i + 1], ey[j + 1])], c.filled())
+        });
+        chart.draw_series(rects).map_err(draw_err(path))?;
+        if xs.len() <= 12 && ys.len() <= 12 {
+            let text = cells.filter(|&(i, j)| z[i][j].is_finite()).map(|(i, j)| {
+                let t = scale.t(z[i][j]);
+                let ink = if t > 0.6 { BLACK } else { WHITE };
+                let style = ("sans-serif", 13).into_font().color(&ink).pos(plotters::style::text_anchor::Pos::new(
+                    plotters::style::text_anchor::HPos::Center,
+                    plotters::style::text_anchor::VPos::Center,
+                ));
+                Text::new(format_tick(z[i][j]), (xs[i], ys[j]), style)
+            });
+            chart.draw_series(text).map_err(draw_err(path))?;
+        }
         colour_bar(&bar_area, value_label, &scale, missing, path)?;
         root.present().map_err(draw_err(path))?;
     }
@@ -502,6 +622,20 @@ mod tests {
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 2, "temporary file left behind");
         let e = line_plot(dir.path().join("e.png"), "t", "x", "y", &[("a", vec![(0.0, -1.0)])], true).unwrap_err();
         assert!(e.to_string().contains("nothing to plot"), "{e}");
+    }
+
+    #[test]
+    fn heat_maps_write_and_refuse_empty_grids() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("h.png");
+        let z = vec![vec![1.0, 2.0, f64::NAN], vec![3.0, 4.0, 5.0]];
+        heat_map(&p, "t", "x [m]", "y [m]", "v [mrad]", &[1e-3, 2e-3], &[0.1, 0.2, 0.4], &z).unwrap();
+        assert_eq!(image::open(&p).unwrap().width(), 1040);
+        let nan = vec![vec![f64::NAN]];
+        assert!(matches!(
+            heat_map(dir.path().join("e.png"), "t", "x", "y", "v", &[1.0], &[1.0], &nan),
+            Err(PlotError::Empty(_))
+        ));
     }
 
     #[test]

@@ -29,7 +29,8 @@ const LAYERS: &[(&str, u8)] = &[
     ("ekf", 8),
     ("precision", 8),
     ("widthfit", 8),
-    ("cli", 9),
+    ("sweep", 9),
+    ("cli", 10),
 ];
 
 /// Imports within one layer that the design allows (one direction only).

@@ -1043,8 +1043,9 @@ fn _save_dataset<'py>(
             let repeats: usize = get("repeats").map(|v| v.extract()).transpose()?.unwrap_or(1);
             let sample_scale: u32 = get("sample_scale").map(|v| v.extract()).transpose()?.unwrap_or(1);
             let source: String = get("source").map(|v| v.extract()).transpose()?.unwrap_or_else(|| "sun".into());
+            let first_id: u32 = get("first_id").map(|v| v.extract()).transpose()?.unwrap_or(0);
             let disc = suncal::render::disc_samples(&sensor.source, sensor.n_glass, sample_scale.max(1)).len();
-            Some(RenderInfo { seed, noise, optics_only, repeats, sample_scale, disc_samples: disc, source })
+            Some(RenderInfo { seed, noise, optics_only, repeats, sample_scale, disc_samples: disc, source, first_id })
         }
         None => None,
     };

@@ -72,6 +72,7 @@ pub fn run(args: &DemoArgs, force: bool) -> Result<()> {
         platform: None,
         repeats: 1,
         seed: 1,
+        first_id: 0,
         noise: OnOff::On,
         optics_only: false,
         sample_scale: 1,

@@ -21,6 +21,7 @@ pub mod inverse;
 pub mod precision;
 pub mod progress;
 pub mod render;
+pub mod sweep;
 pub mod widthfit;
 
 use crate::engine::{Backend, Engine};
@@ -32,7 +33,7 @@ use std::path::{Path, PathBuf};
 
 /// Simulate, render and calibrate two-axis slit-mask digital sun sensors (SS-411 class).
 ///
-/// --backend (render, estimate, calibrate, precision, demo): `auto` runs on a hardware GPU when
+/// --backend (render, estimate, calibrate, precision, sweep, demo): `auto` runs on a hardware GPU when
 /// there is one and on the CPU twins otherwise; a software adapter (lavapipe) only with `gpu`.
 #[derive(Parser, Debug)]
 #[command(name = "suncal", version, about, long_about = None)]
@@ -64,6 +65,8 @@ pub enum Command {
     Precision(precision::PrecisionArgs),
     /// Rate-sensing EKF (chapter 5): one sensor, or the four-case study with --cases.
     Ekf(ekf::EkfArgs),
+    /// Parameter sweeps and Monte Carlo tolerance studies (shards, resume, merge, sensitivity).
+    Sweep(sweep::SweepArgs),
     /// The main job on the embedded default sensor (grows with every stage of the pipeline).
     Demo(demo::DemoArgs),
     /// Benchmarks (throughput of each backend, measured in one run).
@@ -83,6 +86,7 @@ pub fn run(cli: Cli) -> Result<()> {
         Command::Calibrate(a) => calibrate::run(&a, force),
         Command::Precision(a) => precision::run(&a, force),
         Command::Ekf(a) => ekf::run(&a, force),
+        Command::Sweep(a) => sweep::run(&a, force),
         Command::Demo(a) => demo::run(&a, force),
         Command::Bench(a) => bench::run(&a),
     }

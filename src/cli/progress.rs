@@ -24,11 +24,23 @@ pub struct LogState {
     done: u64,
     start: Instant,
     last: Option<Instant>,
+    /// Least time between two lines (zero: a line per advance).
+    every: Duration,
 }
 
 impl Reporter {
-    /// A bar on a terminal, log lines otherwise.
+    /// A bar on a terminal, log lines otherwise (at most one every few seconds).
     pub fn new() -> Reporter {
+        Reporter::with_log_interval(LOG_EVERY)
+    }
+
+    /// A bar on a terminal, otherwise a log line for every advance (slow units such as sweep
+    /// points, where each line is news).
+    pub fn per_unit() -> Reporter {
+        Reporter::with_log_interval(Duration::ZERO)
+    }
+
+    fn with_log_interval(every: Duration) -> Reporter {
         if std::io::stderr().is_terminal() {
             Reporter::Bar(Mutex::new(None))
         } else {
@@ -38,6 +50,7 @@ impl Reporter {
                 done: 0,
                 start: Instant::now(),
                 last: None,
+                every,
             }))
         }
     }
@@ -64,6 +77,15 @@ pub fn duration(s: f64) -> String {
     }
 }
 
+/// A rate with two significant digits below 10 (`0.33`), whole above (`93412`).
+fn rate_text(r: f64) -> String {
+    if r >= 10.0 || r == 0.0 {
+        format!("{r:.0}")
+    } else {
+        format!("{r:.2}").trim_end_matches('0').trim_end_matches('.').to_string()
+    }
+}
+
 impl LogState {
     fn line(&self) -> String {
         let secs = self.start.elapsed().as_secs_f64();
@@ -76,7 +98,7 @@ impl LogState {
         } else {
             format!("eta {}", duration((self.total - self.done) as f64 / rate))
         };
-        format!("suncal: {} {}/{} ({pct:.0}%), {rate:.0}/s, {eta}", self.what, self.done, self.total)
+        format!("suncal: {} {}/{} ({pct:.0}%), {}/s, {eta}", self.what, self.done, self.total, rate_text(rate))
     }
 }
 
@@ -95,7 +117,8 @@ impl Progress for Reporter {
             }
             Reporter::Log(st) => {
                 let mut s = st.lock().unwrap_or_else(|p| p.into_inner());
-                *s = LogState { what: what.to_string(), total, done: 0, start: Instant::now(), last: None };
+                let every = s.every;
+                *s = LogState { what: what.to_string(), total, done: 0, start: Instant::now(), last: None, every };
             }
         }
     }
@@ -110,7 +133,7 @@ impl Progress for Reporter {
             Reporter::Log(st) => {
                 let mut s = st.lock().unwrap_or_else(|p| p.into_inner());
                 s.done += n;
-                let due = s.last.is_none_or(|t| t.elapsed() >= LOG_EVERY) || s.done >= s.total;
+                let due = s.last.is_none_or(|t| t.elapsed() >= s.every) || s.done >= s.total;
                 if due {
                     eprintln!("{}", s.line());
                     s.last = Some(Instant::now());
@@ -148,10 +171,14 @@ mod tests {
             done: 50,
             start: Instant::now() - Duration::from_secs(10),
             last: None,
+            every: LOG_EVERY,
         };
         let l = s.line();
         assert!(l.contains("50/100 (50%)") && l.contains("5/s") && l.contains("eta 10.0 s"), "{l}");
         let s = LogState { done: 0, ..s };
         assert!(s.line().contains("eta ?"), "no rate before the first chunk");
+        assert_eq!(rate_text(0.3333), "0.33");
+        assert_eq!(rate_text(2.5), "2.5");
+        assert_eq!(rate_text(93412.4), "93412");
     }
 }

@@ -49,6 +49,12 @@ pub struct RenderArgs {
     /// Seed of the noise draws.
     #[arg(long)]
     pub seed: u64,
+    /// Noise id of the first frame (default 0): frame i's noise is keyed by (seed, first_id + i),
+    /// so renders of consecutive pieces of a sun list, each given the row its piece starts at,
+    /// have the frames of one render of the whole list, row for row (truth.csv ids stay the
+    /// dataset's row numbers; manifest.json records the first id).
+    #[arg(long = "first-id", default_value_t = 0)]
+    pub first_id: u32,
     /// Random draws on or off (off writes only frames_ideal.npy).
     #[arg(long, value_enum, default_value = "on")]
     pub noise: OnOff,
@@ -153,6 +159,9 @@ pub fn render(args: &RenderArgs, force: bool, engine: Option<&Engine>) -> Result
             points.len()
         );
     }
+    if args.first_id as u64 + n as u64 > 1u64 << 32 {
+        bail!("--first-id {} + {n} frames runs past the 2^32 frame ids of the noise generator", args.first_id);
+    }
     if args.png && n > 65_535 {
         bail!("--png writes one image row per frame: at most 65535 frames ({n} requested)");
     }
@@ -170,8 +179,9 @@ pub fn render(args: &RenderArgs, force: bool, engine: Option<&Engine>) -> Result
             &resolved
         }
     };
-    let frames: Vec<FrameSpec> =
-        (0..n).map(|i| FrameSpec { id: i as u32, s0: points[i / args.repeats].truth().sensor_sun(&sensor) }).collect();
+    let frames: Vec<FrameSpec> = (0..n)
+        .map(|i| FrameSpec { id: args.first_id + i as u32, s0: points[i / args.repeats].truth().sensor_sun(&sensor) })
+        .collect();
 
     let dir = DatasetDir::create(&args.out, force)?;
     for p in &dir.stale {
@@ -208,6 +218,7 @@ pub fn render(args: &RenderArgs, force: bool, engine: Option<&Engine>) -> Result
             sample_scale: opts.sample_scale,
             disc_samples: renderer.disc.len(),
             source: source.to_string(),
+            first_id: args.first_id,
         }),
         backend: Some(engine.name().to_string()),
         counts: Some(Counts { points: points.len(), frames: n, pixels: sensor.pixels, saturated_pixels: saturated }),

@@ -17,6 +17,9 @@ pub struct RenderInfo {
     pub disc_samples: usize,
     /// `"annulus"`, `"sun"` or `"platform"`: where the field points came from.
     pub source: String,
+    /// Id of the first frame: frame `i`'s noise is keyed by (seed, first_id + i).
+    #[serde(default)]
+    pub first_id: u32,
 }
 
 /// Sizes of the dataset.

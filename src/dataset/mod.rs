@@ -243,7 +243,7 @@ fn refuse(target: &Path, why: &str) -> IoError {
 }
 
 /// True when a process with this pid runs on this machine (Linux `/proc`; elsewhere assumed alive).
-fn pid_alive(pid: u32) -> bool {
+pub fn pid_alive(pid: u32) -> bool {
     if !Path::new("/proc/self").exists() {
         return true;
     }
@@ -309,8 +309,9 @@ impl DatasetDir {
         Ok(())
     }
 
-    /// Create the lock exclusively; take over a lock whose writer is gone.
-    fn take_lock(target: &Path, lock: &Path) -> Result<(), IoError> {
+    /// Create the lock exclusively; take over a lock whose writer is gone. `target` names the
+    /// locked output in the refusal.
+    pub fn take_lock(target: &Path, lock: &Path) -> Result<(), IoError> {
         use std::io::Write as _;
         for _ in 0..2 {
             match std::fs::OpenOptions::new().write(true).create_new(true).open(lock) {

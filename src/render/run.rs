@@ -93,7 +93,7 @@ pub fn render_dataset(
     let setup = renderer.setup();
     let mut saturated = 0u64;
     for chunk in frames.chunks(CHUNK) {
-        // Frame ids are the dataset's row numbers, so a chunk's ids are consecutive.
+        // Frame ids run consecutively from the first (`render --first-id`), so a chunk's do too.
         let first = chunk[0].id;
         let suns: Vec<[f64; 3]> = chunk.iter().map(|f| f.s0).collect();
         let out = engine.render(&setup, first, &suns)?;
