@@ -133,12 +133,16 @@ fn dominant(m: &Manifest, out: &std::path::Path) -> Result<()> {
         return Ok(());
     }
     let t = crate::io::read_csv(&p.display().to_string())?;
-    let (cm, ck, cs, ct) = (t.column("metric")?, t.column("key")?, t.column("src")?, t.column("st")?);
+    let (cm, ck, ct) = (t.column("metric")?, t.column("key")?, t.column("st")?);
+    // The regression with the better fit: on the values, or on the deviations from the base.
+    let (cs, cr, cd, cdr) = (t.column("src")?, t.column("src_r2")?, t.column("src_dev")?, t.column("src_dev_r2")?);
     let mut best: std::collections::BTreeMap<String, (f64, String, &str)> = Default::default();
     for r in 0..t.len() {
+        let num = |c: usize| t.text(r, c).parse::<f64>().unwrap_or(f64::NAN);
         let (score, what) = match t.text(r, ct).parse::<f64>() {
             Ok(st) => (st, "total Sobol index"),
-            Err(_) => (t.text(r, cs).parse::<f64>().map(f64::abs).unwrap_or(f64::NAN), "|SRC|"),
+            Err(_) if num(cdr) > num(cr) => (num(cd).abs(), "|SRC| on |deviation|"),
+            Err(_) => (num(cs).abs(), "|SRC|"),
         };
         let e = best.entry(t.text(r, cm).to_string()).or_insert((f64::NEG_INFINITY, String::new(), what));
         if score > e.0 {

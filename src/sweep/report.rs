@@ -51,6 +51,7 @@ fn metrics(m: &Manifest) -> Vec<String> {
 
 fn write_sensitivity(out: &Path, m: &Manifest, recs: &Records) -> Result<(), SweepError> {
     let k = m.keys.len();
+    let base: Vec<f64> = (0..k).map(|d| m.spec["vary"][d]["base"].as_f64().unwrap_or(f64::NAN)).collect();
     let mut rows = Vec::new();
     for metric in metrics(m) {
         let pts: Vec<(Vec<f64>, f64)> = recs
@@ -60,6 +61,9 @@ fn write_sensitivity(out: &Path, m: &Manifest, recs: &Records) -> Result<(), Swe
             .collect();
         let (x, y): (Vec<Vec<f64>>, Vec<f64>) = pts.into_iter().unzip();
         let s = src(&x, &y);
+        // Errors are even functions of a tolerance's deviation: regress on |x - base| as well.
+        let dev: Vec<Vec<f64>> = x.iter().map(|r| r.iter().zip(&base).map(|(v, b)| (v - b).abs()).collect()).collect();
+        let s_abs = src(&dev, &y);
         let sob = if m.design == "sobol" {
             let ys: Vec<f64> =
                 (0..m.counts.design).map(|i| recs.get(&i).map_or(f64::NAN, |r| cell(m, r, &metric))).collect();
@@ -74,6 +78,8 @@ fn write_sensitivity(out: &Path, m: &Manifest, recs: &Records) -> Result<(), Swe
                 m.keys[d].clone(),
                 f(s.as_ref().map(|s| s.0[d])),
                 f(s.as_ref().map(|s| s.1)),
+                f(s_abs.as_ref().map(|s| s.0[d])),
+                f(s_abs.as_ref().map(|s| s.1)),
                 f(sob.as_ref().map(|i| i[d].s1)),
                 f(sob.as_ref().map(|i| i[d].s1_conf)),
                 f(sob.as_ref().map(|i| i[d].st)),
@@ -82,7 +88,8 @@ fn write_sensitivity(out: &Path, m: &Manifest, recs: &Records) -> Result<(), Swe
             ]);
         }
     }
-    let header = ["metric", "key", "src", "src_r2", "s1", "s1_conf95", "st", "st_conf95", "points"];
+    let header =
+        ["metric", "key", "src", "src_r2", "src_dev", "src_dev_r2", "s1", "s1_conf95", "st", "st_conf95", "points"];
     write_csv(&out.join("sensitivity.csv").display().to_string(), &header, rows)
         .map_err(|e| SweepError::Io(e.to_string()))
 }

@@ -293,7 +293,7 @@ pub fn resolve(raw: &SpecFile, dir: &Path) -> Result<Spec, String> {
     if raw.design == Design::Sobol && vary.len() > 128 {
         return Err("the Sobol design takes at most 128 [[vary]] entries".into());
     }
-    let suns = field_points(&raw.points, dir, &sensor).map_err(|m| format!("[points]: {m}"))?;
+    let suns = field_points(&raw.points, dir).map_err(|m| format!("[points]: {m}"))?;
     let holdout_points = match (&raw.holdout, run.calibrate) {
         (Some(_), false) => return Err("[holdout] is used only with [run] calibrate = true".into()),
         (Some(h), true) => Some(h.clone()),
@@ -302,7 +302,7 @@ pub fn resolve(raw: &SpecFile, dir: &Path) -> Result<Spec, String> {
         (None, false) => None,
     };
     let holdout = match &holdout_points {
-        Some(h) => field_points(h, dir, &sensor).map_err(|m| format!("[holdout]: {m}"))?,
+        Some(h) => field_points(h, dir).map_err(|m| format!("[holdout]: {m}"))?,
         None => Vec::new(),
     };
     let mut h = 0xcbf2_9ce4_8422_2325u64;
@@ -473,20 +473,23 @@ fn resolve_vary(v: &VarySpec, design: Design, sensor: &Sensor) -> Result<Vary, S
     Ok(out)
 }
 
-/// `steps` values from `from` to `to`, evenly or (with `log`) geometrically spaced.
+/// `steps` values from `from` to `to`, evenly or (with `log`) geometrically spaced, rounded to
+/// 12 significant digits so that a grid reads as written (`1.4e-4`, not `1.4000000000000001e-4`):
+/// far finer than any tolerance of the class, and the value the point actually runs with.
 pub fn grid_values(from: f64, to: f64, steps: usize, log: bool) -> Vec<f64> {
     if steps == 1 {
         return vec![from];
     }
+    let round = |v: f64| format!("{v:.11e}").parse::<f64>().unwrap_or(v);
     (0..steps)
         .map(|i| {
             let t = i as f64 / (steps - 1) as f64;
             if i == steps - 1 {
                 to
             } else if log {
-                (from.ln() + t * (to.ln() - from.ln())).exp()
+                round((from.ln() + t * (to.ln() - from.ln())).exp())
             } else {
-                from + t * (to - from)
+                round(from + t * (to - from))
             }
         })
         .collect()
@@ -537,7 +540,7 @@ fn resolve_dist(v: &VarySpec, base: f64) -> Result<Dist, String> {
 }
 
 /// The sun vectors of a `[points]` table (sensor frame).
-pub fn field_points(p: &PointsSpec, dir: &Path, sensor: &Sensor) -> Result<Vec<[f64; 3]>, String> {
+pub fn field_points(p: &PointsSpec, dir: &Path) -> Result<Vec<[f64; 3]>, String> {
     let forms = [p.annuli.is_some() || p.fov_deg.is_some(), p.cone_deg.is_some(), p.sun.is_some()];
     if forms.iter().filter(|&&b| b).count() != 1 {
         return Err(
@@ -559,7 +562,7 @@ pub fn field_points(p: &PointsSpec, dir: &Path, sensor: &Sensor) -> Result<Vec<[
     } else {
         let count = p.count.ok_or("`count` is missing")?;
         if let Some(cone) = p.cone_deg {
-            if !(cone >= 0.0 && cone < 90.0) || count == 0 || count > crate::fieldpoints::MAX_POINTS {
+            if !(0.0..90.0).contains(&cone) || count == 0 || count > crate::fieldpoints::MAX_POINTS {
                 return Err(format!("a cone needs cone_deg in [0, 90) and count >= 1 (got {cone}, {count})"));
             }
             (0..count)
@@ -583,7 +586,6 @@ pub fn field_points(p: &PointsSpec, dir: &Path, sensor: &Sensor) -> Result<Vec<[
     if suns.is_empty() {
         return Err("no field points".into());
     }
-    let _ = sensor;
     let (s, c) = p.turn_deg.to_radians().sin_cos();
     Ok(suns.into_iter().map(|v| [c * v[0] - s * v[1], s * v[0] + c * v[1], v[2]]).collect())
 }
@@ -604,7 +606,8 @@ mod tests {
         let s = spec(&format!("{HEAD}[[vary]]\nkey = \"h\"\nfrom = 1e-3\nto = 1e-2\nsteps = 3\nlog = true\n")).unwrap();
         let v = &s.vary[0].values;
         assert_eq!(v.len(), 3);
-        assert!((v[1] - 10f64.powf(-2.5)).abs() < 1e-15 && v[2] == 1e-2, "{v:?}");
+        assert!((v[1] / 10f64.powf(-2.5) - 1.0).abs() < 1e-11 && v[2] == 1e-2, "{v:?}");
+        assert_eq!(grid_values(80e-6, 200e-6, 5, false), vec![80e-6, 110e-6, 140e-6, 170e-6, 200e-6]);
         assert_eq!(s.suns.len(), 20);
         assert!(s.holdout.is_empty());
     }
