@@ -21,7 +21,14 @@ struct DetectorParams {
     n_frames: u32,
     // Bit 0: shot noise, bit 1: read noise.
     flags: u32,
-    _pad: u32,
+    // First entry of this block's gain pattern in the gain table.
+    gain_offset: u32,
+    // Index in the batch of this block's first frame: frame f's id is first_id + f - first_frame.
+    first_frame: u32,
+    // Blocks in the batch (read from block 0).
+    n_blocks: u32,
+    _pad0: u32,
+    _pad1: u32,
 }
 
 // Keep in sync with FLAG_SHOT / FLAG_READ in src/render/mod.rs.
@@ -33,7 +40,11 @@ const TAU: f32 = 6.28318530717958647692;
 // Threads per workgroup; keep in sync with DETECTOR_WORKGROUP in src/gpu/render.rs.
 const WG: u32 = 64u;
 
-@group(0) @binding(0) var<uniform> p: DetectorParams;
+// One parameter block per sensor of the batch, in frame order, at most MAX_BLOCKS (keep in sync
+// with src/stages/render.rs); block 0's n_frames and n_blocks describe the batch. A uniform array:
+// downlevel devices allow only 4 storage buffers a stage.
+const MAX_BLOCKS: u32 = 64u;
+@group(0) @binding(0) var<uniform> blocks: array<DetectorParams, MAX_BLOCKS>;
 // Fixed-pattern gain per pixel.
 @group(0) @binding(1) var<storage, read> gain: array<f32>;
 // Expected electrons from the optics stage, [frame * pixels + m].
@@ -119,20 +130,29 @@ fn main(
     @builtin(local_invocation_index) lid: u32,
 ) {
     let f = wid.y * nwg.x + wid.x;
-    if f >= p.n_frames {
+    if f >= blocks[0].n_frames {
         return;
     }
+    // The frame's block: the last whose first frame is at or before it.
+    var b = 0u;
+    for (var k = 1u; k < min(blocks[0].n_blocks, MAX_BLOCKS); k++) {
+        if blocks[k].first_frame <= f {
+            b = k;
+        }
+    }
+    let p = blocks[b];
     let key = vec2<u32>(p.key0, p.key1);
+    let id = p.first_id + (f - p.first_frame);
     for (var m = lid; m < p.pixels; m += WG) {
         let i = f * p.pixels + m;
-        let lambda = gain[m] * electrons[i] + p.dark_e;
+        let lambda = gain[p.gain_offset + m] * electrons[i] + p.dark_e;
         let x = lambda * p.inv_e_per_adu + p.bias_adu;
         ideal[i] = x;
         if p.flags == 0u {
             counts[i] = u32(clamp(floor(x + 0.5), 0.0, p.full_scale));
             continue;
         }
-        let b = philox4x32(vec4<u32>(p.first_id + f, m, 0u, 0u), key);
+        let b = philox4x32(vec4<u32>(id, m, 0u, 0u), key);
         let r = vec4<f32>(uniform01(b.x), uniform01(b.y), uniform01(b.z), uniform01(b.w));
         var charge = lambda;
         if (p.flags & FLAG_SHOT) != 0u {

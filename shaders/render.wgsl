@@ -47,7 +47,8 @@ struct OpticsParams {
     chip_pixels: u32,
     n_disc: u32,
     n_frames: u32,
-    _pad: u32,
+    // First entry of this block's disc samples in the disc table.
+    disc_offset: u32,
 }
 
 // Threads per workgroup; keep in sync with OPTICS_WORKGROUP in src/gpu/render.rs.
@@ -57,16 +58,22 @@ const WG: u32 = 256u;
 const TILE: u32 = 1000u;
 const PI: f32 = 3.14159265358979323846;
 
-@group(0) @binding(0) var<uniform> p: OpticsParams;
-// DiscSample {a, b, weight, n}.
+// One parameter block per sensor of the batch (a sweep renders many sensors in one dispatch),
+// at most MAX_BLOCKS (keep in sync with src/stages/render.rs); block 0's n_frames is the batch's
+// frame count. A uniform array: downlevel devices allow only 4 storage buffers a stage.
+const MAX_BLOCKS: u32 = 64u;
+@group(0) @binding(0) var<uniform> blocks: array<OpticsParams, MAX_BLOCKS>;
+// DiscSample {a, b, weight, n}, every block's samples end to end.
 @group(0) @binding(1) var<storage, read> disc: array<vec4<f32>>;
-// Sun vectors, xyz (w unused).
+// Sun vectors, xyz, and w: the frame's block index (its bits, bitcast).
 @group(0) @binding(2) var<storage, read> suns: array<vec4<f32>>;
 // Electrons, [frame * pixels + m].
 @group(0) @binding(3) var<storage, read_write> out: array<f32>;
 
 // (tx, ty, irradiance, 0) of the disc samples for this workgroup's frame.
 var<workgroup> rays: array<vec4<f32>, TILE>;
+// This invocation's frame's block (set first thing in main).
+var<private> p: OpticsParams;
 
 // Unpolarised Fresnel transmission into glass of index n at incidence cosine ci.
 fn fresnel_t(ci: f32, n: f32) -> f32 {
@@ -334,7 +341,7 @@ fn render_pixel(s: vec3<f32>, m: u32, rect: array<vec2<f32>, 4>, e: vec2<f32>, c
         if cached {
             ray = rays[i];
         } else {
-            ray = disc_ray(s, disc[i]);
+            ray = disc_ray(s, disc[p.disc_offset + i]);
         }
         if ray.z == 0.0 {
             continue;
@@ -361,12 +368,13 @@ fn main(
     let frame = wid.y * nwg.x + wid.x;
     // Every thread reaches the barrier (it needs uniform control flow); a frame past the batch
     // or an invalid sun vector only skips the work.
-    let in_batch = frame < p.n_frames;
-    let base = frame * p.pixels;
+    let in_batch = frame < blocks[0].n_frames;
     var sun = vec4<f32>(0.0, 0.0, 1.0, 0.0);
     if in_batch {
         sun = suns[frame];
     }
+    p = blocks[min(bitcast<u32>(sun.w), MAX_BLOCKS - 1u)];
+    let base = frame * p.pixels;
     let n = sqrt(sun.x * sun.x + sun.y * sun.y + sun.z * sun.z);
     let valid = in_batch && n > 0.0 && sun.z > 0.0;
     let s = vec3<f32>(sun.x / n, sun.y / n, sun.z / n);
@@ -384,16 +392,15 @@ fn main(
     );
     let e = vec2<f32>(hl * abs(u.x) + hh * abs(v.x), hl * abs(u.y) + hh * abs(v.y));
 
-    // The barrier stays out of loops and inside uniform control flow (p is uniform).
+    // The barrier stays out of loops and branches: p is the same for the whole workgroup (one
+    // frame), but a private variable is not uniform to the analysis.
     let cached = p.n_disc <= TILE;
-    if cached {
-        if valid {
-            for (var i = lid; i < p.n_disc; i += WG) {
-                rays[i] = disc_ray(s, disc[i]);
-            }
+    if cached && valid {
+        for (var i = lid; i < p.n_disc; i += WG) {
+            rays[i] = disc_ray(s, disc[p.disc_offset + i]);
         }
-        workgroupBarrier();
     }
+    workgroupBarrier();
     if !in_batch {
         return;
     }

@@ -223,3 +223,52 @@ fn empty_batches_render_nothing() {
     let f = gpu_frames(&gpu, &r, 0, &[]);
     assert!(f.counts.is_empty() && f.ideal.is_empty());
 }
+
+#[test]
+fn one_dispatch_of_many_sensors_equals_their_single_renders() {
+    let Some(gpu) = gpu_or_skip("one_dispatch_of_many_sensors_equals_their_single_renders") else { return };
+    use suncal::stages::render::BatchPart;
+    // Three sensors that differ in optics, disc table (sun size), gain pattern and noise.
+    let mut wide = perturbed();
+    wide.source.angular_diameter_deg = 0.9;
+    wide.detector.serial_seed = 7;
+    let mut dim = Sensor::ss411();
+    dim.detector.signal_e = 9000.0;
+    dim.h = 3.6e-3;
+    let sensors = [Sensor::ss411(), wide, dim];
+    let renderers: Vec<Renderer> = sensors.iter().map(|s| Renderer::new(s, RenderOptions::default(), 21)).collect();
+    let setups: Vec<_> = renderers.iter().map(|r| r.setup()).collect();
+    let parts = [
+        BatchPart { setup: 1, first_id: 1000, frames: 9 },
+        BatchPart { setup: 0, first_id: 5, frames: 14 },
+        BatchPart { setup: 2, first_id: 77_000, frames: 6 },
+        BatchPart { setup: 1, first_id: 40, frames: 3 },
+    ];
+    // 4 random directions, 24 three-peak ones and 4 invalid ones: 32 frames.
+    let suns = field(&sensors[0], 4, 9);
+    assert_eq!(suns.len(), 32);
+    let engine = suncal::engine::Engine::Gpu(gpu);
+    let batched = engine.render_batch(&setups, &parts, &suns).unwrap();
+    let cpu = suncal::engine::Engine::Cpu.render_batch(&setups, &parts, &suns).unwrap();
+    let px = 256;
+    let mut at = 0;
+    for p in parts {
+        let single = engine.render(&setups[p.setup], p.first_id, &suns[at..at + p.frames]).unwrap();
+        let (a, b) = (at * px, (at + p.frames) * px);
+        assert_eq!(batched.counts[a..b], single.counts[..], "part {p:?}: batched counts differ from its own render");
+        assert_eq!(batched.ideal[a..b], single.ideal[..], "part {p:?}");
+        at += p.frames;
+    }
+    // And the CPU twin of the batch agrees as the single renders do.
+    let fs = full_scale(&sensors[0]);
+    assert!(max_ideal_diff(&batched, &cpu, fs) < TOL_FS);
+    let off = batched.counts.iter().zip(&cpu.counts).filter(|(a, b)| a != b).count();
+    assert!(batched.counts.iter().zip(&cpu.counts).all(|(a, b)| a.abs_diff(*b) <= 1));
+    assert!((off as f64) <= MAX_OFF_BY_ONE * batched.counts.len() as f64 + 1.0, "{off} pixels off by one");
+    // Sensors of different pixel counts cannot share a dispatch.
+    let mut small = Sensor::ss411();
+    small.pixels = 128;
+    let odd = [setups[0].clone(), Renderer::new(&small, RenderOptions::default(), 1).setup()];
+    let two = [BatchPart { setup: 0, first_id: 0, frames: 1 }, BatchPart { setup: 1, first_id: 0, frames: 1 }];
+    assert!(engine.render_batch(&odd, &two, &suns[..2]).is_err());
+}

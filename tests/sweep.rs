@@ -261,3 +261,42 @@ fn split_renders_equal_one_render_row_for_row() {
     let wrong = render(&b, "0", "b0");
     assert!(wrong != whole[whole.len() - wrong.len()..], "the first id keys the noise");
 }
+
+#[test]
+fn batched_points_give_the_rows_of_single_points() {
+    use suncal::sweep::{design, run, spec};
+    let t = tempfile::tempdir().unwrap();
+    let p = write(
+        t.path(),
+        "b.toml",
+        "seed = 4\ndesign = \"random\"\ndraws = 5\n[points]\ncount = 20\nannuli = 2\nfov_deg = 50\n\
+         [run]\nalgorithms = [\"nlsq\", \"centroid\"]\nrepeats = 2\n\
+         [[vary]]\nkey = \"h\"\ndist = \"uniform\"\npm = 2e-4\n\
+         [[vary]]\nkey = \"slits.width\"\ndist = \"uniform\"\nlow = 1e-4\nhigh = 5.5e-4\n",
+    );
+    let sp = spec::load_spec(&p).unwrap();
+    let values = design::generate(&sp);
+    let points: Vec<(usize, &[f64])> = values.iter().enumerate().map(|(i, v)| (i, v.as_slice())).collect();
+    let check = |engine: &suncal::engine::Engine| {
+        let batched = run::evaluate_batch(&sp, &points, engine);
+        assert_eq!(batched.len(), 5);
+        for (i, e) in &batched {
+            assert_eq!(*e, run::evaluate(&sp, *i, &values[*i], engine), "point {i}");
+        }
+        assert!(batched.iter().any(|(_, e)| e.status == run::PointStatus::NonPhysical), "no rejected draw to skip");
+        assert!(batched.iter().filter(|(_, e)| e.status == run::PointStatus::Ok).count() >= 2);
+        batched
+    };
+    let cpu = check(&suncal::engine::Engine::Cpu);
+    let Some(gpu) = suncal::gpu::gpu_or_skip("batched_points_give_the_rows_of_single_points") else { return };
+    let gpu = check(&suncal::engine::Engine::Gpu(gpu));
+    // The GPU path (f32 kernels) gives the CPU's rows to within the estimators' noise.
+    for ((_, a), (_, b)) in cpu.iter().zip(&gpu) {
+        assert_eq!(a.status, b.status);
+        for (x, y) in a.cells.iter().zip(&b.cells) {
+            if let (Ok(x), Ok(y)) = (x.parse::<f64>(), y.parse::<f64>()) {
+                assert!((x - y).abs() <= 0.05 * x.abs().max(y.abs()) + 1e-6, "cpu {x} gpu {y}");
+            }
+        }
+    }
+}

@@ -14,6 +14,9 @@ pub enum BenchTarget {
     Render,
     /// Estimators: frames per second of centroid, NLSQ (CPU twin and GPU) and linear phase.
     Estimate,
+    /// Sweeps: points and frames per second of `suncal sweep` on every backend, against the
+    /// same work as separate `render` + `estimate` processes (--n points of 400 frames).
+    Sweep,
 }
 
 /// Arguments of `suncal bench`.
@@ -22,26 +25,161 @@ pub struct BenchArgs {
     /// What to measure.
     #[arg(value_enum, default_value = "forward")]
     pub what: BenchTarget,
-    /// Batch size.
-    #[arg(long, default_value_t = 1_000_000)]
-    pub n: usize,
+    /// Batch size (sweep: points; default 1000000, sweep 100).
+    #[arg(long)]
+    pub n: Option<usize>,
 }
 
 /// Run `suncal bench`. Every adapter is measured, a software one included: a benchmark compares
 /// backends, it does not pick one.
 pub fn run(args: &BenchArgs) -> Result<()> {
-    if args.n == 0 || args.n > 100_000_000 {
-        bail!("--n must be in 1..=100000000 (got {})", args.n);
+    let n = args.n.unwrap_or(match args.what {
+        BenchTarget::Sweep => 100,
+        _ => 1_000_000,
+    });
+    if n == 0 || n > 100_000_000 {
+        bail!("--n must be in 1..=100000000 (got {n})");
+    }
+    if matches!(args.what, BenchTarget::Sweep) && n > 10_000 {
+        bail!("bench sweep --n is a count of points: at most 10000 (got {n})");
     }
     super::quiet_mesa();
     let report = match args.what {
-        BenchTarget::Forward => crate::bench::bench_forward(args.n),
-        BenchTarget::Render => crate::bench::bench_render(args.n),
+        BenchTarget::Forward => crate::bench::bench_forward(n),
+        BenchTarget::Render => crate::bench::bench_render(n),
         BenchTarget::Estimate => {
             let engine = Gpu::new().map(Engine::Gpu).unwrap_or(Engine::Cpu);
-            crate::bench::estimate::bench_estimate(args.n, &engine)
+            crate::bench::estimate::bench_estimate(n, &engine)
         }
+        BenchTarget::Sweep => bench_sweep(n)?,
     };
     say!("{report}");
     Ok(())
+}
+
+/// Frames per sweep point in `bench sweep`.
+const SWEEP_FRAMES: usize = 400;
+
+/// The spec of `bench sweep`: a grid of `n` signal levels, 400 annulus points, NLSQ.
+fn sweep_spec(n: usize) -> String {
+    format!(
+        "seed = 1\n[points]\ncount = {SWEEP_FRAMES}\nannuli = 8\nfov_deg = 60\n[run]\nalgorithms = [\"nlsq\"]\n\
+         [[vary]]\nkey = \"detector.signal_e\"\nfrom = 5000\nto = 40000\nsteps = {n}\n"
+    )
+}
+
+/// Time `suncal sweep` on the CPU twins and on every GPU adapter (a software one on a twentieth
+/// of the points), then the same points as separate `render` + `estimate` processes of this
+/// binary, and check that both give the same NLSQ rms per point (the frames are the same through
+/// `--first-id`).
+fn bench_sweep(n: usize) -> Result<String> {
+    use crate::sweep::{run_sweep, spec, store::Shard, Options};
+    use std::fmt::Write as _;
+    use std::time::Instant;
+    let tmp = std::env::temp_dir().join(format!("suncal-bench-sweep-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp)?;
+    let result = (|| -> Result<String> {
+        let mut report = String::new();
+        let _ = writeln!(
+            report,
+            "sweep: {n} points x {SWEEP_FRAMES} frames (grid over detector.signal_e, nlsq, default SS-411), end to end"
+        );
+        let mut run =
+            |what: &str, engine: &Engine, points: usize, base: Option<f64>| -> Result<(f64, std::path::PathBuf)> {
+                let file = tmp.join(format!("spec-{points}.toml"));
+                std::fs::write(&file, sweep_spec(points))?;
+                let sp = spec::load_spec(&file)?;
+                let out = tmp.join(format!("sweep-{}", what.replace(' ', "-")));
+                let t = Instant::now();
+                let opts = Options { out: out.clone(), shard: Shard::ALL, resume: false, force: false };
+                run_sweep(&sp, &opts, engine, &crate::progress::Silent)?;
+                let secs = t.elapsed().as_secs_f64();
+                let per_point = secs / points as f64;
+                let ratio = base.map(|b| b / per_point).unwrap_or(1.0);
+                let _ = writeln!(
+                    report,
+                    "  {what:<44} {:>8.2} s  {:>7.2} points/s  {:>8.0} frames/s  {ratio:>6.2}x",
+                    secs,
+                    1.0 / per_point,
+                    SWEEP_FRAMES as f64 / per_point
+                );
+                Ok((per_point, out))
+            };
+        let (cpu, cpu_dir) =
+            run(&format!("suncal sweep, cpu twins ({} threads)", rayon::current_num_threads()), &Engine::Cpu, n, None)?;
+        if let Ok(gpu) = Gpu::new() {
+            let soft = gpu.is_software();
+            let points = if soft { (n / 20).max(2) } else { n };
+            let what = format!(
+                "suncal sweep, gpu {}{}",
+                gpu.describe(),
+                if soft { format!(", {points} points") } else { String::new() }
+            );
+            run(&what, &Engine::Gpu(gpu), points, Some(cpu))?;
+        }
+        let exe = std::env::current_exe()?;
+        let sweep = crate::sweep::spec::load_spec(&tmp.join(format!("spec-{n}.toml")))?;
+        let values = crate::sweep::design::generate(&sweep);
+        let t = Instant::now();
+        let mut worst = 0.0f64;
+        for (i, v) in values.iter().enumerate() {
+            let sensor = crate::sweep::run::point_sensor(&sweep, v).map_err(|(k, m)| anyhow::anyhow!("{k}: {m}"))?;
+            let (sf, ds, est) =
+                (tmp.join(format!("s{i}.toml")), tmp.join(format!("d{i}")), tmp.join(format!("e{i}.csv")));
+            std::fs::write(&sf, toml::to_string(&sensor)?)?;
+            let first = (i * SWEEP_FRAMES).to_string();
+            let render =
+                ["render", "--points", "400", "--annuli", "8", "--fov-deg", "60", "--seed", "1", "--backend", "cpu"];
+            let ok = std::process::Command::new(&exe)
+                .args(render)
+                .args(["--first-id", &first, "--sensor"])
+                .arg(&sf)
+                .arg("--out")
+                .arg(&ds)
+                .stderr(std::process::Stdio::null())
+                .status()?
+                .success()
+                && std::process::Command::new(&exe)
+                    .args(["estimate", "--algorithm", "nlsq", "--backend", "cpu", "--dataset"])
+                    .arg(&ds)
+                    .arg("--out")
+                    .arg(&est)
+                    .stdout(std::process::Stdio::null())
+                    .stderr(std::process::Stdio::null())
+                    .status()?
+                    .success();
+            if !ok {
+                bail!("bench sweep: the separate render + estimate of point {i} failed");
+            }
+            let t2 = crate::io::read_csv(&est.display().to_string())?;
+            let (cs, ce) = (t2.column("status")?, t2.column("err_rad")?);
+            let errs: Vec<f64> =
+                (0..t2.len()).filter(|&r| t2.text(r, cs) == "ok").filter_map(|r| t2.f64(r, ce).ok()).collect();
+            let rms = (errs.iter().map(|e| e * e).sum::<f64>() / errs.len().max(1) as f64).sqrt();
+            let recs = crate::sweep::store::read_records(&cpu_dir, &sweep.hash())?;
+            let m = crate::sweep::store::read_manifest(&cpu_dir)?
+                .ok_or_else(|| anyhow::anyhow!("bench sweep: no manifest"))?;
+            if let Some(r) = recs.get(&i) {
+                worst = worst.max((crate::sweep::report::cell(&m, r, "nlsq_rms_rad") - rms).abs() / rms);
+            }
+        }
+        let secs = t.elapsed().as_secs_f64();
+        let per_point = secs / n as f64;
+        let _ = writeln!(
+            report,
+            "  {:<44} {:>8.2} s  {:>7.2} points/s  {:>8.0} frames/s  {:>6.2}x",
+            format!("{n} x (suncal render + suncal estimate), cpu"),
+            secs,
+            1.0 / per_point,
+            SWEEP_FRAMES as f64 / per_point,
+            cpu / per_point
+        );
+        let _ = writeln!(
+            report,
+            "  same answers: largest relative difference of a point's NLSQ rms, sweep vs separate runs: {worst:.1e}"
+        );
+        Ok(report)
+    })();
+    let _ = std::fs::remove_dir_all(&tmp);
+    result
 }

@@ -218,6 +218,21 @@ pub fn render_frames(setup: &RenderSetup, first_id: u32, suns: &[[f32; 4]]) -> F
     Frames { counts, ideal }
 }
 
+/// The twin of a batched dispatch over several sensors: each part rendered with its own setup
+/// and noise ids, the frames in part order (the shader's per-frame block lookup gives each frame
+/// exactly what a single-setup batch of its part would).
+pub fn render_batch(setups: &[RenderSetup], parts: &[crate::stages::render::BatchPart], suns: &[[f32; 4]]) -> Frames {
+    let mut out = Frames { counts: Vec::new(), ideal: Vec::new() };
+    let mut at = 0;
+    for p in parts {
+        let f = render_frames(&setups[p.setup], p.first_id, &suns[at..at + p.frames]);
+        out.counts.extend(f.counts);
+        out.ideal.extend(f.ideal);
+        at += p.frames;
+    }
+    out
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

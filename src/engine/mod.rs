@@ -114,6 +114,22 @@ impl Engine {
         }
     }
 
+    /// Stages `render` then `detector` over several sensors at once: `parts` of `setups`, their
+    /// sun vectors in part order (see [`crate::stages::render::RenderBatch`]); on a GPU as few
+    /// dispatches as fit, each frame reading its own sensor block.
+    pub fn render_batch(
+        &self,
+        setups: &[RenderSetup],
+        parts: &[crate::stages::render::BatchPart],
+        suns: &[[f64; 3]],
+    ) -> Result<Frames, GpuError> {
+        let packed = crate::stages::render::pack_suns(suns);
+        match self {
+            Engine::Gpu(gpu) => gpu.render_kernel()?.run_batch(gpu, setups, parts, &packed),
+            Engine::Cpu => Ok(crate::cpu::render::render_batch(setups, parts, &packed)),
+        }
+    }
+
     /// Stage `nlsq`: the fit of every frame (`setups[i]` with row `i` of `frames`).
     pub fn nlsq(&self, params: &NlsqParams, setups: &[NlsqFrame], frames: &[f32]) -> Result<Vec<NlsqOut>, GpuError> {
         match self {

@@ -9,27 +9,31 @@ use super::kernel::{self, Binding, Kernel, Pass, Usage};
 use super::{Gpu, GpuError};
 use crate::stages::detector::{DetectorParams, DETECTOR_WGSL};
 use crate::stages::render::{
-    optics_loop_edges, DiscSample, Frames, OpticsParams, RenderSetup, MAX_CHUNK_FRAMES, RENDER_WGSL,
-    SOFTWARE_LOOP_BUDGET,
+    optics_loop_edges, DiscSample, Frames, OpticsParams, RenderBatch, RenderSetup, MAX_BLOCKS, MAX_CHUNK_FRAMES,
+    RENDER_WGSL, SOFTWARE_LOOP_BUDGET,
 };
 use std::sync::Mutex;
 
-/// The optics stage's bindings: params, disc table, suns, electrons.
+/// The optics stage's bindings: param blocks, disc table, suns, electrons.
 pub const OPTICS_BINDINGS: [Binding; 4] = [Binding::Uniform, Binding::Read, Binding::Read, Binding::ReadWrite];
-/// The detector stage's bindings: params, gain, electrons, counts, ideal.
+/// The detector stage's bindings: param blocks, gain, electrons, counts, ideal.
 pub const DETECTOR_BINDINGS: [Binding; 5] =
     [Binding::Uniform, Binding::Read, Binding::Read, Binding::ReadWrite, Binding::ReadWrite];
 
 /// Refuse what a software adapter would get silently wrong (see [`SOFTWARE_LOOP_BUDGET`]).
 fn check_budget(gpu: &Gpu, r: &RenderSetup) -> Result<(), GpuError> {
-    let edges = optics_loop_edges(r.pixels(), r.disc.len(), r.ghost());
+    check_budget_of(gpu, r.pixels(), r.disc.len(), r.ghost())
+}
+
+fn check_budget_of(gpu: &Gpu, pixels: u32, n_disc: usize, ghost: bool) -> Result<(), GpuError> {
+    let edges = optics_loop_edges(pixels, n_disc, ghost);
     if gpu.is_software() && edges > SOFTWARE_LOOP_BUDGET {
         return Err(GpuError::Unsupported(format!(
             "{} disc samples on {} pixels need up to {edges} loop iterations an invocation, beyond the \
              {SOFTWARE_LOOP_BUDGET} that {} runs before ending loops early; use a lower sample_scale or \
              the CPU backend",
-            r.disc.len(),
-            r.pixels(),
+            n_disc,
+            pixels,
             gpu.describe()
         )));
     }
@@ -113,6 +117,47 @@ impl RenderKernel {
         Ok(out)
     }
 
+    /// Render `parts` of several `setups` in as few dispatches as the buffers allow, each frame
+    /// with its own sensor block: the batched form of [`RenderKernel::run`] (a sweep's points in
+    /// one dispatch). `suns` holds every part's sun vectors in part order; a part longer than a
+    /// chunk is rendered alone.
+    pub fn run_batch(
+        &self,
+        gpu: &Gpu,
+        setups: &[RenderSetup],
+        parts: &[crate::stages::render::BatchPart],
+        suns: &[[f32; 4]],
+    ) -> Result<Frames, GpuError> {
+        let Some(first) = setups.first() else { return Ok(Frames { counts: Vec::new(), ideal: Vec::new() }) };
+        let chunk = Self::chunk_len(gpu, first.pixels());
+        let mut out = Frames { counts: Vec::new(), ideal: Vec::new() };
+        let (mut at, mut i) = (0usize, 0usize);
+        while i < parts.len() {
+            if parts[i].frames > chunk {
+                let p = parts[i];
+                let f = self.run(gpu, &setups[p.setup], p.first_id, &suns[at..at + p.frames])?;
+                out.counts.extend(f.counts);
+                out.ideal.extend(f.ideal);
+                (at, i) = (at + p.frames, i + 1);
+                continue;
+            }
+            let mut j = i;
+            let mut n = 0usize;
+            while j < parts.len() && j - i < MAX_BLOCKS && n + parts[j].frames <= chunk {
+                n += parts[j].frames;
+                j += 1;
+            }
+            let batch = RenderBatch::new(setups, &parts[i..j]).map_err(GpuError::Unsupported)?;
+            let tagged = RenderBatch::tag(&parts[i..j], &suns[at..at + n]);
+            let mut job = RenderJob::for_batch(gpu, self, &batch, first)?;
+            job.upload_batch(gpu, &batch, &tagged)?;
+            job.dispatch(gpu, true)?;
+            job.read_into(gpu, &mut out)?;
+            (at, i) = (at + n, j);
+        }
+        Ok(out)
+    }
+
     /// Drop the buffers kept from the last run.
     pub fn release_buffers(&self) {
         *self.spare.lock().unwrap_or_else(|p| p.into_inner()) = None;
@@ -140,23 +185,57 @@ pub struct RenderJob {
     max_groups: u32,
     pixels: u32,
     disc_capacity: usize,
+    gain_capacity: usize,
+    blocks: usize,
     capacity: usize,
     len: usize,
+}
+
+/// Buffer sizes of a [`RenderJob`]: frames, parameter blocks, disc samples, gain entries.
+struct Sizes {
+    pixels: u32,
+    frames: usize,
+    blocks: usize,
+    disc: usize,
+    gain: usize,
 }
 
 impl RenderJob {
     /// Allocate buffers for up to `capacity` frames of `r` (at most [`RenderKernel::chunk_len`]).
     pub fn new(gpu: &Gpu, rk: &RenderKernel, r: &RenderSetup, capacity: usize) -> Result<RenderJob, GpuError> {
-        let pixels = r.pixels();
-        let capacity = capacity.clamp(1, RenderKernel::chunk_len(gpu, pixels));
-        let disc_capacity = r.disc.len().max(1);
+        let sizes = Sizes { pixels: r.pixels(), frames: capacity, blocks: 1, disc: r.disc.len(), gain: r.gain.len() };
+        Self::with_sizes(gpu, rk, sizes, r)
+    }
+
+    /// Allocate buffers for exactly `batch` (its frames at most [`RenderKernel::chunk_len`]).
+    pub fn for_batch(
+        gpu: &Gpu,
+        rk: &RenderKernel,
+        batch: &RenderBatch,
+        first: &RenderSetup,
+    ) -> Result<RenderJob, GpuError> {
+        let sizes = Sizes {
+            pixels: batch.pixels(),
+            frames: batch.frames(),
+            blocks: batch.optics.len(),
+            disc: batch.disc.len(),
+            gain: batch.gain.len(),
+        };
+        Self::with_sizes(gpu, rk, sizes, first)
+    }
+
+    fn with_sizes(gpu: &Gpu, rk: &RenderKernel, z: Sizes, r: &RenderSetup) -> Result<RenderJob, GpuError> {
+        let pixels = z.pixels;
+        let capacity = z.frames.clamp(1, RenderKernel::chunk_len(gpu, pixels));
+        let (blocks, disc_capacity, gain_capacity) = (z.blocks.clamp(1, MAX_BLOCKS), z.disc.max(1), z.gain.max(1));
         gpu.scoped("render buffers", || {
             let frame_bytes = capacity * pixels as usize * 4;
             let b = |label, bytes, usage| kernel::buffer(gpu, label, bytes, usage);
-            let optics_buf = b("optics params", size_of::<OpticsParams>(), Usage::Uniform);
-            let detector_buf = b("detector params", size_of::<DetectorParams>(), Usage::Uniform);
+            // The uniform arrays are bound whole: MAX_BLOCKS blocks whatever the batch holds.
+            let optics_buf = b("optics params", MAX_BLOCKS * size_of::<OpticsParams>(), Usage::Uniform);
+            let detector_buf = b("detector params", MAX_BLOCKS * size_of::<DetectorParams>(), Usage::Uniform);
             let disc_buf = b("disc table", disc_capacity * size_of::<DiscSample>(), Usage::Input);
-            let gain_buf = b("gain pattern", pixels.max(1) as usize * 4, Usage::Input);
+            let gain_buf = b("gain pattern", gain_capacity * 4, Usage::Input);
             let suns_buf = b("render suns", capacity * size_of::<[f32; 4]>(), Usage::Input);
             let electrons_buf = b("electrons", frame_bytes, Usage::Scratch);
             let counts_buf = b("counts", frame_bytes, Usage::Output);
@@ -183,15 +262,44 @@ impl RenderJob {
                 max_groups: gpu.device.limits().max_compute_workgroups_per_dimension,
                 pixels,
                 disc_capacity,
+                gain_capacity,
+                blocks,
                 capacity,
                 len: 0,
             }
         })
     }
 
+    /// Upload a whole batch (blocks, tables, tagged sun vectors) for one dispatch.
+    pub fn upload_batch(&mut self, gpu: &Gpu, batch: &RenderBatch, tagged: &[[f32; 4]]) -> Result<(), GpuError> {
+        let fits = batch.pixels() == self.pixels
+            && batch.optics.len() <= self.blocks
+            && batch.disc.len() <= self.disc_capacity
+            && batch.gain.len() <= self.gain_capacity
+            && tagged.len() <= self.capacity
+            && tagged.len() == batch.frames();
+        if !fits {
+            return Err(GpuError::Unsupported("render batch larger than its buffers".into()));
+        }
+        let ghost = batch.optics.iter().any(|o| o.ghost_gain > 0.0);
+        let n_disc = batch.optics.iter().map(|o| o.n_disc as usize).max().unwrap_or(0);
+        check_budget_of(gpu, self.pixels, n_disc, ghost)?;
+        self.len = tagged.len();
+        gpu.scoped("render batch upload", || {
+            kernel::write(gpu, &self.optics_buf, &batch.optics);
+            kernel::write(gpu, &self.detector_buf, &batch.detector);
+            kernel::write(gpu, &self.disc_buf, &batch.disc);
+            kernel::write(gpu, &self.gain_buf, &batch.gain);
+            kernel::write(gpu, &self.suns_buf, tagged);
+        })
+    }
+
     /// Whether these buffers can render `frames` frames of `r` at a time.
     pub fn fits(&self, r: &RenderSetup, frames: usize) -> bool {
-        self.pixels == r.pixels() && self.disc_capacity >= r.disc.len() && self.capacity >= frames
+        self.pixels == r.pixels()
+            && self.disc_capacity >= r.disc.len()
+            && self.gain_capacity >= r.gain.len()
+            && self.capacity >= frames
     }
 
     /// Cap the workgroup grid's width at `width` (tests: exercises the 2-D grid on few frames).
@@ -227,17 +335,19 @@ impl RenderJob {
 
     /// Copy up to [`RenderJob::capacity`] sun vectors for frames `first_id ..` to the device.
     pub fn upload(&mut self, gpu: &Gpu, first_id: u32, suns: &[[f32; 4]]) -> Result<(), GpuError> {
-        let suns = &suns[..suns.len().min(self.capacity)];
+        let suns: Vec<[f32; 4]> =
+            suns[..suns.len().min(self.capacity)].iter().map(|s| [s[0], s[1], s[2], 0.0]).collect();
         self.len = suns.len();
         let mut o = self.setup_optics;
         let mut d = self.setup_detector;
         o.n_frames = self.len as u32;
         d.n_frames = self.len as u32;
         d.first_id = first_id;
+        (o.disc_offset, d.gain_offset, d.first_frame, d.n_blocks) = (0, 0, 0, 1);
         gpu.scoped("render upload", || {
             kernel::write(gpu, &self.optics_buf, &[o]);
             kernel::write(gpu, &self.detector_buf, &[d]);
-            kernel::write(gpu, &self.suns_buf, suns);
+            kernel::write(gpu, &self.suns_buf, &suns);
         })
     }
 
@@ -278,9 +388,11 @@ mod tests {
 
     #[test]
     fn layouts_match_the_shaders() {
-        // 28 scalars of 4 bytes; the WGSL structs have the same members in the same order.
+        // 28 and 16 scalars of 4 bytes; the WGSL structs have the same members in the same order.
         assert_eq!(size_of::<OpticsParams>(), 112);
-        assert_eq!(size_of::<crate::stages::detector::DetectorParams>(), 48);
+        assert_eq!(size_of::<crate::stages::detector::DetectorParams>(), 64);
+        // Uniform arrays need a 16-byte stride.
+        assert_eq!(size_of::<OpticsParams>() % 16, 0);
         assert_eq!(size_of::<DiscSample>(), 16);
     }
 

@@ -64,7 +64,7 @@ impl OpticsParams {
             chip_pixels: sensor.chip_pixels(),
             n_disc,
             n_frames,
-            _pad: 0,
+            disc_offset: 0,
         }
     }
 }
@@ -94,7 +94,10 @@ impl DetectorParams {
             pixels: sensor.pixels,
             n_frames,
             flags,
-            _pad: 0,
+            gain_offset: 0,
+            first_frame: 0,
+            n_blocks: 1,
+            _pad: [0; 2],
         }
     }
 }

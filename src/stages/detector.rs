@@ -1,8 +1,10 @@
 //! Contract of `shaders/detector.wgsl` (noise, gain pattern and ADC), shared by its CPU twin
 //! [`crate::cpu::detector`] and its host [`crate::gpu::render`].
 //!
-//! Bindings: 0 = [`DetectorParams`] (uniform), 1 = gain pattern `f32`, 2 = electrons `f32` (read),
-//! 3 = counts `u32`, 4 = ideal `f32` (read_write).
+//! Bindings: 0 = [`DetectorParams`] blocks (uniform array of
+//! [`crate::stages::render::MAX_BLOCKS`], one per sensor of the batch in frame order), 1 = gain
+//! patterns `f32` end to end, 2 = electrons `f32` (read), 3 = counts `u32`, 4 = ideal `f32`
+//! (read_write). A frame's block is the last whose `first_frame` is at or before it.
 
 use bytemuck::{Pod, Zeroable};
 
@@ -29,7 +31,15 @@ pub struct DetectorParams {
     pub n_frames: u32,
     /// Bit 0: shot noise, bit 1: read noise (both off: no random draws at all).
     pub flags: u32,
-    pub _pad: u32,
+    /// First entry of this block's gain pattern in the gain table.
+    pub gain_offset: u32,
+    /// Index in the batch of this block's first frame: frame `f` has id
+    /// `first_id + f - first_frame`.
+    pub first_frame: u32,
+    /// Blocks in the batch (read from block 0).
+    pub n_blocks: u32,
+    /// To the 16-byte stride of a uniform array.
+    pub _pad: [u32; 2],
 }
 
 /// Shot-noise flag of [`DetectorParams::flags`].

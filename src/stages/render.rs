@@ -1,9 +1,12 @@
 //! Contract of `shaders/render.wgsl` (the optics stage: expected electrons per pixel), shared by
 //! its CPU twin [`crate::cpu::render`] and its host [`crate::gpu::render`].
 //!
-//! Bindings: 0 = [`OpticsParams`] (uniform), 1 = disc table [`DiscSample`] (storage, read),
-//! 2 = sun vectors `[f32; 4]` (read), 3 = electrons `f32` (read_write). One workgroup per frame
-//! on a 2-D grid.
+//! Bindings: 0 = [`OpticsParams`] blocks (uniform array of [`MAX_BLOCKS`]: one per sensor of the
+//! batch; downlevel devices allow only 4 storage buffers a stage), 1 = disc
+//! table [`DiscSample`] (read, every block's samples end to end), 2 = sun vectors `[f32; 4]`
+//! (read; `w` holds the bits of the frame's block index), 3 = electrons `f32` (read_write). One
+//! workgroup per frame on a 2-D grid. A single-sensor batch is block 0 with `w = 0.0` (its bits
+//! are 0), which is what [`pack_suns`] writes.
 
 use super::detector::DetectorParams;
 use bytemuck::{Pod, Zeroable};
@@ -70,8 +73,10 @@ pub struct OpticsParams {
     pub pixels: u32,
     pub chip_pixels: u32,
     pub n_disc: u32,
+    /// Frames of the whole batch (read from block 0).
     pub n_frames: u32,
-    pub _pad: u32,
+    /// First entry of this block's samples in the disc table.
+    pub disc_offset: u32,
 }
 
 /// One stratified sample of the source: angular offsets along the tangent basis, weight, and the
@@ -126,5 +131,78 @@ impl RenderSetup {
         d.n_frames = n as u32;
         d.first_id = first_id;
         (o, d)
+    }
+}
+
+/// Most sensor blocks one dispatch holds (`MAX_BLOCKS` in shaders/render.wgsl and
+/// shaders/detector.wgsl): 7 KiB and 4 KiB of uniform arrays, within downlevel's 16 KiB.
+pub const MAX_BLOCKS: usize = 64;
+
+/// `frames` consecutive frames of a batch rendered with setup `setup`, their noise ids from
+/// `first_id` (a sweep point's frames).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct BatchPart {
+    pub setup: usize,
+    pub first_id: u32,
+    pub frames: usize,
+}
+
+/// What one dispatch of several sensors reads: a block pair per part, every setup's disc table
+/// and gain pattern end to end (offsets in the blocks). All setups share one pixel count.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RenderBatch {
+    pub optics: Vec<OpticsParams>,
+    pub detector: Vec<DetectorParams>,
+    pub disc: Vec<DiscSample>,
+    pub gain: Vec<f32>,
+}
+
+impl RenderBatch {
+    /// The blocks of `parts` over `setups`; `Err` when the setups' pixel counts differ, a part
+    /// names no setup, or there is no part.
+    pub fn new(setups: &[RenderSetup], parts: &[BatchPart]) -> Result<RenderBatch, String> {
+        let Some(px) = setups.first().map(|s| s.pixels()) else { return Err("a batch needs a setup".into()) };
+        if parts.is_empty() || parts.len() > MAX_BLOCKS {
+            return Err(format!("a batch holds 1..={MAX_BLOCKS} parts, not {}", parts.len()));
+        }
+        if setups.iter().any(|s| s.pixels() != px || s.gain.len() != px as usize) {
+            return Err("the sensors of one batch must share their pixel count".into());
+        }
+        let (mut disc, mut gain, mut offsets) = (Vec::new(), Vec::new(), Vec::new());
+        for s in setups {
+            offsets.push((disc.len() as u32, gain.len() as u32));
+            disc.extend_from_slice(&s.disc);
+            gain.extend_from_slice(&s.gain);
+        }
+        let total: usize = parts.iter().map(|p| p.frames).sum();
+        let (mut optics, mut detector, mut first_frame) = (Vec::new(), Vec::new(), 0usize);
+        for part in parts {
+            let s = setups.get(part.setup).ok_or_else(|| format!("batch part names setup {}", part.setup))?;
+            let (mut o, mut d) = s.params(part.first_id, total);
+            o.disc_offset = offsets[part.setup].0;
+            d.gain_offset = offsets[part.setup].1;
+            d.first_frame = first_frame as u32;
+            d.n_blocks = parts.len() as u32;
+            optics.push(o);
+            detector.push(d);
+            first_frame += part.frames;
+        }
+        Ok(RenderBatch { optics, detector, disc, gain })
+    }
+
+    /// Frames of the batch.
+    pub fn frames(&self) -> usize {
+        self.optics[0].n_frames as usize
+    }
+
+    /// Pixels per frame.
+    pub fn pixels(&self) -> u32 {
+        self.optics[0].pixels
+    }
+
+    /// The parts' sun vectors (concatenated in part order) with each frame's block index in `w`.
+    pub fn tag(parts: &[BatchPart], suns: &[[f32; 4]]) -> Vec<[f32; 4]> {
+        let blocks = parts.iter().enumerate().flat_map(|(b, p)| std::iter::repeat_n(b as u32, p.frames));
+        suns.iter().zip(blocks).map(|(s, b)| [s[0], s[1], s[2], f32::from_bits(b)]).collect()
     }
 }

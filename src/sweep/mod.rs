@@ -122,8 +122,7 @@ pub fn run_sweep(spec: &Spec, opts: &Options, engine: &Engine, progress: &dyn Pr
         mine.iter().copied().filter(|i| done.get(i).is_none_or(|r| r.status == run::PointStatus::Failed)).collect();
     store::write_atomic(&opts.out.join("manifest.json"), &to_json(&m)?)?;
     progress.start(pending.len() as u64, "sweep points");
-    let one = |&i: &usize| -> Result<(), SweepError> {
-        let e = run::evaluate(spec, i, &values[i], engine);
+    let commit = |i: usize, e: run::Evaluated| -> Result<(), SweepError> {
         let rec = Record {
             point: i,
             spec_hash: hash.clone(),
@@ -132,15 +131,26 @@ pub fn run_sweep(spec: &Spec, opts: &Options, engine: &Engine, progress: &dyn Pr
             cells: e.cells,
             message: e.message,
         };
-        dir.commit(&rec)?;
-        progress.advance(1);
-        Ok(())
+        dir.commit(&rec)
     };
-    // The GPU runs one point's batch at a time; on the CPU points run side by side as well.
-    if engine.gpu().is_some() {
-        pending.iter().try_for_each(one)?;
+    let structural = spec.vary.iter().any(|v| keys::is_structural(&v.key));
+    if engine.gpu().is_some() && !structural {
+        // On a GPU many points' frames go into one dispatch, each frame with its own sensor block.
+        let per_batch = (crate::stages::render::MAX_CHUNK_FRAMES / spec.frames_per_point().max(1)).max(1);
+        for batch in pending.chunks(per_batch) {
+            let points: Vec<(usize, &[f64])> = batch.iter().map(|&i| (i, values[i].as_slice())).collect();
+            for (i, e) in run::evaluate_batch(spec, &points, engine) {
+                commit(i, e)?;
+                progress.advance(1);
+            }
+        }
     } else {
-        pending.par_iter().try_for_each(one)?;
+        // On the CPU the points run side by side (each one parallel inside as well).
+        pending.par_iter().try_for_each(|&i| {
+            commit(i, run::evaluate(spec, i, &values[i], engine))?;
+            progress.advance(1);
+            Ok::<(), SweepError>(())
+        })?;
     }
     progress.finish();
     let recs = dir.records(&hash)?;

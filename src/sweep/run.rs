@@ -92,23 +92,102 @@ struct Set {
     frames: Vec<f32>,
 }
 
-/// Render the point's frames: the calibration (or only) set, then the held-out set, with
-/// global frame ids `index × frames_per_point ..`.
-fn render_sets(spec: &Spec, index: usize, drawn: &Sensor, engine: &Engine) -> Result<(Set, Set), SweepError> {
-    let opts = RenderOptions { noise: spec.run.noise, optics_only: false, sample_scale: 1 };
-    let renderer = Renderer::new(drawn, opts, spec.seed);
+/// The point's frames to render: the calibration (or only) set's truths, the held-out set's,
+/// and every frame's sun vector as the drawn sensor sees it (calibration set first).
+fn point_suns(spec: &Spec, drawn: &Sensor) -> (Vec<Truth>, Vec<Truth>, Vec<[f64; 3]>) {
     let r = spec.run.repeats;
     let truths = |suns: &[[f64; 3]]| -> Vec<Truth> {
         suns.iter().flat_map(|&s| std::iter::repeat_n(Truth::Sun(s), r)).collect()
     };
     let (cal, hold) = (truths(&spec.suns), truths(&spec.holdout));
-    let seen: Vec<[f64; 3]> = cal.iter().chain(&hold).map(|t| t.sensor_sun(drawn)).collect();
-    let first = (index * spec.frames_per_point()) as u32;
-    let out = renderer.render(engine, first, &seen)?;
+    let seen = cal.iter().chain(&hold).map(|t| t.sensor_sun(drawn)).collect();
+    (cal, hold, seen)
+}
+
+/// The renderer of a point's sensor.
+pub fn renderer(spec: &Spec, drawn: &Sensor) -> Renderer {
+    Renderer::new(drawn, RenderOptions { noise: spec.run.noise, optics_only: false, sample_scale: 1 }, spec.seed)
+}
+
+/// The first global frame id of point `index` (the spec caps the total below 2^32).
+pub fn first_id(spec: &Spec, index: usize) -> u32 {
+    (index * spec.frames_per_point()) as u32
+}
+
+/// Split a point's rendered frames into its two sets.
+fn split_sets(spec: &Spec, drawn: &Sensor, out: crate::render::run::Frames) -> (Set, Set) {
+    let (cal, hold, _) = point_suns(spec, drawn);
     let frames: Vec<f32> = if spec.run.noise { out.counts.iter().map(|&c| c as f32).collect() } else { out.ideal };
-    let split = cal.len() * drawn.pixels as usize;
-    let (a, b) = frames.split_at(split);
-    Ok((Set { truths: cal, frames: a.to_vec() }, Set { truths: hold, frames: b.to_vec() }))
+    let (a, b) = frames.split_at(cal.len() * drawn.pixels as usize);
+    (Set { truths: cal, frames: a.to_vec() }, Set { truths: hold, frames: b.to_vec() })
+}
+
+/// Render one point's frames on `engine` (global frame ids `index × frames_per_point ..`).
+fn render_sets(spec: &Spec, index: usize, drawn: &Sensor, engine: &Engine) -> Result<(Set, Set), SweepError> {
+    let (_, _, seen) = point_suns(spec, drawn);
+    let out = renderer(spec, drawn).render(engine, first_id(spec, index), &seen)?;
+    Ok(split_sets(spec, drawn, out))
+}
+
+/// Evaluate several points with their frames rendered in one batched dispatch (each frame with
+/// its own sensor block): what the GPU path does with a sweep; the rows equal [`evaluate`]'s.
+pub fn evaluate_batch(spec: &Spec, points: &[(usize, &[f64])], engine: &Engine) -> Vec<(usize, Evaluated)> {
+    let mut out = Vec::with_capacity(points.len());
+    let mut live: Vec<(usize, Sensor)> = Vec::new();
+    for &(i, values) in points {
+        match point_sensor(spec, values) {
+            Ok(s) => live.push((i, s)),
+            Err((key, why)) => out.push((
+                i,
+                Evaluated {
+                    status: PointStatus::NonPhysical,
+                    cells: vec![String::new(); metric_columns(spec).len()],
+                    message: format!("{key}: {why}"),
+                },
+            )),
+        }
+    }
+    let setups: Vec<_> = live.iter().map(|(_, s)| renderer(spec, s).setup()).collect();
+    let parts: Vec<crate::stages::render::BatchPart> = live
+        .iter()
+        .enumerate()
+        .map(|(j, &(i, _))| crate::stages::render::BatchPart {
+            setup: j,
+            first_id: first_id(spec, i),
+            frames: spec.frames_per_point(),
+        })
+        .collect();
+    let suns: Vec<[f64; 3]> = live.iter().flat_map(|(_, s)| point_suns(spec, s).2).collect();
+    let fail = |e: String| Evaluated {
+        status: PointStatus::Failed,
+        cells: vec![String::new(); metric_columns(spec).len()],
+        message: e,
+    };
+    if live.is_empty() {
+        return out;
+    }
+    let frames = match engine.render_batch(&setups, &parts, &suns) {
+        Ok(f) => f,
+        Err(e) => {
+            out.extend(live.iter().map(|(i, _)| (*i, fail(e.to_string()))));
+            return out;
+        }
+    };
+    let per = spec.frames_per_point() * spec.sensor.pixels as usize;
+    for (j, (i, drawn)) in live.iter().enumerate() {
+        let part = crate::render::run::Frames {
+            counts: frames.counts[j * per..(j + 1) * per].to_vec(),
+            ideal: frames.ideal[j * per..(j + 1) * per].to_vec(),
+        };
+        let (cal, hold) = split_sets(spec, drawn, part);
+        let e = match finish_point(spec, drawn, cal, hold, engine) {
+            Ok(cells) => Evaluated { status: PointStatus::Ok, cells, message: String::new() },
+            Err(e) => fail(e.to_string()),
+        };
+        out.push((*i, e));
+    }
+    out.sort_by_key(|(i, _)| *i);
+    out
 }
 
 fn options(spec: &Spec, sensor: &Sensor, alg: Algorithm) -> EstimateOptions {
@@ -163,6 +242,11 @@ fn rms(errs: &[Option<f64>]) -> Option<(f64, f64)> {
 
 fn run_point(spec: &Spec, index: usize, drawn: &Sensor, engine: &Engine) -> Result<Vec<String>, SweepError> {
     let (cal, hold) = render_sets(spec, index, drawn, engine)?;
+    finish_point(spec, drawn, cal, hold, engine)
+}
+
+/// Estimate (and calibrate) a point whose frames are rendered.
+fn finish_point(spec: &Spec, drawn: &Sensor, cal: Set, hold: Set, engine: &Engine) -> Result<Vec<String>, SweepError> {
     let mut cells = Vec::new();
     if !spec.run.calibrate {
         let sensor = if spec.run.estimate_with == "nominal" { &spec.sensor } else { drawn };
