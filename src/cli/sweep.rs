@@ -67,7 +67,7 @@ pub fn run(args: &SweepArgs, force: bool) -> Result<()> {
         None => Shard::ALL,
     };
     let spec = load_spec(spec_path)?;
-    let total = crate::sweep::design::point_count(&spec);
+    let total = spec.point_count();
     eprintln!(
         "suncal: sweep {}: {} design, {total} points, {} frames a point, shard {shard}",
         spec_path.display(),

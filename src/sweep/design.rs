@@ -10,23 +10,10 @@ use statrs::distribution::{ContinuousCDF, Normal};
 /// Philox stream of the design draws (frame noise uses stream 0 of the same seed).
 const DESIGN_STREAM: u32 = 0x5EED_D351;
 
-/// Number of sweep points the spec's design makes.
-pub fn point_count(spec: &Spec) -> usize {
-    let k = spec.vary.len();
-    match spec.design {
-        Design::Grid => {
-            spec.vary.iter().map(|v| v.values.len()).try_fold(1usize, |a, n| a.checked_mul(n)).unwrap_or(usize::MAX)
-        }
-        Design::Oat => 1 + spec.vary.iter().map(|v| v.values.len()).sum::<usize>(),
-        Design::Random | Design::Lhs => spec.draws.unwrap_or(0),
-        Design::Sobol => spec.draws.unwrap_or(0).saturating_mul(k + 2),
-    }
-}
-
 /// The varied keys' values at every point, `[point][entry]`.
 pub fn generate(spec: &Spec) -> Vec<Vec<f64>> {
     let k = spec.vary.len();
-    let n = point_count(spec);
+    let n = spec.point_count();
     let base: Vec<f64> = spec.vary.iter().map(|v| v.base).collect();
     match spec.design {
         Design::Grid => (0..n)

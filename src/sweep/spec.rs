@@ -213,6 +213,19 @@ impl Spec {
         self.run.algorithms.iter().filter_map(|a| algorithm(a)).collect()
     }
 
+    /// Number of sweep points the design makes.
+    pub fn point_count(&self) -> usize {
+        let k = self.vary.len();
+        match self.design {
+            Design::Grid => {
+                self.vary.iter().map(|v| v.values.len()).try_fold(1usize, |a, n| a.checked_mul(n)).unwrap_or(usize::MAX)
+            }
+            Design::Oat => 1 + self.vary.iter().map(|v| v.values.len()).sum::<usize>(),
+            Design::Random | Design::Lhs => self.draws.unwrap_or(0),
+            Design::Sobol => self.draws.unwrap_or(0).saturating_mul(k + 2),
+        }
+    }
+
     /// Frames each point renders: (calibration-or-only set + held-out set) × repeats.
     pub fn frames_per_point(&self) -> usize {
         (self.suns.len() + self.holdout.len()) * self.run.repeats
@@ -325,7 +338,7 @@ pub fn resolve(raw: &SpecFile, dir: &Path) -> Result<Spec, String> {
         holdout_points,
         suns_hash: format!("{h:016x}"),
     };
-    let n = super::design::point_count(&spec);
+    let n = spec.point_count();
     if n > MAX_POINTS {
         return Err(format!("the design makes {n} points; a sweep holds at most {MAX_POINTS}"));
     }
