@@ -41,6 +41,10 @@ pub struct Cli {
     /// Replace outputs that already exist (without it, an existing output is an error).
     #[arg(long, global = true)]
     pub force: bool,
+    /// Remove the temporaries that killed runs left beside an output (`.NAME.tmp-PID`,
+    /// `.NAME.old-PID` whose process is gone); without it they are only reported.
+    #[arg(long = "remove-stale", global = true)]
+    pub remove_stale: bool,
     #[command(subcommand)]
     pub command: Command,
 }
@@ -76,6 +80,7 @@ pub enum Command {
 /// Run one parsed command line.
 pub fn run(cli: Cli) -> Result<()> {
     let force = cli.force;
+    REMOVE_STALE.store(cli.remove_stale, std::sync::atomic::Ordering::SeqCst);
     match cli.command {
         Command::Forward(a) => forward::run(&a, force),
         Command::Inverse(a) => inverse::run(&a, force),
@@ -128,13 +133,35 @@ pub fn quiet_mesa() {
     });
 }
 
-/// Refuse to replace existing outputs unless `--force`, and refuse two outputs on one path.
+/// The global `--remove-stale`, set once by [`run`].
+static REMOVE_STALE: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Report (or with `--remove-stale` remove) what killed runs left beside `p`.
+fn stale_beside(p: &Path) -> Result<()> {
+    for s in crate::dataset::stale_temporaries(p) {
+        if REMOVE_STALE.load(std::sync::atomic::Ordering::SeqCst) {
+            let r = if s.is_dir() { std::fs::remove_dir_all(&s) } else { std::fs::remove_file(&s) };
+            r.map_err(|e| anyhow::anyhow!("{}: cannot remove: {e}", s.display()))?;
+            eprintln!("suncal: removed {}, left by an interrupted run", s.display());
+        } else {
+            eprintln!(
+                "suncal: {} is left by an interrupted run (its process is gone); --remove-stale removes it",
+                s.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Refuse to replace existing outputs unless `--force`, and refuse two outputs on one path;
+/// report the temporaries killed runs left beside each (see `--remove-stale`).
 /// `-` (stdout) is never an existing output.
 pub fn check_outputs(outputs: &[(&str, &Path)], force: bool) -> Result<()> {
     for (k, (name, p)) in outputs.iter().enumerate() {
         if p.as_os_str() == "-" {
             continue;
         }
+        stale_beside(p)?;
         for (other, q) in &outputs[k + 1..] {
             if same_path(p, q) {
                 bail!("{name} and {other} are the same path ({}): each output needs its own", p.display());

@@ -18,8 +18,8 @@ use std::path::PathBuf;
 use std::time::Instant;
 
 /// Most frames one `render` writes: 50 million (12.8 GB of frames.npy at 256 pixels, 25.6 GB of
-/// frames_ideal.npy); the frame list it keeps is 32 bytes a frame. Far below the 2^32 frame ids
-/// of the noise generator.
+/// frames_ideal.npy), made and written a chunk at a time. Far below the 2^32 frame ids of the
+/// noise generator.
 pub const MAX_FRAMES: usize = 50_000_000;
 
 /// Arguments of `suncal render`.
@@ -179,20 +179,14 @@ pub fn render(args: &RenderArgs, force: bool, engine: Option<&Engine>) -> Result
             &resolved
         }
     };
-    let frames: Vec<FrameSpec> = (0..n)
-        .map(|i| FrameSpec { id: args.first_id + i as u32, s0: points[i / args.repeats].truth().sensor_sun(&sensor) })
-        .collect();
+    let frame =
+        |i: usize| FrameSpec { id: args.first_id + i as u32, s0: points[i / args.repeats].truth().sensor_sun(&sensor) };
 
+    // Stale temporaries beside --out were reported (or removed) by check_outputs.
     let dir = DatasetDir::create(&args.out, force)?;
-    for p in &dir.stale {
-        eprintln!(
-            "suncal: {} is left from an interrupted run (its process is gone); remove it with `rm -r`",
-            p.display()
-        );
-    }
     let mut png_rows = args.png.then(Vec::new);
     let progress = Reporter::new();
-    let saturated = render_dataset(&renderer, engine, &frames, &dir, !opts.noise, png_rows.as_mut(), &progress)?;
+    let saturated = render_dataset(&renderer, engine, n, &frame, &dir, !opts.noise, png_rows.as_mut(), &progress)?;
     write_truth(&dir, &sensor, &points, args.repeats)?;
     if let Some(rows) = png_rows {
         let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(sensor.pixels, n as u32, rows)

@@ -220,9 +220,12 @@ fn dataset_sensor(
 /// - an existing target is replaced only with `force`, and only if it is a suncal dataset (a
 ///   directory with `manifest.json`), never `/`, `.`, `..` or an ancestor of the working
 ///   directory, never through a symbolic link;
-/// - the replacement is crash-safe: the old dataset is renamed aside, the new one renamed in, and
-///   only then is the old one deleted, so a kill at any moment leaves a complete dataset under
-///   the final name (or, between the two renames, the old one under `.NAME.old-PID`);
+/// - the replacement is crash-safe: on Linux the new and the old directory swap names in one
+///   atomic step (`renameat2(RENAME_EXCHANGE)`), then the old one is deleted, so a kill at any
+///   moment leaves a complete dataset under the final name (the old one, until the swap, is
+///   complete too; after it, a stale `.NAME.tmp-PID`); elsewhere the old dataset is renamed
+///   aside, the new one renamed in, then the old one deleted (between the two renames the old
+///   one is complete under `.NAME.old-PID`);
 /// - a second writer to the same target is refused while the first runs (`.NAME.lock`, created
 ///   exclusively, holding the writer's pid; a lock whose process is gone is taken over).
 pub struct DatasetDir {
@@ -248,6 +251,17 @@ pub fn pid_alive(pid: u32) -> bool {
         return true;
     }
     Path::new("/proc").join(pid.to_string()).exists()
+}
+
+/// Temporaries of killed runs beside `target` (`.NAME.tmp-PID` files or directories and
+/// `.NAME.old-PID` datasets whose process is gone): what a `kill -9` leaves behind.
+pub fn stale_temporaries(target: &Path) -> Vec<PathBuf> {
+    let parent = match target.parent() {
+        Some(p) if !p.as_os_str().is_empty() => p.to_path_buf(),
+        _ => PathBuf::from("."),
+    };
+    let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
+    DatasetDir::stale_temporaries(&parent, &name)
 }
 
 /// The pid in a `.NAME.tmp-PID` / `.NAME.old-PID` name.
@@ -339,7 +353,7 @@ impl DatasetDir {
     }
 
     /// `.NAME.tmp-PID` / `.NAME.old-PID` beside the target whose process is gone.
-    fn stale_temporaries(parent: &Path, name: &str) -> Vec<PathBuf> {
+    pub fn stale_temporaries(parent: &Path, name: &str) -> Vec<PathBuf> {
         let (tmp, old) = (format!(".{name}.tmp-"), format!(".{name}.old-"));
         let Ok(rd) = std::fs::read_dir(parent) else { return Vec::new() };
         rd.filter_map(|e| e.ok())
@@ -359,6 +373,15 @@ impl DatasetDir {
     /// Move the finished directory into place, crash-safe (see the type's rules).
     pub fn commit(mut self) -> Result<(), IoError> {
         let target = self.target.clone();
+        // Where the system can swap two names atomically, there is no moment without a dataset
+        // under the final name: the new one takes it, the old one takes the temporary's name
+        // and is deleted (a kill before that leaves it as a stale temporary).
+        if std::fs::symlink_metadata(&target).is_ok() && exchange(&self.tmp, &target) {
+            crate::io::temps::untrack(&self.tmp);
+            self.done = true;
+            let _ = std::fs::remove_dir_all(&self.tmp);
+            return Ok(());
+        }
         let aside = {
             let name = target.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
             target.with_file_name(format!(".{name}.old-{}", std::process::id()))
@@ -380,6 +403,36 @@ impl DatasetDir {
         }
         Ok(())
     }
+}
+
+/// Swap the names `a` and `b` in one step (Linux `renameat2(RENAME_EXCHANGE)`); false where the
+/// system or file system cannot, and the caller falls back to two renames.
+#[cfg(target_os = "linux")]
+fn exchange(a: &Path, b: &Path) -> bool {
+    use std::os::unix::ffi::OsStrExt;
+    let (Ok(ca), Ok(cb)) =
+        (std::ffi::CString::new(a.as_os_str().as_bytes()), std::ffi::CString::new(b.as_os_str().as_bytes()))
+    else {
+        return false;
+    };
+    // SAFETY: both paths are valid NUL-terminated strings that outlive the call; the syscall
+    // reads them and touches no memory of ours.
+    let r = unsafe {
+        libc::syscall(
+            libc::SYS_renameat2,
+            libc::AT_FDCWD,
+            ca.as_ptr(),
+            libc::AT_FDCWD,
+            cb.as_ptr(),
+            libc::RENAME_EXCHANGE,
+        )
+    };
+    r == 0
+}
+
+#[cfg(not(target_os = "linux"))]
+fn exchange(_: &Path, _: &Path) -> bool {
+    false
 }
 
 impl Drop for DatasetDir {

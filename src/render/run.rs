@@ -73,12 +73,15 @@ pub struct FrameSpec {
 /// Frames per chunk: bounds memory at about `CHUNK * pixels * 14` bytes whatever the dataset size.
 pub const CHUNK: usize = 8192;
 
-/// Render `frames` in chunks into `frames.npy` (unless `ideal_only`) and `frames_ideal.npy`
+/// Render `n` frames, frame `i` given by `frame(i)` (made a chunk at a time, so that no list of
+/// all frames is ever held), into `frames.npy` (unless `ideal_only`) and `frames_ideal.npy`
 /// inside `dir`, reporting progress; returns the frames' count of saturated pixels.
+#[allow(clippy::too_many_arguments)]
 pub fn render_dataset(
     renderer: &Renderer,
     engine: &Engine,
-    frames: &[FrameSpec],
+    n: usize,
+    frame: &dyn Fn(usize) -> FrameSpec,
     dir: &DatasetDir,
     ideal_only: bool,
     mut png_rows: Option<&mut Vec<u16>>,
@@ -87,12 +90,13 @@ pub fn render_dataset(
     let px = renderer.sensor.pixels as usize;
     let full = (1u32 << renderer.sensor.detector.adc_bits) - 1;
     let mut counts_w =
-        if ideal_only { None } else { Some(NpyWriter::create(&dir.file("frames.npy"), Dtype::U16, frames.len(), px)?) };
-    let mut ideal_w = NpyWriter::create(&dir.file("frames_ideal.npy"), Dtype::F32, frames.len(), px)?;
-    progress.start(frames.len() as u64, "rendering");
+        if ideal_only { None } else { Some(NpyWriter::create(&dir.file("frames.npy"), Dtype::U16, n, px)?) };
+    let mut ideal_w = NpyWriter::create(&dir.file("frames_ideal.npy"), Dtype::F32, n, px)?;
+    progress.start(n as u64, "rendering");
     let setup = renderer.setup();
     let mut saturated = 0u64;
-    for chunk in frames.chunks(CHUNK) {
+    for start in (0..n).step_by(CHUNK) {
+        let chunk: Vec<FrameSpec> = (start..(start + CHUNK).min(n)).map(frame).collect();
         // Frame ids run consecutively from the first (`render --first-id`), so a chunk's do too.
         let first = chunk[0].id;
         let suns: Vec<[f64; 3]> = chunk.iter().map(|f| f.s0).collect();
