@@ -8,7 +8,10 @@
 //! (GPU batch or CPU twins); per-frame sums are accumulated in f64 on the host.
 
 use super::params::{CalState, ParamSpec};
-use super::solve::{statistics, CalibrationResult};
+use super::solve::{
+    misfit_warning, statistics_from, CalibrationResult, Counter, Domain, ResidualSummary, IMAGE_CHI2_DOF_RANGE,
+    STATUS_OTHER,
+};
 use super::{error_stats, CalibrateError, Observation, Truth};
 use crate::engine::Engine;
 use crate::render::run::Renderer;
@@ -32,6 +35,7 @@ struct ImageProblem<'a> {
     obs: &'a [ImageObservation],
     weights: &'a [f64],
     engine: &'a Engine,
+    counter: &'a Counter,
 }
 
 /// Per-pixel weights `1/sigma` from the observed counts and the detector model.
@@ -93,6 +97,7 @@ impl Operator for ImageProblem<'_> {
     type Param = DVector<f64>;
     type Output = DVector<f64>;
     fn apply(&self, x: &Self::Param) -> Result<Self::Output, Error> {
+        self.counter.fev();
         Ok(self.residuals(x))
     }
 }
@@ -101,12 +106,22 @@ impl Jacobian for ImageProblem<'_> {
     type Param = DVector<f64>;
     type Jacobian = DMatrix<f64>;
     fn jacobian(&self, x: &Self::Param) -> Result<Self::Jacobian, Error> {
+        self.counter.jev(x.len());
         Ok(super::solve::fd_jacobian(&|v| self.residuals(v), x))
     }
 }
 
+/// Gauss–Newton's iteration cap in the image domain.
+pub const IMAGE_MAX_ITERS: u64 = 25;
+
 /// Fit `specs` to raw frames by Gauss–Newton on the noise-weighted pixel residuals.
-/// `vector_check` (peak positions with the same truths) reports the angular errors before/after.
+/// `vector_check` (peak positions with the same truths) reports the angular errors before/after
+/// (the calibration pass re-estimates the peaks with the fitted sensor for `after`).
+///
+/// `chi2 = |r|^2` of the weighted residuals, `dof = pixels - p - 2 frames` (each frame's gain and
+/// offset are fitted in closed form); `chi2_dof` outside [`IMAGE_CHI2_DOF_RANGE`] is a misfit
+/// warning. `std_errors` are `chi2_dof (J^T J)^+` (scaled by the residuals), `std_errors_noise`
+/// `(J^T J)^+` (the noise model alone).
 pub fn calibrate_image(
     start: &CalState,
     specs: &[ParamSpec],
@@ -119,29 +134,80 @@ pub fn calibrate_image(
         return Err(CalibrateError::Invalid("no frames to calibrate against".into()));
     }
     let weights = noise_weights(start, obs);
-    let problem = ImageProblem { base: start, specs, obs, weights: &weights, engine };
+    let counter = Counter::default();
+    let problem = ImageProblem { base: start, specs, obs, weights: &weights, engine, counter: &counter };
     let x0 = DVector::from_vec(start.to_scaled(specs));
     let solver: GaussNewton<f64> = GaussNewton::new().with_tolerance(1e-10).map_err(super::solve::solver_err)?;
-    let mut exec = Executor::new(problem, solver).configure(|s| s.param(x0).max_iters(25));
+    let mut exec = Executor::new(problem, solver).configure(|s| s.param(x0).max_iters(IMAGE_MAX_ITERS));
     if progress {
         exec = exec.add_observer(super::solve::Progress, argmin::core::observers::ObserverMode::Always);
     }
     let res = exec.run().map_err(|e| CalibrateError::Solver(format!("image-domain Gauss–Newton failed: {e}")))?;
     let st = res.state();
     let x = st.get_best_param().cloned().unwrap_or_default();
+    let (status, stop_reason) = super::solve::status_of(st.get_termination_status());
     let state = start.with_scaled(specs, x.as_slice());
-    let (std_errors, correlations, warnings) = statistics(specs, &|v| problem.residuals(v), &x);
-    Ok(CalibrationResult {
+    let r = problem.residuals(&x);
+    let j = super::solve::fd_jacobian(&|v| problem.residuals(v), &x);
+    counter.extra(1 + 2 * x.len() as u64);
+    let n = specs.len();
+    let dof = (r.len() as f64 - n as f64 - 2.0 * obs.len() as f64).max(1.0);
+    let chi2 = r.norm_squared();
+    let chi2_dof = chi2 / dof;
+    let stats = statistics_from(specs, &j, chi2_dof);
+    let noise_only = statistics_from(specs, &j, 1.0);
+    let mut warnings = stats.warnings;
+    let mut residuals = ResidualSummary::unassessed(vec!["pixel"], "sigma", &r, dof);
+    residuals.predicted_rms = Some(vec![(dof / r.len() as f64).sqrt()]);
+    residuals.noise_model = Some(
+        "the detector noise model (shot + read + quantisation) at each pixel's observed count: weighted residuals \
+         are N(0, 1) when the model fits"
+            .into(),
+    );
+    residuals.chi2 = Some(chi2);
+    residuals.chi2_dof = Some(chi2_dof);
+    residuals.chi2_dof_ok = Some(IMAGE_CHI2_DOF_RANGE);
+    residuals.misfit = !(chi2_dof >= IMAGE_CHI2_DOF_RANGE[0] && chi2_dof <= IMAGE_CHI2_DOF_RANGE[1]);
+    if residuals.misfit {
+        let seen = format!(
+            "chi2/dof of the noise-weighted pixel residuals is {chi2_dof:.3}, outside [{:.2}, {:.2}]",
+            IMAGE_CHI2_DOF_RANGE[0], IMAGE_CHI2_DOF_RANGE[1]
+        );
+        let causes = if chi2_dof > 1.0 {
+            "the renderer is not the instrument (peak shape, stray light, a parameter that is not fitted)"
+        } else {
+            "the noise model overstates the frames' noise (gain, read noise)"
+        };
+        warnings.push(misfit_warning(&seen, causes));
+    }
+    let mut result = CalibrationResult {
         before: error_stats(start, vector_check),
         after: error_stats(&state, vector_check),
         state,
         specs: specs.to_vec(),
         iterations: st.get_iter(),
-        cost: st.get_best_cost(),
-        std_errors,
-        correlations,
+        cost: 0.5 * chi2,
+        cost_definition: "0.5 * sum of squares of the noise-weighted pixel residuals (scipy least_squares' cost)",
+        std_errors: stats.std_errors,
+        std_errors_noise: Some(noise_only.std_errors),
+        covariance: stats.covariance,
+        correlations: stats.correlations,
         warnings,
-    })
+        domain: Domain::Image,
+        solver: format!(
+            "argmin GaussNewton (image domain: renderer ideal frames, per-frame gain and offset in closed form, \
+             central-difference Jacobian, at most {IMAGE_MAX_ITERS} iterations)"
+        ),
+        success: false,
+        status: STATUS_OTHER,
+        stop_reason: String::new(),
+        message: String::new(),
+        evaluations: counter.get(),
+        passes: 1,
+        residuals,
+    };
+    result.finish(status, stop_reason);
+    Ok(result)
 }
 
 #[cfg(test)]

@@ -2,14 +2,22 @@
 //! and its mounting, fitted so that the inverse model maps measured peak positions onto the truth
 //! directions. The outer optimisation runs on the CPU through argmin (Nelder–Mead, as the thesis'
 //! fminsearch, or Gauss–Newton on the angular-error components); standard errors and correlations
-//! come from the Jacobian at the optimum. See docs/calibrate.md.
+//! come from the Jacobian at the optimum, and the residuals are compared with what the noise model
+//! predicts (a misfit is a warning). [`pass`] is the whole pass over a dataset (and the Table 3.2
+//! stages), [`report`] report.json's fit fields. See docs/calibrate.md.
 
 pub mod image;
 pub mod params;
+pub mod pass;
+pub mod report;
 pub mod solve;
 
 pub use params::{CalState, ParamSpec, PARAMS};
-pub use solve::{calibrate, CalibrationResult, Cost, SolverKind};
+pub use pass::{calibration_pass, run_stages, PassOptions, StageResult};
+pub use solve::{
+    calibrate, calibrate_with, CalibrationResult, Cost, Domain, EvalCounts, PeakNoise, ResidualSummary, SolveOptions,
+    SolverKind,
+};
 
 pub use crate::dataset::Truth;
 use crate::engine::Engine;
@@ -25,6 +33,9 @@ pub enum CalibrateError {
     /// The argmin solver failed (its error chain as text, with a hint where one helps).
     #[error("{0}")]
     Solver(String),
+    /// Estimating the peaks (NLSQ on the GPU) failed.
+    #[error(transparent)]
+    Gpu(#[from] crate::gpu::GpuError),
 }
 
 /// One calibration observation: measured peak positions and the truth they belong to.

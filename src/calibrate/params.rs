@@ -59,6 +59,16 @@ pub const PARAMS: &[ParamSpec] = &[
     p("boresight.rz", 1e-3, false),
 ];
 
+/// The unit of a parameter's value and standard error: `m` for lengths, `rad` for angles, `1` for
+/// the refractive index and the lab mounting's positions (in units of `r1_x`, eq 2.42).
+pub fn unit(name: &str) -> &'static str {
+    match name {
+        "rho_x" | "rho_y" | "h" | "d_x" | "d_y" | "pixel_pitch" | "gap_long" | "gap_trans" => "m",
+        "n_glass" | "mounting.r1_y" | "mounting.r1_z" | "mounting.r2_x" | "mounting.r2_y" | "mounting.r2_z" => "1",
+        _ => "rad",
+    }
+}
+
 /// Short aliases: the mounting's and boresight's keys without their section.
 fn canonical(name: &str) -> String {
     match name {

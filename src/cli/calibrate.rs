@@ -2,11 +2,14 @@
 //! directory (report.json, FOV error maps before and after).
 
 use super::check_outputs;
-use crate::calibrate::image::{calibrate_image, ImageObservation};
-use crate::calibrate::params::{parse_params, CalState, ParamSpec};
-use crate::calibrate::{calibrate, error_stats, observations, CalibrationResult, Cost, Observation, SolverKind, Truth};
+use crate::calibrate::params::{parse_params, CalState};
+use crate::calibrate::solve::status_meaning;
+use crate::calibrate::{
+    calibration_pass, observations, report, run_stages, CalibrateError, CalibrationResult, Cost, Domain, Observation,
+    PassOptions, SolverKind, StageResult,
+};
 use crate::dataset::Dataset;
-use crate::engine::{Backend, Engine};
+use crate::engine::Backend;
 use crate::estimate::width_model::WidthModel;
 use crate::estimate::Algorithm;
 use crate::io::AtomicFile;
@@ -27,6 +30,8 @@ pub struct CalibrateArgs {
     pub sensor: Option<PathBuf>,
     /// Parameters to fit, sensor-file key names and the mounting's
     /// (e.g. rho_x,rho_y,phi,psi,h,n_glass,gap_long,gap_trans,tip_tilt,r1,r2,boresight).
+    /// With --stages: the base stage's list (n_glass, gap_long, gap_trans are left out of it and
+    /// added by the later stages).
     #[arg(long)]
     pub params: String,
     /// Peak estimator that turns frames into peak positions.
@@ -44,7 +49,10 @@ pub struct CalibrateArgs {
     /// Width model for NLSQ (TOML from `suncal width-fit`); constant 1.15 px when omitted.
     #[arg(long = "width-model")]
     pub width_model: Option<PathBuf>,
-    /// Run the Table 3.2 stages (base, +n_glass, +gap_long, +gap_trans, +width model) and report each.
+    /// Run the Table 3.2 stages and print their table: base = --params less n_glass, gap_long and
+    /// gap_trans; then + n_glass, + gap_long, + gap_trans, and a last stage with a width model
+    /// fitted from the set; each starts from the previous result. Vector domain only (refused with
+    /// --domain image).
     #[arg(long)]
     pub stages: bool,
     /// Engine for NLSQ and rendering.
@@ -53,63 +61,20 @@ pub struct CalibrateArgs {
     /// Calibrated sensor file (complete; every command accepts it).
     #[arg(long)]
     pub out: PathBuf,
-    /// Report directory: report.json (parameters with standard errors, correlations, error
-    /// statistics, warnings) and the FOV error maps before and after (PNG).
+    /// Report directory: report.json (shaped like scipy's least_squares result: success, status,
+    /// message, nfev, njev, cost and its definition, parameters with standard errors, covariance,
+    /// residuals against the noise model, warnings, stages) and the FOV error maps before and
+    /// after (PNG).
     #[arg(long)]
     pub report: PathBuf,
-}
-
-/// Where the calibration residuals live.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Domain {
-    Vector,
-    Image,
-}
-
-/// One calibration pass, re-estimating the peaks once more when a parameter that shapes the
-/// peak fit (pair spacing, gaps) moved, then calibrating again from there.
-#[allow(clippy::too_many_arguments)]
-fn calibrate_pass(
-    ds: &Dataset,
-    truths: &[Truth],
-    start: &CalState,
-    specs: &[ParamSpec],
-    args: &CalibrateArgs,
-    width: &WidthModel,
-    engine: &Engine,
-) -> Result<(CalibrationResult, Vec<Observation>)> {
-    let (obs, _) = observations(ds, truths, &start.sensor, args.algorithm, width, engine)?;
-    if obs.len() < 10 {
-        bail!("only {} frames gave peak positions: cannot calibrate", obs.len());
-    }
-    let mut r = calibrate(start, specs, &obs, args.cost, args.solver, true)?;
-    let mut obs = obs;
-    if specs.iter().any(|p| p.refits_peaks) {
-        eprintln!("calibrate: re-fitting peaks with the updated geometry");
-        let (again, _) = observations(ds, truths, &r.state.sensor, args.algorithm, width, engine)?;
-        r = calibrate(&r.state, specs, &again, args.cost, args.solver, true)?;
-        // Before/after on the same frames: the start's errors on the final set.
-        r.before = error_stats(start, &again);
-        obs = again;
-    }
-    Ok((r, obs))
-}
-
-fn stage_specs(lab: bool) -> Vec<(&'static str, String)> {
-    let mount = if lab { "tip_tilt,r1,r2" } else { "rx,ry" };
-    let base = format!("rho_x,rho_y,phi,psi,h,{mount}");
-    vec![
-        ("base", base.clone()),
-        ("refraction", format!("{base},n_glass")),
-        ("long_gap", format!("{base},n_glass,gap_long")),
-        ("trans_gap", format!("{base},n_glass,gap_long,gap_trans")),
-        ("width_fit", format!("{base},n_glass,gap_long,gap_trans")),
-    ]
 }
 
 /// Run `suncal calibrate`.
 pub fn run(args: &CalibrateArgs, force: bool) -> Result<()> {
     let specs = parse_params(&args.params)?;
+    if args.stages && args.domain == Domain::Image {
+        bail!("--stages: the Table 3.2 stages run in the vector domain only; drop --domain image or --stages");
+    }
     check_outputs(&[("--out", &args.out), ("--report", &args.report)], force)?;
     let ds = Dataset::load(&args.dataset, args.sensor.as_deref())?;
     for n in &ds.notes {
@@ -124,46 +89,86 @@ pub fn run(args: &CalibrateArgs, force: bool) -> Result<()> {
     }
     let truths =
         ds.truths.clone().with_context(|| format!("{}: no truth.csv to calibrate against", args.dataset.display()))?;
-    let lab = truths.iter().any(|t| matches!(t, Truth::Platform(_)));
     let engine = super::engine(args.backend)?;
     let width = match &args.width_model {
         Some(p) => WidthModel::load(p, ds.sensor.pixels)?,
         None => WidthModel::default(),
     };
     let start = CalState::new(ds.sensor.clone());
-    let mut stages = Vec::new();
-    let (result, obs) = if args.domain == Domain::Image {
-        let (obs, _) = observations(&ds, &truths, &start.sensor, args.algorithm, &width, &engine)?;
-        let px = ds.sensor.pixels as usize;
-        let frames: Vec<ImageObservation> = truths
-            .iter()
-            .enumerate()
-            .map(|(i, t)| ImageObservation { id: i as u64, truth: *t, frame: ds.frames[i * px..(i + 1) * px].to_vec() })
-            .collect();
-        (calibrate_image(&start, &specs, &frames, &obs, &engine, true)?, obs)
-    } else if args.stages {
-        let mut state = start.clone();
-        let mut last = None;
-        for (name, list) in stage_specs(lab) {
-            let sp = parse_params(&list)?;
-            let w = if name == "width_fit" {
-                let (_, est) = observations(&ds, &truths, &state.sensor, Algorithm::Centroid, &width, &engine)?;
-                let samples = crate::widthfit::width_samples(&state.sensor, &ds.frames, &est);
-                crate::widthfit::fit_width_model(&samples)?
-            } else {
-                width
-            };
-            eprintln!("calibrate: stage {name}: {list}");
-            let (r, o) = calibrate_pass(&ds, &truths, &state, &sp, args, &w, &engine)?;
-            stages.push(serde_json::json!({"stage": name, "params": list, "mean_error_rad": r.after.mean, "rms_error_rad": r.after.rms, "frames": o.len()}));
-            state = r.state.clone();
-            last = Some((r, o));
+    let mut opts = PassOptions::new(args.algorithm);
+    opts.cost = args.cost;
+    opts.solver = args.solver;
+    opts.domain = args.domain;
+    opts.width = width;
+    opts.progress = true;
+    if args.stages {
+        let fit_width = |state: &CalState| -> Result<WidthModel, CalibrateError> {
+            let (_, est) = observations(&ds, &truths, &state.sensor, Algorithm::Centroid, &width, &engine)?;
+            let samples = crate::widthfit::width_samples(&state.sensor, &ds.frames, &est);
+            crate::widthfit::fit_width_model(&samples).map_err(|e| CalibrateError::Invalid(format!("width fit: {e}")))
+        };
+        let stages =
+            run_stages(&ds, &truths, &start, &specs, &opts, args.width_model.is_some(), &engine, &fit_width)?;
+        let last = stages.last().context("no stage ran")?;
+        let json: Vec<serde_json::Value> = stages.iter().map(|s| report::stage_json(s, &start)).collect();
+        write_outputs(args, &ds, &start, &last.result, &last.obs, json)?;
+        for line in stage_table(&stages, &start) {
+            say!("{line}");
         }
-        last.context("no stage ran")?
-    } else {
-        calibrate_pass(&ds, &truths, &start, &specs, args, &width, &engine)?
+        return Ok(());
+    }
+    let (result, obs) = calibration_pass(&ds, &truths, &start, &specs, &opts, &engine)?;
+    write_outputs(args, &ds, &start, &result, &obs, Vec::new())
+}
+
+/// The Table 3.2 layout: a row per parameter (its fitted value, or `fixed <value>`) and the
+/// width, mean and max error rows; a column per stage, after the start's.
+pub fn stage_table(stages: &[StageResult], start: &CalState) -> Vec<String> {
+    let mut names: Vec<&str> = Vec::new();
+    for s in stages {
+        for p in &s.specs {
+            if !names.contains(&p.name) {
+                names.push(p.name);
+            }
+        }
+    }
+    let cell = |s: &StageResult, name: &str| -> String {
+        if s.specs.iter().any(|p| p.name == name) {
+            format!("{:.6e}", s.result.state.get(name))
+        } else {
+            format!("fixed {:.4e}", s.result.state.get(name))
+        }
     };
-    write_outputs(args, &ds, &start, &result, &obs, stages)
+    let w = 16;
+    let mut out = vec![format!("calibrate: Table 3.2 stages ({} frames in the last)", stages.last().map_or(0, |s| s.obs.len()))];
+    let mut head = format!("  {:<16}{:>w$}", "", "start");
+    for s in stages {
+        head.push_str(&format!("{:>w$}", s.name));
+    }
+    out.push(head);
+    for name in &names {
+        let mut line = format!("  {:<16}{:>w$}", name, format!("{:.6e}", start.get(name)));
+        for s in stages {
+            line.push_str(&format!("{:>w$}", cell(s, name)));
+        }
+        out.push(line);
+    }
+    let mut line = format!("  {:<16}{:>w$}", "sigma (width)", "");
+    for s in stages {
+        let short = if s.width.starts_with("quartic") { "quartic fit" } else if s.width.starts_with("constant") { "1.15 px" } else { "given model" };
+        line.push_str(&format!("{:>w$}", short));
+    }
+    out.push(line);
+    let first_before = stages.first().map(|s| s.result.before);
+    for (label, get) in [("mean err [mrad]", 0usize), ("max err [mrad]", 1)] {
+        let v = |e: &crate::calibrate::ErrorStats| if get == 0 { e.mean } else { e.max };
+        let mut line = format!("  {:<16}{:>w$}", label, first_before.map_or(String::new(), |b| format!("{:.4}", v(&b) * 1e3)));
+        for s in stages {
+            line.push_str(&format!("{:>w$}", format!("{:.4}", v(&s.result.after) * 1e3)));
+        }
+        out.push(line);
+    }
+    out
 }
 
 fn write_outputs(
@@ -189,34 +194,20 @@ fn write_outputs(
         .and_then(|_| f.write_all(text.as_bytes()))
         .context("cannot write the sensor file")?;
     f.commit()?;
-    let parameters: serde_json::Map<String, serde_json::Value> = r
-        .specs
-        .iter()
-        .enumerate()
-        .map(|(k, p)| {
-            let se = r.std_errors[k];
-            (p.name.to_string(), serde_json::json!({"value": r.state.get(p.name), "start": start.get(p.name), "std_error": if se.is_finite() { Some(se) } else { None }}))
-        })
-        .collect();
-    let report = serde_json::json!({
+    let mut report = serde_json::json!({
         "dataset": args.dataset.display().to_string(),
         "sensor_from": ds.sensor_from,
-        "domain": format!("{:?}", args.domain).to_lowercase(),
         "algorithm": args.algorithm.name(),
-        "solver": args.solver,
-        "cost": args.cost,
+        "cost_option": args.cost,
         "frames_used": obs.len(),
         "frames_total": ds.n_frames,
-        "iterations": r.iterations,
-        "parameters": parameters,
-        "correlations": { "names": r.specs.iter().map(|p| p.name).collect::<Vec<_>>(), "matrix": r.correlations },
         "mean_error_rad_before": r.before.mean,
         "mean_error_rad_after": r.after.mean,
-        "before": r.before,
-        "after": r.after,
-        "warnings": r.warnings,
-        "stages": &stages,
     });
+    if let (Some(m), serde_json::Value::Object(fit)) = (report.as_object_mut(), report::fit_json(r, start)) {
+        m.extend(fit);
+        m.insert("stages".into(), serde_json::Value::Array(stages));
+    }
     for w in &r.warnings {
         eprintln!("calibrate: warning: {w}");
     }
@@ -252,21 +243,21 @@ fn write_outputs(
         obs.len(),
         r.iterations
     );
-    if !stages.is_empty() {
-        say!("  stage        mean error [rad]   rms error [rad]   frames");
-        for st in &stages {
-            say!(
-                "  {:<12} {:>16.4e}   {:>15.4e}   {:>6}",
-                st["stage"].as_str().unwrap_or(""),
-                st["mean_error_rad"].as_f64().unwrap_or(f64::NAN),
-                st["rms_error_rad"].as_f64().unwrap_or(f64::NAN),
-                st["frames"].as_u64().unwrap_or(0)
-            );
-        }
+    say!(
+        "  status {} ({}), nfev {}, njev {}, {}",
+        r.status,
+        status_meaning(r.status),
+        r.evaluations.nfev,
+        r.evaluations.njev,
+        r.solver
+    );
+    if let Some(c) = r.residuals.chi2_dof {
+        say!("  chi2/dof {c:.3}{}", if r.residuals.misfit { " (model misfit: see the warnings)" } else { "" });
     }
-    say!("  parameter         value          std error");
+    say!("  parameter         value          std error   std error (noise model)");
     for (k, p) in r.specs.iter().enumerate() {
-        say!("  {:<12} {:>14.6e}   {:>12.3e}", p.name, r.state.get(p.name), r.std_errors[k]);
+        let noise = r.std_errors_noise.as_ref().map_or(String::from("-"), |s| format!("{:.3e}", s[k]));
+        say!("  {:<12} {:>14.6e}   {:>12.3e}   {:>12}", p.name, r.state.get(p.name), r.std_errors[k], noise);
     }
     Ok(())
 }
