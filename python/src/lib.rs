@@ -17,9 +17,8 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBool, PyDict, PyFloat, PyInt, PyList, PyString, PyTuple};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
-use suncal::calibrate::image::{calibrate_image, ImageObservation};
 use suncal::calibrate::params::{parse_params, CalState, PARAMS};
-use suncal::calibrate::{calibrate as run_calibration, error_stats, observations, Cost, ErrorStats, SolverKind};
+use suncal::calibrate::{calibration_pass, CalibrateError, Cost, Domain, ErrorStats, PassOptions, SolverKind};
 use suncal::dataset::manifest::RenderInfo;
 use suncal::dataset::npy::Dtype;
 use suncal::dataset::save::{save_dataset as write_dataset, DatasetContents, FrameData};
@@ -791,9 +790,9 @@ fn _calibrate<'py>(
         "sum-sq" | "sum_sq" => Cost::SumSq,
         _ => return Err(bad(format!("cost: unknown `{cost}` (one of sum, sum-sq)"))),
     };
-    let image = match domain {
-        "vector" => false,
-        "image" => true,
+    let domain = match domain {
+        "vector" => Domain::Vector,
+        "image" => Domain::Image,
         _ => return Err(bad(format!("domain: unknown `{domain}` (one of vector, image)"))),
     };
     let width = match (sigma, &width_model) {
@@ -823,58 +822,25 @@ fn _calibrate<'py>(
         notes: Vec::new(),
     };
     let start = CalState::new(start_sensor.clone());
+    let mut opts = PassOptions::new(algorithm);
+    opts.cost = cost;
+    opts.solver = solver;
+    opts.domain = domain;
+    opts.width = width;
+    opts.refit = refit;
+    // The library's pass, the one `suncal calibrate` runs.
     let (r, used) = py
-        .detach(|| -> anyhow::Result<_> {
-            let (obs, _) = observations(&ds, &truths, &start.sensor, algorithm, &width, &engine)?;
-            if image {
-                let px = ds.sensor.pixels as usize;
-                let frames: Vec<ImageObservation> = truths
-                    .iter()
-                    .enumerate()
-                    .map(|(i, t)| ImageObservation {
-                        id: i as u64,
-                        truth: *t,
-                        frame: ds.frames[i * px..(i + 1) * px].to_vec(),
-                    })
-                    .collect();
-                let used = obs.len();
-                return Ok((calibrate_image(&start, &specs, &frames, &obs, &engine, false)?, used));
-            }
-            if obs.len() < 10 {
-                anyhow::bail!("only {} frames gave peak positions: cannot calibrate", obs.len());
-            }
-            let mut r = run_calibration(&start, &specs, &obs, cost, solver, false)?;
-            let mut used = obs.len();
-            if refit && specs.iter().any(|p| p.refits_peaks) {
-                let (again, _) = observations(&ds, &truths, &r.state.sensor, algorithm, &width, &engine)?;
-                r = run_calibration(&r.state, &specs, &again, cost, solver, false)?;
-                r.before = error_stats(&start, &again);
-                used = again.len();
-            }
-            Ok((r, used))
-        })
-        .map_err(|e| {
-            if let Some(g) = e.downcast_ref::<suncal::gpu::GpuError>() {
-                PyRuntimeError::new_err(one_line(&anyhow::anyhow!("{g}")))
-            } else {
-                bad(one_line(&e))
-            }
+        .detach(|| calibration_pass(&ds, &truths, &start, &specs, &opts, &engine).map(|(r, o)| (r, o.len())))
+        .map_err(|e| match e {
+            CalibrateError::Gpu(g) => gpu_err(g),
+            other => value_err(other),
         })?;
     let k = r.specs.len();
     let names: Vec<&str> = r.specs.iter().map(|p| p.name).collect();
     let x: Vec<f64> = names.iter().map(|p| r.state.get(p)).collect();
     let x0: Vec<f64> = names.iter().map(|p| start.get(p)).collect();
     let corr: Vec<f64> = r.correlations.iter().flatten().copied().collect();
-    let cov: Vec<f64> =
-        (0..k * k).map(|ij| r.correlations[ij / k][ij % k] * r.std_errors[ij / k] * r.std_errors[ij % k]).collect();
-    let success = r.after.count > 0 && r.cost.is_finite();
-    let mut message = format!(
-        "mean error {:.4e} -> {:.4e} rad over {used} frames ({} iterations)",
-        r.before.mean, r.after.mean, r.iterations
-    );
-    for w in &r.warnings {
-        message.push_str(&format!("; warning: {w}"));
-    }
+    let cov: Vec<f64> = r.covariance.iter().flatten().copied().collect();
     let d = PyDict::new(py);
     d.set_item("x", x.into_pyarray(py))?;
     d.set_item("x0", x0.into_pyarray(py))?;
@@ -883,10 +849,18 @@ fn _calibrate<'py>(
     d.set_item("correlations", array2(py, corr, k, k))?;
     d.set_item("covariance", array2(py, cov, k, k))?;
     d.set_item("fun", r.cost)?;
+    d.set_item("cost_definition", r.cost_definition)?;
     d.set_item("nit", r.iterations)?;
-    d.set_item("success", success)?;
-    d.set_item("status", if success { 0 } else { 1 })?;
-    d.set_item("message", message)?;
+    d.set_item("nfev", r.nfev())?;
+    d.set_item("njev", r.njev())?;
+    d.set_item("success", r.success)?;
+    d.set_item("status", r.status)?;
+    d.set_item("message", r.message.clone())?;
+    d.set_item("stop_reason", r.stop_reason.clone())?;
+    d.set_item("solver", r.solver.clone())?;
+    d.set_item("chi2_dof", r.residuals.chi2_dof)?;
+    d.set_item("misfit", r.residuals.misfit)?;
+    d.set_item("std_errors_noise", r.std_errors_noise.clone().map(|v| v.into_pyarray(py)))?;
     d.set_item("warnings", r.warnings.clone())?;
     d.set_item("before", stats_dict(py, &r.before)?)?;
     d.set_item("after", stats_dict(py, &r.after)?)?;

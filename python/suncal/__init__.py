@@ -202,11 +202,25 @@ class CalibrationResult(dict):
         std_errors: standard error of each parameter, its own unit (NaN where not identifiable).
         covariance: ``[k, k]`` covariance of the parameters (``std_errors`` and ``correlations``).
         correlations: ``[k, k]`` correlation matrix.
-        fun: the final cost (sum of angular errors [rad], or of their squares [rad^2]).
-        nit: solver iterations. nfev: None (suncal's solvers do not report evaluation counts).
-        success, status, message: whether a fit was produced (status 0), and a one-line summary
-            with the mean error before and after and any identifiability warnings.
-        warnings: parameters the set cannot identify, with the reason.
+        fun: the final cost, as ``cost_definition`` says (Gauss-Newton and the image domain:
+            scipy's ``0.5 * sum(r**2)``; Nelder-Mead: the sum of angular errors [rad] or of their
+            squares [rad^2]).
+        cost_definition: what ``fun`` is.
+        nit: solver iterations. nfev, njev: evaluations of the cost or residual vector, and of
+            the Jacobian, that the solver requested (summed over restarts and passes; as scipy,
+            ``nfev`` leaves out the evaluations inside a finite-difference Jacobian).
+        success, status, message: scipy's meaning: ``success`` when a convergence test held
+            (``status`` 2: the change in cost, or the simplex's spread of costs, fell below the
+            tolerance); ``status`` 0: stopped at the iteration cap; -1: any other stop. The
+            message says how it stopped and the mean error before and after.
+        stop_reason: argmin's termination text. solver: what ran.
+        chi2_dof, misfit: the residuals against the noise model (the Cramer-Rao bound of the
+            peak positions in the vector domain, the detector noise model in the image domain);
+            ``misfit`` when ``chi2_dof`` is far from 1 (above 4 in the vector domain, outside
+            [0.67, 1.5] in the image domain), and then a warning says so.
+        std_errors_noise: standard errors from the noise model alone (``std_errors`` are scaled
+            by the residuals' own scatter, about ``std_errors_noise * sqrt(chi2_dof)``).
+        warnings: parameters the set cannot identify, and model misfit, with the reason.
         before, after: angular error statistics [rad] of the start and the fit: count, failed,
             mean, rms, p95, max.
         frames_used, frames_total: frames that gave peak positions, and all frames.
@@ -308,8 +322,8 @@ def calibrate(
         refit,
     )
     order = [
-        "x", "success", "status", "message", "fun", "nit", "nfev", "names", "x0", "std_errors",
-        "covariance", "correlations", "warnings", "before", "after", "frames_used", "frames_total", "sensor",
+        "x", "success", "status", "message", "fun", "cost_definition", "nit", "nfev", "njev", "stop_reason",
+        "solver", "names", "x0", "std_errors", "std_errors_noise", "covariance", "correlations", "chi2_dof",
+        "misfit", "warnings", "before", "after", "frames_used", "frames_total", "sensor",
     ]  # fmt: skip
-    d["nfev"] = None
     return CalibrationResult((k, d[k]) for k in order)

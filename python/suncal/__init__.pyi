@@ -238,12 +238,25 @@ class CalibrationResult(Dict[str, Any]):
     covariance: npt.NDArray[np.float64]
     correlations: npt.NDArray[np.float64]
     fun: float
-    """Final cost: sum of angular errors [rad] (``cost="sum"``) or of their squares [rad^2]."""
+    """Final cost, as ``cost_definition`` says (Gauss-Newton, image domain: ``0.5 * sum(r**2)``)."""
+    cost_definition: str
     nit: int
-    nfev: None
+    nfev: int
+    """Cost or residual-vector evaluations the solver requested (not those inside a Jacobian)."""
+    njev: int
+    """Jacobian evaluations the solver requested."""
     success: bool
+    """A convergence test held (``status > 0``)."""
     status: int
+    """2: converged; 0: stopped at the iteration cap; -1: any other stop."""
     message: str
+    stop_reason: str
+    solver: str
+    std_errors_noise: Optional[npt.NDArray[np.float64]]
+    """Standard errors from the noise model alone (``std_errors`` are scaled by the residuals)."""
+    chi2_dof: Optional[float]
+    """Residuals against the noise model: about 1 when the model fits."""
+    misfit: bool
     warnings: List[str]
     before: Dict[str, float]
     """Angular errors [rad] at the start: count, failed, mean, rms, p95, max."""

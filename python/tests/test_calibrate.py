@@ -30,7 +30,19 @@ def test_calibration_equals_cli(cli, manufactured, solver):
     rep = json.loads((d / f"rep-{solver}" / "report.json").read_text())
     r = suncal.calibrate(d / "set", suncal.Sensor.from_toml(nominal), params=params.split(","), solver=solver,
                          backend="cpu")  # fmt: skip
-    assert isinstance(r, suncal.CalibrationResult) and r.success and r.status == 0
+    assert isinstance(r, suncal.CalibrationResult)
+    # The library's pass, the same one the CLI runs: the same counts, status and message.
+    for key in ["success", "status", "message", "nfev", "njev", "stop_reason", "solver", "cost_definition"]:
+        assert r[key] == rep[key], key
+    assert r.fun == rep["cost"] and r.chi2_dof == rep["residuals"]["chi2_dof"]
+    assert r.misfit == rep["residuals"]["misfit"]
+    assert r.success == (r.status > 0) and r.status in (-1, 0, 2)
+    assert isinstance(r.nfev, int) and r.nfev > r.nit
+    if solver == "gauss-newton":
+        assert r.success and r.njev >= r.nit > 0 and "GaussNewton" in r.solver
+    else:
+        assert r.njev == 0 and "NelderMead" in r.solver
+    np.testing.assert_allclose(r.std_errors_noise, [rep["parameters"][n]["std_error_noise_model"] for n in r.names])
     assert r.names == ["h", "rho_x", "phi"] and r.x.shape == (3,) and r.covariance.shape == (3, 3)
     assert r.nit == rep["iterations"] and r.frames_used == rep["frames_used"]
     for k, name in enumerate(r.names):
@@ -44,6 +56,17 @@ def test_calibration_equals_cli(cli, manufactured, solver):
     assert r.sensor == suncal.Sensor.from_toml(d / f"cal-{solver}.toml")
     assert r.after["mean"] < 0.2 * r.before["mean"]
     assert r["x"] is r.x and "mean error" in r.message
+
+
+def test_image_domain_reports_what_ran(manufactured):
+    d, _ = manufactured
+    ds = suncal.load_dataset(d / "set")
+    r = suncal.calibrate((ds.frames[:40], ds.truth[:40]), suncal.Sensor.default(), params="h", domain="image",
+                         backend="cpu")  # fmt: skip
+    assert "image domain" in r.solver and "NelderMead" not in r.solver
+    assert r.nfev == r.nit + 1 and r.njev == r.nit
+    assert r.chi2_dof > 0 and r.misfit == any("model misfit" in w for w in r.warnings)
+    assert r.std_errors_noise.shape == (1,) and r.status in (-1, 0, 2)
 
 
 def test_arrays_and_dataset_inputs_agree(manufactured):
