@@ -6,7 +6,9 @@
 use std::process::{Command, Output};
 use suncal::calibrate::params::parse_params;
 use suncal::calibrate::solve::{STATUS_CONVERGED, VECTOR_CHI2_DOF_MAX};
-use suncal::calibrate::{calibrate, calibrate_with, CalState, Cost, Observation, PeakNoise, SolveOptions, SolverKind, Truth};
+use suncal::calibrate::{
+    calibrate, calibrate_with, CalState, Cost, Observation, PeakNoise, SolveOptions, SolverKind, Truth,
+};
 use suncal::fieldpoints::annulus_points;
 use suncal::Sensor;
 
@@ -57,8 +59,8 @@ fn gauss_newton_counts_are_its_iterations() {
     // The cost is scipy's: half the sum of squared residual components.
     assert!(r.cost >= 0.0 && r.cost < 1e-16, "{}", r.cost);
     assert!(r.message.contains("converged") && r.message.contains("mean error"), "{}", r.message);
-    let nm =
-        calibrate(&CalState::new(Sensor::ss411()), &specs[..2], &obs, Cost::Sum, SolverKind::NelderMead, false).unwrap();
+    let nm = calibrate(&CalState::new(Sensor::ss411()), &specs[..2], &obs, Cost::Sum, SolverKind::NelderMead, false)
+        .unwrap();
     assert!(nm.nfev() > nm.iterations && nm.njev() == 0, "{:?}", nm.evaluations);
     assert!(nm.solver.contains("NelderMead"));
     let sum: f64 = obs.iter().map(|o| nm.state.angle_error(o).unwrap()).sum();
@@ -108,8 +110,8 @@ fn a_wrong_model_is_flagged_not_silent() {
     let w = r.warnings.join("; ");
     assert!(w.contains("model misfit") && w.contains("std_error"), "{w}");
     // Without a noise model nothing is compared, and the summary says so by its nulls.
-    let plain = calibrate(&CalState::new(Sensor::ss411()), &specs, &obs, Cost::SumSq, SolverKind::GaussNewton, false)
-        .unwrap();
+    let plain =
+        calibrate(&CalState::new(Sensor::ss411()), &specs, &obs, Cost::SumSq, SolverKind::GaussNewton, false).unwrap();
     assert!(plain.residuals.chi2_dof.is_none() && plain.residuals.noise_model.is_none());
 }
 
@@ -193,8 +195,21 @@ fn rendered_set(dir: &std::path::Path) -> String {
     let set = dir.join("set").to_str().unwrap().to_string();
     let t = dir.join("truth.toml");
     ok(&suncal(&[
-        "render", "--sensor", t.to_str().unwrap(), "--points", "120", "--annuli", "5", "--fov-deg", "64", "--seed",
-        "3", "--backend", "cpu", "--out", &set,
+        "render",
+        "--sensor",
+        t.to_str().unwrap(),
+        "--points",
+        "120",
+        "--annuli",
+        "5",
+        "--fov-deg",
+        "64",
+        "--seed",
+        "3",
+        "--backend",
+        "cpu",
+        "--out",
+        &set,
     ]));
     set
 }
@@ -248,7 +263,9 @@ fn report_json_stages_and_image_domain_end_to_end() {
     let a = ["--params", "rho_x,rho_y,h,gap_long", "--solver", "gauss-newton", "--stages"];
     let name = "s";
     let out = ok(&cal(&a, name));
-    for col in ["start", "base", "refraction", "long_gap", "trans_gap", "width_fit", "mean err [mrad]", "max err [mrad]"] {
+    for col in
+        ["start", "base", "refraction", "long_gap", "trans_gap", "width_fit", "mean err [mrad]", "max err [mrad]"]
+    {
         assert!(out.contains(col), "{col} not in: {out}");
     }
     let table = out.split("Table 3.2 stages").nth(1).unwrap();
@@ -295,12 +312,22 @@ fn report_json_stages_and_image_domain_end_to_end() {
     assert!(rep["warnings"].as_array().unwrap().iter().any(|w| w.as_str().unwrap().contains("model misfit")));
     assert!(rep["parameters"]["h"]["std_error_noise_model"].is_f64());
     ok(&suncal(&[
-        "estimate", "--dataset", &set, "--sensor", &d("i.toml"), "--algorithm", "nlsq", "--backend", "cpu", "--out",
+        "estimate",
+        "--dataset",
+        &set,
+        "--sensor",
+        &d("i.toml"),
+        "--algorithm",
+        "nlsq",
+        "--backend",
+        "cpu",
+        "--out",
         &d("est.csv"),
     ]));
     let csv = std::fs::read_to_string(d("est.csv")).unwrap();
     let head: Vec<&str> = csv.lines().next().unwrap().split(',').collect();
-    let (st, er) = (head.iter().position(|h| *h == "status").unwrap(), head.iter().position(|h| *h == "err_rad").unwrap());
+    let (st, er) =
+        (head.iter().position(|h| *h == "status").unwrap(), head.iter().position(|h| *h == "err_rad").unwrap());
     let errs: Vec<f64> = csv
         .lines()
         .skip(1)

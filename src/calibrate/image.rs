@@ -167,7 +167,7 @@ pub fn calibrate_image(
     residuals.chi2 = Some(chi2);
     residuals.chi2_dof = Some(chi2_dof);
     residuals.chi2_dof_ok = Some(IMAGE_CHI2_DOF_RANGE);
-    residuals.misfit = !(chi2_dof >= IMAGE_CHI2_DOF_RANGE[0] && chi2_dof <= IMAGE_CHI2_DOF_RANGE[1]);
+    residuals.misfit = !(IMAGE_CHI2_DOF_RANGE[0]..=IMAGE_CHI2_DOF_RANGE[1]).contains(&chi2_dof);
     if residuals.misfit {
         let seen = format!(
             "chi2/dof of the noise-weighted pixel residuals is {chi2_dof:.3}, outside [{:.2}, {:.2}]",

@@ -115,7 +115,10 @@ pub fn calibration_pass(
         return Ok((r, after));
     }
     if obs.len() < 10 {
-        return Err(CalibrateError::Invalid(format!("only {} frames gave peak positions: cannot calibrate", obs.len())));
+        return Err(CalibrateError::Invalid(format!(
+            "only {} frames gave peak positions: cannot calibrate",
+            obs.len()
+        )));
     }
     let solve = |state: &CalState, obs: &[Observation]| {
         let mut so = SolveOptions::new(opts.cost, opts.solver);

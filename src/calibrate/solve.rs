@@ -59,8 +59,10 @@ pub const STATUS_OTHER: i32 = -1;
 pub fn status_meaning(status: i32) -> &'static str {
     match status {
         STATUS_MAX_ITERATIONS => "the solver stopped at its iteration cap before its convergence test held",
-        STATUS_CONVERGED => "converged: the change in cost (Gauss-Newton) or the spread of the simplex costs \
-                             (Nelder-Mead) fell below the solver's tolerance",
+        STATUS_CONVERGED => {
+            "converged: the change in cost (Gauss-Newton) or the spread of the simplex costs \
+                             (Nelder-Mead) fell below the solver's tolerance"
+        }
         _ => "stopped for another reason (see stop_reason), or no finite cost",
     }
 }
@@ -748,8 +750,7 @@ pub fn statistics_from(specs: &[ParamSpec], j: &DMatrix<f64>, s2: f64) -> Statis
     let cov =
         jtj.clone().pseudo_inverse(1e-12 * jtj.norm()).unwrap_or_else(|_| DMatrix::from_element(n, n, f64::NAN)) * s2;
     let std_errors: Vec<f64> = (0..n).map(|k| cov[(k, k)].max(0.0).sqrt() * specs[k].scale).collect();
-    let covariance =
-        (0..n).map(|a| (0..n).map(|b| cov[(a, b)] * specs[a].scale * specs[b].scale).collect()).collect();
+    let covariance = (0..n).map(|a| (0..n).map(|b| cov[(a, b)] * specs[a].scale * specs[b].scale).collect()).collect();
     let correlations = (0..n)
         .map(|a| {
             (0..n)
@@ -817,13 +818,31 @@ mod tests {
                 }
             };
             let got = counter.get();
-            let argmin_fev = counts.get("cost_count").copied().unwrap_or(0)
-                + counts.get("operator_count").copied().unwrap_or(0);
+            let argmin_fev =
+                counts.get("cost_count").copied().unwrap_or(0) + counts.get("operator_count").copied().unwrap_or(0);
             assert!(got.nfev > 0, "{kind:?}: nothing counted");
             assert_eq!(got.nfev, argmin_fev, "{kind:?}: {counts:?}");
             assert_eq!(got.njev, counts.get("jacobian_count").copied().unwrap_or(0), "{kind:?}: {counts:?}");
             assert_eq!(got.model_evaluations, got.nfev + 4 * got.njev, "{kind:?}");
         }
+    }
+
+    #[test]
+    fn an_iteration_cap_is_status_zero_and_not_success() {
+        let capped = TerminationStatus::Terminated(TerminationReason::MaxItersReached);
+        assert_eq!(status_of(&capped), (STATUS_MAX_ITERATIONS, "Maximum number of iterations reached".into()));
+        let done = TerminationStatus::Terminated(TerminationReason::SolverConverged);
+        assert_eq!(status_of(&done).0, STATUS_CONVERGED);
+        assert_eq!(status_of(&TerminationStatus::NotTerminated).0, STATUS_OTHER);
+        let obs = obs_of(&Sensor::ss411());
+        let specs = parse_params("h").unwrap();
+        let mut r =
+            calibrate(&CalState::new(Sensor::ss411()), &specs, &obs, Cost::SumSq, SolverKind::GaussNewton, false)
+                .unwrap();
+        let (s, why) = status_of(&capped);
+        r.finish(s, why);
+        assert!(!r.success && r.message.contains("iteration cap"), "{}", r.message);
+        assert!(status_meaning(r.status).contains("cap"));
     }
 
     #[test]

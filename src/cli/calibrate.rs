@@ -107,8 +107,7 @@ pub fn run(args: &CalibrateArgs, force: bool) -> Result<()> {
             let samples = crate::widthfit::width_samples(&state.sensor, &ds.frames, &est);
             crate::widthfit::fit_width_model(&samples).map_err(|e| CalibrateError::Invalid(format!("width fit: {e}")))
         };
-        let stages =
-            run_stages(&ds, &truths, &start, &specs, &opts, args.width_model.is_some(), &engine, &fit_width)?;
+        let stages = run_stages(&ds, &truths, &start, &specs, &opts, args.width_model.is_some(), &engine, &fit_width)?;
         let last = stages.last().context("no stage ran")?;
         let json: Vec<serde_json::Value> = stages.iter().map(|s| report::stage_json(s, &start)).collect();
         write_outputs(args, &ds, &start, &last.result, &last.obs, json)?;
@@ -140,7 +139,8 @@ pub fn stage_table(stages: &[StageResult], start: &CalState) -> Vec<String> {
         }
     };
     let w = 16;
-    let mut out = vec![format!("calibrate: Table 3.2 stages ({} frames in the last)", stages.last().map_or(0, |s| s.obs.len()))];
+    let mut out =
+        vec![format!("calibrate: Table 3.2 stages ({} frames in the last)", stages.last().map_or(0, |s| s.obs.len()))];
     let mut head = format!("  {:<16}{:>w$}", "", "start");
     for s in stages {
         head.push_str(&format!("{:>w$}", s.name));
@@ -155,14 +155,21 @@ pub fn stage_table(stages: &[StageResult], start: &CalState) -> Vec<String> {
     }
     let mut line = format!("  {:<16}{:>w$}", "sigma (width)", "");
     for s in stages {
-        let short = if s.width.starts_with("quartic") { "quartic fit" } else if s.width.starts_with("constant") { "1.15 px" } else { "given model" };
+        let short = if s.width.starts_with("quartic") {
+            "quartic fit"
+        } else if s.width.starts_with("constant") {
+            "1.15 px"
+        } else {
+            "given model"
+        };
         line.push_str(&format!("{:>w$}", short));
     }
     out.push(line);
     let first_before = stages.first().map(|s| s.result.before);
     for (label, get) in [("mean err [mrad]", 0usize), ("max err [mrad]", 1)] {
         let v = |e: &crate::calibrate::ErrorStats| if get == 0 { e.mean } else { e.max };
-        let mut line = format!("  {:<16}{:>w$}", label, first_before.map_or(String::new(), |b| format!("{:.4}", v(&b) * 1e3)));
+        let mut line =
+            format!("  {:<16}{:>w$}", label, first_before.map_or(String::new(), |b| format!("{:.4}", v(&b) * 1e3)));
         for s in stages {
             line.push_str(&format!("{:>w$}", format!("{:.4}", v(&s.result.after) * 1e3)));
         }
