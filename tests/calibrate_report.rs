@@ -237,8 +237,12 @@ fn report_json_stages_and_image_domain_end_to_end() {
     assert!(rep["success"].is_boolean() && rep["status"].is_i64() && rep["message"].is_string(), "{rep}");
     assert!(rep["status_meaning"].as_str().unwrap().len() > 10);
     assert!(rep["stop_reason"].is_string() && rep["solver"].as_str().unwrap().contains("GaussNewton"));
-    assert!(rep["nfev"].as_u64().unwrap() > rep["iterations"].as_u64().unwrap());
-    assert!(rep["njev"].as_u64().unwrap() >= rep["iterations"].as_u64().unwrap());
+    // Gauss–Newton over its passes: one residual vector to start each, then a Jacobian and a
+    // residual vector per iteration.
+    let (it, passes) = (rep["iterations"].as_u64().unwrap(), rep["passes"].as_u64().unwrap());
+    assert_eq!(passes, 2, "gap_long shapes the peak fit: re-fitted");
+    assert_eq!(rep["nfev"].as_u64().unwrap(), it + passes, "{rep}");
+    assert_eq!(rep["njev"].as_u64().unwrap(), it, "{rep}");
     assert!(rep["cost"].is_f64() && rep["cost_definition"].as_str().unwrap().contains("0.5"), "{rep}");
     let h = &rep["parameters"]["h"];
     for k in ["value", "start", "std_error", "std_error_noise_model"] {
@@ -286,6 +290,11 @@ fn report_json_stages_and_image_domain_end_to_end() {
     let last: f64 = mean_row.split_whitespace().last().unwrap().parse().unwrap();
     assert!((last - stages[4]["mean_error_rad"].as_f64().unwrap() * 1e3).abs() < 1e-4, "{mean_row}");
     assert_eq!(rep["mean_error_rad_after"], stages[4]["mean_error_rad"]);
+    // The headline runs from the starting sensor (the table's start column) to the last stage.
+    let start_row = out.lines().find(|l| l.trim_start().starts_with("mean err")).unwrap();
+    let first: f64 = start_row.split_whitespace().nth(3).unwrap().parse().unwrap();
+    assert!(rep["mean_error_rad_before"].as_f64().unwrap() > 5.0 * stages[4]["mean_error_rad"].as_f64().unwrap());
+    assert!(first > 5.0 * last, "{start_row}");
     // Adding the gap the truth has must help.
     assert!(stages[2]["mean_error_rad"].as_f64().unwrap() < 0.5 * stages[1]["mean_error_rad"].as_f64().unwrap());
 

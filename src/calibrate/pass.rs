@@ -136,7 +136,7 @@ pub fn calibration_pass(
     let (again, _) = observations(ds, truths, &r.state.sensor, opts.algorithm, &opts.width, engine)?;
     let mut r2 = solve(&r.state, &again)?;
     // Before/after on the same frames: the start's errors on the final set.
-    r2.before = error_stats(start, &again);
+    r2.set_before(start, &again);
     r2.absorb_earlier_pass(&r);
     Ok((r2, again))
 }

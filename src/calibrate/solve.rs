@@ -250,6 +250,13 @@ impl CalibrationResult {
         self.evaluations.njev
     }
 
+    /// Measure `before` as `start`'s error on `obs` (the frames `after` was measured on), e.g. the
+    /// first stage's start for the last of the Table 3.2 stages.
+    pub fn set_before(&mut self, start: &CalState, obs: &[Observation]) {
+        self.before = error_stats(start, obs);
+        self.message = self.compose_message(None);
+    }
+
     /// Fold an earlier pass into this one (its counts and iterations add; `before` stays this one's).
     pub fn absorb_earlier_pass(&mut self, earlier: &CalibrationResult) {
         self.evaluations += earlier.evaluations;

@@ -110,7 +110,10 @@ pub fn run(args: &CalibrateArgs, force: bool) -> Result<()> {
         let stages = run_stages(&ds, &truths, &start, &specs, &opts, args.width_model.is_some(), &engine, &fit_width)?;
         let last = stages.last().context("no stage ran")?;
         let json: Vec<serde_json::Value> = stages.iter().map(|s| report::stage_json(s, &start)).collect();
-        write_outputs(args, &ds, &start, &last.result, &last.obs, json)?;
+        // The report's headline: from the starting sensor to the last stage, on the last stage's frames.
+        let mut overall = last.result.clone();
+        overall.set_before(&start, &last.obs);
+        write_outputs(args, &ds, &start, &overall, &last.obs, json)?;
         for line in stage_table(&stages, &start) {
             say!("{line}");
         }

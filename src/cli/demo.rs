@@ -104,7 +104,7 @@ fn demo_estimate_and_calibrate(
     truth: &Sensor,
     engine: &Engine,
 ) -> Result<()> {
-    use crate::calibrate::{observations, CalState, Cost, SolverKind};
+    use crate::calibrate::{calibration_pass, observations, CalState, Cost, PassOptions, SolverKind};
     use crate::estimate::{estimate_frames, Algorithm, EstimateOptions, Status};
     let nominal = Sensor::ss411();
     let ds = Dataset::load(dir, None)?.with_sensor(nominal.clone(), "embedded default (nominal)");
@@ -124,23 +124,25 @@ fn demo_estimate_and_calibrate(
         );
     }
     let specs = crate::calibrate::params::parse_params("rho_x,rho_y,phi,psi,h,n_glass,gap_long,gap_trans")?;
-    let (obs, _) = observations(&ds, &truths, &nominal, Algorithm::Nlsq, &Default::default(), engine)?;
-    let r = crate::calibrate::calibrate(
-        &CalState::new(nominal.clone()),
-        &specs,
-        &obs,
-        Cost::SumSq,
-        SolverKind::GaussNewton,
-        false,
-    )?;
-    let (obs2, _) = observations(&ds, &truths, &r.state.sensor, Algorithm::Nlsq, &Default::default(), engine)?;
-    let r = crate::calibrate::calibrate(&r.state, &specs, &obs2, Cost::SumSq, SolverKind::GaussNewton, false)?;
-    let before = crate::calibrate::error_stats(&CalState::new(nominal.clone()), &obs2);
+    // The calibration pass `suncal calibrate` runs (peaks, fit, re-fit with the fitted geometry).
+    let mut opts = PassOptions::new(Algorithm::Nlsq);
+    opts.cost = Cost::SumSq;
+    opts.solver = SolverKind::GaussNewton;
+    let (r, _) = calibration_pass(&ds, &truths, &CalState::new(nominal.clone()), &specs, &opts, engine)?;
     say!(
         "  calibration (NLSQ peaks, Gauss-Newton, 8 parameters): mean error {:.3} -> {:.3} mrad",
-        before.mean * 1e3,
+        r.before.mean * 1e3,
         r.after.mean * 1e3
     );
+    if let Some(c) = r.residuals.chi2_dof {
+        say!(
+            "    chi2/dof {c:.2} against the peak-noise model{}",
+            if r.residuals.misfit { " (model misfit)" } else { "" }
+        );
+    }
+    for w in &r.warnings {
+        say!("    warning: {w}");
+    }
     let want = CalState::new(truth.clone());
     for (k, p) in specs.iter().enumerate() {
         say!(
