@@ -261,6 +261,21 @@ where
     file.commit()
 }
 
+/// Memory the system can still give this process without swapping [bytes] (Linux
+/// `MemAvailable`), `None` where unknown: a guard that turns an allocation the machine cannot
+/// hold into an error before it is attempted (the kernel would kill the process instead).
+pub fn available_memory() -> Option<u64> {
+    let text = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+    let kb: u64 = line.split_whitespace().nth(1)?.parse().ok()?;
+    Some(kb.saturating_mul(1024))
+}
+
+/// `12.8 GB`-style sizes for messages.
+pub fn gigabytes(bytes: u64) -> String {
+    format!("{:.1} GB", bytes as f64 / 1e9)
+}
+
 /// Format a float so it reads back exactly (shortest round trip; exponent form when tiny or huge).
 pub fn num(v: f64) -> String {
     format!("{v:?}")

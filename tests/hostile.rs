@@ -294,3 +294,23 @@ fn sigterm_and_sigint_leave_no_temporaries() {
         assert!(!out.exists(), "{sig}: a half-rendered dataset appeared");
     }
 }
+
+#[test]
+fn a_dataset_larger_than_memory_is_an_error_not_a_kill() {
+    let Some(avail) = suncal::io::available_memory() else {
+        eprintln!("skipping: no /proc/meminfo here");
+        return;
+    };
+    // A sparse frames.npy whose header and length claim 4x the available memory of u16 frames:
+    // costs no disk, and reading it must stop before allocating.
+    let t = tempfile::tempdir().unwrap();
+    let p = t.path().join("frames.npy");
+    let rows = (4 * avail / 512).max(1) as usize;
+    let mut bytes = suncal::dataset::npy::npy_header(suncal::dataset::npy::Dtype::U16, rows, 256);
+    let header = bytes.len() as u64;
+    bytes.truncate(header as usize);
+    std::fs::write(&p, &bytes).unwrap();
+    std::fs::OpenOptions::new().write(true).open(&p).unwrap().set_len(header + rows as u64 * 512).unwrap();
+    let e = suncal::dataset::npy::read_npy(&p).err().expect("a file beyond memory was read").to_string();
+    assert!(e.contains("memory available") && e.contains("frames.npy"), "{e}");
+}

@@ -112,6 +112,14 @@ const F32_EXACT: f64 = 16_777_216.0;
 pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     let file = path.display().to_string();
     let bad = |m: &str| IoError::Csv { file: file.clone(), message: m.to_string() };
+    let len = std::fs::metadata(path).map_err(|source| IoError::Io { file: file.clone(), error: source })?.len();
+    if let Some(a) = crate::io::available_memory().filter(|&a| len > a) {
+        return Err(bad(&format!(
+            "its {} do not fit in the {} of memory available: split the dataset (render --sun pieces with --first-id)",
+            crate::io::gigabytes(len),
+            crate::io::gigabytes(a)
+        )));
+    }
     let mut bytes = Vec::new();
     File::open(path)
         .and_then(|mut f| f.read_to_end(&mut bytes))
@@ -148,6 +156,15 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     let body = bytes.len() - (start + hlen).min(bytes.len());
     if body < need {
         return Err(bad(&format!("truncated: {body} data bytes, the shape needs {need}")));
+    }
+    // The frames as f32 come on top of the file's bytes (already read).
+    let frames_bytes = (rows * cols) as u64 * 4;
+    if let Some(a) = crate::io::available_memory().filter(|&a| frames_bytes > a) {
+        return Err(bad(&format!(
+            "{rows} frames of {cols} pixels need {} as f32 beyond the {} of memory available: split the dataset",
+            crate::io::gigabytes(frames_bytes),
+            crate::io::gigabytes(a)
+        )));
     }
     let fortran = header.contains("'fortran_order': True");
     let mut data = vec![0.0f32; rows * cols];

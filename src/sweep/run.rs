@@ -255,7 +255,7 @@ fn finish_point(spec: &Spec, drawn: &Sensor, cal: Set, hold: Set, engine: &Engin
         }
         return Ok(cells);
     }
-    let (state, iterations, fit_rms) = calibrate_point(spec, &cal, engine)?;
+    let (state, iterations, fit_rms, converged) = calibrate_point(spec, &cal, engine)?;
     let calibrated = state.to_sensor();
     for alg in spec.algorithms() {
         cells.extend(stats_cells(&errors(spec, &calibrated, alg, &hold, engine)?.0));
@@ -263,7 +263,13 @@ fn finish_point(spec: &Spec, drawn: &Sensor, cal: Set, hold: Set, engine: &Engin
     let cal_alg = super::spec::algorithm(&spec.run.calibrate_algorithm).unwrap_or(Algorithm::Nlsq);
     let before = rms(&errors(spec, &spec.sensor, cal_alg, &hold, engine)?.0);
     let opt = |v: Option<f64>| v.map(num).unwrap_or_default();
-    cells.extend([opt(before.map(|b| b.0)), opt(before.map(|b| b.1)), num(fit_rms), iterations.to_string()]);
+    cells.extend([
+        opt(before.map(|b| b.0)),
+        opt(before.map(|b| b.1)),
+        num(fit_rms),
+        iterations.to_string(),
+        (converged as u8).to_string(),
+    ]);
     let truth = CalState::new(drawn.clone());
     for p in &spec.run.params {
         cells.push(num(state.get(p) - truth.get(p)));
@@ -272,19 +278,21 @@ fn finish_point(spec: &Spec, drawn: &Sensor, cal: Set, hold: Set, engine: &Engin
 }
 
 /// Calibrate the nominal sensor against the calibration set (Gauss–Newton on the angular-error
-/// components, `passes` times, each pass re-estimating the peaks with the sensor of the last).
-fn calibrate_point(spec: &Spec, cal: &Set, engine: &Engine) -> Result<(CalState, u64, f64), SweepError> {
+/// components, `passes` times, each pass re-estimating the peaks with the sensor of the last);
+/// the state, total iterations, calibration-set rms and whether the last pass converged.
+fn calibrate_point(spec: &Spec, cal: &Set, engine: &Engine) -> Result<(CalState, u64, f64, bool), SweepError> {
     let specs = crate::calibrate::params::parse_params(&spec.run.params.join(","))?;
     let alg = super::spec::algorithm(&spec.run.calibrate_algorithm).unwrap_or(Algorithm::Nlsq);
     let mut state = CalState::new(spec.sensor.clone());
-    let (mut iterations, mut fit) = (0u64, f64::NAN);
+    let (mut iterations, mut fit, mut converged) = (0u64, f64::NAN, false);
     for _ in 0..spec.run.passes {
         let sensor = state.to_sensor();
         let (_, obs) = errors(spec, &sensor, alg, cal, engine)?;
         let r = crate::calibrate::calibrate(&state, &specs, &obs, Cost::SumSq, SolverKind::GaussNewton, false)?;
         iterations += r.iterations;
         fit = r.after.rms;
+        converged = r.success;
         state = r.state;
     }
-    Ok((state, iterations, fit))
+    Ok((state, iterations, fit, converged))
 }
