@@ -311,6 +311,7 @@ fn a_dataset_larger_than_memory_is_an_error_not_a_kill() {
     bytes.truncate(header as usize);
     std::fs::write(&p, &bytes).unwrap();
     std::fs::OpenOptions::new().write(true).open(&p).unwrap().set_len(header + rows as u64 * 512).unwrap();
-    let e = suncal::dataset::npy::read_npy(&p).err().expect("a file beyond memory was read").to_string();
+    let Err(e) = suncal::dataset::npy::read_npy(&p) else { panic!("a file beyond memory was read") };
+    let e = e.to_string();
     assert!(e.contains("memory available") && e.contains("frames.npy"), "{e}");
 }
