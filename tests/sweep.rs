@@ -300,3 +300,41 @@ fn batched_points_give_the_rows_of_single_points() {
         }
     }
 }
+
+#[test]
+fn calibration_in_the_loop_recovers_the_drawn_sensor() {
+    let t = tempfile::tempdir().unwrap();
+    // Manufactured sensors (h and rho_x off by tens of um, a longitudinal gap): calibrating the
+    // nominal sensor on each point's set must bring the held-out error down to near the
+    // estimator floor and the fitted values close to the drawn ones.
+    let spec = write(
+        t.path(),
+        "cal.toml",
+        "seed = 8\ndesign = \"random\"\ndraws = 3\n[points]\ncount = 150\nannuli = 5\nfov_deg = 60\n\
+         [run]\nalgorithms = [\"nlsq\"]\ncalibrate = true\nparams = [\"rho_x\", \"h\", \"gap_long\"]\n\
+         [[vary]]\nkey = \"h\"\ndist = \"normal\"\nsd = 40e-6\n\
+         [[vary]]\nkey = \"rho_x\"\ndist = \"normal\"\nsd = 30e-6\n\
+         [[vary]]\nkey = \"gap_long\"\ndist = \"uniform\"\nlow = 20e-6\nhigh = 50e-6\n",
+    );
+    let out = t.path().join("cal");
+    ok(&["sweep", "--spec", s(&spec), "--out", s(&out), "--backend", "cpu"]);
+    let csv = std::fs::read_to_string(out.join("results.csv")).unwrap();
+    let mut lines = csv.lines();
+    let header: Vec<&str> = lines.next().unwrap().split(',').collect();
+    for c in
+        ["cal_before_rms_rad", "cal_fit_rms_rad", "cal_iterations", "cal_converged", "cal_err_h", "cal_err_gap_long"]
+    {
+        assert!(header.contains(&c), "{c} missing from {header:?}");
+    }
+    let col =
+        |row: &[&str], name: &str| -> f64 { row[header.iter().position(|h| *h == name).unwrap()].parse().unwrap() };
+    for line in lines {
+        let row: Vec<&str> = line.split(',').collect();
+        assert_eq!(row.len(), header.len(), "{line}");
+        let (before, after) = (col(&row, "cal_before_rms_rad"), col(&row, "nlsq_rms_rad"));
+        assert!(after < 0.25 * before, "held-out rms {after} after vs {before} before calibration");
+        assert!(after < 6e-4, "held-out rms {after} rad above the estimator floor");
+        assert!(col(&row, "cal_err_h").abs() < 15e-6, "h off by {} m", col(&row, "cal_err_h"));
+        assert!(col(&row, "cal_err_gap_long").abs() < 10e-6, "gap off by {} m", col(&row, "cal_err_gap_long"));
+    }
+}

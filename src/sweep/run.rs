@@ -47,7 +47,8 @@ pub fn metric_columns(spec: &Spec) -> Vec<String> {
     }
     if spec.run.calibrate {
         cols.extend(
-            ["cal_before_mean_rad", "cal_before_rms_rad", "cal_fit_rms_rad", "cal_iterations"].map(String::from),
+            ["cal_before_mean_rad", "cal_before_rms_rad", "cal_fit_rms_rad", "cal_iterations", "cal_converged"]
+                .map(String::from),
         );
         for p in &spec.run.params {
             cols.push(format!("cal_err_{p}"));
