@@ -754,7 +754,7 @@ fn stats_dict<'py>(py: Python<'py>, s: &ErrorStats) -> PyResult<Bound<'py, PyDic
 /// Calibrate sensor and mounting parameters against the truth of every frame (vector or image
 /// domain), as `suncal calibrate` does; returns a dict the package turns into a `CalibrationResult`.
 #[pyfunction]
-#[pyo3(signature = (sensor, frames, truth = None, platform_deg = None, params = None, algorithm = "nlsq", solver = "nelder-mead", cost = "sum", domain = "vector", sigma = None, width_model = None, backend = "auto", refit = true))]
+#[pyo3(signature = (sensor, frames, truth = None, platform_deg = None, params = None, algorithm = "nlsq", solver = "nelder-mead", cost = "sum", domain = "vector", sigma = None, width_model = None, backend = "auto", refit = true, bias_correction = true))]
 #[allow(clippy::too_many_arguments)]
 fn _calibrate<'py>(
     py: Python<'py>,
@@ -771,6 +771,7 @@ fn _calibrate<'py>(
     width_model: Option<PathBuf>,
     backend: &str,
     refit: bool,
+    bias_correction: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let start_sensor = sensor_arg(sensor)?;
     let list: String = match params {
@@ -828,6 +829,7 @@ fn _calibrate<'py>(
     opts.domain = domain;
     opts.width = width;
     opts.refit = refit;
+    opts.bias_correction = bias_correction;
     // The library's pass, the one `suncal calibrate` runs.
     let (r, used) = py
         .detach(|| calibration_pass(&ds, &truths, &start, &specs, &opts, &engine).map(|(r, o)| (r, o.len())))

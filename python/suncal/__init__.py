@@ -261,6 +261,7 @@ def calibrate(
     width_model: Optional[PathLike] = None,
     backend: str = "auto",
     refit: bool = True,
+    bias_correction: bool = True,
 ) -> CalibrationResult:
     """Calibrate sensor and mounting parameters against the truth of every frame, as
     ``suncal calibrate`` does (thesis §2.4.4, §3.3).
@@ -284,6 +285,9 @@ def calibrate(
         backend: ``"auto"``, ``"gpu"`` or ``"cpu"`` for NLSQ (and rendering in the image domain).
         refit: re-estimate the peaks once with the updated geometry when a fitted parameter
             shapes the peak fit (``psi, d_x, d_y, pixel_pitch, gaps``), as the command line does.
+        bias_correction: remove the peak estimator's bias from the vector-domain parameters by
+            indirect inference (the set rendered at the fit and estimated the same way), as the
+            command line does by default; False tunes the parameters to this estimator's peaks.
 
     Returns:
         a ``CalibrationResult`` (see its documentation).
@@ -320,6 +324,7 @@ def calibrate(
         None if width_model is None else os.fspath(width_model),
         backend,
         refit,
+        bias_correction,
     )
     order = [
         "x", "success", "status", "message", "fun", "cost_definition", "nit", "nfev", "njev", "stop_reason",

@@ -281,6 +281,7 @@ def calibrate(
     width_model: Optional[PathLike] = None,
     backend: str = "auto",
     refit: bool = True,
+    bias_correction: bool = True,
 ) -> CalibrationResult:
     """Fit sensor and mounting parameters to the truth, as ``suncal calibrate``.
 

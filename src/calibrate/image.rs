@@ -181,6 +181,7 @@ pub fn calibrate_image(
         warnings.push(misfit_warning(&seen, causes));
     }
     let mut result = CalibrationResult {
+        bias: None,
         before: error_stats(start, vector_check),
         after: error_stats(&state, vector_check),
         state,

@@ -6,6 +6,7 @@
 //! predicts (a misfit is a warning). [`pass`] is the whole pass over a dataset (and the Table 3.2
 //! stages), [`report`] report.json's fit fields. See docs/calibrate.md.
 
+pub mod bias;
 pub mod image;
 pub mod params;
 pub mod pass;

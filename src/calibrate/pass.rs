@@ -30,6 +30,10 @@ pub struct PassOptions {
     /// Compare the vector-domain residuals with the Cramér–Rao bound of the peak positions
     /// ([`peak_noise_bound`]); off: no misfit test (the report says `noise_model: null`).
     pub noise_check: bool,
+    /// Vector domain: remove the estimator's bias from the parameters by indirect inference
+    /// ([`super::bias`]), rendering the set at the fit; off, the parameters are tuned to this
+    /// estimator's peaks (a sensor file for one flight estimator).
+    pub bias_correction: bool,
     /// Log solver iterations and steps (`log::info!`).
     pub progress: bool,
 }
@@ -46,6 +50,7 @@ impl PassOptions {
             width: WidthModel::default(),
             refit: true,
             noise_check: true,
+            bias_correction: true,
             progress: false,
         }
     }
@@ -130,7 +135,7 @@ pub fn calibration_pass(
     };
     let r = solve(start, &obs)?;
     if !(opts.refit && specs.iter().any(|p| p.refits_peaks)) {
-        return Ok((r, obs));
+        return correct_bias(ds, truths, start, specs, opts, engine, r, obs);
     }
     log::info!("calibrate: re-fitting peaks with the updated geometry");
     let (again, _) = observations(ds, truths, &r.state.sensor, opts.algorithm, &opts.width, engine)?;
@@ -138,7 +143,63 @@ pub fn calibration_pass(
     // Before/after on the same frames: the start's errors on the final set.
     r2.set_before(start, &again);
     r2.absorb_earlier_pass(&r);
-    Ok((r2, again))
+    correct_bias(ds, truths, start, specs, opts, engine, r2, again)
+}
+
+/// Apply the estimator-bias correction to a vector-domain fit (when asked): the corrected state,
+/// its bias-free standard errors, and `after` on peaks re-estimated with the corrected sensor.
+#[allow(clippy::too_many_arguments)]
+fn correct_bias(
+    ds: &Dataset,
+    truths: &[Truth],
+    start: &CalState,
+    specs: &[ParamSpec],
+    opts: &PassOptions,
+    engine: &Engine,
+    mut r: CalibrationResult,
+    obs: Vec<Observation>,
+) -> Result<(CalibrationResult, Vec<Observation>), CalibrateError> {
+    if !opts.bias_correction {
+        return Ok((r, obs));
+    }
+    log::info!("calibrate: removing the estimator's bias (indirect inference: the set rendered at the fit)");
+    let measured =
+        super::bias::Measured { frames: &ds.frames, truths, quantised: ds.dtype == crate::dataset::npy::Dtype::U16 };
+    let mut bo = super::bias::BiasOptions::new(opts.algorithm);
+    bo.width = opts.width;
+    let c = super::bias::indirect_inference(&r.state, specs, measured, &bo, engine)?;
+    if !c.converged {
+        r.warnings.push(format!(
+            "bias correction: not converged in {} rounds (the last round still moved a parameter by more than {} sigma)",
+            c.rounds, bo.tolerance_sigma
+        ));
+    }
+    // The misfit test of the plain fit saw the estimator's bias field in its residuals; what
+    // is left after the correction is the noise, to be judged against the same prediction.
+    if let Some(pred) = &r.residuals.predicted_rms {
+        let worst = (0..2).map(|k| (c.noise_rms[k] / pred[k].max(1e-300)).powi(2)).fold(0.0, f64::max);
+        if worst <= r.residuals.chi2_dof_ok.map_or(4.0, |ok| ok[1]) && r.residuals.misfit {
+            r.warnings.retain(|w| !w.starts_with("model misfit"));
+            r.residuals.misfit = false;
+            r.warnings.push(format!(
+                "bias correction: the plain fit's misfit was the estimator's bias; the bias-free residuals are \
+                 {:.2}x / {:.2}x the predicted noise",
+                c.noise_rms[0] / pred[0],
+                c.noise_rms[1] / pred[1]
+            ));
+        }
+    }
+    r.state = c.state.clone();
+    r.std_errors = c.std_errors.clone();
+    // std_errors_noise stays the plain fit's: the noise model alone does not see the bias, and
+    // the Jacobian barely moves with the correction.
+    r.covariance = c.covariance.clone();
+    r.correlations = c.correlations.clone();
+    let (after, _) = observations(ds, truths, &r.state.sensor, opts.algorithm, &opts.width, engine)?;
+    r.before = error_stats(start, &after);
+    r.after = error_stats(&r.state, &after);
+    r.bias = Some(c);
+    Ok((r, after))
 }
 
 /// One column of the Table 3.2 stages.

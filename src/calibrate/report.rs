@@ -63,9 +63,30 @@ pub fn fit_json(r: &CalibrationResult, start: &CalState) -> Value {
         "covariance": { "names": names, "matrix": r.covariance },
         "correlations": { "names": names, "matrix": r.correlations },
         "residuals": r.residuals,
+        "bias_correction": bias_json(r),
         "before": r.before,
         "after": r.after,
         "warnings": r.warnings,
+    })
+}
+
+/// What the estimator-bias correction did (null when off or in the image domain).
+pub fn bias_json(r: &CalibrationResult) -> Value {
+    let Some(c) = &r.bias else { return Value::Null };
+    let shift: Map<String, Value> =
+        r.specs.iter().zip(&c.shift).map(|(p, v)| (p.name.to_string(), finite(*v))).collect();
+    json!({
+        "method": "indirect inference: the noise-free set rendered at the parameters, estimated with the same \
+                   estimator and sensor as the measured set, both fitted; parameters moved by the difference \
+                   until the two fits agree (calibrate::bias)",
+        "rounds": c.rounds,
+        "converged": c.converged,
+        "shift": shift,
+        "frames_used": c.used,
+        "bias_rms_rad": c.bias_rms,
+        "noise_rms_rad": c.noise_rms,
+        "std_error_basis": "measured residuals less the simulated (bias) residuals at the corrected parameters: \
+                            s^2 (J^T J)^+ of the noise alone",
     })
 }
 

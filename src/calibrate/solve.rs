@@ -237,6 +237,8 @@ pub struct CalibrationResult {
     pub passes: u32,
     /// Residuals against the noise model's prediction.
     pub residuals: ResidualSummary,
+    /// The estimator-bias correction applied to `state` and `std_errors` (vector domain), if any.
+    pub bias: Option<super::bias::BiasCorrection>,
 }
 
 impl CalibrationResult {
@@ -521,6 +523,7 @@ pub fn calibrate_with(
         SolverKind::GaussNewton => "argmin GaussNewton (vector domain, central-difference Jacobian)",
     };
     let mut result = CalibrationResult {
+        bias: None,
         before: error_stats(start, obs),
         after: error_stats(&state, obs),
         state,

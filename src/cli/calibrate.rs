@@ -55,6 +55,12 @@ pub struct CalibrateArgs {
     /// --domain image).
     #[arg(long)]
     pub stages: bool,
+    /// Keep the estimator's bias in the parameters (tune the file to this estimator's peaks, as
+    /// the thesis' fit does). By default the vector-domain fit is corrected for it by indirect
+    /// inference (the set rendered at the fit and estimated the same way; docs/calibrate.md), so
+    /// the parameters are physical and their standard errors are of the noise alone.
+    #[arg(long = "no-bias-correction")]
+    pub no_bias_correction: bool,
     /// Engine for NLSQ and rendering.
     #[arg(long, value_enum, default_value = "auto")]
     pub backend: Backend,
@@ -100,6 +106,7 @@ pub fn run(args: &CalibrateArgs, force: bool) -> Result<()> {
     opts.solver = args.solver;
     opts.domain = args.domain;
     opts.width = width;
+    opts.bias_correction = !args.no_bias_correction;
     opts.progress = true;
     if args.stages {
         let fit_width = |state: &CalState| -> Result<WidthModel, CalibrateError> {
