@@ -21,7 +21,7 @@ struct DetectorParams {
     n_frames: u32,
     // Bit 0: shot noise, bit 1: read noise.
     flags: u32,
-    // First entry of this block's gain pattern in the gain table.
+    // First entry of this block's gain pattern in the gain table; its dark pattern follows it.
     gain_offset: u32,
     // Index in the batch of this block's first frame: frame f's id is first_id + f - first_frame.
     first_frame: u32,
@@ -45,7 +45,8 @@ const WG: u32 = 64u;
 // downlevel devices allow only 4 storage buffers a stage.
 const MAX_BLOCKS: u32 = 64u;
 @group(0) @binding(0) var<uniform> blocks: array<DetectorParams, MAX_BLOCKS>;
-// Fixed-pattern gain per pixel.
+// Every block's fixed patterns end to end: per sensor `pixels` gains, then `pixels` dark-charge
+// factors (of dark_e). One table, not two: downlevel allows only 4 storage buffers a stage.
 @group(0) @binding(1) var<storage, read> gain: array<f32>;
 // Expected electrons from the optics stage, [frame * pixels + m].
 @group(0) @binding(2) var<storage, read> electrons: array<f32>;
@@ -145,7 +146,7 @@ fn main(
     let id = p.first_id + (f - p.first_frame);
     for (var m = lid; m < p.pixels; m += WG) {
         let i = f * p.pixels + m;
-        let lambda = gain[p.gain_offset + m] * electrons[i] + p.dark_e;
+        let lambda = gain[p.gain_offset + m] * electrons[i] + p.dark_e * gain[p.gain_offset + p.pixels + m];
         let x = lambda * p.inv_e_per_adu + p.bias_adu;
         ideal[i] = x;
         if p.flags == 0u {

@@ -272,3 +272,33 @@ fn one_dispatch_of_many_sensors_equals_their_single_renders() {
     let two = [BatchPart { setup: 0, first_id: 0, frames: 1 }, BatchPart { setup: 1, first_id: 0, frames: 1 }];
     assert!(engine.render_batch(&odd, &two, &suns[..2]).is_err());
 }
+
+#[test]
+fn dark_patterns_of_a_batch_reach_the_gpu_per_block() {
+    let Some(gpu) = gpu_or_skip("dark_patterns_of_a_batch_reach_the_gpu_per_block") else { return };
+    use suncal::stages::render::BatchPart;
+    // Two sensors of different serial seeds and DSNU in one dispatch, no light: each block must
+    // read its own dark pattern (gain_offset + pixels) from the shared gain table.
+    let mut a = Sensor::ss411();
+    a.detector.dsnu = 0.3;
+    let mut b = Sensor::ss411();
+    b.detector.serial_seed = 12;
+    b.detector.dsnu = 0.05;
+    let setups: Vec<_> = [a, b].iter().map(|s| Renderer::new(s, RenderOptions::default(), 4).setup()).collect();
+    let parts = [BatchPart { setup: 1, first_id: 0, frames: 2 }, BatchPart { setup: 0, first_id: 9, frames: 3 }];
+    let suns = vec![[0.0, 0.0, -1.0]; 5];
+    let engine = suncal::engine::Engine::Gpu(gpu);
+    let g = engine.render_batch(&setups, &parts, &suns).unwrap();
+    let c = suncal::engine::Engine::Cpu.render_batch(&setups, &parts, &suns).unwrap();
+    let px = 256;
+    for (f, setup) in [1usize, 1, 0, 0, 0].iter().enumerate() {
+        let d = &setups[*setup].detector;
+        for m in 0..px {
+            let want = d.dark_e * setups[*setup].gain[px + m] * d.inv_e_per_adu + d.bias_adu;
+            let got = g.ideal[f * px + m];
+            assert!((got - want).abs() < 1e-4 * want, "frame {f} pixel {m}: {got} ADU, want {want}");
+        }
+    }
+    assert!(max_ideal_diff(&g, &c, full_scale(&Sensor::ss411())) < TOL_FS);
+    assert!(g.counts.iter().zip(&c.counts).all(|(x, y)| x.abs_diff(*y) <= 1));
+}

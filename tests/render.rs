@@ -146,8 +146,10 @@ fn frames_do_not_depend_on_batching() {
 fn gain_pattern_belongs_to_the_sensor_not_the_run() {
     let s = Sensor::ss411();
     let a = suncal::render::gain_pattern(&s, false);
-    let b = Renderer::new(&s, RenderOptions::default(), 99).gain;
-    assert_eq!(a, b);
+    let table = Renderer::new(&s, RenderOptions::default(), 99).gain;
+    assert_eq!(table.len(), 2 * s.pixels as usize, "the gain table holds the gain then the dark pattern");
+    assert_eq!(a[..], table[..s.pixels as usize]);
+    assert_eq!(suncal::render::dark_pattern(&s, false)[..], table[s.pixels as usize..]);
     let mean = a.iter().map(|&g| g as f64).sum::<f64>() / a.len() as f64;
     let rms = (a.iter().map(|&g| (g as f64 - mean).powi(2)).sum::<f64>() / a.len() as f64).sqrt();
     assert!((rms / s.detector.prnu - 1.0).abs() < 0.3, "PRNU rms {rms}");
@@ -162,4 +164,69 @@ fn saturation_clips_at_full_scale() {
     let full = (1u32 << s.detector.adc_bits) - 1;
     assert_eq!(*f.counts.iter().max().unwrap(), full);
     assert!(f.ideal.iter().any(|&v| v > full as f32), "the ideal frame is not clipped");
+}
+
+/// Rms and mean of a pattern.
+fn rms_mean(v: &[f64]) -> (f64, f64) {
+    let mean = v.iter().sum::<f64>() / v.len() as f64;
+    ((v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / v.len() as f64).sqrt(), mean)
+}
+
+#[test]
+fn dark_signal_nonuniformity_is_a_fixed_pattern_of_the_requested_rms() {
+    // A sun behind the sensor: no light, so the ideal frame is dark_e * dark[m] / g + bias.
+    let mut s = Sensor::ss411();
+    s.detector.dsnu = 0.2;
+    let d = s.detector.clone();
+    let dark = [0.0, 0.0, -1.0];
+    let px = s.pixels as usize;
+    let ideal_dark = |s: &Sensor, seed: u64, first_id: u32| -> Vec<f64> {
+        let f = Renderer::new(s, RenderOptions::default(), seed).render_cpu(first_id, &[dark, dark]);
+        f.ideal.iter().map(|&v| (v as f64 - s.detector.bias_adu) * s.detector.e_per_adu).collect()
+    };
+    let a = ideal_dark(&s, 1, 0);
+    // The requested rms about dark_e (256 pixels: a 4.4% standard error of the rms).
+    let (rms, mean) = rms_mean(&a[..px]);
+    assert!((rms / (d.dsnu * d.dark_e) - 1.0).abs() < 0.15, "DSNU rms {rms} e-, want {}", d.dsnu * d.dark_e);
+    assert!((mean / d.dark_e - 1.0).abs() < 0.05, "mean dark {mean} e-");
+    // Fixed per sensor: both frames of a batch, another run seed, other frame ids.
+    assert_eq!(a[..px], a[px..]);
+    assert_eq!(a, ideal_dark(&s, 99, 5000));
+    // Another physical sensor (serial seed) has another pattern, of the same rms.
+    let mut other = s.clone();
+    other.detector.serial_seed += 1;
+    let b = ideal_dark(&other, 1, 0);
+    assert_ne!(a[..px], b[..px]);
+    let corr = a[..px].iter().zip(&b[..px]).map(|(x, y)| (x - mean) * (y - mean)).sum::<f64>() / (px as f64 * rms * rms);
+    assert!(corr.abs() < 0.25, "patterns of two sensors correlate by {corr}");
+    // Independent of the gain pattern drawn from the same Philox block.
+    let g: Vec<f64> = suncal::render::gain_pattern(&s, false).iter().map(|&v| v as f64).collect();
+    let (grms, gmean) = rms_mean(&g);
+    let cg = a[..px].iter().zip(&g).map(|(x, y)| (x - mean) * (y - gmean)).sum::<f64>() / (px as f64 * rms * grms);
+    assert!(cg.abs() < 0.25, "dark and gain patterns correlate by {cg}");
+    // dsnu = 0: every pixel collects dark_e.
+    let mut flat = s.clone();
+    flat.detector.dsnu = 0.0;
+    assert!(ideal_dark(&flat, 1, 0).iter().all(|&e| (e - d.dark_e).abs() < 1e-3 * d.dark_e));
+    // --optics-only: no dark charge at all, patterned or not.
+    let f = Renderer::new(&s, optics_only(), 1).render_cpu(0, &[dark]);
+    assert!(f.ideal.iter().all(|&v| v == 0.0), "optics-only frames carry dark charge");
+    assert!(suncal::render::dark_pattern(&s, true).iter().all(|&v| v == 1.0));
+}
+
+#[test]
+fn noisy_dark_frames_carry_the_dark_pattern() {
+    // The counts, not only the ideal frame: the mean of 400 noisy dark frames follows the
+    // pattern (per-pixel noise of the mean ~0.12 ADU against a 2 ADU rms pattern).
+    let s = Sensor::ss411();
+    let k = 400;
+    let f = Renderer::new(&s, RenderOptions::default(), 3).render_cpu(0, &vec![[0.0, 0.0, -1.0]; k]);
+    let px = s.pixels as usize;
+    let mean: Vec<f64> = (0..px).map(|m| (0..k).map(|i| f.counts[i * px + m] as f64).sum::<f64>() / k as f64).collect();
+    let want: Vec<f64> = f.ideal[..px].iter().map(|&v| v as f64).collect();
+    let (rm, mm) = rms_mean(&mean);
+    let (rw, mw) = rms_mean(&want);
+    let corr = mean.iter().zip(&want).map(|(x, y)| (x - mm) * (y - mw)).sum::<f64>() / (px as f64 * rm * rw);
+    assert!(rw > 1.5, "default DSNU pattern rms {rw} ADU");
+    assert!(corr > 0.95, "mean of noisy dark frames correlates with the dark pattern by only {corr}");
 }

@@ -195,7 +195,8 @@ fn render_scalar(r: &Renderer, suns: &[[f32; 4]]) -> u64 {
         let rays = frame_rays(&o, &r.disc, sun);
         for m in 0..o.pixels {
             let e = rays.as_ref().map_or(0.0, |(s, rays)| pixel_from_rays(&o, s[2], rays, m));
-            total += detector_pixel(&d, r.gain[m as usize], e, f as u32, m).0 as u64;
+            let (g, dk) = (r.gain[m as usize], r.gain[(o.pixels + m) as usize]);
+            total += detector_pixel(&d, g, dk, e, f as u32, m).0 as u64;
         }
     }
     total

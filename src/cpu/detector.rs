@@ -1,7 +1,8 @@
 //! CPU twin of `shaders/detector.wgsl` (the detector stage), in the shader's shape and f32:
-//! bindings (params, gain, electrons, counts, ideal), one invocation per (frame, pixel).
+//! bindings (params, gain table, electrons, counts, ideal), one invocation per (frame, pixel).
 //!
-//! Expected charge `lambda = gain[m] * electrons + dark`; the ideal frame is `lambda / g + bias`
+//! Expected charge `lambda = gain[m] * electrons + dark_e * dark[m]` (the gain table holds a
+//! sensor's gain pattern, then its dark pattern); the ideal frame is `lambda / g + bias`
 //! [ADU] with no draw, rounding or clipping. The noisy frame draws shot noise (Poisson, photon and
 //! dark together), adds read noise (Gaussian), converts, rounds and saturates at full scale.
 //! Draws are Philox4x32-10 keyed by (seed; frame id, pixel, draw): independent of batching.
@@ -40,8 +41,9 @@ pub fn poisson(lambda: f32, u: f32, u2: f32) -> f32 {
 }
 
 /// One invocation: (count, ideal ADU) of pixel `m` in frame `f` of the batch.
-pub fn detector_pixel(p: &DetectorParams, gain: f32, electrons: f32, f: u32, m: u32) -> (u32, f32) {
-    let lambda = gain * electrons + p.dark_e;
+/// `gain` and `dark` are the pixel's entries of the gain and dark patterns.
+pub fn detector_pixel(p: &DetectorParams, gain: f32, dark: f32, electrons: f32, f: u32, m: u32) -> (u32, f32) {
+    let lambda = gain * electrons + p.dark_e * dark;
     let ideal = lambda * p.inv_e_per_adu + p.bias_adu;
     if p.flags == 0 {
         let q = (ideal + 0.5).floor().clamp(0.0, p.full_scale);
@@ -57,12 +59,14 @@ pub fn detector_pixel(p: &DetectorParams, gain: f32, electrons: f32, f: u32, m: 
     (adu as u32, ideal)
 }
 
-/// The stage over a batch, rayon over frames.
+/// The stage over a batch of one sensor, rayon over frames; `gain` is its gain table (gains, then
+/// dark factors, `2 * pixels`).
 pub fn detector_main(p: &DetectorParams, gain: &[f32], electrons: &[f32], counts: &mut [u32], ideal: &mut [f32]) {
     let px = p.pixels as usize;
+    let (gain, dark) = gain.split_at(px);
     counts.par_chunks_mut(px).zip(ideal.par_chunks_mut(px)).enumerate().for_each(|(f, (c, i))| {
         for m in 0..px {
-            let (q, x) = detector_pixel(p, gain[m], electrons[f * px + m], f as u32, m as u32);
+            let (q, x) = detector_pixel(p, gain[m], dark[m], electrons[f * px + m], f as u32, m as u32);
             c[m] = q;
             i[m] = x;
         }

@@ -316,7 +316,7 @@ impl RenderJob {
     /// Take `r`'s parameters, disc table and gain pattern (the buffers must [`RenderJob::fits`]).
     pub fn set_renderer(&mut self, gpu: &Gpu, r: &RenderSetup) -> Result<(), GpuError> {
         check_budget(gpu, r)?;
-        if !self.fits(r, 0) || r.gain.len() != self.pixels as usize {
+        if !self.fits(r, 0) || r.gain.len() != 2 * self.pixels as usize {
             return Err(GpuError::Unsupported(format!(
                 "render buffers for {} pixels and {} disc samples cannot take {} pixels ({} gains) and {} samples",
                 self.pixels,

@@ -139,16 +139,36 @@ pub fn disc_samples(source: &Source, n_glass: f64, scale: u32) -> Vec<DiscSample
 /// The fixed-pattern gain of one physical sensor (PRNU), keyed by its serial seed so it is the
 /// same in every dataset: `1 + prnu * z`, z standard normal from Philox (frame id u32::MAX).
 pub fn gain_pattern(sensor: &Sensor, optics_only: bool) -> Vec<f32> {
-    let d = &sensor.detector;
-    let k = crate::philox::key(d.serial_seed);
+    pattern(sensor, optics_only, sensor.detector.prnu, 0)
+}
+
+/// The fixed-pattern dark charge of one physical sensor (DSNU) as factors of `dark_e`:
+/// `max(0, 1 + dsnu * z)`, z standard normal from the same Philox block as the gain pattern's
+/// (its other two uniforms), so the two patterns are independent and both keyed by the serial seed.
+pub fn dark_pattern(sensor: &Sensor, optics_only: bool) -> Vec<f32> {
+    pattern(sensor, optics_only, sensor.detector.dsnu, 2)
+}
+
+/// What the detector stage's gain table holds for one sensor: the gain pattern, then the dark
+/// pattern, `2 * pixels` entries (`DetectorParams::gain_offset` points at the first).
+pub fn fixed_pattern(sensor: &Sensor, optics_only: bool) -> Vec<f32> {
+    let mut t = gain_pattern(sensor, optics_only);
+    t.extend(dark_pattern(sensor, optics_only));
+    t
+}
+
+/// `max(0, 1 + rms * z)` per pixel, z from uniforms `first`, `first + 1` of the pixel's Philox
+/// block keyed by the serial seed; all ones with `optics_only` or `rms == 0`.
+fn pattern(sensor: &Sensor, optics_only: bool, rms: f64, first: usize) -> Vec<f32> {
+    let k = crate::philox::key(sensor.detector.serial_seed);
     (0..sensor.pixels)
         .map(|m| {
-            if optics_only || d.prnu == 0.0 {
+            if optics_only || rms == 0.0 {
                 return 1.0;
             }
             let u = crate::philox::uniforms4(k, u32::MAX, m, 0);
-            let (z, _) = crate::philox::box_muller(u[0], u[1]);
-            (1.0 + d.prnu * z as f64).max(0.0) as f32
+            let (z, _) = crate::philox::box_muller(u[first], u[first + 1]);
+            (1.0 + rms * z as f64).max(0.0) as f32
         })
         .collect()
 }

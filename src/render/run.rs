@@ -1,6 +1,6 @@
 //! Rendering batches of frames on the chosen engine, and whole datasets in bounded memory.
 
-use super::{disc_samples, gain_pattern, RenderOptions};
+use super::{disc_samples, fixed_pattern, RenderOptions};
 use crate::dataset::npy::{Dtype, NpyWriter};
 use crate::dataset::DatasetDir;
 use crate::engine::Engine;
@@ -22,7 +22,8 @@ pub enum RenderError {
     Io(#[from] crate::io::IoError),
 }
 
-/// A configured renderer: sensor, switches, seed, the disc table and the gain pattern.
+/// A configured renderer: sensor, switches, seed, the disc table and the gain table (the gain
+/// pattern, then the dark pattern: [`fixed_pattern`]).
 pub struct Renderer {
     pub sensor: Sensor,
     pub opts: RenderOptions,
@@ -35,7 +36,7 @@ impl Renderer {
     /// Precompute what every batch shares.
     pub fn new(sensor: &Sensor, opts: RenderOptions, seed: u64) -> Renderer {
         let disc = disc_samples(&sensor.source, sensor.n_glass, opts.sample_scale.max(1));
-        let gain = gain_pattern(sensor, opts.optics_only);
+        let gain = fixed_pattern(sensor, opts.optics_only);
         Renderer { sensor: sensor.clone(), opts, seed, disc, gain }
     }
 

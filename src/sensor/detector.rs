@@ -23,7 +23,10 @@ pub struct Detector {
     pub dark_e: f64,
     /// Fixed-pattern gain nonuniformity (PRNU), relative rms.
     pub prnu: f64,
-    /// Serial seed of the gain pattern: one physical sensor keeps its pattern across datasets.
+    /// Dark-signal nonuniformity (DSNU): rms of the per-pixel dark charge as a fraction of
+    /// `dark_e` (a fixed pattern like PRNU; 0: every pixel collects `dark_e`).
+    pub dsnu: f64,
+    /// Serial seed of the gain and dark patterns: one physical sensor keeps them across datasets.
     pub serial_seed: u64,
     /// Stray light: smooth background as a fraction of `signal_e`, scaled by the sun's cosine.
     pub stray_fraction: f64,
@@ -49,6 +52,7 @@ impl Default for Detector {
             read_noise_e: 30.0,
             dark_e: 300.0,
             prnu: 0.01,
+            dsnu: 0.1,
             serial_seed: 411,
             stray_fraction: 0.005,
             ghost_fraction: 0.005,
@@ -92,6 +96,7 @@ pub fn validate(s: &Source, d: &Detector) -> Result<(), (String, String)> {
         ("detector.read_noise_e", d.read_noise_e),
         ("detector.dark_e", d.dark_e),
         ("detector.prnu", d.prnu),
+        ("detector.dsnu", d.dsnu),
         ("detector.stray_fraction", d.stray_fraction),
         ("detector.ghost_fraction", d.ghost_fraction),
         ("detector.edge_response", d.edge_response),
@@ -116,6 +121,10 @@ pub fn validate(s: &Source, d: &Detector) -> Result<(), (String, String)> {
     }
     if d.prnu >= 0.2 {
         return bad("detector.prnu", d.prnu, "< 0.2");
+    }
+    // A fraction of the mean dark charge: beyond 1 the clipped pattern no longer has its rms.
+    if d.dsnu > 1.0 {
+        return bad("detector.dsnu", d.dsnu, "<= 1 (a fraction of dark_e, rms)");
     }
     if !(d.edge_shift.abs() <= 1e-3) {
         return bad("detector.edge_shift", d.edge_shift, "finite, |edge_shift| <= 1e-3 m");

@@ -3,7 +3,8 @@
 //!
 //! Bindings: 0 = [`DetectorParams`] blocks (uniform array of
 //! [`crate::stages::render::MAX_BLOCKS`], one per sensor of the batch in frame order), 1 = gain
-//! patterns `f32` end to end, 2 = electrons `f32` (read), 3 = counts `u32`, 4 = ideal `f32`
+//! table `f32`: per sensor its gain pattern then its dark pattern (`2 * pixels`), end to end,
+//! 2 = electrons `f32` (read), 3 = counts `u32`, 4 = ideal `f32`
 //! (read_write). A frame's block is the last whose `first_frame` is at or before it.
 
 use bytemuck::{Pod, Zeroable};
@@ -31,7 +32,8 @@ pub struct DetectorParams {
     pub n_frames: u32,
     /// Bit 0: shot noise, bit 1: read noise (both off: no random draws at all).
     pub flags: u32,
-    /// First entry of this block's gain pattern in the gain table.
+    /// First entry of this block's gain pattern in the gain table (its dark pattern follows,
+    /// `pixels` entries later).
     pub gain_offset: u32,
     /// Index in the batch of this block's first frame: frame `f` has id
     /// `first_id + f - first_frame`.

@@ -104,7 +104,8 @@ pub struct Frames {
 }
 
 /// Everything the two render stages read besides the sun vectors: both parameter blocks (their
-/// batch fields `n_frames`, `first_id` are set per dispatch), the disc table and the gain pattern.
+/// batch fields `n_frames`, `first_id` are set per dispatch), the disc table and the gain table
+/// (`pixels` gains, then `pixels` dark factors).
 #[derive(Debug, Clone, PartialEq)]
 pub struct RenderSetup {
     pub optics: OpticsParams,
@@ -165,7 +166,7 @@ impl RenderBatch {
         if parts.is_empty() || parts.len() > MAX_BLOCKS {
             return Err(format!("a batch holds 1..={MAX_BLOCKS} parts, not {}", parts.len()));
         }
-        if setups.iter().any(|s| s.pixels() != px || s.gain.len() != px as usize) {
+        if setups.iter().any(|s| s.pixels() != px || s.gain.len() != 2 * px as usize) {
             return Err("the sensors of one batch must share their pixel count".into());
         }
         let (mut disc, mut gain, mut offsets) = (Vec::new(), Vec::new(), Vec::new());
