@@ -339,6 +339,7 @@ fn args(dir: &Path, out: &Path) -> EstimateArgs {
         sigma: None,
         out: out.display().to_string(),
         report: None,
+        unweighted: false,
     }
 }
 
@@ -368,6 +369,10 @@ fn estimate_writes_csv_and_report() {
             assert!(p.exists(), "{}", p.display());
         }
         assert!(image::open(rep.join(format!("{}_fov_error_map.png", alg.name()))).is_ok());
+        // The thesis' Figs 2.4 and 3.1 come from the same frames.
+        for f in ["fig2_4_peaks.png", "fig3_1_peak_fit.png", "fig3_1_residual.png"] {
+            assert!(image::open(rep.join(f)).is_ok(), "{f}");
+        }
     }
     // Without truth: err_rad is empty; a width-model file and --sigma are accepted.
     std::fs::remove_file(dir.join("truth.csv")).unwrap();
@@ -474,6 +479,53 @@ fn binary_estimate_runs_and_fails_cleanly() {
     let bad = run(&["--algorithm", "nlsq", "--sigma", "0"]);
     let e = String::from_utf8_lossy(&bad.stderr);
     assert!(!bad.status.success() && e.trim().lines().count() == 1 && e.contains("--sigma"), "{e}");
+}
+
+/// `--unweighted` is eq 2.27 as printed: on frames whose noise is strongly non-uniform (shot
+/// noise of a bright peak over a nearly noiseless background) the weighted fit is the more
+/// precise. Their means differ by a few hundredths of a pixel: the rendered strip is not a
+/// Gaussian, and the misfit's pull on the position depends on which pixels weigh most.
+#[test]
+fn unweighted_nlsq_is_less_precise_on_shot_noise_limited_frames() {
+    let mut s = Sensor::ss411();
+    // Shot-noise limited: 10 e- per ADU over 16 bits, little read noise, dark charge or stray light.
+    s.detector.e_per_adu = 10.0;
+    s.detector.adc_bits = 16;
+    s.detector.read_noise_e = 2.0;
+    s.detector.dark_e = 5.0;
+    s.detector.stray_fraction = 0.0;
+    s.detector.ghost_fraction = 0.0;
+    let k = 300;
+    let suns = vec![sun_from_angles(25f64.to_radians(), 0.6); k];
+    let frames = rendered(&s, &suns, true, 11);
+    let spread = |weighted: bool| -> (f64, f64) {
+        let mut o = EstimateOptions::new(&s, Algorithm::Nlsq);
+        o.nlsq.weighted = weighted;
+        let r = estimate_frames(&s, &frames, &o, &Engine::Cpu).unwrap();
+        let xs: Vec<f64> = r.iter().filter(|e| e.status == Status::Ok).map(|e| e.m.unwrap()[0]).collect();
+        assert!(xs.len() > k * 9 / 10, "{} of {k} frames ok", xs.len());
+        let mean = xs.iter().sum::<f64>() / xs.len() as f64;
+        (mean, (xs.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (xs.len() - 1) as f64).sqrt())
+    };
+    let ((mw, sw), (mu, su)) = (spread(true), spread(false));
+    eprintln!("m_x1 scatter: weighted {sw:.5} px, unweighted {su:.5} px (ratio {:.3})", su / sw);
+    // The standard error of a standard deviation of 300 draws is 4%: the two sides apart by more.
+    assert!(su > 1.1 * sw, "unweighted scatter {su} px not above weighted {sw} px");
+    eprintln!("m_x1 mean: weighted {mw:.4} px, unweighted {mu:.4} px");
+    assert!((mw - mu).abs() < 0.1, "means {mw} and {mu}");
+}
+
+#[test]
+fn unweighted_switch_reaches_the_fit_and_is_refused_elsewhere() {
+    let tmp = tempfile::tempdir().unwrap();
+    dataset(tmp.path(), 30);
+    let (a, b) = (tmp.path().join("w.csv"), tmp.path().join("u.csv"));
+    run(&args(tmp.path(), &a)).unwrap();
+    run(&EstimateArgs { unweighted: true, ..args(tmp.path(), &b) }).unwrap();
+    let (ta, tb) = (std::fs::read_to_string(&a).unwrap(), std::fs::read_to_string(&b).unwrap());
+    assert_ne!(ta, tb, "--unweighted changed no estimate");
+    let e = format!("{:#}", run(&EstimateArgs { unweighted: true, algorithm: Algorithm::Centroid, ..args(tmp.path(), &b) }).unwrap_err());
+    assert!(e.contains("--unweighted") && e.contains("nlsq"), "{e}");
 }
 
 /// The library's statuses agree with the rendered truth: frames whose truth is off the array

@@ -8,7 +8,7 @@ use crate::dataset::Dataset;
 use crate::engine::{Backend, Engine};
 use crate::estimate::report::{accuracy, frame_errors, write_report};
 use crate::estimate::width_model::{WidthModel, DEFAULT_SIGMA_PX, MAX_SIGMA_PX, MIN_SIGMA_PX};
-use crate::estimate::{estimate_dataset, Algorithm, FrameEstimate, Status};
+use crate::estimate::{dataset_options, estimate_frames, Algorithm, FrameEstimate, Status};
 use crate::io::{num, write_csv};
 use crate::say;
 use anyhow::{bail, Result};
@@ -40,9 +40,14 @@ pub struct EstimateArgs {
     /// Output CSV: id,status,peaks,m_x1,m_x2,m_y1,m_y2,s0x,s0y,s0z,err_rad,iterations,residual_rms (`-` for stdout).
     #[arg(long)]
     pub out: String,
-    /// Also write an accuracy report into this directory (needs truth.csv).
+    /// Also write an accuracy report into this directory (needs truth.csv), with the thesis'
+    /// Fig 2.4 (a four- against a three-peak frame) and Fig 3.1 (one peak with its fit).
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// NLSQ without weights: the thesis' eq 2.27 as printed (every pixel weight 1) instead of the
+    /// noise model's inverse variance.
+    #[arg(long)]
+    pub unweighted: bool,
 }
 
 pub use crate::estimate::COLUMNS;
@@ -87,6 +92,9 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     if args.report.is_some() && !args.dataset.join("truth.csv").exists() && args.dataset.is_dir() {
         bail!("--report needs truth.csv in {}", args.dataset.display());
     }
+    if args.unweighted && args.algorithm != Algorithm::Nlsq {
+        bail!("--unweighted applies to --algorithm nlsq only (got {})", args.algorithm.name());
+    }
     let ds = Dataset::load(&args.dataset, args.sensor.as_deref())?;
     let width = width_of(args, ds.sensor.pixels)?;
     let mut outs = vec![("--out", Path::new(&args.out))];
@@ -99,7 +107,9 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     }
     let engine = engine_for(args.algorithm, args.backend)?;
     let t0 = Instant::now();
-    let results = estimate_dataset(&ds, args.algorithm, width, &engine)?;
+    let mut opts = dataset_options(&ds, args.algorithm, width);
+    opts.nlsq.weighted = !args.unweighted;
+    let results = estimate_frames(&ds.sensor, &ds.frames, &opts, &engine)?;
     let secs = t0.elapsed().as_secs_f64();
     let errs = ds.truth.as_ref().map(|t| frame_errors(&results, t));
     let rows = results.iter().enumerate().map(|(i, r)| row(i, r, errs.as_ref().and_then(|e| e[i])));
@@ -118,6 +128,7 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
         let rep = accuracy(args.algorithm.name(), &results, truth);
         if let Some(dir) = &args.report {
             write_report(dir, &rep, &results, truth)?;
+            thesis_figures(dir, &ds, &results)?;
             eprintln!("suncal: accuracy report in {}", dir.display());
         }
         rep.text()
@@ -130,5 +141,102 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     } else {
         eprint!("{summary}");
     }
+    Ok(())
+}
+
+/// Figs 2.4 and 3.1 of the thesis from the dataset's own frames, into the report directory:
+/// `fig2_4_peaks.png` (the first four-peak and the first three-peak frame that gave a sun
+/// vector, counts against pixel; the three-peak one lifted so that no peak hides another),
+/// `fig3_1_peak_fit.png` (the first isolated peak of such a frame, less the frame's median
+/// background, with its eq 3.1 Gaussian fit, `crate::peakfit`) and
+/// `fig3_1_residual.png` (data minus fit). A kind of frame the dataset lacks is said in the
+/// title, not invented.
+fn thesis_figures(dir: &Path, ds: &Dataset, results: &[FrameEstimate]) -> Result<()> {
+    let px = ds.sensor.pixels as usize;
+    let frame = |i: usize| -> Vec<f64> { ds.frames[i * px..(i + 1) * px].iter().map(|&v| v as f64).collect() };
+    let first = |n: usize| results.iter().position(|r| r.status == Status::Ok && r.peaks == n);
+    let profile = |i: usize| -> Vec<(f64, f64)> { frame(i).iter().enumerate().map(|(k, &v)| (k as f64, v)).collect() };
+    let (four, three) = (first(4), first(3));
+    // The three-peak frame is lifted by the four-peak frame's maximum so that no peak hides another.
+    let lift = four.map(|i| frame(i).iter().cloned().fold(0.0, f64::max).ceil()).unwrap_or(0.0);
+    let mut series = Vec::new();
+    let mut names = Vec::new();
+    if let Some(i) = four {
+        names.push(format!("4 peaks (frame {i})"));
+        series.push(profile(i));
+    }
+    if let Some(i) = three {
+        names.push(if lift > 0.0 { format!("3 peaks (frame {i}), lifted by {lift} ADU") } else { format!("3 peaks (frame {i})") });
+        series.push(profile(i).into_iter().map(|(x, y)| (x, y + lift)).collect());
+    }
+    let missing: Vec<String> = [(4, four), (3, three)]
+        .iter()
+        .filter(|(_, i)| i.is_none())
+        .map(|(n, _)| format!("no {n}-peak frame in this dataset"))
+        .collect();
+    if series.is_empty() {
+        eprintln!("suncal: no Fig 2.4 / 3.1: no frame with a sun vector");
+        return Ok(());
+    }
+    let title = if missing.is_empty() {
+        "Four-peak versus three-peak frame (Fig 2.4)".to_string()
+    } else {
+        format!("Four-peak versus three-peak frame (Fig 2.4; {})", missing.join(", "))
+    };
+    let named: Vec<(&str, Vec<(f64, f64)>)> = names.iter().map(|n| n.as_str()).zip(series).collect();
+    crate::plot::line_plot(dir.join("fig2_4_peaks.png"), &title, "pixel", "counts [ADU]", &named, false)?;
+    // Fig 3.1: an isolated peak (9 px from any other, 5 px from the array ends and the chip gap).
+    let edge = ds.sensor.chip_pixels() as f64 - 0.5;
+    let pick = results.iter().enumerate().filter(|(_, r)| r.status == Status::Ok).find_map(|(i, r)| {
+        let m = r.m?;
+        (0..4)
+            .find(|&k| {
+                let c = m[k];
+                m.iter().enumerate().all(|(j, &o)| j == k || (o - c).abs() > 9.0)
+                    && c > 5.0
+                    && c < px as f64 - 6.0
+                    && (c - edge).abs() > 5.0
+            })
+            .map(|k| (i, k, m[k]))
+    });
+    let Some((i, k, c)) = pick else {
+        eprintln!("suncal: no Fig 3.1: no isolated peak in a frame with a sun vector");
+        return Ok(());
+    };
+    // Eq 3.1 as the thesis fits it: a Gaussian over the frame less its background (the median,
+    // as NLSQ holds it), over the peak's pixels +-5.
+    let mut f = frame(i);
+    let mut sorted = f.clone();
+    sorted.sort_by(f64::total_cmp);
+    let bg = sorted[sorted.len() / 2];
+    f.iter_mut().for_each(|v| *v -= bg);
+    let (lo, hi) = ((c.round() as usize).saturating_sub(5), (c.round() as usize + 5).min(px - 1));
+    let Some(g) = crate::peakfit::fit_gaussian(&f, lo, hi, false) else {
+        eprintln!("suncal: no Fig 3.1: the Gaussian fit of frame {i} peak {k} diverged");
+        return Ok(());
+    };
+    let model = |x: f64| g.amplitude * (-(x - g.centre).powi(2) / (2.0 * g.sigma * g.sigma)).exp() + g.background;
+    let data: Vec<(f64, f64)> = (lo..=hi).map(|j| (j as f64, f[j])).collect();
+    let curve: Vec<(f64, f64)> = (0..=200).map(|t| lo as f64 + (hi - lo) as f64 * t as f64 / 200.0).map(|x| (x, model(x))).collect();
+    let name = crate::sensor::PEAK_NAMES[k];
+    let fit_label = format!("eq 3.1 Gaussian fit: centre {:.3} px, sigma {:.3} px", g.centre, g.sigma);
+    let data_label = format!("frame less its median background {bg} ADU (pixel values joined)");
+    crate::plot::line_plot(
+        dir.join("fig3_1_peak_fit.png"),
+        &format!("Image peak {name} of frame {i} with its curve fit (Fig 3.1)"),
+        "pixel",
+        "counts above background [ADU]",
+        &[(&data_label, data.clone()), (&fit_label, curve)],
+        false,
+    )?;
+    let resid: Vec<(f64, f64)> = data.iter().map(|&(x, y)| (x, y - model(x))).collect();
+    crate::plot::scatter_plot(
+        dir.join("fig3_1_residual.png"),
+        &format!("Residual of the Fig 3.1 fit (rms {:.2} ADU)", g.rms),
+        "pixel",
+        "frame minus fit [ADU]",
+        &[("residual", resid)],
+        false,
+    )?;
     Ok(())
 }

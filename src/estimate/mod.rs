@@ -424,8 +424,15 @@ pub fn estimate_dataset(
     width: WidthModel,
     engine: &Engine,
 ) -> Result<Vec<FrameEstimate>, GpuError> {
+    estimate_frames(&ds.sensor, &ds.frames, &dataset_options(ds, algorithm, width), engine)
+}
+
+/// The options [`estimate_dataset`] uses: the sensor's defaults for `algorithm`, the width
+/// model, and the quantisation term of the noise model for integer frames. Change a field
+/// (e.g. `nlsq.weighted = false` for the unweighted eq 2.27) and call [`estimate_frames`].
+pub fn dataset_options(ds: &crate::dataset::Dataset, algorithm: Algorithm, width: WidthModel) -> EstimateOptions {
     let mut opts = EstimateOptions::new(&ds.sensor, algorithm);
     opts.width = width;
     opts.noise.quantised = ds.dtype == crate::dataset::npy::Dtype::U16;
-    estimate_frames(&ds.sensor, &ds.frames, &opts, engine)
+    opts
 }
