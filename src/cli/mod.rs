@@ -97,7 +97,8 @@ pub fn run(cli: Cli) -> Result<()> {
     }
 }
 
-/// The sensor from a file, or the embedded default.
+/// The sensor from a file, a preset name (`ss411`, `ss256`; [`load_sensor`]), or the embedded
+/// default SS-411.
 pub fn sensor_or_default(path: &Option<PathBuf>) -> Result<Sensor> {
     match path {
         Some(p) => Ok(load_sensor(p)?),

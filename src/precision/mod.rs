@@ -337,13 +337,32 @@ fn motion_limit(rings: &[RingResult], c: f64) -> (Option<f64>, Option<(f64, f64)
     (Some(hi), Some((lo, hi)), Some(interp))
 }
 
-/// Render, estimate and analyse one precision test.
+/// One precision test: its frames, the estimate of every frame (`None`: no sun vector) and
+/// the analysis.
+#[derive(Debug, Clone)]
+pub struct PrecisionRun {
+    pub set: PrecisionSet,
+    pub est: Vec<Option<[f64; 3]>>,
+    pub summary: PrecisionSummary,
+}
+
+/// Render the test's frames with `sensor` (the true one), estimate them with `estimate_with`
+/// (the same sensor, or the nominal or calibrated one the estimator believes: the chapter-4
+/// calibration-bias setting) and analyse them.
 pub fn run_test(
     sensor: &Sensor,
+    estimate_with: &Sensor,
     cfg: &PrecisionConfig,
     algorithm: Algorithm,
     engine: &Engine,
-) -> Result<PrecisionSummary> {
+) -> Result<PrecisionRun> {
+    if estimate_with.pixels != sensor.pixels {
+        invalid!(
+            "--estimate-sensor has {} pixels, the rendering sensor {}: frames cannot be estimated with it",
+            estimate_with.pixels,
+            sensor.pixels
+        );
+    }
     let set = build_set(cfg, sensor)?;
     let renderer = Renderer::new(sensor, RenderOptions::default(), cfg.seed);
     let px = sensor.pixels as usize;
@@ -353,10 +372,114 @@ pub fn run_test(
         let out = renderer.render(engine, chunk[0].id, &suns)?;
         frames.extend(out.counts.iter().map(|&c| c as f32));
     }
-    let opts = EstimateOptions::new(sensor, algorithm);
-    let est = estimate_frames(sensor, &frames, &opts, engine)?;
-    let s0: Vec<Option<[f64; 3]>> = est.iter().map(|e| if e.status == Status::Ok { e.s0 } else { None }).collect();
-    analyse(cfg, &set, &s0)
+    let opts = EstimateOptions::new(estimate_with, algorithm);
+    let est = estimate_frames(estimate_with, &frames, &opts, engine)?;
+    let est: Vec<Option<[f64; 3]>> = est.iter().map(|e| if e.status == Status::Ok { e.s0 } else { None }).collect();
+    let summary = analyse(cfg, &set, &est)?;
+    Ok(PrecisionRun { set, est, summary })
+}
+
+/// One ring frame's estimate-minus-truth in the tangent plane at its truth (`tangent_basis`
+/// axes, rad), before and after its ring's best-rotation bias removal (Figs 4.2 and 4.3).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ErrorPoint {
+    pub ring: usize,
+    pub before: [f64; 2],
+    pub after: [f64; 2],
+}
+
+/// The ring frames' errors before and after bias removal, ring by ring, each ring corrected by
+/// its own best rotation exactly as [`analyse`] does for its RMS; failed frames are left out.
+pub fn error_points(cfg: &PrecisionConfig, set: &PrecisionSet, est: &[Option<[f64; 3]>]) -> Vec<ErrorPoint> {
+    let tangent = |e: [f64; 3], t: [f64; 3]| {
+        let (e1, e2) = crate::sensor::geometry::tangent_basis(t);
+        let d = [e[0] - t[0], e[1] - t[1], e[2] - t[2]];
+        let dot = |a: [f64; 3]| a[0] * d[0] + a[1] * d[1] + a[2] * d[2];
+        [dot(e1), dot(e2)]
+    };
+    let mut out = Vec::new();
+    for k in 0..cfg.rings.len() {
+        let (e, t): (Vec<[f64; 3]>, Vec<[f64; 3]>) = set
+            .group
+            .iter()
+            .zip(est)
+            .zip(&set.truth)
+            .filter_map(|((g, e), t)| (*g == Group::Ring(k)).then_some((*e)?).map(|e| (e, *t)))
+            .unzip();
+        if e.len() < 2 {
+            continue;
+        }
+        let r = rotation::best_rotation_quaternion(&e, &t);
+        for (a, b) in e.iter().zip(&t) {
+            out.push(ErrorPoint { ring: k, before: tangent(*a, *b), after: tangent(rotation::rotate(&r, *a), *b) });
+        }
+    }
+    out
+}
+
+/// One centre of the precision map: where it is, the seed its frames were drawn with, and its
+/// result — (interpolated motion limit [rad], RMS at the map's ring [rad]) — or why it failed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct MapCell {
+    pub x_deg: f64,
+    pub y_deg: f64,
+    pub seed: u64,
+    pub result: std::result::Result<(Option<f64>, f64), String>,
+}
+
+/// The seed of map cell `index` (row-major over the grid): every centre its own noise and
+/// platform draws, none the base test's.
+pub fn map_seed(base: u64, index: usize) -> u64 {
+    base.wrapping_add(1 + index as u64)
+}
+
+/// The precision map: the test (no control rings) at an `n`×`n` grid over ±95 % of the field of
+/// view (centres outside it skipped), each centre with fresh noise ([`map_seed`]). A centre
+/// whose test cannot be set up or gives too few estimates is kept with its reason, never
+/// dropped; a render or GPU failure ends the map. `ring` picks the RMS ring.
+#[allow(clippy::too_many_arguments)]
+pub fn precision_map(
+    sensor: &Sensor,
+    estimate_with: &Sensor,
+    base: &PrecisionConfig,
+    algorithm: Algorithm,
+    engine: &Engine,
+    n: usize,
+    ring: usize,
+    progress: &dyn crate::progress::Progress,
+) -> Result<Vec<MapCell>> {
+    if !(2..=25).contains(&n) {
+        invalid!("--map must be in 2..=25, got {n}");
+    }
+    if ring >= base.rings.len() {
+        invalid!("map ring {ring} beyond the {} rings", base.rings.len());
+    }
+    let lim = sensor.fov_half_angle().to_degrees() * 0.95;
+    let mut cells = Vec::new();
+    progress.start((n * n) as u64, "precision map");
+    for i in 0..n {
+        for j in 0..n {
+            progress.advance(1);
+            let (x, y) = (-lim + 2.0 * lim * i as f64 / (n - 1) as f64, -lim + 2.0 * lim * j as f64 / (n - 1) as f64);
+            let zeta = x.hypot(y);
+            if zeta > lim {
+                continue;
+            }
+            let seed = map_seed(base.seed, i * n + j);
+            let cfg = PrecisionConfig { center: (zeta.to_radians(), y.atan2(x)), controls: 0, seed, ..base.clone() };
+            let result = match run_test(sensor, estimate_with, &cfg, algorithm, engine) {
+                Ok(r) => Ok((r.summary.motion_limit_interp_rad, r.summary.rings[ring].rms_rad)),
+                Err(e @ (PrecisionError::Invalid(_) | PrecisionError::TooFew(_))) => Err(e.to_string()),
+                Err(e) => {
+                    progress.finish();
+                    return Err(e);
+                }
+            };
+            cells.push(MapCell { x_deg: x, y_deg: y, seed, result });
+        }
+    }
+    progress.finish();
+    Ok(cells)
 }
 
 #[cfg(test)]

@@ -16,10 +16,23 @@ pub enum ConfigError {
     /// A value outside its physical range.
     #[error("{file}: key `{key}`: {message}")]
     Invalid { file: String, key: String, message: String },
+    /// A bare preset name that is also a file in the working directory.
+    #[error("{name}: both the sensor preset `{name}` and a file in the working directory; write ./{name} for the file")]
+    Ambiguous { name: String },
 }
 
-/// Read and validate a sensor file.
+/// Read and validate a sensor file, or take a preset by its bare name (`ss411`, `ss256`: see
+/// [`Sensor::preset`]). A bare preset name that is also a file in the working directory is
+/// refused, not guessed; `./ss256` always names the file.
 pub fn load_sensor(path: &Path) -> Result<Sensor, ConfigError> {
+    if let Some(name) = path.to_str().filter(|_| path.components().count() == 1) {
+        if let Some(sensor) = Sensor::preset(name) {
+            if path.exists() {
+                return Err(ConfigError::Ambiguous { name: name.to_string() });
+            }
+            return Ok(sensor);
+        }
+    }
     let file = path.display().to_string();
     let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Io { file: file.clone(), error: source })?;
     parse_sensor(&text, &file)

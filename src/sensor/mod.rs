@@ -135,6 +135,13 @@ impl Sensor {
         parse_sensor(DEFAULT_SENSOR_TOML, "assets/ss411.toml").expect("embedded default sensor is valid")
     }
 
+    /// A sensor preset by name: `ss411` (the default) or `ss256`, from the files under `assets/`
+    /// embedded in the binary; `None` for any other name.
+    pub fn preset(name: &str) -> Option<Sensor> {
+        let (text, file) = PRESETS.iter().find(|p| p.0 == name).map(|p| (p.1, p.2))?;
+        Some(parse_sensor(text, file).expect("embedded sensor presets are valid"))
+    }
+
     /// Pixels per chip; chip 1 is `0..chip_pixels`, chip 2 `chip_pixels..pixels`.
     pub fn chip_pixels(&self) -> u32 {
         self.pixels / 2
@@ -154,3 +161,9 @@ impl Sensor {
 
 /// The text of the embedded default sensor file.
 pub const DEFAULT_SENSOR_TOML: &str = include_str!("../../assets/ss411.toml");
+
+/// The embedded sensor presets: (name, TOML text, file it came from).
+pub const PRESETS: [(&str, &str, &str); 2] = [
+    ("ss411", DEFAULT_SENSOR_TOML, "assets/ss411.toml"),
+    ("ss256", include_str!("../../assets/ss256.toml"), "assets/ss256.toml"),
+];
