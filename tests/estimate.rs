@@ -524,7 +524,10 @@ fn unweighted_switch_reaches_the_fit_and_is_refused_elsewhere() {
     run(&EstimateArgs { unweighted: true, ..args(tmp.path(), &b) }).unwrap();
     let (ta, tb) = (std::fs::read_to_string(&a).unwrap(), std::fs::read_to_string(&b).unwrap());
     assert_ne!(ta, tb, "--unweighted changed no estimate");
-    let e = format!("{:#}", run(&EstimateArgs { unweighted: true, algorithm: Algorithm::Centroid, ..args(tmp.path(), &b) }).unwrap_err());
+    let e = format!(
+        "{:#}",
+        run(&EstimateArgs { unweighted: true, algorithm: Algorithm::Centroid, ..args(tmp.path(), &b) }).unwrap_err()
+    );
     assert!(e.contains("--unweighted") && e.contains("nlsq"), "{e}");
 }
 

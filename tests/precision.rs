@@ -116,8 +116,11 @@ fn precision_binary_reports_failed_centres_and_writes_the_error_figures() {
     let tmp = tempfile::tempdir().unwrap();
     // Estimated with a sensor that believes a 30 deg field of view: the outer centres fail.
     let narrow = tmp.path().join("narrow.toml");
-    std::fs::write(&narrow, suncal::sensor::DEFAULT_SENSOR_TOML.replace("fov_half_angle_deg = 70.0", "fov_half_angle_deg = 30.0"))
-        .unwrap();
+    std::fs::write(
+        &narrow,
+        suncal::sensor::DEFAULT_SENSOR_TOML.replace("fov_half_angle_deg = 70.0", "fov_half_angle_deg = 30.0"),
+    )
+    .unwrap();
     let out = tmp.path().join("p");
     let o = std::process::Command::new(env!("CARGO_BIN_EXE_suncal"))
         .args(["precision", "--center-deg", "10,20", "--repeats", "12", "--rings", "0.01/0.03", "--ring-points", "8"])
@@ -135,7 +138,8 @@ fn precision_binary_reports_failed_centres_and_writes_the_error_figures() {
     for f in ["errors_before.png", "errors_after.png", "map_rms.png", "map_motion_limit.png"] {
         assert!(image::open(out.join(f)).is_ok(), "{f}");
     }
-    let sum: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
+    let sum: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("summary.json")).unwrap()).unwrap();
     assert!(!sum["map"]["failed"].as_array().unwrap().is_empty());
     assert_eq!(sum["estimate_sensor"], narrow.display().to_string());
     // A bad --estimate-sensor: one line naming the option, exit 1.

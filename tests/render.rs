@@ -197,7 +197,8 @@ fn dark_signal_nonuniformity_is_a_fixed_pattern_of_the_requested_rms() {
     other.detector.serial_seed += 1;
     let b = ideal_dark(&other, 1, 0);
     assert_ne!(a[..px], b[..px]);
-    let corr = a[..px].iter().zip(&b[..px]).map(|(x, y)| (x - mean) * (y - mean)).sum::<f64>() / (px as f64 * rms * rms);
+    let corr =
+        a[..px].iter().zip(&b[..px]).map(|(x, y)| (x - mean) * (y - mean)).sum::<f64>() / (px as f64 * rms * rms);
     assert!(corr.abs() < 0.25, "patterns of two sensors correlate by {corr}");
     // Independent of the gain pattern drawn from the same Philox block.
     let g: Vec<f64> = suncal::render::gain_pattern(&s, false).iter().map(|&v| v as f64).collect();

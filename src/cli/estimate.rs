@@ -166,7 +166,11 @@ fn thesis_figures(dir: &Path, ds: &Dataset, results: &[FrameEstimate]) -> Result
         series.push(profile(i));
     }
     if let Some(i) = three {
-        names.push(if lift > 0.0 { format!("3 peaks (frame {i}), lifted by {lift} ADU") } else { format!("3 peaks (frame {i})") });
+        names.push(if lift > 0.0 {
+            format!("3 peaks (frame {i}), lifted by {lift} ADU")
+        } else {
+            format!("3 peaks (frame {i})")
+        });
         series.push(profile(i).into_iter().map(|(x, y)| (x, y + lift)).collect());
     }
     let missing: Vec<String> = [(4, four), (3, three)]
@@ -217,7 +221,8 @@ fn thesis_figures(dir: &Path, ds: &Dataset, results: &[FrameEstimate]) -> Result
     };
     let model = |x: f64| g.amplitude * (-(x - g.centre).powi(2) / (2.0 * g.sigma * g.sigma)).exp() + g.background;
     let data: Vec<(f64, f64)> = (lo..=hi).map(|j| (j as f64, f[j])).collect();
-    let curve: Vec<(f64, f64)> = (0..=200).map(|t| lo as f64 + (hi - lo) as f64 * t as f64 / 200.0).map(|x| (x, model(x))).collect();
+    let curve: Vec<(f64, f64)> =
+        (0..=200).map(|t| lo as f64 + (hi - lo) as f64 * t as f64 / 200.0).map(|x| (x, model(x))).collect();
     let name = crate::sensor::PEAK_NAMES[k];
     let fit_label = format!("eq 3.1 Gaussian fit: centre {:.3} px, sigma {:.3} px", g.centre, g.sigma);
     let data_label = format!("frame less its median background {bg} ADU (pixel values joined)");

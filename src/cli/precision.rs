@@ -100,6 +100,9 @@ pub fn run(args: &PrecisionArgs, force: bool) -> Result<()> {
         seed: args.seed,
     };
     build_set(&cfg, &sensor)?; // validate before choosing an engine
+    if let Some(n) = args.map.filter(|n| !(2..=25).contains(n)) {
+        bail!("--map must be in 2..=25, got {n}");
+    }
     super::check_outputs(&[("--out", &args.out)], force)?;
     let engine = super::engine(args.backend)?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
@@ -131,7 +134,12 @@ pub fn run(args: &PrecisionArgs, force: bool) -> Result<()> {
     if let Some(failed) = summary.get("map").and_then(|m| m["failed"].as_array()).filter(|f| !f.is_empty()) {
         say!("precision map: {} centre(s) failed (grey crosses; map.csv and summary.json say why):", failed.len());
         for f in failed {
-            say!("  {:.2},{:.2} deg: {}", f["x_deg"].as_f64().unwrap_or(f64::NAN), f["y_deg"].as_f64().unwrap_or(f64::NAN), f["error"].as_str().unwrap_or(""));
+            say!(
+                "  {:.2},{:.2} deg: {}",
+                f["x_deg"].as_f64().unwrap_or(f64::NAN),
+                f["y_deg"].as_f64().unwrap_or(f64::NAN),
+                f["error"].as_str().unwrap_or("")
+            );
         }
     }
     Ok(())
@@ -236,7 +244,14 @@ fn error_figures(dir: &std::path::Path, cfg: &PrecisionConfig, run: &PrecisionRu
         false,
     )?;
     let rows = pts.iter().map(|p| {
-        vec![p.ring.to_string(), num(cfg.rings[p.ring]), num(p.before[0]), num(p.before[1]), num(p.after[0]), num(p.after[1])]
+        vec![
+            p.ring.to_string(),
+            num(cfg.rings[p.ring]),
+            num(p.before[0]),
+            num(p.before[1]),
+            num(p.after[0]),
+            num(p.after[1]),
+        ]
     });
     write_csv(
         &dir.join("errors.csv").display().to_string(),

@@ -17,7 +17,9 @@ pub enum ConfigError {
     #[error("{file}: key `{key}`: {message}")]
     Invalid { file: String, key: String, message: String },
     /// A bare preset name that is also a file in the working directory.
-    #[error("{name}: both the sensor preset `{name}` and a file in the working directory; write ./{name} for the file")]
+    #[error(
+        "{name}: both the sensor preset `{name}` and a file in the working directory; write ./{name} for the file"
+    )]
     Ambiguous { name: String },
 }
 
