@@ -231,3 +231,16 @@ fn noisy_dark_frames_carry_the_dark_pattern() {
     assert!(rw > 1.5, "default DSNU pattern rms {rw} ADU");
     assert!(corr > 0.95, "mean of noisy dark frames correlates with the dark pattern by only {corr}");
 }
+
+#[test]
+fn dsnu_outside_its_range_is_refused_naming_the_key() {
+    for (v, rule) in [("-0.1", ">= 0"), ("1.5", "<= 1"), ("nan", ">= 0")] {
+        let text = suncal::sensor::DEFAULT_SENSOR_TOML.replace("dsnu = 0.1 ", &format!("dsnu = {v} "));
+        assert!(text.contains(&format!("dsnu = {v} ")), "the default file sets dsnu");
+        let e = suncal::sensor::parse_sensor(&text, "s.toml").unwrap_err().to_string();
+        assert!(e.starts_with("s.toml: key `detector.dsnu`") && e.contains(rule), "{v}: {e}");
+        assert!(!e.contains('\n'));
+    }
+    let zero = suncal::sensor::DEFAULT_SENSOR_TOML.replace("dsnu = 0.1 ", "dsnu = 0.0 ");
+    assert_eq!(suncal::sensor::parse_sensor(&zero, "s.toml").unwrap().detector.dsnu, 0.0);
+}
