@@ -94,3 +94,16 @@ def test_calibration_errors(cli, manufactured):
         suncal.calibrate((ds.frames[:3], ds.truth[:3]), suncal.Sensor.default(), params="h", backend="cpu")
     with pytest.raises(ValueError, match="solver: unknown"):
         suncal.calibrate(ds, suncal.Sensor.default(), params="h", solver="lbfgs")
+
+
+def test_bias_correction_moves_the_fit_and_can_be_switched_off(manufactured):
+    d, true = manufactured
+    nominal = suncal.Sensor.from_toml(ROOT / "assets" / "ss411.toml")
+    kw = dict(params=["h", "rho_x"], solver="gauss-newton", backend="cpu")
+    corrected = suncal.calibrate(d / "set", nominal, **kw)
+    plain = suncal.calibrate(d / "set", nominal, bias_correction=False, **kw)
+    # The plain fit carries the estimator's bias into h and rho_x; the corrected fit lies closer
+    # to the sensor the set was rendered from, parameter by parameter.
+    truth = np.array([true.h, true.rho_x])
+    assert np.all(np.abs(corrected.x - truth) < np.abs(plain.x - truth)), (corrected.x, plain.x, truth)
+    assert corrected.success and plain.success
