@@ -40,26 +40,7 @@ impl BiasOptions {
     }
 }
 
-/// What the correction did.
-#[derive(Debug, Clone, PartialEq)]
-pub struct BiasCorrection {
-    /// The corrected state θ*.
-    pub state: CalState,
-    /// θ* − θ̂ of every parameter, in its own unit.
-    pub shift: Vec<f64>,
-    /// Rounds run, and whether the last moved less than the tolerance.
-    pub rounds: usize,
-    pub converged: bool,
-    /// Standard errors at θ* from the bias-free residuals, in the parameters' units.
-    pub std_errors: Vec<f64>,
-    pub covariance: Vec<Vec<f64>>,
-    pub correlations: Vec<Vec<f64>>,
-    /// Rms of the bias-free residual components [rad], and of the bias (simulated) ones.
-    pub noise_rms: [f64; 2],
-    pub bias_rms: [f64; 2],
-    /// Observations used (those whose simulated frame also gave peaks).
-    pub used: usize,
-}
+pub use super::solve::BiasCorrection;
 
 /// The measured set: frames (row-major, the sensor's pixels a row), their truths, and whether
 /// they are integer counts (the estimator's quantisation term).

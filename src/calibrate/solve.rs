@@ -193,6 +193,28 @@ pub const VECTOR_CHI2_DOF_MAX: f64 = 4.0;
 /// weighted by the detector noise model itself, so a model that fits gives 1.
 pub const IMAGE_CHI2_DOF_RANGE: [f64; 2] = [1.0 / 1.5, 1.5];
 
+/// What the estimator-bias correction ([`super::bias`]) did; defined here, beside the result
+/// that carries it, so that `bias` imports `solve` and not the other way round.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BiasCorrection {
+    /// The corrected state θ*.
+    pub state: CalState,
+    /// θ* − θ̂ of every parameter, in its own unit.
+    pub shift: Vec<f64>,
+    /// Rounds run, and whether the last moved less than the tolerance.
+    pub rounds: usize,
+    pub converged: bool,
+    /// Standard errors at θ* from the bias-free residuals, in the parameters' units.
+    pub std_errors: Vec<f64>,
+    pub covariance: Vec<Vec<f64>>,
+    pub correlations: Vec<Vec<f64>>,
+    /// Rms of the bias-free residual components [rad], and of the bias (simulated) ones.
+    pub noise_rms: [f64; 2],
+    pub bias_rms: [f64; 2],
+    /// Observations used (those whose simulated frame also gave peaks).
+    pub used: usize,
+}
+
 /// The outcome of one calibration: the fitted state and everything scipy's `least_squares`
 /// would say about the fit.
 #[derive(Debug, Clone)]
@@ -238,7 +260,7 @@ pub struct CalibrationResult {
     /// Residuals against the noise model's prediction.
     pub residuals: ResidualSummary,
     /// The estimator-bias correction applied to `state` and `std_errors` (vector domain), if any.
-    pub bias: Option<super::bias::BiasCorrection>,
+    pub bias: Option<BiasCorrection>,
 }
 
 impl CalibrationResult {
