@@ -355,7 +355,8 @@ fn algorithm_arg(s: &str) -> PyResult<Algorithm> {
         "centroid" => Ok(Algorithm::Centroid),
         "nlsq" => Ok(Algorithm::Nlsq),
         "linear-phase" | "linear_phase" => Ok(Algorithm::LinearPhase),
-        _ => Err(bad(format!("algorithm: unknown `{s}` (one of centroid, nlsq, linear-phase)"))),
+        "profile" => Ok(Algorithm::Profile),
+        _ => Err(bad(format!("algorithm: unknown `{s}` (one of centroid, nlsq, linear-phase, profile)"))),
     }
 }
 
@@ -705,8 +706,8 @@ fn estimate<'py>(
     let mut opts = EstimateOptions::new(&sensor, algorithm);
     opts.width = width;
     opts.noise.quantised = quantised.unwrap_or(input.quantised);
-    // As `suncal estimate`: only NLSQ has a GPU kernel; the others always run on the CPU.
-    let engine = if algorithm == Algorithm::Nlsq { engine(py, backend)? } else { Arc::new(Engine::Cpu) };
+    // As `suncal estimate`: NLSQ and profile have GPU kernels; the others always run on the CPU.
+    let engine = if algorithm.has_gpu_kernel() { engine(py, backend)? } else { Arc::new(Engine::Cpu) };
     let data = input.data();
     let results = if n == 0 {
         Vec::new()

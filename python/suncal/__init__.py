@@ -276,7 +276,7 @@ def calibrate(
             tip_tilt, r1, r2, boresight, rx, ...``; see ``CALIBRATION_PARAMS``).
         truth: ``[N, 3]`` sun vectors in the truth frame (with an array ``data``).
         platform_deg: ``[N, 3]`` lab platform commands [deg] (with an array ``data``).
-        algorithm: the peak estimator: ``"nlsq"``, ``"centroid"`` or ``"linear-phase"``.
+        algorithm: the peak estimator: ``"nlsq"``, ``"profile"``, ``"centroid"`` or ``"linear-phase"``.
         solver: ``"nelder-mead"`` (the thesis' fminsearch) or ``"gauss-newton"``.
         cost: ``"sum"`` of angular errors (eq 2.41) or ``"sum-sq"``.
         domain: ``"vector"`` (peak positions, the thesis) or ``"image"`` (raw frames).

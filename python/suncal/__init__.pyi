@@ -167,7 +167,7 @@ def estimate(
         frames: ``[N, P]`` frames [ADU]: integer counts (uint16 is read as is; any integer dtype
             adds the quantisation term to the noise model) or floats (float32 C-contiguous
             arrays are read in place).
-        algorithm: ``"nlsq"`` (GPU batch or CPU), ``"centroid"`` or ``"linear-phase"`` (CPU).
+        algorithm: ``"nlsq"`` or ``"profile"`` (GPU batch or CPU), ``"centroid"`` or ``"linear-phase"`` (CPU).
         sigma: constant peak width [px] (default 1.15), or ``width_model``: an eq 3.4 TOML file.
         truth: ``[N, 3]`` truth-frame sun vectors (seen through the sensor's boresight
             alignment) for ``err_rad``; NaN without.

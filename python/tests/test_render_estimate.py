@@ -64,7 +64,7 @@ def test_render_bad_inputs():
     assert f.shape == (0, 256) and i.shape == (0, 256)
 
 
-@pytest.mark.parametrize("algorithm", ["nlsq", "centroid", "linear-phase"])
+@pytest.mark.parametrize("algorithm", ["nlsq", "centroid", "linear-phase", "profile"])
 def test_estimates_equal_cli(cli, rendered, suns, algorithm):
     d, sensor = rendered
     out = d / f"est-{algorithm}.csv"

@@ -33,6 +33,7 @@ fn pixels_used(sensor: &Sensor, alg: Algorithm, frames: &[f32]) -> f64 {
     match alg {
         Algorithm::Centroid => 4.0 * 7.0,
         Algorithm::LinearPhase => 4.0 * 11.0,
+        Algorithm::Profile => 4.0 * 13.0,
         Algorithm::Nlsq => {
             let o = EstimateOptions::new(sensor, alg);
             let layout = Layout::new(sensor);

@@ -64,13 +64,14 @@ pub fn width_of(args: &EstimateArgs, pixels: u32) -> Result<WidthModel> {
     Ok(WidthModel::constant(s))
 }
 
-/// The engine: NLSQ honours `--backend`; the CPU-only algorithms say so if a GPU was asked for.
+/// The engine: NLSQ and profile honour `--backend`; the CPU-only algorithms say so if a GPU
+/// was asked for.
 fn engine_for(algorithm: Algorithm, backend: Backend) -> Result<Engine> {
-    if algorithm == Algorithm::Nlsq {
+    if algorithm.has_gpu_kernel() {
         return super::engine(backend);
     }
     if backend == Backend::Gpu {
-        eprintln!("suncal: {} runs on the CPU (only nlsq has a GPU kernel)", algorithm.name());
+        eprintln!("suncal: {} runs on the CPU (only nlsq and profile have GPU kernels)", algorithm.name());
     }
     Ok(Engine::Cpu)
 }
@@ -129,9 +130,12 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
         if let Some(dir) = &args.report {
             write_report(dir, &rep, &results, truth)?;
             thesis_figures(dir, &ds, &results)?;
+            let table = efficiency_report(dir, &ds, truth, &engine)?;
             eprintln!("suncal: accuracy report in {}", dir.display());
+            rep.text() + "\n" + &table
+        } else {
+            rep.text()
         }
-        rep.text()
     } else {
         let ok = results.iter().filter(|r| r.status == Status::Ok).count();
         format!("{ok}/{} frames ok (no truth.csv: no errors)\n", results.len())
@@ -142,6 +146,56 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
         eprint!("{summary}");
     }
     Ok(())
+}
+
+/// Frames of the efficiency study (each needs five renders for its bound).
+const EFFICIENCY_FRAMES: usize = 600;
+
+/// Every estimator against the rendered-shape Cramér–Rao bound over the field of view
+/// (`estimate::efficiency`): `efficiency.csv`, `efficiency.png` in the report directory, and
+/// the table for the summary.
+fn efficiency_report(dir: &Path, ds: &Dataset, truth: &[[f64; 3]], engine: &Engine) -> Result<String> {
+    use crate::estimate::efficiency::{field_efficiency, table};
+    let quantised = ds.dtype == crate::dataset::npy::Dtype::U16;
+    let algs = Algorithm::ALL;
+    let bins = field_efficiency(&ds.sensor, &ds.frames, truth, quantised, &algs, engine, EFFICIENCY_FRAMES)?;
+    let rows = bins.iter().map(|b| {
+        vec![
+            b.algorithm.clone(),
+            num(b.zeta_lo_deg),
+            num(b.zeta_hi_deg),
+            b.n.to_string(),
+            num(b.rms_px),
+            num(b.bound_px),
+            num(b.efficiency),
+        ]
+    });
+    let header = ["algorithm", "zeta_lo_deg", "zeta_hi_deg", "n", "rms_px", "bound_px", "rms_over_bound"];
+    write_csv(&dir.join("efficiency.csv").display().to_string(), &header, rows)?;
+    let overall = |b: &crate::estimate::efficiency::EfficiencyBin| {
+        bins.iter().filter(|o| o.algorithm == b.algorithm).last().is_some_and(|l| std::ptr::eq(l, b))
+    };
+    let series: Vec<(String, Vec<(f64, f64)>)> = algs
+        .iter()
+        .map(|a| {
+            let pts = bins
+                .iter()
+                .filter(|b| b.algorithm == a.name() && b.n > 0 && !overall(b))
+                .map(|b| (0.5 * (b.zeta_lo_deg + b.zeta_hi_deg), b.efficiency))
+                .collect();
+            (a.name().to_string(), pts)
+        })
+        .collect();
+    let named: Vec<(&str, Vec<(f64, f64)>)> = series.iter().map(|(n, p)| (n.as_str(), p.clone())).collect();
+    crate::plot::line_plot(
+        dir.join("efficiency.png"),
+        "Estimator rms error over the Cramér–Rao bound of the rendered peak shape",
+        "sun angle off the boresight [deg]",
+        "rms pair-position error / bound (1 = efficient)",
+        &named,
+        false,
+    )?;
+    Ok(table(&bins, &algs))
 }
 
 /// Figs 2.4 and 3.1 of the thesis from the dataset's own frames, into the report directory:

@@ -3,4 +3,5 @@
 pub mod detector;
 pub mod forward;
 pub mod nlsq;
+pub mod profile;
 pub mod render;

@@ -10,6 +10,7 @@ use crate::gpu::{Gpu, GpuError};
 use crate::sensor::Sensor;
 use crate::stages::forward::{pack_suns, ForwardOut};
 use crate::stages::nlsq::{NlsqFrame, NlsqOut, NlsqParams};
+use crate::stages::profile::{ProfileFrame, ProfileOut, ProfileParams};
 use crate::stages::render::{Frames, RenderSetup};
 use rayon::prelude::*;
 
@@ -137,6 +138,26 @@ impl Engine {
             Engine::Cpu => {
                 let mut out = vec![bytemuck::Zeroable::zeroed(); setups.len()];
                 crate::cpu::nlsq::nlsq_main(params, setups, frames, &mut out);
+                Ok(out)
+            }
+        }
+    }
+
+    /// Stage `profile`: the profile-matched fit of every frame (`setups[i]` with row `i` of
+    /// `frames`).
+    pub fn profile(
+        &self,
+        params: &ProfileParams,
+        setups: &[ProfileFrame],
+        frames: &[f32],
+    ) -> Result<Vec<ProfileOut>, GpuError> {
+        match self {
+            Engine::Gpu(gpu) => {
+                gpu.profile_kernel()?.run(gpu, params, params.counts[0] as usize, setups, frames, usize::MAX)
+            }
+            Engine::Cpu => {
+                let mut out = vec![bytemuck::Zeroable::zeroed(); setups.len()];
+                crate::cpu::profile::profile_main(params, setups, frames, &mut out);
                 Ok(out)
             }
         }

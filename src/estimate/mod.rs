@@ -2,13 +2,17 @@
 //! super-resolution estimator refines the four logical peak positions and the inverse model
 //! turns them into a sun vector. Three estimators share one interface ([`Estimator`]):
 //! [`centroid`] (eq 2.15–2.16), [`nlsq`] (eq 2.17–2.27, batched on the GPU with a CPU twin) and
-//! [`linear_phase`] (eq 2.28–2.34). Every frame gets a [`Status`]; a frame that cannot be
+//! [`linear_phase`] (eq 2.28–2.34), and beyond the thesis [`profile`], the fit of the optics'
+//! own line-spread function (batched on the GPU with a CPU twin). Every frame gets a [`Status`]; a frame that cannot be
 //! trusted says why instead of returning a wrong answer. Decisions: `docs/estimate.md`.
 
+pub mod batch;
 pub mod centroid;
 pub mod crlb;
+pub mod efficiency;
 pub mod linear_phase;
 pub mod nlsq;
+pub mod profile;
 pub mod report;
 pub mod synth;
 pub mod width_model;
@@ -106,11 +110,14 @@ pub enum Algorithm {
     Nlsq,
     /// Linear phase of the DFT against model reference images (eq 2.28–2.34).
     LinearPhase,
+    /// Weighted LM fit of the optics' line-spread function (strip ⊛ pixel aperture ⊛ blur) to
+    /// every peak: [`profile`].
+    Profile,
 }
 
 impl Algorithm {
     /// Every algorithm.
-    pub const ALL: [Algorithm; 3] = [Algorithm::Centroid, Algorithm::Nlsq, Algorithm::LinearPhase];
+    pub const ALL: [Algorithm; 4] = [Algorithm::Centroid, Algorithm::Nlsq, Algorithm::LinearPhase, Algorithm::Profile];
 
     /// The command-line spelling.
     pub fn name(&self) -> &'static str {
@@ -118,7 +125,13 @@ impl Algorithm {
             Algorithm::Centroid => "centroid",
             Algorithm::Nlsq => "nlsq",
             Algorithm::LinearPhase => "linear-phase",
+            Algorithm::Profile => "profile",
         }
+    }
+
+    /// Whether the estimator has a WGSL stage (the others always run on the CPU).
+    pub fn has_gpu_kernel(&self) -> bool {
+        matches!(self, Algorithm::Nlsq | Algorithm::Profile)
     }
 }
 
@@ -152,6 +165,7 @@ pub struct EstimateOptions {
     pub nlsq: nlsq::NlsqConfig,
     pub centroid: centroid::CentroidConfig,
     pub linear_phase: linear_phase::LinearPhaseConfig,
+    pub profile: profile::ProfileConfig,
     /// Noise model (NLSQ weights); by default the sensor's detector section.
     pub noise: NoiseModel,
     /// Pixels at or above this value are saturated [ADU]; by default the ADC's full scale.
@@ -170,10 +184,13 @@ impl EstimateOptions {
     /// Defaults for `sensor` with `algorithm`. The blend distance depends on the estimator:
     /// centroid and linear-phase windows reach ±3–5 px (±4.35 sigma), so a peak of the other
     /// family closer than that leaks in; NLSQ models its neighbour and only fails once the
-    /// strips overlap (3 px).
+    /// strips overlap (3 px). The profile model adds the strips' light, but the mask passes
+    /// the light where an x and a y strip cross once (the union): it leaves a pair out as soon
+    /// as the two strips can meet inside one pixel ([`profile::Aperture::blend_px`]).
     pub fn new(sensor: &Sensor, algorithm: Algorithm) -> EstimateOptions {
         let (blend_px, blend_sigmas, gap_tolerance_px) = match algorithm {
             Algorithm::Nlsq => (3.0, 0.0, f64::INFINITY),
+            Algorithm::Profile => (profile::Aperture::of(sensor).blend_px(), 0.0, f64::INFINITY),
             Algorithm::LinearPhase => (5.0, 4.35, f64::INFINITY),
             Algorithm::Centroid => (5.0, 4.35, 0.25),
         };
@@ -184,6 +201,7 @@ impl EstimateOptions {
             nlsq: nlsq::NlsqConfig::default(),
             centroid: centroid::CentroidConfig::default(),
             linear_phase: linear_phase::LinearPhaseConfig::default(),
+            profile: profile::ProfileConfig::default(),
             noise: NoiseModel::from_sensor(sensor),
             saturation_adu: ((1u64 << sensor.detector.adc_bits) - 1) as f64,
             blend_sigmas,
@@ -372,6 +390,7 @@ pub fn estimator(sensor: &Sensor, opts: &EstimateOptions) -> Box<dyn Estimator> 
         Algorithm::Centroid => Box::new(centroid::Centroid::new(layout, opts.width, opts.centroid)),
         Algorithm::Nlsq => Box::new(nlsq::Nlsq::new(layout, opts)),
         Algorithm::LinearPhase => Box::new(linear_phase::LinearPhase::new(layout, opts.width, opts.linear_phase)),
+        Algorithm::Profile => Box::new(profile::Profile::new(sensor, opts)),
     }
 }
 
@@ -395,7 +414,7 @@ pub fn estimate_frame(
 }
 
 /// Estimate every frame of `frames` (row-major `[frame][pixel]`, `sensor.pixels` per row).
-/// NLSQ runs on `engine` (the WGSL kernel in blocks, or the CPU twin); centroid and
+/// NLSQ and profile run on `engine` (the WGSL kernel in blocks, or the CPU twin); centroid and
 /// linear-phase always run on the CPU. Frames are processed in parallel over rayon.
 pub fn estimate_frames(
     sensor: &Sensor,
@@ -407,6 +426,9 @@ pub fn estimate_frames(
     assert_eq!(frames.len() % px.max(1), 0, "frames must hold whole rows of sensor.pixels");
     if opts.algorithm == Algorithm::Nlsq && engine.gpu().is_some() {
         return nlsq::estimate_batched(engine, sensor, frames, opts);
+    }
+    if opts.algorithm == Algorithm::Profile && engine.gpu().is_some() {
+        return profile::estimate_batched(engine, sensor, frames, opts);
     }
     let layout = Layout::new(sensor);
     let est = estimator(sensor, opts);

@@ -6,6 +6,7 @@
 //! its contract in [`crate::stages`]; each has a CPU twin under [`crate::cpu`] with the same name
 //! and binding order. Every `shaders/*.wgsl` is parsed and validated with naga by `build.rs`.
 
+pub mod fit;
 pub mod forward;
 pub mod kernel;
 pub mod nlsq;
@@ -50,9 +51,17 @@ pub struct Gpu {
     forward: KernelSlot<forward::ForwardKernel>,
     render: KernelSlot<render::RenderKernel>,
     nlsq: KernelSlot<nlsq::NlsqKernel>,
+    profile: KernelSlot<ProfileKernel>,
     /// The first wgpu error raised outside an error scope (wgpu would otherwise panic on it).
     uncaptured: Arc<Mutex<Option<String>>>,
 }
+
+/// The profile-matched fit stage (`shaders/profile.wgsl`, contract [`crate::stages::profile`]).
+pub type ProfileKernel = fit::FitKernel<
+    crate::stages::profile::ProfileParams,
+    crate::stages::profile::ProfileFrame,
+    crate::stages::profile::ProfileOut,
+>;
 
 /// A pipeline compiled on first use and shared afterwards.
 type KernelSlot<K> = Mutex<Option<Arc<K>>>;
@@ -162,6 +171,7 @@ impl Gpu {
             forward: Mutex::new(None),
             render: Mutex::new(None),
             nlsq: Mutex::new(None),
+            profile: Mutex::new(None),
             uncaptured,
         })
     }
@@ -189,6 +199,11 @@ impl Gpu {
     /// The NLSQ pipeline, built on first use and shared afterwards.
     pub fn nlsq_kernel(&self) -> Result<Arc<nlsq::NlsqKernel>, GpuError> {
         cached(&self.nlsq, || nlsq::NlsqKernel::new(self))
+    }
+
+    /// The profile-matched fit's pipeline, built on first use and shared afterwards.
+    pub fn profile_kernel(&self) -> Result<Arc<ProfileKernel>, GpuError> {
+        cached(&self.profile, || fit::FitKernel::new(self, "profile.wgsl", crate::stages::profile::PROFILE_WGSL))
     }
 
     /// Run `f` inside validation, out-of-memory and internal error scopes; any captured error

@@ -6,4 +6,5 @@
 pub mod detector;
 pub mod forward;
 pub mod nlsq;
+pub mod profile;
 pub mod render;
