@@ -34,7 +34,7 @@ struct ProfileFrame {
     shape: vec4<f32>,
     lo: vec4<u32>,
     hi: vec4<u32>,
-    // (background, 0, 0, 0).
+    // (background, hold W_x, hold W_y, 0).
     misc: vec4<f32>,
     tie: vec4<u32>,
 }
@@ -175,10 +175,12 @@ fn model_row(s: ProfileFrame, th: array<f32, 10>, k: u32) -> Row {
         centre += params.edge.y;
         response = params.edge.x;
     }
+    // Heights are fluxes: the profile per unit area is L / W (model_row in the twin).
     // x family.
     let ex = (centre - s.pos.z) + select(0.0, params.geom.z, on2) - th[4];
-    let lx1 = lsf(ex, th[6], params.aperture.x, params.aperture.y, th[8]);
-    let lx2 = lsf(ex - params.geom.x, th[6], params.aperture.x, params.aperture.y, th[8]);
+    let iwx = 1.0 / th[6];
+    let lx1 = lsf(ex, th[6], params.aperture.x, params.aperture.y, th[8]) * iwx;
+    let lx2 = lsf(ex - params.geom.x, th[6], params.aperture.x, params.aperture.y, th[8]) * iwx;
     let ax1 = th[s.tie.x];
     let ax2 = th[s.tie.y];
     r.model += ax1 * lx1.x + ax2 * lx2.x;
@@ -187,8 +189,9 @@ fn model_row(s: ProfileFrame, th: array<f32, 10>, k: u32) -> Row {
     r.j[4] = -(ax1 * lx1.y + ax2 * lx2.y);
     // y family.
     let ey = (centre - s.pos.w) + select(0.0, params.geom.w, on2) - th[5];
-    let ly1 = lsf(ey, th[7], params.aperture.x, params.aperture.z, th[9]);
-    let ly2 = lsf(ey - params.geom.y, th[7], params.aperture.x, params.aperture.z, th[9]);
+    let iwy = 1.0 / th[7];
+    let ly1 = lsf(ey, th[7], params.aperture.x, params.aperture.z, th[9]) * iwy;
+    let ly2 = lsf(ey - params.geom.y, th[7], params.aperture.x, params.aperture.z, th[9]) * iwy;
     let ay1 = th[s.tie.z];
     let ay2 = th[s.tie.w];
     r.model += ay1 * ly1.x + ay2 * ly2.x;
@@ -196,8 +199,12 @@ fn model_row(s: ProfileFrame, th: array<f32, 10>, k: u32) -> Row {
     r.j[s.tie.w] += ly2.x;
     r.j[5] = -(ay1 * ly1.y + ay2 * ly2.y);
     if (flags & FLAG_FREE_WIDTH) != 0u {
-        r.j[6] = ax1 * lx1.z + ax2 * lx2.z;
-        r.j[7] = ay1 * ly1.z + ay2 * ly2.z;
+        if s.misc.y == 0.0 {
+            r.j[6] = ax1 * (lx1.z - lx1.x * iwx) + ax2 * (lx2.z - lx2.x * iwx);
+        }
+        if s.misc.z == 0.0 {
+            r.j[7] = ay1 * (ly1.z - ly1.x * iwy) + ay2 * (ly2.z - ly2.x * iwy);
+        }
     }
     if (flags & FLAG_FREE_SOFTNESS) != 0u {
         r.j[8] = ax1 * lx1.w + ax2 * lx2.w;
@@ -306,15 +313,20 @@ fn cost_change(fi: u32, s: ProfileFrame, lid: u32) -> f32 {
     return change;
 }
 
-// Whether every step component is below tol_px (pixel-unit parameters) and tol_rel of the
-// height (below in the twin).
-fn below(x: array<f32, 10>, tol_px: f32, tol_rel: f32) -> bool {
+// Shape steps below this count as converged [px] (SHAPE_TOL in the twin).
+const SHAPE_TOL: f32 = 1e-2;
+
+// Whether every step is below its tolerance: heights relative to tol_rel, positions tol_px,
+// shape tol_shape (below in the twin).
+fn below(x: array<f32, 10>, tol_px: f32, tol_rel: f32, tol_shape: f32) -> bool {
     var ok = true;
     for (var i = 0u; i < NP; i++) {
         if i < 4u {
             ok = ok && abs(x[i]) < tol_rel * max(abs(theta[i]), 1.0);
-        } else {
+        } else if i < 6u {
             ok = ok && abs(x[i]) < tol_px;
+        } else {
+            ok = ok && abs(x[i]) < tol_shape;
         }
     }
     return ok;
@@ -392,8 +404,8 @@ fn solve_step() -> bool {
         trial[i] = v;
         x[i] = v - theta[i];
     }
-    small = select(0u, 1u, below(x, params.solver.x, params.solver.y));
-    trusted = select(0u, 1u, below(x, TRUST_STEP, TRUST_STEP));
+    small = select(0u, 1u, below(x, params.solver.x, params.solver.y, SHAPE_TOL));
+    trusted = select(0u, 1u, below(x, TRUST_STEP, TRUST_STEP, TRUST_STEP));
     return true;
 }
 

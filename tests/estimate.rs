@@ -340,6 +340,7 @@ fn args(dir: &Path, out: &Path) -> EstimateArgs {
         out: out.display().to_string(),
         report: None,
         unweighted: false,
+        free_width: false,
     }
 }
 
@@ -374,6 +375,21 @@ fn estimate_writes_csv_and_report() {
             assert!(image::open(rep.join(f)).is_ok(), "{f}");
         }
     }
+    // Every estimator against the rendered-shape bound: no estimator beats the bound (over
+    // the whole set, where chance cannot lift it by more than a few per cent), and the
+    // profile fit comes closest.
+    let eff = std::fs::read_to_string(rep.join("efficiency.csv")).unwrap();
+    let mut lines = eff.lines();
+    assert_eq!(lines.next().unwrap(), "algorithm,zeta_lo_deg,zeta_hi_deg,n,rms_px,bound_px,rms_over_bound");
+    let rows: Vec<Vec<String>> = lines.map(|l| l.split(',').map(str::to_string).collect()).collect();
+    let overall = |a: Algorithm| -> f64 {
+        rows.iter().filter(|r| r[0] == a.name()).last().map(|r| r[6].parse().unwrap()).unwrap()
+    };
+    for a in Algorithm::ALL {
+        assert!(overall(a) > 0.9, "{}: {} below the bound", a.name(), overall(a));
+    }
+    assert!(overall(Algorithm::Profile) < overall(Algorithm::Nlsq), "{eff}");
+    assert!(image::open(rep.join("efficiency.png")).is_ok());
     // Without truth: err_rad is empty; a width-model file and --sigma are accepted.
     std::fs::remove_file(dir.join("truth.csv")).unwrap();
     let wm = tmp.path().join("w.toml");

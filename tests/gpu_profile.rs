@@ -99,7 +99,9 @@ fn gpu_matches_cpu_twin() {
     };
     let s = Sensor::ss411();
     let mut o = EstimateOptions::new(&s, Algorithm::Profile);
-    assert!(compare(&gpu, "rendered, free shape", &s, &o, &rendered(&s, 600)) > 560);
+    assert!(compare(&gpu, "rendered, softness free", &s, &o, &rendered(&s, 600)) > 560);
+    o.profile.free_width = true;
+    assert!(compare(&gpu, "rendered, width and softness free", &s, &o, &rendered(&s, 600)) > 560);
     o.profile.free_width = false;
     o.profile.free_softness = false;
     o.profile.weighted = false;

@@ -26,27 +26,33 @@ pub fn bench_frames(sensor: &Sensor, n: usize) -> Vec<f32> {
     (0..n).flat_map(|i| base[(i % 800) * px..(i % 800 + 1) * px].iter().copied()).collect()
 }
 
-/// Pixels an estimator reads per frame (NLSQ: its fit windows, measured; centroid and
-/// linear-phase: their windows at sigma 1.15, four peaks).
+/// Pixels an estimator reads per frame (NLSQ and profile: their fit windows, measured over
+/// the first 800 frames; centroid and linear-phase: their windows at sigma 1.15, four peaks).
 fn pixels_used(sensor: &Sensor, alg: Algorithm, frames: &[f32]) -> f64 {
     let px = sensor.pixels as usize;
+    let o = EstimateOptions::new(sensor, alg);
+    let layout = Layout::new(sensor);
+    let windows = |f: &[f32]| -> Option<usize> {
+        let prep = prepare(f, &layout, &o, &mut Vec::new()).ok()?;
+        let ctx = FrameContext { frame: f, prep: &prep };
+        let (lo, hi) = match alg {
+            Algorithm::Nlsq => {
+                let s = Nlsq::new(layout, &o).setup(&ctx);
+                (s.lo, s.hi)
+            }
+            _ => {
+                let s = crate::estimate::profile::Profile::new(sensor, &o).setup(&ctx);
+                (s.lo, s.hi)
+            }
+        };
+        Some((0..4).map(|r| (hi[r] - lo[r]) as usize).sum())
+    };
     match alg {
         Algorithm::Centroid => 4.0 * 7.0,
         Algorithm::LinearPhase => 4.0 * 11.0,
-        Algorithm::Profile => 4.0 * 13.0,
-        Algorithm::Nlsq => {
-            let o = EstimateOptions::new(sensor, alg);
-            let layout = Layout::new(sensor);
-            let nlsq = Nlsq::new(layout, &o);
-            let (mut sum, mut n) = (0usize, 0usize);
-            for f in frames.chunks(px).take(800) {
-                if let Ok(prep) = prepare(f, &layout, &o, &mut Vec::new()) {
-                    let s = nlsq.setup(&FrameContext { frame: f, prep: &prep });
-                    sum += (0..4).map(|r| (s.hi[r] - s.lo[r]) as usize).sum::<usize>();
-                    n += 1;
-                }
-            }
-            sum as f64 / n.max(1) as f64
+        Algorithm::Nlsq | Algorithm::Profile => {
+            let used: Vec<usize> = frames.chunks(px).take(800).filter_map(windows).collect();
+            used.iter().sum::<usize>() as f64 / used.len().max(1) as f64
         }
     }
 }
@@ -104,6 +110,14 @@ fn gpu_lines(report: &mut String, sensor: &Sensor, gpu: &Gpu, engine: &Engine, b
             let _ = writeln!(report, "  nlsq (gpu): {e}");
             return;
         }
+    }
+    let op = EstimateOptions::new(sensor, Algorithm::Profile);
+    let t = Instant::now();
+    let r = estimate_frames(sensor, batch, &op, engine);
+    let secs = t.elapsed().as_secs_f64();
+    if r.is_ok() {
+        let pixels = pixels_used(sensor, Algorithm::Profile, batch);
+        line(report, &format!("profile (gpu {}, end to end)", gpu.info.name), size, secs, pixels);
     }
     let layout = Layout::new(sensor);
     let nlsq = Nlsq::new(layout, &o);

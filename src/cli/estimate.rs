@@ -48,6 +48,10 @@ pub struct EstimateArgs {
     /// noise model's inverse variance.
     #[arg(long)]
     pub unweighted: bool,
+    /// Profile fit: also fit the strip widths (by default they follow the sensor file's slit
+    /// width; the edge softness is always fitted).
+    #[arg(long = "free-width")]
+    pub free_width: bool,
 }
 
 pub use crate::estimate::COLUMNS;
@@ -96,6 +100,9 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     if args.unweighted && args.algorithm != Algorithm::Nlsq {
         bail!("--unweighted applies to --algorithm nlsq only (got {})", args.algorithm.name());
     }
+    if args.free_width && args.algorithm != Algorithm::Profile {
+        bail!("--free-width applies to --algorithm profile only (got {})", args.algorithm.name());
+    }
     let ds = Dataset::load(&args.dataset, args.sensor.as_deref())?;
     let width = width_of(args, ds.sensor.pixels)?;
     let mut outs = vec![("--out", Path::new(&args.out))];
@@ -110,6 +117,7 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     let t0 = Instant::now();
     let mut opts = dataset_options(&ds, args.algorithm, width);
     opts.nlsq.weighted = !args.unweighted;
+    opts.profile.free_width = args.free_width;
     let results = estimate_frames(&ds.sensor, &ds.frames, &opts, &engine)?;
     let secs = t0.elapsed().as_secs_f64();
     let errs = ds.truth.as_ref().map(|t| frame_errors(&results, t));

@@ -4,8 +4,9 @@
 //! approximation; the parity test holds the two together).
 //!
 //! The model: for pixel `k` and family f, `t_f = (k - ref_f) + delta_f [k on chip 2]` and
-//! `I(k) = sum_f a_{f1} L_f(t_f - d_f) + a_{f2} L_f(t_f - d_f - S_f)` with the line-spread
-//! function ([`lsf`])
+//! `I(k) = sum_f (a_{f1} L_f(t_f - d_f) + a_{f2} L_f(t_f - d_f - S_f)) / W_f` with the
+//! heights `a` as fluxes (ADU × px, the flat top times `W`) and the line-spread function
+//! ([`lsf`], flat top 1)
 //! `L(e) = (1 / (a c)) sum_{±±±} (±)(±)(±) Psi2(e ± W/2 ± a/2 ± c/2)`,
 //! `Psi2(x) = ((x² + s²) Phi(x/s) + x s phi(x/s)) / 2`,
 //! the third antiderivative of a Gaussian of rms `s`: the strip box `W` convolved with the two
@@ -169,16 +170,20 @@ pub fn model_row(c: &Consts, f: &ProfileFrame, theta: &[f64; NP], k: usize) -> (
         let gap = if k >= c.chip { c.delta[i] } else { 0.0 };
         let e1 = (centre - f.pos[2 + i] as f64) + gap - fam[i].d;
         let e2 = e1 - c.spacing[i];
-        let l1 = lsf(e1, fam[i].w, c.a, c.c[i], fam[i].s);
-        let l2 = lsf(e2, fam[i].w, c.a, c.c[i], fam[i].s);
+        // Heights are fluxes (ADU × px): the profile per unit area is L / W, which keeps
+        // flux and width separable when the flat top vanishes (a narrow or blurred peak).
+        let inv_w = 1.0 / fam[i].w;
+        let l1 = lsf(e1, fam[i].w, c.a, c.c[i], fam[i].s).map(|v| v * inv_w);
+        let l2 = lsf(e2, fam[i].w, c.a, c.c[i], fam[i].s).map(|v| v * inv_w);
         let (t1, t2) = (f.tie[2 * i] as usize, f.tie[2 * i + 1] as usize);
         let (a1, a2) = (theta[t1], theta[t2]);
         model += a1 * l1[0] + a2 * l2[0];
         row[t1] += l1[0];
         row[t2] += l2[0];
         row[4 + i] = -(a1 * l1[1] + a2 * l2[1]);
-        if c.free_width {
-            row[6 + i] = a1 * l1[2] + a2 * l2[2];
+        if c.free_width && f.misc[1 + i] == 0.0 {
+            // d(L / W)/dW = (dL/dW) / W - L / W²: both terms are already divided by W once.
+            row[6 + i] = a1 * (l1[2] - l1[0] * inv_w) + a2 * (l2[2] - l2[0] * inv_w);
         }
         if c.free_softness {
             row[8 + i] = a1 * l1[3] + a2 * l2[3];
@@ -266,10 +271,18 @@ pub const ACCEPT_REL: f64 = 1e-6;
 /// NLSQ's `TRUST_STEP`: f32 cannot resolve their cost change.
 pub const TRUST_STEP: f64 = 1e-3;
 
-/// Whether every component of `step` is below `tol_px` (pixel-unit parameters) and `tol_rel`
-/// of the height (heights).
-pub fn below(theta: &[f64; NP], step: &[f64; NP], tol_px: f64, tol_rel: f64) -> bool {
-    (0..4).all(|i| step[i].abs() < tol_rel * theta[i].abs().max(1.0)) && (4..NP).all(|i| step[i].abs() < tol_px)
+/// Shape steps (widths, softness) below this count as converged [px]. The shape is a
+/// nuisance: on peaks that are not flat-topped (a blurred or Gaussian-like peak) `W` and `s`
+/// trade along a nearly flat valley (`W²/12 + s²` fixed), where LM creeps by ~1e-3 px a
+/// trial while the positions, orthogonal to it by symmetry, have long settled.
+pub const SHAPE_TOL: f64 = 1e-2;
+
+/// Whether every step is below its tolerance: heights relative to `tol_rel`, positions
+/// `tol_px`, shape `tol_shape` [px].
+pub fn below(theta: &[f64; NP], step: &[f64; NP], tol_px: f64, tol_rel: f64, tol_shape: f64) -> bool {
+    (0..4).all(|i| step[i].abs() < tol_rel * theta[i].abs().max(1.0))
+        && (4..6).all(|i| step[i].abs() < tol_px)
+        && (6..NP).all(|i| step[i].abs() < tol_shape)
 }
 
 /// Lower bounds of the parameters: widths at least 0.1 px, softness at least
@@ -370,8 +383,8 @@ pub fn fit_frame(p: &ProfileParams, f: &ProfileFrame, frame: &[f32]) -> ProfileO
         };
         let trial = trial_point(&theta, &proposed);
         let step: [f64; NP] = std::array::from_fn(|i| trial[i] - theta[i]);
-        let small = below(&theta, &step, c.tol_px, c.tol_rel);
-        let trusted = below(&theta, &step, TRUST_STEP, TRUST_STEP);
+        let small = below(&theta, &step, c.tol_px, c.tol_rel, SHAPE_TOL);
+        let trusted = below(&theta, &step, TRUST_STEP, TRUST_STEP, TRUST_STEP);
         let accept = trusted || cost_change(&c, f, frame, &theta, &trial) <= ACCEPT_REL * sys.cost;
         if accept {
             theta = trial;
@@ -476,7 +489,7 @@ mod tests {
 
     fn setup() -> ProfileFrame {
         ProfileFrame {
-            amp: [2000.0, 1900.0, 2100.0, 1800.0],
+            amp: [6000.0, 5900.0, 6100.0, 5800.0],
             pos: [0.3, -0.2, 110.0, 121.0],
             shape: [3.0, 3.2, 0.3, 0.25],
             lo: [100, 0, 0, 0],
@@ -490,7 +503,7 @@ mod tests {
     fn jacobian_matches_finite_differences() {
         let c = consts();
         let f = setup();
-        let theta = [2000.0, 1900.0, 2100.0, 1800.0, 0.3, -0.2, 3.1, 3.2, 0.3, 0.25];
+        let theta = [6000.0, 5900.0, 6100.0, 5800.0, 0.3, -0.2, 3.1, 3.2, 0.3, 0.25];
         for k in [105usize, 108, 110, 112, 120, 122, 126, 127, 128, 131, 143, 145] {
             let (_, row) = model_row(&c, &f, &theta, k);
             for p in 0..NP {
@@ -518,7 +531,7 @@ mod tests {
     #[test]
     fn recovers_a_noise_free_model_frame() {
         let c = consts();
-        let truth = [2500.0, 2400.0, 2600.0, 2300.0, 0.37, -0.41, 3.05, 3.2, 0.22, 0.31];
+        let truth = [7600.0, 7300.0, 8300.0, 7400.0, 0.37, -0.41, 3.05, 3.2, 0.22, 0.31];
         let mut f = setup();
         f.lo = [95, 0, 0, 0];
         f.hi = [156, 0, 0, 0];
@@ -540,6 +553,7 @@ mod tests {
         );
         // Saturation drops the flat tops; the edges still place the strips.
         let clipped: Vec<f32> = frame.iter().map(|v| v.min(2000.0)).collect();
+        // (the flat tops are 2300-2600 ADU)
         let mut p = params(FLAG_WEIGHTED | FLAG_FREE_WIDTH | FLAG_FREE_SOFTNESS);
         p.noise[3] = 2000.0;
         let o2 = fit_frame(&p, &f, &clipped);

@@ -36,7 +36,10 @@ pub struct ProfileConfig {
     pub lambda0: f64,
     /// Weight residuals by the noise model's inverse variance (as NLSQ).
     pub weighted: bool,
-    /// Fit the strip widths `W_x, W_y`; otherwise they stay at the sensor file's.
+    /// Fit the strip widths `W_x, W_y`; otherwise they stay at the sensor file's (the
+    /// default: on rendered frames freeing them changes the noise-free bias by 1e-4 mrad and
+    /// the noisy mean error by +2%, and on peaks that are not flat-topped `W` and the softness
+    /// trade along a flat valley the fit crawls through; docs/estimate.md).
     pub free_width: bool,
     /// Fit the edge softness; otherwise it stays at [`ProfileConfig::softness_px`].
     pub free_softness: bool,
@@ -55,7 +58,7 @@ impl Default for ProfileConfig {
             max_shift_px: 3.0,
             lambda0: 1e-3,
             weighted: true,
-            free_width: true,
+            free_width: false,
             free_softness: true,
             softness_px: 0.2,
             margin_px: 2.0,
@@ -158,7 +161,9 @@ impl Profile {
         for k in 0..4 {
             let c = m[k].round().clamp(0.0, (frame.len() - 1) as f64) as usize;
             let share = if mt.is_blended(k) { 0.5 } else { 1.0 };
-            amp[k] = ((frame[c] as f64 - bg) * share).max(1.0) as f32;
+            // Fluxes: the flat top times the strip width.
+            let w = self.aperture.width[Layout::family(k)];
+            amp[k] = ((frame[c] as f64 - bg) * share * w).max(1.0) as f32;
             let half = self.half_window(Layout::family(k));
             if !mt.is_blended(k) {
                 ranges[k] = (c.saturating_sub(half), (c + half + 1).min(frame.len()));
@@ -173,13 +178,28 @@ impl Profile {
             }
         }
         let s = self.config.softness_px as f32;
+        // A family with a saturated pixel in its windows keeps the sensor file's width.
+        let hold = |f: usize| -> f32 {
+            let sat = self.params.noise[3];
+            let mine = |k: usize| Layout::family(k) == f && !mt.is_blended(k);
+            let hit = (0..4).filter(|&k| mine(k)).any(|k| {
+                let c = m[k].round().clamp(0.0, (frame.len() - 1) as f64) as usize;
+                let half = self.half_window(f);
+                frame[c.saturating_sub(half)..(c + half + 1).min(frame.len())].iter().any(|&v| v >= sat)
+            });
+            if hit {
+                1.0
+            } else {
+                0.0
+            }
+        };
         ProfileFrame {
             amp,
             pos: [(mt.u[0] - refs[0]) as f32, (mt.u[2] - refs[1]) as f32, refs[0] as f32, refs[1] as f32],
             shape: [self.aperture.width[0] as f32, self.aperture.width[1] as f32, s, s],
             lo,
             hi,
-            misc: [bg as f32, 0.0, 0.0, 0.0],
+            misc: [bg as f32, hold(0), hold(1), 0.0],
             tie,
         }
     }

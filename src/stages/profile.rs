@@ -80,7 +80,7 @@ pub struct ProfileParams {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 pub struct ProfileFrame {
-    /// Starting flat-top heights `a1..a4` [ADU above background].
+    /// Starting fluxes `a1..a4` [ADU × px above background]: flat-top height times `W`.
     pub amp: [f32; 4],
     /// `(d_x, d_y, ref_x, ref_y)`: `u_x1 = ref_x + d_x`, `u_y1 = ref_y + d_y` (chip-1 coordinates).
     pub pos: [f32; 4],
@@ -89,7 +89,9 @@ pub struct ProfileFrame {
     /// Pixel windows `[lo[i], hi[i])`, disjoint; unused ones have `lo == hi`.
     pub lo: [u32; 4],
     pub hi: [u32; 4],
-    /// `(background [ADU], 0, 0, 0)`: subtracted before the fit, held fixed.
+    /// `(background [ADU], hold W_x, hold W_y, 0)`: the background is subtracted before the
+    /// fit and held fixed; a family whose flag is 1 keeps its starting width (its flat tops
+    /// are saturated, so height and width are no longer separable).
     pub misc: [f32; 4],
     /// Peak j's height is parameter `tie[j]` (a merged peak follows its pair partner).
     pub tie: [u32; 4],
@@ -99,7 +101,7 @@ pub struct ProfileFrame {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 pub struct ProfileOut {
-    /// Fitted heights `a1..a4`.
+    /// Fitted fluxes `a1..a4` [ADU × px].
     pub amp: [f32; 4],
     /// `(d_x, d_y, residual rms [ADU], weighted chi-square per pixel)`.
     pub pos: [f32; 4],
