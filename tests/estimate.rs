@@ -382,9 +382,8 @@ fn estimate_writes_csv_and_report() {
     let mut lines = eff.lines();
     assert_eq!(lines.next().unwrap(), "algorithm,zeta_lo_deg,zeta_hi_deg,n,rms_px,bound_px,rms_over_bound");
     let rows: Vec<Vec<String>> = lines.map(|l| l.split(',').map(str::to_string).collect()).collect();
-    let overall = |a: Algorithm| -> f64 {
-        rows.iter().filter(|r| r[0] == a.name()).last().map(|r| r[6].parse().unwrap()).unwrap()
-    };
+    let overall =
+        |a: Algorithm| -> f64 { rows.iter().rfind(|r| r[0] == a.name()).map(|r| r[6].parse().unwrap()).unwrap() };
     for a in Algorithm::ALL {
         assert!(overall(a) > 0.9, "{}: {} below the bound", a.name(), overall(a));
     }

@@ -180,15 +180,12 @@ fn efficiency_report(dir: &Path, ds: &Dataset, truth: &[[f64; 3]], engine: &Engi
     });
     let header = ["algorithm", "zeta_lo_deg", "zeta_hi_deg", "n", "rms_px", "bound_px", "rms_over_bound"];
     write_csv(&dir.join("efficiency.csv").display().to_string(), &header, rows)?;
-    let overall = |b: &crate::estimate::efficiency::EfficiencyBin| {
-        bins.iter().filter(|o| o.algorithm == b.algorithm).last().is_some_and(|l| std::ptr::eq(l, b))
-    };
     let series: Vec<(String, Vec<(f64, f64)>)> = algs
         .iter()
         .map(|a| {
             let pts = bins
                 .iter()
-                .filter(|b| b.algorithm == a.name() && b.n > 0 && !overall(b))
+                .filter(|b| b.algorithm == a.name() && b.n > 0 && !b.overall)
                 .map(|b| (0.5 * (b.zeta_lo_deg + b.zeta_hi_deg), b.efficiency))
                 .collect();
             (a.name().to_string(), pts)

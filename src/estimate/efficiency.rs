@@ -27,6 +27,8 @@ pub struct EfficiencyBin {
     pub bound_px: f64,
     /// `rms / bound`: 1 is efficient (bias counts: one frame per point).
     pub efficiency: f64,
+    /// The row over every band (the last of each algorithm).
+    pub overall: bool,
 }
 
 /// Band width of the table [deg].
@@ -110,6 +112,7 @@ pub fn field_efficiency(
                 rms_px: (e2 / nn).sqrt(),
                 bound_px: (b2 / nn).sqrt(),
                 efficiency: if b2 > 0.0 { (e2 / b2).sqrt() } else { f64::NAN },
+                overall: b == bands,
             });
         }
     }
@@ -133,16 +136,13 @@ pub fn table(bins: &[EfficiencyBin], algorithms: &[Algorithm]) -> String {
     s.push('\n');
     let first = algorithms.first().map(|a| a.name()).unwrap_or_default();
     for lead in bins.iter().filter(|b| b.algorithm == first) {
-        let label = if lead.zeta_lo_deg == 0.0 && bins.iter().filter(|b| b.algorithm == first).last() == Some(lead) {
-            "all".to_string()
-        } else {
-            format!("{:.0}-{:.0}", lead.zeta_lo_deg, lead.zeta_hi_deg)
-        };
+        let label =
+            if lead.overall { "all".to_string() } else { format!("{:.0}-{:.0}", lead.zeta_lo_deg, lead.zeta_hi_deg) };
         s += &format!("{label:<14}{:>10.5}", lead.bound_px);
         for a in algorithms {
-            let b = bins.iter().find(|b| {
-                b.algorithm == a.name() && b.zeta_lo_deg == lead.zeta_lo_deg && b.zeta_hi_deg == lead.zeta_hi_deg
-            });
+            let b = bins
+                .iter()
+                .find(|b| b.algorithm == a.name() && b.overall == lead.overall && b.zeta_lo_deg == lead.zeta_lo_deg);
             match b {
                 Some(b) if b.n > 0 => s += &format!("{:>9.3} ({:>3})", b.efficiency, b.n),
                 _ => s += &format!("{:>14}", "-"),
