@@ -135,3 +135,59 @@ fn profile_is_efficient_against_the_rendered_bound() {
     let nlsq = study.physical.iter().find(|r| r.label == "nlsq").unwrap();
     assert!(profile.efficiency < nlsq.efficiency, "{profile:?} {nlsq:?}");
 }
+
+/// Statuses on rendered frames: merged (three-peak) frames are fitted on the partners of the
+/// merged pair and stay accurate; a fit out of iterations is `diverged`, never `ok`.
+#[test]
+fn merged_peaks_and_divergence() {
+    let mono = Sensor {
+        source: suncal::sensor::Source { dispersion: "none".into(), ..Sensor::ss411().source },
+        ..Sensor::ss411()
+    };
+    let suns = field(400, 8, 60.0);
+    let data = frames(&mono, &suns, RenderOptions { noise: false, optics_only: true, sample_scale: 1 }, 3);
+    let r = run(&mono, Algorithm::Profile, &data);
+    let three: Vec<usize> = (0..r.len()).filter(|&i| r[i].peaks == 3).collect();
+    assert!(three.len() > 20, "{} three-peak frames", three.len());
+    let worst = three
+        .iter()
+        .map(|&i| {
+            assert_eq!(r[i].status, Status::Ok, "frame {i}");
+            angle(r[i].s0.unwrap(), suns[i])
+        })
+        .fold(0.0, f64::max);
+    eprintln!("{} three-peak frames, worst error {:.4} mrad", three.len(), worst * 1e3);
+    assert!(worst < 0.05e-3, "worst three-peak error {worst}");
+    let mut o = EstimateOptions::new(&mono, Algorithm::Profile);
+    o.profile.max_iter = 1;
+    let capped = estimate_frames(&mono, &data, &o, &suncal::engine::Engine::Cpu).unwrap();
+    assert!(capped.iter().all(|e| e.status == Status::Diverged), "a capped fit is never ok");
+}
+
+/// Against the signal level: noisy renders at 5–40 ke- a fully lit pixel; the profile fit's
+/// mean error stays below NLSQ's and the centroid's at every level.
+#[test]
+fn profile_leads_at_every_signal_level() {
+    let suns = field(240, 6, 60.0);
+    for signal in [5e3, 10e3, 20e3, 40e3] {
+        let mut sensor = Sensor::ss411();
+        sensor.detector.signal_e = signal;
+        let data = frames(&sensor, &suns, RenderOptions::default(), 17);
+        let mut line = format!("signal {signal:>6} e-:");
+        let mut means = vec![];
+        for alg in Algorithm::ALL {
+            let mut o = EstimateOptions::new(&sensor, alg);
+            o.noise.quantised = true;
+            let (mean, _, ok) =
+                errors(&estimate_frames(&sensor, &data, &o, &suncal::engine::Engine::Cpu).unwrap(), &suns);
+            line += &format!("  {} {:.4} mrad ({ok} ok)", alg.name(), mean * 1e3);
+            means.push((alg, mean));
+        }
+        eprintln!("{line}");
+        let get = |a: Algorithm| means.iter().find(|m| m.0 == a).unwrap().1;
+        assert!(
+            get(Algorithm::Profile) < get(Algorithm::Nlsq) && get(Algorithm::Profile) < get(Algorithm::Centroid),
+            "{line}"
+        );
+    }
+}
