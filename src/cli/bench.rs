@@ -12,7 +12,8 @@ pub enum BenchTarget {
     Forward,
     /// Renderer: frames per second, and cost as the sample counts grow.
     Render,
-    /// Estimators: frames per second of centroid, NLSQ (CPU twin and GPU) and linear phase.
+    /// Estimators: frames per second of centroid, NLSQ and profile (CPU twins and GPU) and linear
+    /// phase.
     Estimate,
     /// Sweeps: points and frames per second of `suncal sweep` on every backend, against the
     /// same work as separate `render` + `estimate` processes (--n points of 400 frames).

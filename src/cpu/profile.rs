@@ -92,7 +92,35 @@ impl Consts {
 
 /// The standard normal CDF.
 pub fn phi_cdf(u: f64) -> f64 {
-    0.5 * statrs::function::erf::erfc(-u * std::f64::consts::FRAC_1_SQRT_2)
+    0.5 * libm::erfc(-u * std::f64::consts::FRAC_1_SQRT_2)
+}
+
+/// `Psi2` alone (the value pass of [`edge`]).
+pub fn edge_value(x: f64, s: f64) -> f64 {
+    let u = x / s;
+    if u > EDGE_CUTOFF {
+        0.5 * (x * x + s * s)
+    } else if u < -EDGE_CUTOFF {
+        0.0
+    } else {
+        let pdf = (-0.5 * u * u).exp() * (0.5 * std::f64::consts::FRAC_2_SQRT_PI * std::f64::consts::FRAC_1_SQRT_2);
+        0.5 * ((x * x + s * s) * phi_cdf(u) + x * s * pdf)
+    }
+}
+
+/// `L(e)` alone (the value pass of [`lsf`]).
+pub fn lsf_value(e: f64, w: f64, a: f64, c: f64, s: f64) -> f64 {
+    if e.abs() >= 0.5 * (w + a + c) + EDGE_CUTOFF * s {
+        return 0.0;
+    }
+    let (hw, ha, hc) = (0.5 * w, 0.5 * a, 0.5 * c);
+    let v = edge_value(e + hw + ha + hc, s) - edge_value(e + hw + ha - hc, s) - edge_value(e + hw - ha + hc, s)
+        + edge_value(e + hw - ha - hc, s)
+        - edge_value(e - hw + ha + hc, s)
+        + edge_value(e - hw + ha - hc, s)
+        + edge_value(e - hw - ha + hc, s)
+        - edge_value(e - hw - ha - hc, s);
+    v / (a * c)
 }
 
 /// `(Psi2, Psi1, dPsi2/ds)` at `x` for softness `s` (module docs).
@@ -192,9 +220,20 @@ pub fn model_row(c: &Consts, f: &ProfileFrame, theta: &[f64; NP], k: usize) -> (
     (response * model, row.map(|v| response * v))
 }
 
-/// Model value only (the trial-cost pass).
+/// Model value only (the trial-cost pass), the values of [`model_row`] without derivatives.
 pub fn model_value(c: &Consts, f: &ProfileFrame, theta: &[f64; NP], k: usize) -> f64 {
-    model_row(c, f, theta, k).0
+    let fam = families(theta);
+    let (centre, response) = pixel(c, k);
+    let mut model = 0.0;
+    for i in 0..2 {
+        let gap = if k >= c.chip { c.delta[i] } else { 0.0 };
+        let e1 = (centre - f.pos[2 + i] as f64) + gap - fam[i].d;
+        let (w, s) = (fam[i].w, fam[i].s);
+        let l1 = lsf_value(e1, w, c.a, c.c[i], s);
+        let l2 = lsf_value(e1 - c.spacing[i], w, c.a, c.c[i], s);
+        model += (theta[f.tie[2 * i] as usize] * l1 + theta[f.tie[2 * i + 1] as usize] * l2) / w;
+    }
+    response * model
 }
 
 /// Inverse-variance weight of a pixel whose model value above background is `model`.
@@ -444,6 +483,21 @@ mod tests {
         assert!((lsf(0.0, w, a, c, 0.05)[0] - 1.0).abs() < 1e-12);
         let area: f64 = (-600..=600).map(|i| lsf(i as f64 * 0.01, w, a, c, s)[0] * 0.01).sum();
         assert!((area - w).abs() < 1e-9, "area {area}");
+    }
+
+    #[test]
+    fn value_pass_equals_the_full_pass() {
+        let (w, a, c, s) = (3.12, 0.874, 1.0, 0.21);
+        for i in -400..=400 {
+            let e = i as f64 * 0.01;
+            assert!((lsf_value(e, w, a, c, s) - lsf(e, w, a, c, s)[0]).abs() < 1e-14, "e {e}");
+        }
+        let (cs, f) = (consts(), setup());
+        let theta = [6000.0, 5900.0, 6100.0, 5800.0, 0.3, -0.2, 3.1, 3.2, 0.3, 0.25];
+        for k in 95..160 {
+            let (m, _) = model_row(&cs, &f, &theta, k);
+            assert!((m - model_value(&cs, &f, &theta, k)).abs() < 1e-9 * (1.0 + m.abs()), "k {k}");
+        }
     }
 
     #[test]
