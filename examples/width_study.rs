@@ -1,6 +1,8 @@
 //! Peak width across the array from the renderer's geometry (compare thesis Fig 3.2/3.3,
 //! Table 3.1): noise-free, direct-light frames for suns along both array axes; each isolated
-//! peak fitted with a Gaussian (eq 3.1). Usage: `cargo run --release --example width_study [width_um]`.
+//! peak fitted with a Gaussian (eq 3.1), beside the thesis' width curve (eq 3.4, Table 3.1).
+//! Usage: `cargo run --release --example width_study [width_um] [none|fresnel]` (the second
+//! argument sets `[slits] diffraction`).
 
 use suncal::peakfit::fit_gaussian;
 use suncal::render::run::Renderer;
@@ -13,10 +15,13 @@ fn main() {
     if let Some(w) = std::env::args().nth(1).and_then(|a| a.parse::<f64>().ok()) {
         sensor.slits.width = w * 1e-6;
     }
+    if let Some(mode) = std::env::args().nth(2) {
+        sensor.slits.diffraction = mode;
+    }
     let opts = RenderOptions { noise: false, optics_only: true, sample_scale: 1 };
     let r = Renderer::new(&sensor, opts, 0);
-    println!("slit width {:.1} um", sensor.slits.width * 1e6);
-    println!("zeta_deg az_deg peak m_geo centroid-m_geo gauss-m_geo sigma_px");
+    println!("slit width {:.1} um, diffraction {}", sensor.slits.width * 1e6, sensor.slits.diffraction);
+    println!("zeta_deg az_deg peak m_geo centroid-m_geo gauss-m_geo sigma_px thesis_eq3.4_px");
     for az in [0.0f64, 90.0, 45.0, 225.0] {
         for zi in 0..=14 {
             let zeta = zi as f64 * 5.0;
@@ -35,8 +40,11 @@ fn main() {
                 let sw: f64 = frame[lo..=hi].iter().sum();
                 let cen = (lo..=hi).map(|i| i as f64 * frame[i]).sum::<f64>() / sw;
                 let g = fit_gaussian(&frame, lo, hi, false).unwrap();
+                // Eq 3.4 with Table 3.1's parameters.
+                let x = g.centre - 120.42;
+                let thesis = 1.30e-8 * x.powi(4) + 7.24e-5 * x * x + 0.974;
                 println!(
-                    "{zeta:5.1} {az:5.0} {} {mk:8.3} {:+.4} {:+.4} {:.3}",
+                    "{zeta:5.1} {az:5.0} {} {mk:8.3} {:+.4} {:+.4} {:.3} {thesis:.3}",
                     suncal::sensor::PEAK_NAMES[k],
                     cen - mk,
                     g.centre - mk,

@@ -7,15 +7,19 @@
 //! (inclusion–exclusion, the mask's openings are a union). The disc is summed over stratified
 //! samples, each weighted by its cosine of incidence and Fresnel transmission.
 
-use crate::stages::render::{DiscSample, Frames, OpticsParams, RenderSetup};
+use crate::stages::render::{DiscSample, Frames, OpticsParams, RenderSetup, DIFFRACTION_FRESNEL};
 use rayon::prelude::*;
 
-/// A direction's contribution: glass slopes `(s_x/s_z, s_y/s_z)` and relative irradiance.
+pub mod fresnel;
+
+/// A direction's contribution: glass slopes `(s_x/s_z, s_y/s_z)`, relative irradiance and the
+/// wavelength in the glass `lambda / n` [m] (diffraction).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Ray {
     pub tx: f32,
     pub ty: f32,
     pub irradiance: f32,
+    pub lambda_glass: f32,
 }
 
 /// Unpolarised Fresnel transmission into glass of index `n` at incidence cosine `ci`.
@@ -44,7 +48,7 @@ pub fn disc_ray(p: &OpticsParams, s: [f32; 3], d: DiscSample) -> Ray {
     let sy = (-dir[0] * p.sin_phi + dir[1] * p.cos_phi) / d.n;
     let sz = (1.0 - sx * sx - sy * sy).sqrt();
     let irradiance = d.weight * dir[2] * fresnel_t(dir[2], p.n_glass) / p.fresnel_t0;
-    Ray { tx: sx / sz, ty: sy / sz, irradiance }
+    Ray { tx: sx / sz, ty: sy / sz, irradiance, lambda_glass: d.lambda / d.n }
 }
 
 /// Area of the convex polygon `poly[..n]` clipped to the box `[x0, x1] × [y0, y1]`
@@ -102,7 +106,11 @@ fn misses(b: [f32; 4], c: [f32; 2], e: [f32; 2]) -> bool {
 /// Lit area of one pixel rectangle for one ray, the mask at depth `depth * h` above the array
 /// (1: direct light; 3: the ghost that went array → mask underside → array). `rect` is in
 /// coordinates relative to the pixel centre `c` (keeps f32 areas accurate), bounds `±e`.
+/// With diffraction, [`lit_area_fresnel`].
 pub fn lit_area(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 2], ray: Ray, depth: f32) -> f32 {
+    if p.diffraction == DIFFRACTION_FRESNEL {
+        return lit_area_fresnel(p, c, e, ray, depth);
+    }
     let ox = -depth * p.h * ray.tx - c[0];
     let oy = -depth * p.h * ray.ty - c[1];
     let c = [0.0, 0.0];
@@ -128,6 +136,69 @@ pub fn lit_area(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 2]
         }
     }
     area
+}
+
+/// Path length of a ray from the mask to the array at `depth` (`depth h / cos(theta_r)`) [m].
+fn path_length(p: &OpticsParams, ray: Ray, depth: f32) -> f64 {
+    let (tx, ty) = (ray.tx as f64, ray.ty as f64);
+    depth as f64 * p.h as f64 * (1.0 + tx * tx + ty * ty).sqrt()
+}
+
+/// The Fresnel scales of a ray's x strips and y strips at `depth` (slopes across each).
+fn strip_scales(p: &OpticsParams, ray: Ray, depth: f32) -> (f64, f64) {
+    let (path, lg) = (path_length(p, ray, depth), ray.lambda_glass as f64);
+    (fresnel::fresnel_scale(lg, path, ray.tx as f64), fresnel::fresnel_scale(lg, path, ray.ty as f64))
+}
+
+/// [`lit_area`] with scalar Fresnel diffraction (in f64): each strip's single-slit pattern
+/// across it ([`fresnel::slit_intensity`]) integrated over the pixel's chords
+/// ([`fresnel::strip_integral`]) instead of the clipped box. Where an x and a y strip cross, the
+/// opening is counted once by subtracting `(I_x 1_y + 1_x I_y) / 2` (each strip's pattern over
+/// the other's geometric extent): it keeps the union's energy exactly (`w_x w_y`), stays
+/// non-negative, and is the geometric crossing as lambda → 0. Same order of terms as the boxes.
+pub fn lit_area_fresnel(p: &OpticsParams, c: [f32; 2], e: [f32; 2], ray: Ray, depth: f32) -> f32 {
+    use fresnel::{strip_integral, Footprint, FRESNEL_WINDOW};
+    let ox = -depth * p.h * ray.tx - c[0];
+    let oy = -depth * p.h * ray.ty - c[1];
+    let (w, l) = (p.slit_half_width, p.slit_half_length);
+    let xs = [-p.d_x, p.d_x].map(|x| [x + ox - w, x + ox + w, oy - l, oy + l].map(|v| v as f64));
+    let ys = [-p.d_y, p.d_y].map(|y| [ox - l, ox + l, y + oy - w, y + oy + w].map(|v| v as f64));
+    let (sx, sy) = strip_scales(p, ray, depth);
+    let (cp, sp) = (p.cos_psi as f64, p.sin_psi as f64);
+    let (hl, hh) = (p.half_active_length as f64, p.half_active_height as f64);
+    let (fx, fy) = (Footprint::x_strip(cp, sp, hl, hh), Footprint::y_strip(cp, sp, hl, hh));
+    let (ex, ey) = (e[0] as f64, e[1] as f64);
+    // Whether the pixel bounds meet box b widened across by (wx, wy).
+    let meets =
+        |b: [f64; 4], wx: f64, wy: f64| !(b[1] + wx < -ex || b[0] - wx > ex || b[3] + wy < -ey || b[2] - wy > ey);
+    let (wx, wy) = (FRESNEL_WINDOW * sx, FRESNEL_WINDOW * sy);
+    let mut area = 0.0f64;
+    for bx in xs {
+        if meets(bx, wx, 0.0) {
+            area += strip_integral(&fx, bx[0], bx[1], sx, bx[2], bx[3]);
+        }
+    }
+    for by in ys {
+        if meets(by, 0.0, wy) {
+            // The y strip's across axis is y, its along axis x.
+            area += strip_integral(&fy, by[2], by[3], sy, by[0], by[1]);
+        }
+        for bx in xs {
+            let both = [bx[0].max(by[0]), bx[1].min(by[1]), bx[2].max(by[2]), bx[3].min(by[3])];
+            if !(both[0] < both[1] && both[2] < both[3]) {
+                continue;
+            }
+            let mut cross = 0.0;
+            if meets(both, wx, 0.0) {
+                cross += strip_integral(&fx, bx[0], bx[1], sx, both[2], both[3]);
+            }
+            if meets(both, 0.0, wy) {
+                cross += strip_integral(&fy, by[2], by[3], sy, both[0], both[1]);
+            }
+            area -= 0.5 * cross;
+        }
+    }
+    area as f32
 }
 
 /// Pixel `m`'s active-area centre and responsivity (split array, gaps, warped edge pixels).
@@ -164,27 +235,113 @@ pub fn frame_rays(p: &OpticsParams, disc: &[DiscSample], sun: [f32; 4]) -> Optio
     Some((s, disc.iter().map(|&d| disc_ray(p, s, d)).collect()))
 }
 
-/// The shader's second phase: pixel `m` from the frame's rays (`sz` = the sun's cosine).
+/// The shader's second phase: pixel `m` from the frame's rays (`sz` = the sun's cosine). Every
+/// pixel is tested against every ray's strips: the reference that [`pixel_from_rays_culled`]
+/// (what [`render_main`] runs) is held to, bit for bit.
 pub fn pixel_from_rays(p: &OpticsParams, sz: f32, rays: &[Ray], m: u32) -> f32 {
     let (c, response) = pixel_centre(p, m);
+    let (rect, e) = pixel_rect(p);
+    pixel_value(p, sz, m, response, lit_sum(p, &rect, c, e, rays))
+}
+
+/// [`pixel_from_rays`] for a pixel that `reach` (the frame's [`frame_reach`]) may rule out: a
+/// pixel beyond every strip the frame's rays can cast is not clipped at all. Its lit sum is then
+/// the same `0.0` that the full loop adds up (every box misses), so the frame is bit-identical.
+pub fn pixel_from_rays_culled(p: &OpticsParams, sz: f32, rays: &[Ray], reach: &Reach, m: u32) -> f32 {
+    let (c, response) = pixel_centre(p, m);
+    let (rect, e) = pixel_rect(p);
+    let lit = if reach.touches(c, e) { lit_sum(p, &rect, c, e, rays) } else { 0.0 };
+    pixel_value(p, sz, m, response, lit)
+}
+
+/// The pixel rectangle relative to its centre (turned by psi) and its axis-aligned half extents.
+fn pixel_rect(p: &OpticsParams) -> ([[f32; 2]; 4], [f32; 2]) {
     let (hl, hh) = (p.half_active_length, p.half_active_height);
     let (u, v) = ([p.cos_psi, p.sin_psi], [-p.sin_psi, p.cos_psi]);
     let rect = [(-1.0, -1.0), (1.0, -1.0), (1.0, 1.0), (-1.0, 1.0)]
         .map(|(a, b)| [a * hl * u[0] + b * hh * v[0], a * hl * u[1] + b * hh * v[1]]);
     let e = [hl * u[0].abs() + hh * v[0].abs(), hl * u[1].abs() + hh * v[1].abs()];
+    (rect, e)
+}
+
+/// Every ray's lit area of one pixel, direct then ghost, weighted by irradiance.
+fn lit_sum(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 2], rays: &[Ray]) -> f32 {
     let mut lit = 0.0f32;
     for &ray in rays {
         if ray.irradiance == 0.0 {
             continue;
         }
-        lit += ray.irradiance * lit_area(p, &rect, c, e, ray, 1.0);
+        lit += ray.irradiance * lit_area(p, rect, c, e, ray, 1.0);
         if p.ghost_gain > 0.0 {
-            lit += p.ghost_gain * ray.irradiance * lit_area(p, &rect, c, e, ray, 3.0);
+            lit += p.ghost_gain * ray.irradiance * lit_area(p, rect, c, e, ray, 3.0);
         }
     }
-    let area = 4.0 * hl * hh;
+    lit
+}
+
+/// Expected electrons of pixel `m` from its lit sum: direct and ghost light over the active
+/// area, plus the stray background.
+fn pixel_value(p: &OpticsParams, sz: f32, m: u32, response: f32, lit: f32) -> f32 {
+    let area = 4.0 * p.half_active_length * p.half_active_height;
     let stray = p.stray_fraction * sz * stray_profile(m, p.pixels);
     p.signal_e * response * (lit / area + stray)
+}
+
+/// Rounding margin of [`Reach`] [m]: the boxes of [`lit_area`] are formed relative to each pixel
+/// centre in f32, the reach in absolute coordinates; their edges differ by a few ulp of the array
+/// coordinates (~1e-9 m at centimetres), far inside this 1 um.
+pub const REACH_MARGIN: f32 = 1e-6;
+
+/// Where a frame's light can land: per depth (direct, ghost) and strip, the union over the
+/// frame's lit rays of the strip's box in array coordinates, widened by [`REACH_MARGIN`] (and,
+/// with diffraction, by the widest ray's window beyond the geometric edges). A pixel whose
+/// bounds miss every box gets no light from any ray: the renderer skips it (issue 14).
+#[derive(Clone, Copy, Debug)]
+pub struct Reach {
+    boxes: [[f32; 4]; 8],
+    n: usize,
+}
+
+impl Reach {
+    /// Whether the pixel bounds `c ± e` meet any box.
+    pub fn touches(&self, c: [f32; 2], e: [f32; 2]) -> bool {
+        self.boxes[..self.n].iter().any(|&b| !misses(b, c, e))
+    }
+}
+
+/// The frame's [`Reach`] from its rays (the rays [`lit_sum`] would integrate).
+pub fn frame_reach(p: &OpticsParams, rays: &[Ray]) -> Reach {
+    let depths: &[f32] = if p.ghost_gain > 0.0 { &[1.0, 3.0] } else { &[1.0] };
+    let empty = [f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY];
+    let mut boxes = [empty; 8];
+    let (w, l, g) = (p.slit_half_width, p.slit_half_length, REACH_MARGIN);
+    for &ray in rays.iter().filter(|r| r.irradiance != 0.0) {
+        for (k, &depth) in depths.iter().enumerate() {
+            let (ox, oy) = (-depth * p.h * ray.tx, -depth * p.h * ray.ty);
+            let (tx, ty) = strip_windows(p, ray, depth);
+            let strips = [
+                [-p.d_x + ox - w - tx, -p.d_x + ox + w + tx, oy - l, oy + l],
+                [p.d_x + ox - w - tx, p.d_x + ox + w + tx, oy - l, oy + l],
+                [ox - l, ox + l, -p.d_y + oy - w - ty, -p.d_y + oy + w + ty],
+                [ox - l, ox + l, p.d_y + oy - w - ty, p.d_y + oy + w + ty],
+            ];
+            for (j, s) in strips.iter().enumerate() {
+                let b = &mut boxes[4 * k + j];
+                *b = [b[0].min(s[0] - g), b[1].max(s[1] + g), b[2].min(s[2] - g), b[3].max(s[3] + g)];
+            }
+        }
+    }
+    Reach { boxes, n: 4 * depths.len() }
+}
+
+/// How far beyond its geometric edges a ray's x and y strips can light the array at `depth`
+/// (0 without diffraction; the window of [`fresnel::strip_integral`] with it).
+fn strip_windows(p: &OpticsParams, ray: Ray, depth: f32) -> (f32, f32) {
+    if p.diffraction != DIFFRACTION_FRESNEL {
+        return (0.0, 0.0);
+    }
+    let (sx, sy) = strip_scales(p, ray, depth);
+    ((fresnel::FRESNEL_WINDOW * sx) as f32, (fresnel::FRESNEL_WINDOW * sy) as f32)
 }
 
 /// Smooth stray-light profile over the array (assumption: broad, brightest mid-array).
@@ -195,6 +352,21 @@ pub fn stray_profile(m: u32, pixels: u32) -> f32 {
 
 /// The stage over a batch: `out[f * pixels + m]`, rayon over frames.
 pub fn render_main(p: &OpticsParams, disc: &[DiscSample], suns: &[[f32; 4]], out: &mut [f32]) {
+    let px = p.pixels as usize;
+    out.par_chunks_mut(px).zip(suns.par_iter()).for_each(|(frame, &sun)| match frame_rays(p, disc, sun) {
+        Some((s, rays)) => {
+            let reach = frame_reach(p, &rays);
+            for (m, v) in frame.iter_mut().enumerate() {
+                *v = pixel_from_rays_culled(p, s[2], &rays, &reach, m as u32);
+            }
+        }
+        None => frame.fill(0.0),
+    });
+}
+
+/// [`render_main`] without culling: every pixel through [`pixel_from_rays`] (the reference the
+/// culled renderer is tested against, and the "before" of its benchmark).
+pub fn render_main_unculled(p: &OpticsParams, disc: &[DiscSample], suns: &[[f32; 4]], out: &mut [f32]) {
     let px = p.pixels as usize;
     out.par_chunks_mut(px).zip(suns.par_iter()).for_each(|(frame, &sun)| match frame_rays(p, disc, sun) {
         Some((s, rays)) => {

@@ -9,8 +9,8 @@ use super::kernel::{self, Binding, Kernel, Pass, Usage};
 use super::{Gpu, GpuError};
 use crate::stages::detector::{DetectorParams, DETECTOR_WGSL};
 use crate::stages::render::{
-    optics_loop_edges, DiscSample, Frames, OpticsParams, RenderBatch, RenderSetup, MAX_BLOCKS, MAX_CHUNK_FRAMES,
-    RENDER_WGSL, SOFTWARE_LOOP_BUDGET,
+    optics_loop_edges, DiscSample, Frames, OpticsParams, RenderBatch, RenderSetup, DIFFRACTION_FRESNEL, MAX_BLOCKS,
+    MAX_CHUNK_FRAMES, RENDER_WGSL, SOFTWARE_LOOP_BUDGET,
 };
 use std::sync::Mutex;
 
@@ -22,11 +22,11 @@ pub const DETECTOR_BINDINGS: [Binding; 5] =
 
 /// Refuse what a software adapter would get silently wrong (see [`SOFTWARE_LOOP_BUDGET`]).
 fn check_budget(gpu: &Gpu, r: &RenderSetup) -> Result<(), GpuError> {
-    check_budget_of(gpu, r.pixels(), r.disc.len(), r.ghost())
+    check_budget_of(gpu, r.pixels(), r.disc.len(), r.ghost(), r.diffraction())
 }
 
-fn check_budget_of(gpu: &Gpu, pixels: u32, n_disc: usize, ghost: bool) -> Result<(), GpuError> {
-    let edges = optics_loop_edges(pixels, n_disc, ghost);
+fn check_budget_of(gpu: &Gpu, pixels: u32, n_disc: usize, ghost: bool, diffraction: bool) -> Result<(), GpuError> {
+    let edges = optics_loop_edges(pixels, n_disc, ghost, diffraction);
     if gpu.is_software() && edges > SOFTWARE_LOOP_BUDGET {
         return Err(GpuError::Unsupported(format!(
             "{} disc samples on {} pixels need up to {edges} loop iterations an invocation, beyond the \
@@ -283,7 +283,8 @@ impl RenderJob {
         }
         let ghost = batch.optics.iter().any(|o| o.ghost_gain > 0.0);
         let n_disc = batch.optics.iter().map(|o| o.n_disc as usize).max().unwrap_or(0);
-        check_budget_of(gpu, self.pixels, n_disc, ghost)?;
+        let diffraction = batch.optics.iter().any(|o| o.diffraction == DIFFRACTION_FRESNEL);
+        check_budget_of(gpu, self.pixels, n_disc, ghost, diffraction)?;
         self.len = tagged.len();
         gpu.scoped("render batch upload", || {
             kernel::write(gpu, &self.optics_buf, &batch.optics);
@@ -388,19 +389,22 @@ mod tests {
 
     #[test]
     fn layouts_match_the_shaders() {
-        // 28 and 16 scalars of 4 bytes; the WGSL structs have the same members in the same order.
-        assert_eq!(size_of::<OpticsParams>(), 112);
+        // 32 and 16 scalars of 4 bytes; the WGSL structs have the same members in the same order.
+        assert_eq!(size_of::<OpticsParams>(), 128);
         assert_eq!(size_of::<crate::stages::detector::DetectorParams>(), 64);
         // Uniform arrays need a 16-byte stride.
         assert_eq!(size_of::<OpticsParams>() % 16, 0);
-        assert_eq!(size_of::<DiscSample>(), 16);
+        assert_eq!(size_of::<DiscSample>(), 32);
     }
 
     #[test]
     fn loop_budget_allows_sample_scale_up_to_7() {
         let samples = |scale: usize| 64 * scale * scale;
-        assert!(optics_loop_edges(256, samples(7), true) <= SOFTWARE_LOOP_BUDGET);
-        assert!(optics_loop_edges(256, samples(8), true) > SOFTWARE_LOOP_BUDGET);
-        assert!(optics_loop_edges(512, samples(4), true) <= SOFTWARE_LOOP_BUDGET);
+        assert!(optics_loop_edges(256, samples(7), true, false) <= SOFTWARE_LOOP_BUDGET);
+        assert!(optics_loop_edges(256, samples(8), true, false) > SOFTWARE_LOOP_BUDGET);
+        assert!(optics_loop_edges(512, samples(4), true, false) <= SOFTWARE_LOOP_BUDGET);
+        // Diffraction: the default 64 samples with the ghost fit, four times as many do not.
+        assert!(optics_loop_edges(256, samples(1), true, true) <= SOFTWARE_LOOP_BUDGET);
+        assert!(optics_loop_edges(256, samples(2), true, true) > SOFTWARE_LOOP_BUDGET);
     }
 }

@@ -9,7 +9,7 @@ pub mod run;
 
 use crate::sensor::{Sensor, Source};
 use crate::stages::detector::{DetectorParams, FLAG_READ, FLAG_SHOT};
-use crate::stages::render::{DiscSample, OpticsParams};
+use crate::stages::render::{DiscSample, OpticsParams, DIFFRACTION_FRESNEL, DIFFRACTION_NONE};
 
 /// What to render: the physical switches of one run.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -65,6 +65,8 @@ impl OpticsParams {
             n_disc,
             n_frames,
             disc_offset: 0,
+            diffraction: if sensor.slits.diffraction == "fresnel" { DIFFRACTION_FRESNEL } else { DIFFRACTION_NONE },
+            _pad: [0; 3],
         }
     }
 }
@@ -111,6 +113,7 @@ pub fn disc_samples(source: &Source, n_glass: f64, scale: u32) -> Vec<DiscSample
     let radius = 0.5 * source.angular_diameter_deg.to_radians();
     let (rings, sectors) = (source.rings * scale, source.sectors * scale);
     let mut out = Vec::with_capacity((rings * sectors) as usize);
+    let lambda = (mean_wavelength_nm(source.temperature_k) * 1e-9) as f32;
     for j in 0..rings {
         let rho = ((j as f64 + 0.5) / rings as f64).sqrt();
         let mu = (1.0 - rho * rho).max(0.0).sqrt();
@@ -119,14 +122,15 @@ pub fn disc_samples(source: &Source, n_glass: f64, scale: u32) -> Vec<DiscSample
             let turn = if j % 2 == 1 { 0.5 } else { 0.0 };
             let th = std::f64::consts::TAU * (k as f64 + 0.5 + turn) / sectors as f64;
             let (a, b) = ((radius * rho * th.cos()) as f32, (radius * rho * th.sin()) as f32);
-            out.push(DiscSample { a, b, weight: w as f32, n: n_glass as f32 });
+            out.push(DiscSample { a, b, weight: w as f32, n: n_glass as f32, lambda, _pad: [0.0; 3] });
         }
     }
     if source.dispersion == "bk7" {
-        let idx = spectral_indices(source.temperature_k, n_glass, out.len());
+        let idx = spectral_samples(source.temperature_k, n_glass, out.len());
         let stride = coprime_stride(out.len());
         for (j, s) in out.iter_mut().enumerate() {
-            s.n = idx[(j * stride) % idx.len()] as f32;
+            let (nm, n) = idx[(j * stride) % idx.len()];
+            (s.n, s.lambda) = (n as f32, (nm * 1e-9) as f32);
         }
     }
     let total: f64 = out.iter().map(|s| s.weight as f64).sum();
@@ -217,6 +221,22 @@ pub fn detected_spectrum(nm: f64, t_k: f64) -> f64 {
 /// shifted so their weighted mean is `n_glass`: the sensor file's index is the band-effective
 /// index the geometric model uses, BK7's Sellmeier curve gives the spread about it.
 pub fn spectral_indices(t_k: f64, n_glass: f64, count: usize) -> Vec<f64> {
+    spectral_samples(t_k, n_glass, count).into_iter().map(|(_, n)| n).collect()
+}
+
+/// The detected spectrum's photon-weighted mean wavelength [nm]: the one wavelength of
+/// monochromatic renders (`dispersion = "none"`), which diffraction needs.
+pub fn mean_wavelength_nm(t_k: f64) -> f64 {
+    let (mut sw, mut swl) = (0.0, 0.0);
+    for nm in 350..=1100 {
+        let w = detected_spectrum(nm as f64, t_k);
+        (sw, swl) = (sw + w, swl + w * nm as f64);
+    }
+    swl / sw
+}
+
+/// [`spectral_indices`] with each quantile's wavelength: `(nm, n)` pairs.
+pub fn spectral_samples(t_k: f64, n_glass: f64, count: usize) -> Vec<(f64, f64)> {
     let grid: Vec<f64> = (350..=1100).map(|nm| nm as f64).collect();
     let w: Vec<f64> = grid.iter().map(|&nm| detected_spectrum(nm, t_k)).collect();
     let total: f64 = w.iter().sum();
@@ -230,7 +250,7 @@ pub fn spectral_indices(t_k: f64, n_glass: f64, count: usize) -> Vec<f64> {
             i += 1;
         }
         let nm = grid[i] + (q - cdf) / w[i].max(1e-300) - 0.5;
-        out.push(n_glass + n_bk7(nm / 1000.0) - n_eff);
+        out.push((nm, n_glass + n_bk7(nm / 1000.0) - n_eff));
     }
     out
 }

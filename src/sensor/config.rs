@@ -108,6 +108,12 @@ pub fn validate(s: &Sensor) -> Check {
     require(s.slits.width > 0.0, "slits.width", s.slits.width, "> 0 m")?;
     require(s.slits.width < 2.0 * s.d_y.min(s.d_x), "slits.width", s.slits.width, "narrower than the slit spacing")?;
     require(s.slits.length > 0.0 && s.slits.length <= 1.0, "slits.length", s.slits.length, "in (0, 1] m")?;
+    if s.slits.diffraction != "none" && s.slits.diffraction != "fresnel" {
+        return Err((
+            "slits.diffraction".into(),
+            format!("'{}' is not one of \"none\", \"fresnel\"", s.slits.diffraction),
+        ));
+    }
     let p = &s.pixel;
     require(
         p.active_length > 0.0 && p.active_length <= s.pixel_pitch,

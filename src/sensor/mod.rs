@@ -105,11 +105,15 @@ pub struct Slits {
     pub width: f64,
     /// Each slit's length [m]. Assumption: long enough that its ends never reach the array.
     pub length: f64,
+    /// Propagation from the slits to the array: `"none"` (geometric optics: each strip is the
+    /// slit's box) or `"fresnel"` (scalar Fresnel diffraction of every wavelength sample through
+    /// the glass, docs/render.md).
+    pub diffraction: String,
 }
 
 impl Default for Slits {
     fn default() -> Self {
-        Slits { width: 140e-6, length: 12e-3 }
+        Slits { width: 140e-6, length: 12e-3, diffraction: "none".into() }
     }
 }
 

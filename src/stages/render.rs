@@ -28,12 +28,14 @@ pub const SOFTWARE_LOOP_BUDGET: u64 = 65_535;
 
 /// Upper bound on the loop back edges one optics invocation takes (shaders/render.wgsl): per
 /// pixel it strides over, the disc loop and per sample the depth loop (direct, ghost) and the
-/// 8-box loop of `lit_area`; plus the ray-table fill.
-pub fn optics_loop_edges(pixels: u32, n_disc: usize, ghost: bool) -> u64 {
+/// 8-box loop of `lit_area`; plus the ray-table fill. With diffraction each box is one strip
+/// integral (x and y strips) or two (crossings), 12 in all, each a 3 × 3 loop over its pieces.
+pub fn optics_loop_edges(pixels: u32, n_disc: usize, ghost: bool, diffraction: bool) -> u64 {
     let depths = if ghost { 2 } else { 1 };
+    let per_depth = if diffraction { 9 + 12 * (3 + 9) } else { 9 };
     let strides = pixels.div_ceil(OPTICS_WORKGROUP).max(1) as u64;
     let n = n_disc as u64;
-    strides * (1 + n * (1 + depths * 9)) + n.div_ceil(OPTICS_WORKGROUP as u64) + 1
+    strides * (1 + n * (1 + depths * per_depth)) + n.div_ceil(OPTICS_WORKGROUP as u64) + 1
 }
 
 pub use crate::sensor::source::MAX_DISC_SAMPLES;
@@ -77,11 +79,22 @@ pub struct OpticsParams {
     pub n_frames: u32,
     /// First entry of this block's samples in the disc table.
     pub disc_offset: u32,
+    /// Propagation from the slits to the array: [`DIFFRACTION_NONE`] (geometric strips) or
+    /// [`DIFFRACTION_FRESNEL`] (each strip's scalar Fresnel single-slit pattern).
+    pub diffraction: u32,
+    /// Keeps the block a multiple of 16 bytes (a uniform array's stride).
+    pub _pad: [u32; 3],
 }
 
-/// One stratified sample of the source: angular offsets along the tangent basis, weight, and the
-/// glass index at the sample's wavelength.
-/// Keep in sync with `disc: array<vec4<f32>>` in shaders/render.wgsl.
+/// [`OpticsParams::diffraction`]: geometric optics, the strips are boxes.
+pub const DIFFRACTION_NONE: u32 = 0;
+/// [`OpticsParams::diffraction`]: scalar Fresnel diffraction by each slit (`[slits] diffraction
+/// = "fresnel"`; `crate::cpu::render::fresnel`).
+pub const DIFFRACTION_FRESNEL: u32 = 1;
+
+/// One stratified sample of the source: angular offsets along the tangent basis, weight, the
+/// glass index at the sample's wavelength, and that vacuum wavelength [m] (diffraction).
+/// Keep in sync with `struct DiscSample` in shaders/render.wgsl.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 pub struct DiscSample {
@@ -89,6 +102,9 @@ pub struct DiscSample {
     pub b: f32,
     pub weight: f32,
     pub n: f32,
+    pub lambda: f32,
+    /// Keeps a sample 32 bytes (two 16-byte rows).
+    pub _pad: [f32; 3],
 }
 
 /// A frame batch's sun vectors as the shaders read them (xyz, w unused).
@@ -123,6 +139,11 @@ impl RenderSetup {
     /// True when the optics stage traces the internal-reflection ghost (a second depth).
     pub fn ghost(&self) -> bool {
         self.optics.ghost_gain > 0.0
+    }
+
+    /// True when the optics stage diffracts (scalar Fresnel strips).
+    pub fn diffraction(&self) -> bool {
+        self.optics.diffraction == DIFFRACTION_FRESNEL
     }
 
     /// The two parameter blocks for a batch of `n` frames starting at id `first_id`.
