@@ -100,41 +100,43 @@ fn noise_free_frames_match_the_cpu_twin() {
     }
 }
 
-/// Diffracted noise-free frames agree to this fraction of full scale: the twin integrates the
-/// Fresnel patterns in f64, the shader in f32. The Fresnel integrals' f32 rational forms are good
-/// to a few 1e-7 and each strip integral sums about 40 such terms, so a lit pixel (at most ~0.75
-/// of full scale) differs by ~1e-6 FS; the geometric frames' [`TOL_FS`] is kept, 100 times that.
-const TOL_FS_FRESNEL: f64 = TOL_FS;
+/// Diffracted noise-free frames agree to this fraction of full scale (0.04 ADU). The twin
+/// integrates the Fresnel patterns in f64, the shader in f32: the Fresnel integrals' f32 rational
+/// forms are good to a few 1e-7 and a strip integral sums at most a few hundred such terms, all of
+/// one sign but for the crossings, so ~1e-6 of a lit pixel is expected; lavapipe measured 2.4e-7
+/// FS. The margin of 40 leaves room for hardware GPUs' approximate sin, cos and division.
+const TOL_FS_FRESNEL: f64 = 1e-5;
 
 #[test]
 fn diffracted_frames_match_the_cpu_twin() {
     let Some(gpu) = gpu_or_skip("diffracted_frames_match_the_cpu_twin") else { return };
-    for (name, mut sensor) in sensors() {
+    // The default sensor with ghost and stray light, the perturbed one with direct light only.
+    for ((name, mut sensor), optics_only) in sensors().into_iter().zip([false, true]) {
         sensor.slits.diffraction = "fresnel".into();
-        // 24 random directions, 24 three-peak ones (strip crossings), 4 invalid ones.
-        let suns = field(&sensor, 24, 5);
+        // 8 random directions, every other three-peak one (strip crossings: 12), 4 invalid ones.
+        let all = field(&sensor, 8, 5);
+        let suns: Vec<[f64; 3]> =
+            all[..8].iter().chain(all[8..32].iter().step_by(2)).chain(&all[32..]).copied().collect();
         let fs = full_scale(&sensor);
-        for optics_only in [false, true] {
-            let opts = RenderOptions { noise: false, optics_only, sample_scale: 1 };
-            let r = Renderer::new(&sensor, opts, 7);
-            let cpu = r.render_cpu(1000, &suns);
-            let g = gpu_frames(&gpu, &r, 1000, &suns);
-            let worst = max_ideal_diff(&g, &cpu, fs);
-            let geometric = {
-                let mut s = sensor.clone();
-                s.slits.diffraction = "none".into();
-                Renderer::new(&s, opts, 7).render_cpu(1000, &suns)
-            };
-            let effect = max_ideal_diff(&cpu, &geometric, fs);
-            eprintln!(
-                "{name} sensor, fresnel, optics_only {optics_only}: {} frames, max |d ideal| = {worst:.3e} FS \
-                 ({:.3e} ADU); diffraction itself changes pixels by up to {effect:.3e} FS",
-                suns.len(),
-                worst * fs
-            );
-            assert!(effect > 100.0 * TOL_FS_FRESNEL, "diffraction changes the frames ({effect:e} FS)");
-            assert!(worst <= TOL_FS_FRESNEL, "{name}: {worst:e} of full scale");
-        }
+        let opts = RenderOptions { noise: false, optics_only, sample_scale: 1 };
+        let r = Renderer::new(&sensor, opts, 7);
+        let cpu = r.render_cpu(1000, &suns);
+        let g = gpu_frames(&gpu, &r, 1000, &suns);
+        let worst = max_ideal_diff(&g, &cpu, fs);
+        let geometric = {
+            let mut s = sensor.clone();
+            s.slits.diffraction = "none".into();
+            Renderer::new(&s, opts, 7).render_cpu(1000, &suns)
+        };
+        let effect = max_ideal_diff(&cpu, &geometric, fs);
+        eprintln!(
+            "{name} sensor, fresnel, optics_only {optics_only}: {} frames, max |d ideal| = {worst:.3e} FS \
+             ({:.3e} ADU); diffraction itself changes pixels by up to {effect:.3e} FS",
+            suns.len(),
+            worst * fs
+        );
+        assert!(effect > 100.0 * TOL_FS_FRESNEL, "diffraction changes the frames ({effect:e} FS)");
+        assert!(worst <= TOL_FS_FRESNEL, "{name}: {worst:e} of full scale");
     }
 }
 

@@ -6,6 +6,12 @@
 //! psi) clipped against each strip's box; x/y strip crossings are counted once
 //! (inclusion–exclusion, the mask's openings are a union). The disc is summed over stratified
 //! samples, each weighted by its cosine of incidence and Fresnel transmission.
+//!
+//! Two departures from the shader's shape: with `diffraction = "fresnel"` each strip's box
+//! becomes its Fresnel single-slit pattern integrated over the pixel ([`fresnel`], in f64: the
+//! reference the f32 shader is held to), and [`render_main`] skips the pixels that no strip of
+//! the frame can reach ([`frame_reach`]), so its cost follows the lit pixels (issue 14) while
+//! its frames stay bit-identical to [`render_main_unculled`]'s.
 
 use crate::stages::render::{DiscSample, Frames, OpticsParams, RenderSetup, DIFFRACTION_FRESNEL};
 use rayon::prelude::*;
