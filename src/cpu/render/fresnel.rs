@@ -10,10 +10,13 @@
 //! strip, so the quadratic phase of the Fresnel kernel in array coordinates carries `cos^2`:
 //! `L_eff = L (1 + t^2)` (docs/render.md). The pattern is energy-preserving: `∫ I dq = w`.
 
+// Cephes' and the Gauss–Legendre coefficients are kept as published, beyond f64's digits.
+#![allow(clippy::excessive_precision)]
+
 /// Half-width of the pattern that is integrated, beyond each geometric edge, in Fresnel scales
-/// `s`. The shadow side falls as `1 / (2 pi^2 u^2)`, so the light left out is `s / (pi^2 K)` of
-/// the strip's `w` in all (0.2 % for `s` = 30 um, `w` = 140 um). Keep in sync with
-/// `FRESNEL_WINDOW` in shaders/render.wgsl.
+/// `s`. Each edge's wave falls as `1 / (2 pi^2 u^2)` in the shadow, so the light left out is
+/// `s / (pi^2 w) (1/K + 1/(K + w/s))` of the strip's (0.35 % for `s` = 30 um, `w` = 140 um;
+/// tests/diffraction.rs). Keep in sync with `FRESNEL_WINDOW` in shaders/render.wgsl.
 pub const FRESNEL_WINDOW: f64 = 10.0;
 
 /// Most Gauss–Legendre panels on one smooth piece of a strip integral (keep in sync with
@@ -283,7 +286,8 @@ mod tests {
 
     #[test]
     fn the_geometric_box_is_integrated_exactly() {
-        let f = Footprint::x_strip(0.7, 0.71, 27.75, 31.75);
+        let psi = 0.8f64;
+        let f = Footprint::x_strip(psi.cos(), psi.sin(), 27.75, 31.75);
         let (e, _) = f.extent();
         // The whole rectangle inside a wide strip: its area.
         let a = strip_integral(&f, -2.0 * e, 2.0 * e, 0.0, -1e3, 1e3);
