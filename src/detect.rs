@@ -155,8 +155,19 @@ pub struct Background {
     pub noise: f64,
 }
 
-/// Median and MAD of `frame`, using `scratch` (no allocation once it has grown).
+/// Median and MAD of `frame`. Frames of integer counts in `[0, 65535]` (every uint16 dataset)
+/// take [`background_counts`], a select on the counts without a copy; any other frame is copied
+/// into `scratch` (no allocation once it has grown) and selected there. Both give the same
+/// numbers.
 pub fn background(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
+    if frame.iter().all(|&v| (0.0..=65535.0).contains(&v) && (v as u32) as f32 == v) {
+        return background_counts(frame);
+    }
+    background_select(frame, scratch)
+}
+
+/// Median and MAD by copy and select (any finite frame).
+pub fn background_select(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
     scratch.clear();
     scratch.extend_from_slice(frame);
     let level = median_in_place(scratch);
@@ -178,6 +189,60 @@ fn median_in_place(v: &mut [f32]) -> f64 {
     }
     let lo = v[..n / 2].iter().copied().fold(f32::NEG_INFINITY, f32::max);
     0.5 * (lo as f64 + hi as f64)
+}
+
+/// Median and MAD of a frame of integer counts in `[0, 65535]`, exactly as
+/// [`background_select`] finds them, by a radix select on the counts (two histogram passes per
+/// order statistic, no copy, no sort). The deviations `|v - median|` are integers or halves;
+/// they are selected as the integers `|2 v - 2 median|`.
+pub fn background_counts(frame: &[f32]) -> Background {
+    let n = frame.len();
+    if n == 0 {
+        return Background { level: 0.0, noise: 0.0 };
+    }
+    let ranks = if n % 2 == 1 { [n / 2, n / 2] } else { [n / 2 - 1, n / 2] };
+    let median = |[lo, hi]: [u32; 2]| if n % 2 == 1 { hi as f64 } else { 0.5 * (lo as f64 + hi as f64) };
+    let level = median(order_stats(frame, |v| v as u32, ranks));
+    let twice = (2.0 * level) as i32;
+    let mad = 0.5 * median(order_stats(frame, |v| (2 * v as i32 - twice).unsigned_abs(), ranks));
+    Background { level, noise: 1.4826 * mad }
+}
+
+/// The `ranks` (0-based, ascending) order statistics of `key` over `frame`, for keys below
+/// 2^17: a histogram of `key >> 8` finds each rank's bucket, a histogram of the low byte within
+/// that bucket the value.
+fn order_stats(frame: &[f32], key: impl Fn(f32) -> u32, ranks: [usize; 2]) -> [u32; 2] {
+    let mut high = [0u32; 512];
+    for &v in frame {
+        high[(key(v) >> 8) as usize & 511] += 1;
+    }
+    let mut out = [0u32; 2];
+    let mut low = [0u32; 256];
+    let mut filled = usize::MAX;
+    for (o, &rank) in out.iter_mut().zip(&ranks) {
+        let (mut below, mut b) = (0usize, 0usize);
+        while below + high[b] as usize <= rank {
+            below += high[b] as usize;
+            b += 1;
+        }
+        if filled != b {
+            low = [0; 256];
+            for &v in frame {
+                let k = key(v);
+                if (k >> 8) as usize == b {
+                    low[(k & 255) as usize] += 1;
+                }
+            }
+            filled = b;
+        }
+        let mut j = 0usize;
+        while below + low[j] as usize <= rank {
+            below += low[j] as usize;
+            j += 1;
+        }
+        *o = ((b as u32) << 8) | j as u32;
+    }
+    out
 }
 
 /// One physical peak: the pixel of the maximum and a 3-point refined position.
@@ -412,6 +477,32 @@ fn candidate(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn counts_select_equals_copy_and_select() {
+        // Background-like frames with peaks, odd and even lengths, heavy ties, full range.
+        let mut x = 12345u64;
+        let mut next = move || {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (x >> 33) as u32
+        };
+        for case in 0..400 {
+            let n = [256usize, 255, 1, 2, 7, 64][case % 6];
+            let spread = [3u32, 40, 1000, 65536][case % 4];
+            let frame: Vec<f32> = (0..n)
+                .map(|_| {
+                    let v = if next() % 10 == 0 { next() % 65536 } else { 100 + next() % spread };
+                    v.min(65535) as f32
+                })
+                .collect();
+            let a = background_counts(&frame);
+            let b = background_select(&frame, &mut Vec::new());
+            assert_eq!(a, b, "case {case}: {frame:?}");
+        }
+        // A non-integer frame goes through the copy; both agree on it too.
+        let f = [1.5f32, 2.25, 9.0, 3.0];
+        assert_eq!(background(&f, &mut Vec::new()), background_select(&f, &mut Vec::new()));
+    }
 
     fn gauss_frame(centres: &[(f64, f64)], n: usize, bg: f32) -> Vec<f32> {
         (0..n)

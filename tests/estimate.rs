@@ -340,6 +340,7 @@ fn args(dir: &Path, out: &Path) -> EstimateArgs {
         out: out.display().to_string(),
         report: None,
         unweighted: false,
+        nlsq_cpu: suncal::estimate::nlsq::CpuFit::Lanes,
     }
 }
 

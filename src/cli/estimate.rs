@@ -9,7 +9,6 @@ use crate::engine::{Backend, Engine};
 use crate::estimate::report::{accuracy, frame_errors, write_report};
 use crate::estimate::width_model::{WidthModel, DEFAULT_SIGMA_PX, MAX_SIGMA_PX, MIN_SIGMA_PX};
 use crate::estimate::{dataset_options, estimate_frames, Algorithm, FrameEstimate, Status};
-use crate::io::{num, write_csv};
 use crate::say;
 use anyhow::{bail, Result};
 use std::path::{Path, PathBuf};
@@ -48,6 +47,10 @@ pub struct EstimateArgs {
     /// noise model's inverse variance.
     #[arg(long)]
     pub unweighted: bool,
+    /// NLSQ on the CPU: `lanes` (blocks of 8 frames in f32 SIMD lanes, the default) or `scalar`
+    /// (the f64 twin frame by frame, the reference).
+    #[arg(long = "nlsq-cpu", value_enum, default_value = "lanes")]
+    pub nlsq_cpu: crate::estimate::nlsq::CpuFit,
 }
 
 pub use crate::estimate::COLUMNS;
@@ -75,16 +78,60 @@ fn engine_for(algorithm: Algorithm, backend: Backend) -> Result<Engine> {
     Ok(Engine::Cpu)
 }
 
-/// One output row.
-fn row(id: usize, r: &FrameEstimate, err: Option<f64>) -> Vec<String> {
-    let opt = |v: Option<f64>| v.map(num).unwrap_or_default();
-    let mut out = vec![id.to_string(), r.status.as_str().to_string(), r.peaks.to_string()];
-    out.extend((0..4).map(|k| opt(r.m.map(|m| m[k]))));
-    out.extend((0..3).map(|k| opt(r.s0.map(|s| s[k]))));
-    out.push(opt(err));
-    out.push(r.iterations.to_string());
-    out.push(opt(r.residual_rms));
-    out
+/// Rows formatted per parallel task: each task fills one byte buffer, written in order.
+const CSV_CHUNK: usize = 8192;
+
+/// Append one output row (the columns of [`COLUMNS`]) to `buf`, numbers as `crate::io::num` writes them.
+fn row(buf: &mut Vec<u8>, id: usize, r: &FrameEstimate, err: Option<f64>) {
+    use std::io::Write as _;
+    let opt = |buf: &mut Vec<u8>, v: Option<f64>| {
+        buf.push(b',');
+        if let Some(v) = v {
+            let _ = write!(buf, "{v:?}");
+        }
+    };
+    let _ = write!(buf, "{id},{},{}", r.status.as_str(), r.peaks);
+    for k in 0..4 {
+        opt(buf, r.m.map(|m| m[k]));
+    }
+    for k in 0..3 {
+        opt(buf, r.s0.map(|s| s[k]));
+    }
+    opt(buf, err);
+    let _ = write!(buf, ",{}", r.iterations);
+    opt(buf, r.residual_rms);
+    buf.push(b'\n');
+}
+
+/// The estimate CSV: header, then the rows formatted in parallel chunks of [`CSV_CHUNK`] into
+/// byte buffers and written in order (no field needs quoting: numbers and status words).
+fn write_rows(path: &str, results: &[FrameEstimate], errs: Option<&[Option<f64>]>) -> Result<()> {
+    use rayon::prelude::*;
+    use std::io::Write as _;
+    let mut file = crate::io::AtomicFile::create(path)?;
+    let name = file.name().to_string();
+    let io = |error| crate::io::IoError::Io { file: name.clone(), error };
+    file.write_all(format!("{}\n", COLUMNS.join(",")).as_bytes()).map_err(io)?;
+    for (c, block) in results.chunks(CSV_CHUNK * rayon::current_num_threads().max(1)).enumerate() {
+        let base = c * CSV_CHUNK * rayon::current_num_threads().max(1);
+        let bufs: Vec<Vec<u8>> = block
+            .par_chunks(CSV_CHUNK)
+            .enumerate()
+            .map(|(j, rs)| {
+                let mut buf = Vec::with_capacity(rs.len() * 160);
+                for (i, r) in rs.iter().enumerate() {
+                    let id = base + j * CSV_CHUNK + i;
+                    row(&mut buf, id, r, errs.and_then(|e| e[id]));
+                }
+                buf
+            })
+            .collect();
+        for b in &bufs {
+            file.write_all(b).map_err(io)?;
+        }
+    }
+    file.commit()?;
+    Ok(())
 }
 
 /// Run `suncal estimate`.
@@ -95,7 +142,9 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     if args.unweighted && args.algorithm != Algorithm::Nlsq {
         bail!("--unweighted applies to --algorithm nlsq only (got {})", args.algorithm.name());
     }
+    let t_load = Instant::now();
     let ds = Dataset::load(&args.dataset, args.sensor.as_deref())?;
+    let load_s = t_load.elapsed().as_secs_f64();
     let width = width_of(args, ds.sensor.pixels)?;
     let mut outs = vec![("--out", Path::new(&args.out))];
     if let Some(r) = &args.report {
@@ -109,11 +158,13 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     let t0 = Instant::now();
     let mut opts = dataset_options(&ds, args.algorithm, width);
     opts.nlsq.weighted = !args.unweighted;
+    opts.nlsq.cpu = args.nlsq_cpu;
     let results = estimate_frames(&ds.sensor, &ds.frames, &opts, &engine)?;
     let secs = t0.elapsed().as_secs_f64();
+    let t_write = Instant::now();
     let errs = ds.truth.as_ref().map(|t| frame_errors(&results, t));
-    let rows = results.iter().enumerate().map(|(i, r)| row(i, r, errs.as_ref().and_then(|e| e[i])));
-    write_csv(&args.out, &COLUMNS, rows)?;
+    write_rows(&args.out, &results, errs.as_deref())?;
+    let write_s = t_write.elapsed().as_secs_f64();
     eprintln!(
         "suncal: estimated {} frames of {} with {} in {secs:.2} s ({:.0} frames/s, {})",
         ds.n_frames,
@@ -122,6 +173,7 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
         ds.n_frames as f64 / secs.max(1e-9),
         engine.name()
     );
+    eprintln!("suncal: time: load {load_s:.3} s, estimate {secs:.3} s, errors + csv {write_s:.3} s");
     // The summary is a result (stdout), unless the CSV itself went to stdout.
     let to_stdout = args.out != "-";
     let summary = if let Some(truth) = &ds.truth {

@@ -3,4 +3,5 @@
 pub mod detector;
 pub mod forward;
 pub mod nlsq;
+pub mod nlsq_lanes;
 pub mod render;

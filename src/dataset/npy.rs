@@ -120,10 +120,12 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
             crate::io::gigabytes(a)
         )));
     }
-    let mut bytes = Vec::new();
-    File::open(path)
-        .and_then(|mut f| f.read_to_end(&mut bytes))
-        .map_err(|source| IoError::Io { file: file.clone(), error: source })?;
+    // The magic, version and header first; the body is streamed into f32 for the common
+    // little-endian uint16 / float32 C-order files, read whole for every other layout.
+    let io = |source| IoError::Io { file: file.clone(), error: source };
+    let mut f = File::open(path).map_err(io)?;
+    let mut bytes = vec![0u8; (len as usize).min(12)];
+    f.read_exact(&mut bytes).map_err(io)?;
     if bytes.len() < 10 || &bytes[..6] != b"\x93NUMPY" {
         return Err(bad("not an .npy file (bad magic)"));
     }
@@ -132,7 +134,16 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
         2 | 3 if bytes.len() >= 12 => (u32::from_le_bytes([bytes[8], bytes[9], bytes[10], bytes[11]]) as usize, 12),
         _ => return Err(bad("unsupported .npy version")),
     };
-    let header = bytes.get(start..start.saturating_add(hlen)).ok_or_else(|| bad("truncated .npy header"))?;
+    let head_end = start.saturating_add(hlen);
+    if (head_end as u64) > len {
+        return Err(bad("truncated .npy header"));
+    }
+    bytes.resize(head_end.max(bytes.len()), 0);
+    let have = 12.min(len as usize);
+    if head_end > have {
+        f.read_exact(&mut bytes[have..head_end]).map_err(io)?;
+    }
+    let header = &bytes[start..head_end];
     let header = String::from_utf8_lossy(header);
     // The shape is checked here, before any size is computed from it: a shape whose product
     // wraps must be an error, not an allocation.
@@ -140,12 +151,13 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     if rows.checked_mul(cols).is_none() {
         return Err(bad(&format!("shape ({rows}, {cols}) is too large for memory")));
     }
-    let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| {
+    let fortran = header.contains("'fortran_order': True");
+    let parsed = npyz::NpyHeader::from_reader(&bytes[..head_end]).map_err(|e| {
         // npyz reports a parse error over several lines (with a caret); one line is the rule.
         let msg = e.to_string().split_whitespace().collect::<Vec<_>>().join(" ");
         bad(&format!("bad .npy header: {msg}"))
     })?;
-    let npyz::DType::Plain(ts) = npy.dtype() else {
+    let npyz::DType::Plain(ts) = parsed.dtype() else {
         return Err(bad("structured or nested dtype: expected a plain numeric array"));
     };
     let item = ts.num_bytes().unwrap_or(0);
@@ -153,11 +165,10 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     let Some(need) = need else {
         return Err(bad(&format!("shape ({rows}, {cols}) is too large for memory")));
     };
-    let body = bytes.len() - (start + hlen).min(bytes.len());
+    let body = (len - head_end as u64) as usize;
     if body < need {
         return Err(bad(&format!("truncated: {body} data bytes, the shape needs {need}")));
     }
-    // The frames as f32 come on top of the file's bytes (already read).
     let frames_bytes = (rows * cols) as u64 * 4;
     if let Some(a) = crate::io::available_memory().filter(|&a| frames_bytes > a) {
         return Err(bad(&format!(
@@ -166,11 +177,72 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
             crate::io::gigabytes(a)
         )));
     }
-    let fortran = header.contains("'fortran_order': True");
+    if let Some(kind) = Fast::of(&ts).filter(|_| !fortran) {
+        let data = read_fast(&mut f, kind, rows * cols).map_err(io)?;
+        return Ok(NpyArray { dtype: kind.dtype(), rows, cols, data });
+    }
+    bytes.truncate(head_end);
+    f.read_to_end(&mut bytes).map_err(io)?;
+    let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| {
+        let msg = e.to_string().split_whitespace().collect::<Vec<_>>().join(" ");
+        bad(&format!("bad .npy header: {msg}"))
+    })?;
     let mut data = vec![0.0f32; rows * cols];
     let integer = read_values(npy, &ts, &mut data, (rows, cols, fortran)).map_err(|m| bad(&m))?;
     let dtype = if integer { Dtype::U16 } else { Dtype::F32 };
     Ok(NpyArray { dtype, rows, cols, data })
+}
+
+/// The layouts `render` writes, read without a whole-file buffer: little-endian uint16 and
+/// float32 in C order.
+#[derive(Debug, Clone, Copy)]
+enum Fast {
+    U16,
+    F32,
+}
+
+impl Fast {
+    fn of(ts: &npyz::TypeStr) -> Option<Fast> {
+        use npyz::{Endianness as E, TypeChar as T};
+        let little = matches!(ts.endianness(), E::Little) || (cfg!(target_endian = "little") && ts.size_field() == 1);
+        match (ts.type_char(), ts.size_field(), little && cfg!(target_endian = "little")) {
+            (T::Uint, 2, true) => Some(Fast::U16),
+            (T::Float, 4, true) => Some(Fast::F32),
+            _ => None,
+        }
+    }
+
+    fn dtype(self) -> Dtype {
+        match self {
+            Fast::U16 => Dtype::U16,
+            Fast::F32 => Dtype::F32,
+        }
+    }
+}
+
+/// Bytes read and converted per step of [`read_fast`].
+const FAST_CHUNK: usize = 1 << 20;
+
+/// `n` values of a [`Fast`] layout from `f` (positioned at the body) into f32, a chunk at a time
+/// (a float32 file's values are f32 already and always fit).
+fn read_fast(f: &mut File, kind: Fast, n: usize) -> std::io::Result<Vec<f32>> {
+    let item = match kind {
+        Fast::U16 => 2,
+        Fast::F32 => 4,
+    };
+    let mut data = Vec::with_capacity(n);
+    let mut buf = vec![0u8; FAST_CHUNK];
+    let mut left = n * item;
+    while left > 0 {
+        let take = left.min(FAST_CHUNK);
+        f.read_exact(&mut buf[..take])?;
+        match kind {
+            Fast::U16 => data.extend(buf[..take].chunks_exact(2).map(|b| u16::from_le_bytes([b[0], b[1]]) as f32)),
+            Fast::F32 => data.extend(buf[..take].chunks_exact(4).map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))),
+        }
+        left -= take;
+    }
+    Ok(data)
 }
 
 /// Read every element into `data` (row-major `rows × cols`), converting to f32 with a check

@@ -1,0 +1,457 @@
+//! Lanes as invocations: the fast CPU path of the NLSQ stage (eq 2.17–2.27). A block of
+//! [`LANES`] frames is fitted in lockstep, one frame per f32 lane of [`f32x8`], as a workgroup
+//! runs its invocations: every lane takes the same LM trial, evaluates the same model over its
+//! own pixels and solves its own 6×6 system; a lane whose fit has converged or failed is masked
+//! out of the decisions (its state no longer changes) while the others go on. f32 throughout,
+//! as the WGSL kernel; the scalar f64 twin [`crate::cpu::nlsq`] is the reference this path is
+//! held to (`tests/nlsq_lanes.rs`).
+//!
+//! Same algorithm, step for step, as [`crate::cpu::nlsq::fit_frame`]: the model and Jacobian of
+//! eq 2.18–2.26 with the width model's slope, inverse-variance weights from the model at the
+//! start of the iteration, Levenberg–Marquardt on the Jacobi-scaled normal equations, the trial
+//! accepted on its cost change (summed as a change) or without the test below
+//! [`TRUST_STEP`]. What the scalar twin recomputes is kept instead: the model and weight of
+//! every pixel at the current parameters are stored by the normal-equation pass, so the trial
+//! pass evaluates only the trial's model; after convergence one value-only pass gives the
+//! residuals (no further normal equations).
+//!
+//! SIMD through the portable `wide` crate (stable Rust): `f32x8` is one AVX register when the
+//! crate is built with AVX enabled (`-C target-cpu=x86-64-v3`, or `target-feature=+avx2,+fma`),
+//! otherwise two SSE2 registers; [`simd_level`] says which this build is.
+
+use crate::cpu::nlsq::{ACCEPT_REL, CUTOFF, NP, NT, TRUST_STEP};
+use crate::stages::nlsq::{
+    NlsqFrame, NlsqOut, NlsqParams, FLAG_WEIGHTED, NLSQ_CONVERGED, NLSQ_MAX_ITER, NLSQ_MOVED, NLSQ_NOT_FINITE,
+    NLSQ_NO_PIXELS,
+};
+use rayon::prelude::*;
+use wide::{f32x8, CmpGt, CmpLe, CmpLt};
+
+/// Frames per block: the f32 lanes of one AVX register.
+pub const LANES: usize = 8;
+
+type V = f32x8;
+
+/// The instruction set `f32x8` compiles to in this build: `"avx2+fma"`, `"avx"` or `"sse2"`
+/// (two 4-lane halves), with whether the running CPU has AVX2 (the bench reports both).
+pub fn simd_level() -> (&'static str, bool) {
+    let built = if cfg!(all(target_feature = "avx2", target_feature = "fma")) {
+        "avx2+fma"
+    } else if cfg!(target_feature = "avx") {
+        "avx"
+    } else if cfg!(target_arch = "x86_64") {
+        "sse2"
+    } else {
+        "portable"
+    };
+    #[cfg(target_arch = "x86_64")]
+    let cpu = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
+    #[cfg(not(target_arch = "x86_64"))]
+    let cpu = false;
+    (built, cpu)
+}
+
+/// Packed index of `(i, j)`, `i <= j` (as [`crate::cpu::nlsq::tri`]).
+const fn tri(i: usize, j: usize) -> usize {
+    i * NP - i * (i + 1) / 2 + j
+}
+
+/// One pixel slot of a block: lane `l` holds the `j`-th usable pixel of frame `l`.
+#[derive(Debug, Clone, Copy)]
+struct Slot {
+    /// Chip-1 coordinate relative to each family's reference, `(k - ref_f) + delta_f [chip 2]`.
+    t: [[f32; LANES]; 2],
+    /// Pixel value less the background [ADU].
+    y: [f32; LANES],
+    /// 1 for a pixel, 0 for padding (a lane with fewer pixels than the block's longest).
+    valid: [f32; LANES],
+    /// Model at the current parameters (stored by [`Block::accumulate`]).
+    m: V,
+    /// Weight at the current parameters (0 on padding).
+    w: V,
+}
+
+/// Per-thread scratch of the lanes path: the block's pixel slots, reused.
+#[derive(Debug, Default)]
+pub struct LaneScratch {
+    slots: Vec<Slot>,
+}
+
+/// Normal equations of every lane: packed `JᵀWJ`, `JᵀWr`, weighted cost.
+#[derive(Clone, Copy)]
+struct System {
+    a: [V; NT],
+    g: [V; NP],
+    cost: V,
+}
+
+/// Per-lane quantities of one family at the parameters: `d`, `1/sigma^2`, `sigma'/sigma`.
+#[derive(Clone, Copy)]
+struct Family {
+    d: V,
+    inv_s2: V,
+    rel_slope: V,
+}
+
+/// The uniform block and the per-lane setup values a block's passes read.
+struct Block<'a> {
+    p: &'a NlsqParams,
+    /// `ref_f` of each family, per lane.
+    refs: [V; 2],
+    /// Background per lane [ADU].
+    bg: V,
+    /// Per peak: 1 where the peak owns its amplitude (`tie[j] == j`), 0 where it takes its pair
+    /// partner's (`tie[j] == j ^ 1`, the blended case).
+    own: [V; 4],
+    slots: &'a mut [Slot],
+}
+
+fn lane_splat(f: impl Fn(usize) -> f32) -> V {
+    V::from(std::array::from_fn::<f32, LANES, _>(f))
+}
+
+/// `exp(-q)` for `q >= 0`, 0 beyond [`CUTOFF`] (as [`crate::cpu::nlsq::gauss`]).
+#[inline(always)]
+fn gauss(q: V) -> V {
+    q.cmp_gt(V::splat(CUTOFF as f32)).blend(V::splat(0.0), (-q).exp())
+}
+
+impl Block<'_> {
+    /// Eq 3.4 at `ref_f + d_f` for both families.
+    fn families(&self, theta: &[V; NP]) -> [Family; 2] {
+        std::array::from_fn(|i| {
+            let q = if i == 0 { self.p.width_x } else { self.p.width_y };
+            let d = theta[4 + i];
+            let x = self.refs[i] + d - V::splat(q[3]);
+            let x2 = x * x;
+            let s = (V::splat(q[0]) * x2 + V::splat(q[1])) * x2 + V::splat(q[2]);
+            let ds = (V::splat(4.0 * q[0]) * x2 + V::splat(2.0 * q[1])) * x;
+            Family { d, inv_s2: V::splat(1.0) / (s * s), rel_slope: ds / s }
+        })
+    }
+
+    /// Amplitude each peak uses: its own or, when tied, its pair partner's.
+    fn amps(&self, theta: &[V; NP]) -> [V; 4] {
+        std::array::from_fn(|j| self.own[j].blend_f(theta[j], theta[j ^ 1]))
+    }
+
+    /// Inverse-variance weight of a model value (1 unweighted), 0 on padding.
+    #[inline(always)]
+    fn weight(&self, m: V, valid: V) -> V {
+        if self.p.counts[3] & FLAG_WEIGHTED == 0 {
+            return valid;
+        }
+        let var = (m + self.bg - V::splat(self.p.noise[2])).max(V::splat(0.0)) * V::splat(self.p.noise[0])
+            + V::splat(self.p.noise[1]);
+        valid / var
+    }
+
+    /// Model value at one slot (eq 2.18).
+    #[inline(always)]
+    fn model(&self, fam: &[Family; 2], a: &[V; 4], s: &Slot) -> V {
+        let mut m = V::splat(0.0);
+        for i in 0..2 {
+            let e1 = V::from(s.t[i]) - fam[i].d;
+            let e2 = e1 - V::splat(self.p.geom[i]);
+            let h = V::splat(0.5) * fam[i].inv_s2;
+            m += a[2 * i] * gauss(h * e1 * e1) + a[2 * i + 1] * gauss(h * e2 * e2);
+        }
+        m
+    }
+
+    /// Normal equations at `theta` (weights from `theta`), storing every slot's model and weight.
+    fn accumulate(&mut self, theta: &[V; NP]) -> System {
+        let fam = self.families(theta);
+        let a = self.amps(theta);
+        let own = self.own;
+        let weighted = self.p.counts[3] & FLAG_WEIGHTED != 0;
+        let (bg, bias, inv_gain, floor) =
+            (self.bg, V::splat(self.p.noise[2]), V::splat(self.p.noise[0]), V::splat(self.p.noise[1]));
+        let spacing = [V::splat(self.p.geom[0]), V::splat(self.p.geom[1])];
+        let mut sys = System { a: [V::splat(0.0); NT], g: [V::splat(0.0); NP], cost: V::splat(0.0) };
+        for s in self.slots.iter_mut() {
+            let (t, y, valid) = ([V::from(s.t[0]), V::from(s.t[1])], V::from(s.y), V::from(s.valid));
+            let mut model = V::splat(0.0);
+            let mut g = [V::splat(0.0); 4];
+            let mut row = [V::splat(0.0); NP];
+            for i in 0..2 {
+                let e1 = t[i] - fam[i].d;
+                let e2 = e1 - spacing[i];
+                let h = V::splat(0.5) * fam[i].inv_s2;
+                let g1 = gauss(h * e1 * e1);
+                let g2 = gauss(h * e2 * e2);
+                let one = V::splat(1.0);
+                let dg1 = g1 * e1 * fam[i].inv_s2 * (one + e1 * fam[i].rel_slope);
+                let dg2 = g2 * e2 * fam[i].inv_s2 * (one + e2 * fam[i].rel_slope);
+                model += a[2 * i] * g1 + a[2 * i + 1] * g2;
+                row[4 + i] = a[2 * i] * dg1 + a[2 * i + 1] * dg2;
+                g[2 * i] = g1;
+                g[2 * i + 1] = g2;
+            }
+            // Amplitude columns: a peak's Gaussian goes to its own amplitude or, tied, to its
+            // partner's (eq 2.23 with the blended peaks' amplitudes tied).
+            for j in 0..4 {
+                row[j] = own[j] * g[j] + (V::splat(1.0) - own[j ^ 1]) * g[j ^ 1];
+            }
+            let w = if weighted { valid / ((model + bg - bias).max(V::splat(0.0)) * inv_gain + floor) } else { valid };
+            s.m = model;
+            s.w = w;
+            let r = y - model;
+            sys.cost += w * r * r;
+            for i in 0..NP {
+                let wi = w * row[i];
+                sys.g[i] += wi * r;
+                for j in i..NP {
+                    sys.a[tri(i, j)] += wi * row[j];
+                }
+            }
+        }
+        sys
+    }
+
+    /// Cost change from the stored parameters to `trial`, with the stored weights:
+    /// `sum w dm (dm - 2 r)` (as [`crate::cpu::nlsq::cost_change`], without re-evaluating the
+    /// model at the current parameters).
+    fn cost_change(&self, trial: &[V; NP]) -> V {
+        let fam = self.families(trial);
+        let a = self.amps(trial);
+        let mut change = V::splat(0.0);
+        for s in self.slots.iter() {
+            let dm = self.model(&fam, &a, s) - s.m;
+            change += s.w * dm * (dm - V::splat(2.0) * (V::from(s.y) - s.m));
+        }
+        change
+    }
+
+    /// Residual sum of squares, weighted cost and pixel count at `theta` (value-only pass).
+    fn residuals(&self, theta: &[V; NP]) -> (V, V, V) {
+        let fam = self.families(theta);
+        let a = self.amps(theta);
+        let (mut rss, mut cost, mut n) = (V::splat(0.0), V::splat(0.0), V::splat(0.0));
+        for s in self.slots.iter() {
+            let (m, valid) = (self.model(&fam, &a, s), V::from(s.valid));
+            let r = V::from(s.y) - m;
+            rss += valid * r * r;
+            cost += self.weight(m, valid) * r * r;
+            n += valid;
+        }
+        (rss, cost, n)
+    }
+}
+
+/// Blend of floats by a 0/1 selector (`1 → t`, `0 → f`).
+trait BlendF {
+    fn blend_f(self, t: V, f: V) -> V;
+}
+
+impl BlendF for V {
+    #[inline(always)]
+    fn blend_f(self, t: V, f: V) -> V {
+        self.cmp_gt(V::splat(0.5)).blend(t, f)
+    }
+}
+
+/// The damped step of every lane (as [`crate::cpu::nlsq::damped_step`]) and the mask of lanes
+/// whose damped matrix is positive definite.
+fn damped_step(a: &[V; NT], g: &[V; NP], lambda: V) -> ([V; NP], V) {
+    let zero = V::splat(0.0);
+    let one = V::splat(1.0);
+    let d: [V; NP] = std::array::from_fn(|i| {
+        let aii = a[tri(i, i)];
+        aii.cmp_gt(zero).blend(one / aii.sqrt(), one)
+    });
+    let mut ok = one.cmp_gt(zero);
+    let mut l = [zero; NT];
+    for i in 0..NP {
+        for j in 0..=i {
+            let mut s = if i == j { one + lambda } else { a[tri(j, i)] * d[i] * d[j] };
+            for k in 0..j {
+                s -= l[tri(k, i)] * l[tri(k, j)];
+            }
+            if i == j {
+                ok &= s.cmp_gt(zero);
+                l[tri(i, i)] = s.sqrt();
+            } else {
+                l[tri(j, i)] = s / l[tri(j, j)];
+            }
+        }
+    }
+    let mut x = [zero; NP];
+    for i in 0..NP {
+        let mut s = g[i] * d[i];
+        for k in 0..i {
+            s -= l[tri(k, i)] * x[k];
+        }
+        x[i] = s / l[tri(i, i)];
+    }
+    for i in (0..NP).rev() {
+        let mut s = x[i];
+        for k in i + 1..NP {
+            s -= l[tri(i, k)] * x[k];
+        }
+        x[i] = s / l[tri(i, i)];
+    }
+    (std::array::from_fn(|i| x[i] * d[i]), ok)
+}
+
+/// Lanes whose step is below `tol_pos` [px] in both positions and `tol_rel` relatively in
+/// every amplitude (as [`crate::cpu::nlsq::is_small`] and [`crate::cpu::nlsq::is_trusted`]).
+fn below(theta: &[V; NP], step: &[V; NP], tol_pos: f32, tol_rel: f32) -> V {
+    let mut m = step[4].abs().cmp_lt(V::splat(tol_pos)) & step[5].abs().cmp_lt(V::splat(tol_pos));
+    for i in 0..4 {
+        m &= step[i].abs().cmp_lt(V::splat(tol_rel) * theta[i].abs().max(V::splat(1.0)));
+    }
+    m
+}
+
+fn lanes_of(m: V) -> [bool; LANES] {
+    m.to_array().map(|v| v.to_bits() != 0)
+}
+
+/// Fill the block's slots from up to [`LANES`] setups and frames; returns each lane's pixel count.
+fn load_slots(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], slots: &mut Vec<Slot>) -> [usize; LANES] {
+    let chip = p.counts[1] as usize;
+    let sat = p.noise[3];
+    let zero = V::splat(0.0);
+    // Padding sits far from every peak, so its Gaussians are 0 and it contributes nothing.
+    let pad = Slot { t: [[1e4; LANES]; 2], y: [0.0; LANES], valid: [0.0; LANES], m: zero, w: zero };
+    let mut count = [0; LANES];
+    slots.clear();
+    for (l, (f, frame)) in setups.iter().zip(frames).enumerate() {
+        let mut j = 0;
+        for r in 0..4 {
+            for k in f.lo[r] as usize..(f.hi[r] as usize).min(frame.len()) {
+                let v = frame[k];
+                if !(v < sat) {
+                    continue;
+                }
+                if j == slots.len() {
+                    slots.push(pad);
+                }
+                let s = &mut slots[j];
+                for i in 0..2 {
+                    let gap = if k >= chip { p.geom[2 + i] } else { 0.0 };
+                    s.t[i][l] = (k as f32 - f.pos[2 + i]) + gap;
+                }
+                s.y[l] = v - f.misc[0];
+                s.valid[l] = 1.0;
+                j += 1;
+            }
+        }
+        count[l] = j;
+    }
+    count
+}
+
+/// Fit up to [`LANES`] frames in lockstep (`setups[l]` on `frames[l]`), one lane each.
+pub fn fit_block(
+    p: &NlsqParams,
+    setups: &[NlsqFrame],
+    frames: &[&[f32]],
+    out: &mut [NlsqOut],
+    scratch: &mut LaneScratch,
+) {
+    let nl = setups.len().min(frames.len()).min(out.len()).min(LANES);
+    let setups = &setups[..nl];
+    let n0 = load_slots(p, setups, &frames[..nl], &mut scratch.slots);
+    let get = |f: &dyn Fn(&NlsqFrame) -> f32| lane_splat(|l| setups.get(l).map(f).unwrap_or(0.0));
+    let mut blk = Block {
+        p,
+        refs: [get(&|f| f.pos[2]), get(&|f| f.pos[3])],
+        bg: get(&|f| f.misc[0]),
+        own: std::array::from_fn(|j| get(&|f| if f.tie[j] as usize == j { 1.0 } else { 0.0 })),
+        slots: &mut scratch.slots,
+    };
+    let start: [V; NP] = std::array::from_fn(|i| get(&|f| if i < 4 { f.amp[i] } else { f.pos[i - 4] }));
+    let mut theta = start;
+    let mut sys = blk.accumulate(&theta);
+    let mut lambda = V::splat(p.solver[3]);
+    let max_iter = p.counts[2];
+    let mut iterations = [0u32; LANES];
+    let mut status = [NLSQ_MAX_ITER; LANES];
+    for l in 0..LANES {
+        if l >= nl || n0[l] == 0 {
+            status[l] = NLSQ_NO_PIXELS;
+        }
+    }
+    let (tol_px, tol_rel, max_shift) = (p.solver[0], p.solver[1], p.solver[2]);
+    let ten = V::splat(10.0);
+    loop {
+        let active: [bool; LANES] = std::array::from_fn(|l| status[l] == NLSQ_MAX_ITER && iterations[l] < max_iter);
+        if !active.iter().any(|&a| a) {
+            break;
+        }
+        for l in 0..LANES {
+            iterations[l] += active[l] as u32;
+        }
+        let act = lane_splat(|l| if active[l] { 1.0 } else { 0.0 }).cmp_gt(V::splat(0.5));
+        let (step, pd) = damped_step(&sys.a, &sys.g, lambda);
+        let stepping = act & pd;
+        let trial: [V; NP] = std::array::from_fn(|i| theta[i] + step[i]);
+        let small = below(&theta, &step, tol_px, tol_rel);
+        let trusted = below(&theta, &step, TRUST_STEP as f32, TRUST_STEP as f32);
+        let tested = stepping & !trusted;
+        let passes = if tested.any() {
+            blk.cost_change(&trial).cmp_le(V::splat(ACCEPT_REL as f32) * sys.cost)
+        } else {
+            V::splat(0.0).cmp_gt(V::splat(1.0))
+        };
+        let accept = stepping & (trusted | passes);
+        lambda = accept.blend((lambda * V::splat(0.1)).max(V::splat(1e-9)), act.blend(lambda * ten, lambda));
+        for i in 0..NP {
+            theta[i] = accept.blend(trial[i], theta[i]);
+        }
+        // Lanes that did not move recompute what they had: the pass is shared, the values equal.
+        if (accept & !small).any() {
+            sys = blk.accumulate(&theta);
+        }
+        let (stepping, small) = (lanes_of(stepping), lanes_of(small));
+        let finite = lanes_of(theta.iter().fold(V::splat(0.0).cmp_le(V::splat(0.0)), |m, v| m & v.is_finite()));
+        let (d4, d5) = (theta[4].to_array(), theta[5].to_array());
+        let (s4, s5) = (start[4].to_array(), start[5].to_array());
+        for l in 0..LANES {
+            if !stepping[l] {
+                continue;
+            }
+            if small[l] {
+                status[l] = NLSQ_CONVERGED;
+            } else if !finite[l] {
+                status[l] = NLSQ_NOT_FINITE;
+            } else if (d4[l] - s4[l]).abs() > max_shift || (d5[l] - s5[l]).abs() > max_shift {
+                status[l] = NLSQ_MOVED;
+            }
+        }
+    }
+    let (rss, cost, n) = blk.residuals(&theta);
+    let (rss, cost, n) = (rss.to_array(), cost.to_array(), n.to_array());
+    let th: [[f32; LANES]; NP] = std::array::from_fn(|i| theta[i].to_array());
+    for l in 0..nl {
+        let nn = n[l].max(1.0);
+        out[l] = NlsqOut {
+            amp: setups[l].tie.map(|t| th[t as usize][l]),
+            pos: [th[4][l], th[5][l], (rss[l] / nn).sqrt(), cost[l] / nn],
+            info: [iterations[l], status[l], n[l] as u32, 0],
+        };
+    }
+}
+
+/// Fit every frame (the stage's bindings, as [`crate::cpu::nlsq::nlsq_main`]): blocks of
+/// [`LANES`] consecutive setups over rayon.
+pub fn nlsq_lanes_main(params: &NlsqParams, setups: &[NlsqFrame], frames: &[f32], out: &mut [NlsqOut]) {
+    let px = params.counts[0] as usize;
+    let n = setups.len().min(out.len());
+    out[..n].par_chunks_mut(LANES).zip(setups[..n].par_chunks(LANES)).enumerate().for_each_init(
+        LaneScratch::default,
+        |ws, (b, (o, s))| {
+            let rows: [&[f32]; LANES] = std::array::from_fn(|l| {
+                let i = b * LANES + l;
+                if l < s.len() {
+                    &frames[i * px..(i + 1) * px]
+                } else {
+                    &[]
+                }
+            });
+            fit_block(params, s, &rows[..s.len()], o, ws);
+        },
+    );
+}
