@@ -160,8 +160,9 @@ pub struct Background {
 /// into `scratch` (no allocation once it has grown) and selected there. Both give the same
 /// numbers.
 pub fn background(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
-    if frame.iter().all(|&v| (0.0..=65535.0).contains(&v) && (v as u32) as f32 == v) {
-        return background_counts(frame);
+    // One branch-free pass (it vectorises), not a short-circuiting one.
+    if frame.iter().fold(true, |ok, &v| ok & ((0.0..=65535.0).contains(&v) & ((v as u32) as f32 == v))) {
+        return background_counts(frame, scratch);
     }
     background_select(frame, scratch)
 }
@@ -191,58 +192,70 @@ fn median_in_place(v: &mut [f32]) -> f64 {
     0.5 * (lo as f64 + hi as f64)
 }
 
-/// Median and MAD of a frame of integer counts in `[0, 65535]`, exactly as
-/// [`background_select`] finds them, by a radix select on the counts (two histogram passes per
-/// order statistic, no copy, no sort). The deviations `|v - median|` are integers or halves;
-/// they are selected as the integers `|2 v - 2 median|`.
-pub fn background_counts(frame: &[f32]) -> Background {
-    let n = frame.len();
-    if n == 0 {
-        return Background { level: 0.0, noise: 0.0 };
-    }
-    let ranks = if n % 2 == 1 { [n / 2, n / 2] } else { [n / 2 - 1, n / 2] };
-    let median = |[lo, hi]: [u32; 2]| if n % 2 == 1 { hi as f64 } else { 0.5 * (lo as f64 + hi as f64) };
-    let level = median(order_stats(frame, |v| v as u32, ranks));
-    let twice = (2.0 * level) as i32;
-    let mad = 0.5 * median(order_stats(frame, |v| (2 * v as i32 - twice).unsigned_abs(), ranks));
-    Background { level, noise: 1.4826 * mad }
-}
+/// Bins of [`background_counts`]'s histogram above the frame's minimum.
+const COUNT_BINS: usize = 1024;
 
-/// The `ranks` (0-based, ascending) order statistics of `key` over `frame`, for keys below
-/// 2^17: a histogram of `key >> 8` finds each rank's bucket, a histogram of the low byte within
-/// that bucket the value.
-fn order_stats(frame: &[f32], key: impl Fn(f32) -> u32, ranks: [usize; 2]) -> [u32; 2] {
-    let mut high = [0u32; 512];
+/// Median and MAD of a frame of integer counts in `[0, 65535]`, exactly as
+/// [`background_select`] finds them, from one histogram of the counts above the frame's
+/// minimum (no copy, no sort): the median is the bin where the cumulative count reaches half the
+/// pixels; the MAD walks outward from the median over the same bins, the deviations `|v - median|`
+/// (integers or halves) counted as the integers `|2 v - 2 median|`. A frame whose median or MAD
+/// reaches past [`COUNT_BINS`] above its minimum (mostly bright, or wildly spread) is selected
+/// by copy instead.
+pub fn background_counts(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
+    let n = frame.len();
+    if n == 0 || n > u16::MAX as usize {
+        return background_select(frame, scratch);
+    }
+    let lo = frame.iter().copied().fold(f32::INFINITY, f32::min) as u32;
+    let mut hist = [0u16; COUNT_BINS + 1];
     for &v in frame {
-        high[(key(v) >> 8) as usize & 511] += 1;
+        hist[((v as u32 - lo) as usize).min(COUNT_BINS)] += 1;
     }
-    let mut out = [0u32; 2];
-    let mut low = [0u32; 256];
-    let mut filled = usize::MAX;
-    for (o, &rank) in out.iter_mut().zip(&ranks) {
-        let (mut below, mut b) = (0usize, 0usize);
-        while below + high[b] as usize <= rank {
-            below += high[b] as usize;
-            b += 1;
+    // Ranks of the two middle order statistics (equal for odd n).
+    let ranks = if n % 2 == 1 { [n / 2, n / 2] } else { [n / 2 - 1, n / 2] };
+    let mut at = [0usize; 2];
+    let mut cum = 0usize;
+    let mut r = 0;
+    for (b, &c) in hist[..COUNT_BINS].iter().enumerate() {
+        cum += c as usize;
+        while r < 2 && cum > ranks[r] {
+            at[r] = b;
+            r += 1;
         }
-        if filled != b {
-            low = [0; 256];
-            for &v in frame {
-                let k = key(v);
-                if (k >> 8) as usize == b {
-                    low[(k & 255) as usize] += 1;
-                }
+        if r == 2 {
+            break;
+        }
+    }
+    if r < 2 {
+        return background_select(frame, scratch);
+    }
+    let level = lo as f64 + 0.5 * (at[0] + at[1]) as f64;
+    // Deviations: bin b lies |2 b - s| half-units from the median, s = at[0] + at[1].
+    let s = (at[0] + at[1]) as i64;
+    let mut dev = [0i64; 2];
+    let (mut cum, mut r) = (0usize, 0);
+    for d in 0..=2 * COUNT_BINS as i64 {
+        // Past the histogram's top on the high side the overflow bin hides the order.
+        if s + d >= 2 * COUNT_BINS as i64 {
+            return background_select(frame, scratch);
+        }
+        // Bins at exactly d half-units: 2 b = s - d and 2 b = s + d (one bin when d = 0).
+        for two_b in if d == 0 { [s, -1] } else { [s - d, s + d] } {
+            if two_b >= 0 && two_b % 2 == 0 && (two_b / 2) < COUNT_BINS as i64 {
+                cum += hist[(two_b / 2) as usize] as usize;
             }
-            filled = b;
         }
-        let mut j = 0usize;
-        while below + low[j] as usize <= rank {
-            below += low[j] as usize;
-            j += 1;
+        while r < 2 && cum > ranks[r] {
+            dev[r] = d;
+            r += 1;
         }
-        *o = ((b as u32) << 8) | j as u32;
+        if r == 2 {
+            break;
+        }
     }
-    out
+    let mad = 0.25 * (dev[0] + dev[1]) as f64;
+    Background { level, noise: 1.4826 * mad }
 }
 
 /// One physical peak: the pixel of the maximum and a 3-point refined position.
@@ -302,11 +315,15 @@ fn vertex(frame: &[f32], n: usize) -> f64 {
 /// `level + max(k_sigma noise, rel_height (max - level))`, then eq 2.10 above it. Fails only for
 /// a non-finite pixel or more than [`MAX_PEAKS`] maxima; see [`detect`] for the count check.
 pub fn find_peaks(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> Result<Detection, Failure> {
-    if frame.iter().any(|v| !v.is_finite()) {
+    // Finiteness and the brightest pixel in one branch-free pass.
+    let (finite, top) = frame
+        .iter()
+        .fold((true, f32::NEG_INFINITY), |(ok, top), &v| (ok & v.is_finite(), if v > top { v } else { top }));
+    if !finite {
         return Err(Failure::BadFrame);
     }
     let background = background(frame, scratch);
-    let top = frame.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
+    let top = top as f64;
     let rise = (cfg.k_sigma * background.noise).max(cfg.rel_height * (top - background.level));
     let threshold = background.level + rise;
     let mut det = Detection { background, threshold, peaks: [PhysicalPeak::default(); MAX_PEAKS], count: 0 };
@@ -488,14 +505,14 @@ mod tests {
         };
         for case in 0..400 {
             let n = [256usize, 255, 1, 2, 7, 64][case % 6];
-            let spread = [3u32, 40, 1000, 65536][case % 4];
+            let spread = [3u32, 40, 1000, 1500, 65536][case % 5];
             let frame: Vec<f32> = (0..n)
                 .map(|_| {
                     let v = if next() % 10 == 0 { next() % 65536 } else { 100 + next() % spread };
                     v.min(65535) as f32
                 })
                 .collect();
-            let a = background_counts(&frame);
+            let a = background_counts(&frame, &mut Vec::new());
             let b = background_select(&frame, &mut Vec::new());
             assert_eq!(a, b, "case {case}: {frame:?}");
         }

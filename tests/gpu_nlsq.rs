@@ -141,7 +141,9 @@ fn gpu_estimates_match_cpu_estimates() {
     };
     let s = gapped();
     let frames = rendered(&s, 600);
-    let o = EstimateOptions::new(&s, Algorithm::Nlsq);
+    let mut o = EstimateOptions::new(&s, Algorithm::Nlsq);
+    // Against the f64 twin, the reference (the lanes path is held to it in tests/nlsq_lanes.rs).
+    o.nlsq.cpu = suncal::estimate::nlsq::CpuFit::Scalar;
     let cpu = estimate_frames(&s, &frames, &o, &Engine::Cpu).unwrap();
     let gpu = estimate_frames(&s, &frames, &o, &Engine::Gpu(gpu)).unwrap();
     let mut worst: f64 = 0.0;

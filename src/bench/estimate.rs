@@ -6,7 +6,7 @@
 
 use crate::detect::Layout;
 use crate::engine::Engine;
-use crate::estimate::nlsq::Nlsq;
+use crate::estimate::nlsq::{CpuFit, Nlsq};
 use crate::estimate::{estimate_frames, prepare, Algorithm, EstimateOptions, FrameContext};
 use crate::gpu::Gpu;
 use crate::render::run::Renderer;
@@ -60,6 +60,16 @@ fn line(report: &mut String, what: &str, n: usize, secs: f64, pixels: f64) {
     );
 }
 
+/// Every CPU line: centroid, the NLSQ scalar twin then its lanes path, linear phase.
+fn runs() -> [(Algorithm, CpuFit); 4] {
+    [
+        (Algorithm::Centroid, CpuFit::Lanes),
+        (Algorithm::Nlsq, CpuFit::Scalar),
+        (Algorithm::Nlsq, CpuFit::Lanes),
+        (Algorithm::LinearPhase, CpuFit::Lanes),
+    ]
+}
+
 /// The throughput report for batches of 10^4, 10^5, 10^6 frames (those up to `n`); the GPU
 /// lines when `engine` is a GPU.
 pub fn bench_estimate(n: usize, engine: &Engine) -> String {
@@ -70,17 +80,34 @@ pub fn bench_estimate(n: usize, engine: &Engine) -> String {
     let px = sensor.pixels as usize;
     let mut report = String::new();
     let threads = rayon::current_num_threads();
-    let _ = writeln!(report, "suncal bench estimate: default sensor, noisy rendered frames, {threads} CPU threads");
+    let (simd, avx2) = crate::cpu::nlsq_lanes::simd_level();
+    let _ = writeln!(
+        report,
+        "suncal bench estimate: default sensor, noisy rendered frames, {threads} CPU threads, lanes built for {simd} (CPU has AVX2+FMA: {avx2})"
+    );
     for &size in &sizes {
         let batch = &frames[..size * px];
-        for alg in Algorithm::ALL {
-            let o = EstimateOptions::new(&sensor, alg);
+        let mut scalar_secs = None;
+        for (alg, cpu) in runs() {
+            let mut o = EstimateOptions::new(&sensor, alg);
+            o.nlsq.cpu = cpu;
             let pixels = pixels_used(&sensor, alg, batch);
             let t = Instant::now();
             let r = estimate_frames(&sensor, batch, &o, &Engine::Cpu);
             let secs = t.elapsed().as_secs_f64();
             std::hint::black_box(r.ok());
-            line(&mut report, &format!("{} (cpu)", alg.name()), size, secs, pixels);
+            let what = match (alg, cpu) {
+                (Algorithm::Nlsq, CpuFit::Scalar) => {
+                    scalar_secs = Some(secs);
+                    "nlsq (cpu scalar f64 twin)".to_string()
+                }
+                (Algorithm::Nlsq, CpuFit::Lanes) => format!(
+                    "nlsq (cpu lanes, {:.1}x scalar)",
+                    scalar_secs.map(|s| s / secs.max(1e-9)).unwrap_or(f64::NAN)
+                ),
+                _ => format!("{} (cpu)", alg.name()),
+            };
+            line(&mut report, &what, size, secs, pixels);
         }
         if let Engine::Gpu(gpu) = engine {
             gpu_lines(&mut report, &sensor, gpu, engine, batch, size);

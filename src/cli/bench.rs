@@ -17,6 +17,9 @@ pub enum BenchTarget {
     /// Sweeps: points and frames per second of `suncal sweep` on every backend, against the
     /// same work as separate `render` + `estimate` processes (--n points of 400 frames).
     Sweep,
+    /// Whole processes on one dataset (--dataset): `suncal estimate` (NLSQ lanes and scalar
+    /// twin, centroid, linear phase) against the independent numpy implementation (--numpy).
+    Numpy,
 }
 
 /// Arguments of `suncal bench`.
@@ -28,6 +31,15 @@ pub struct BenchArgs {
     /// Batch size (sweep: points; default 1000000, sweep 100).
     #[arg(long)]
     pub n: Option<usize>,
+    /// Dataset directory of `bench numpy` (frames.npy as `suncal render` writes it).
+    #[arg(long)]
+    pub dataset: Option<std::path::PathBuf>,
+    /// The numpy reference script of `bench numpy`.
+    #[arg(long, default_value = "bench/numpy_ref.py")]
+    pub numpy: std::path::PathBuf,
+    /// Python interpreter of `bench numpy`.
+    #[arg(long, default_value = "python3")]
+    pub python: String,
 }
 
 /// Run `suncal bench`. Every adapter is measured, a software one included: a benchmark compares
@@ -52,6 +64,10 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             crate::bench::estimate::bench_estimate(n, &engine)
         }
         BenchTarget::Sweep => bench_sweep(n)?,
+        BenchTarget::Numpy => {
+            let Some(ds) = &args.dataset else { bail!("bench numpy needs --dataset DIR") };
+            bench_numpy(ds, &args.numpy, &args.python)?
+        }
     };
     say!("{report}");
     Ok(())
@@ -182,4 +198,105 @@ fn bench_sweep(n: usize) -> Result<String> {
     })();
     let _ = std::fs::remove_dir_all(&tmp);
     result
+}
+
+/// Wall time of one child process [s]; its stdout and stderr are discarded (stderr kept on failure).
+fn timed(cmd: &mut std::process::Command) -> Result<f64> {
+    let t = std::time::Instant::now();
+    let out = cmd.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped()).output()?;
+    let secs = t.elapsed().as_secs_f64();
+    if !out.status.success() {
+        bail!("{:?} failed: {}", cmd.get_program(), String::from_utf8_lossy(&out.stderr).trim());
+    }
+    Ok(secs)
+}
+
+/// `bench numpy`: each estimator as a whole `suncal estimate` process of this binary and as a
+/// whole process of the numpy script on the same dataset, best of two, in one run; the ratios are
+/// numpy time over suncal time. The script is given the dataset's layout and noise model.
+fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str) -> Result<String> {
+    use crate::detect::Layout;
+    use crate::estimate::{dataset_options, width_model::WidthModel, Algorithm};
+    use std::fmt::Write as _;
+    let data = crate::dataset::Dataset::load(ds, None)?;
+    let n = data.n_frames;
+    let layout = Layout::new(&data.sensor);
+    let opts = dataset_options(&data, Algorithm::Nlsq, WidthModel::default());
+    let noise = &opts.noise;
+    // `--key=value`: the offsets may be negative, which argparse would take for an option.
+    let layout_args = [
+        format!("--spacing={},{}", layout.spacing[0], layout.spacing[1]),
+        format!("--delta={},{}", layout.delta[0], layout.delta[1]),
+        format!("--chip={}", layout.chip),
+        format!(
+            "--noise={},{},{},{}",
+            1.0 / noise.e_per_adu,
+            noise.floor_variance(),
+            noise.bias_adu,
+            opts.saturation_adu
+        ),
+        format!("--sigma={}", crate::estimate::width_model::DEFAULT_SIGMA_PX),
+    ];
+    drop(data);
+    let exe = std::env::current_exe()?;
+    let tmp = std::env::temp_dir().join(format!("suncal-bench-numpy-{}", std::process::id()));
+    std::fs::create_dir_all(&tmp)?;
+    let (simd, cpu_avx2) = crate::cpu::nlsq_lanes::simd_level();
+    let mut report = String::new();
+    let _ = writeln!(
+        report,
+        "bench numpy: {n} frames of {}, whole processes, best of 2 (1 past a minute), {} CPU threads; lanes built for {simd} (CPU has AVX2+FMA: {cpu_avx2})",
+        ds.display(),
+        rayon::current_num_threads()
+    );
+    let _ = writeln!(report, "  numpy script arguments: {}", layout_args.join(" "));
+    let result = (|| -> Result<()> {
+        // Best of two, or the one run when it took over a minute.
+        let best = |f: &mut dyn FnMut() -> Result<f64>| -> Result<f64> {
+            let first = f()?;
+            Ok(if first > 60.0 { first } else { first.min(f()?) })
+        };
+        let runs: [(&str, &str, &str); 4] = [
+            ("nlsq", "nlsq", "lanes"),
+            ("nlsq", "nlsq", "scalar"),
+            ("centroid", "centroid", "lanes"),
+            ("linear-phase", "linear-phase", "lanes"),
+        ];
+        for (alg, np_alg, cpu) in runs {
+            let out = tmp.join("est.csv");
+            let ours = best(&mut || {
+                timed(
+                    std::process::Command::new(&exe)
+                        .args(["--force", "estimate", "--backend", "cpu", "--algorithm", alg, "--nlsq-cpu", cpu])
+                        .arg("--dataset")
+                        .arg(ds)
+                        .arg("--out")
+                        .arg(&out),
+                )
+            })?;
+            let theirs = best(&mut || {
+                timed(
+                    std::process::Command::new(python)
+                        .arg(script)
+                        .arg(ds)
+                        .args(["--algorithm", np_alg])
+                        .args(&layout_args)
+                        .arg("--out")
+                        .arg(tmp.join("np.csv")),
+                )
+            })?;
+            let what = if alg == "nlsq" { format!("nlsq ({cpu})") } else { alg.to_string() };
+            let _ = writeln!(
+                report,
+                "  {what:<22} suncal {ours:>8.3} s {:>10.0} frames/s   numpy {theirs:>8.3} s {:>9.0} frames/s   {:>6.1}x",
+                n as f64 / ours,
+                n as f64 / theirs,
+                theirs / ours
+            );
+        }
+        Ok(())
+    })();
+    let _ = std::fs::remove_dir_all(&tmp);
+    result?;
+    Ok(report)
 }
