@@ -341,6 +341,7 @@ fn args(dir: &Path, out: &Path) -> EstimateArgs {
         report: None,
         unweighted: false,
         free_width: false,
+        nlsq_cpu: suncal::estimate::nlsq::CpuFit::Lanes,
     }
 }
 

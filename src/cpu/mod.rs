@@ -3,5 +3,6 @@
 pub mod detector;
 pub mod forward;
 pub mod nlsq;
+pub mod nlsq_lanes;
 pub mod profile;
 pub mod render;
