@@ -68,12 +68,13 @@ fn line(report: &mut String, what: &str, n: usize, secs: f64, pixels: f64) {
 }
 
 /// Every CPU line: centroid, the NLSQ scalar twin then its lanes path, linear phase.
-fn runs() -> [(Algorithm, CpuFit); 4] {
+fn runs() -> [(Algorithm, CpuFit); 5] {
     [
         (Algorithm::Centroid, CpuFit::Lanes),
         (Algorithm::Nlsq, CpuFit::Scalar),
         (Algorithm::Nlsq, CpuFit::Lanes),
         (Algorithm::LinearPhase, CpuFit::Lanes),
+        (Algorithm::Profile, CpuFit::Lanes),
     ]
 }
 
@@ -111,6 +112,10 @@ pub fn bench_estimate(n: usize, engine: &Engine) -> String {
                 (Algorithm::Nlsq, CpuFit::Lanes) => format!(
                     "nlsq (cpu lanes, {:.1}x scalar)",
                     scalar_secs.map(|s| s / secs.max(1e-9)).unwrap_or(f64::NAN)
+                ),
+                (Algorithm::Profile, _) => format!(
+                    "profile (cpu f64 twin, {:.1}x nlsq scalar)",
+                    scalar_secs.map(|s| secs / s.max(1e-9)).unwrap_or(f64::NAN)
                 ),
                 _ => format!("{} (cpu)", alg.name()),
             };
