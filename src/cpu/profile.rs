@@ -269,11 +269,48 @@ fn pixels<'a>(c: &'a Consts, f: &'a ProfileFrame, frame: &'a [f32]) -> impl Iter
     })
 }
 
+/// Most window pixels whose model values [`ModelCache`] keeps (windows are ~50 pixels).
+pub const CACHE_PIXELS: usize = 512;
+
+/// The model values at theta of the usable pixels in [`pixels`] order, kept by
+/// [`accumulate_cached`] for the next trial-cost pass. The shader recomputes them; the values
+/// are the same, so the twin computes the same function with a third fewer model passes.
+pub struct ModelCache {
+    values: [f64; CACHE_PIXELS],
+    len: usize,
+    complete: bool,
+}
+
+impl Default for ModelCache {
+    fn default() -> Self {
+        ModelCache { values: [0.0; CACHE_PIXELS], len: 0, complete: false }
+    }
+}
+
 /// Accumulate the normal equations at `theta` (weights from `theta` too).
 pub fn accumulate(c: &Consts, f: &ProfileFrame, frame: &[f32], theta: &[f64; NP]) -> System {
+    accumulate_cached(c, f, frame, theta, &mut ModelCache::default())
+}
+
+/// [`accumulate`], keeping the model values in `cache`.
+pub fn accumulate_cached(
+    c: &Consts,
+    f: &ProfileFrame,
+    frame: &[f32],
+    theta: &[f64; NP],
+    cache: &mut ModelCache,
+) -> System {
     let mut s = System { a: [0.0; NT], g: [0.0; NP], cost: 0.0, rss: 0.0, n: 0 };
+    cache.len = 0;
+    cache.complete = true;
     for (k, y) in pixels(c, f, frame) {
         let (model, row) = model_row(c, f, theta, k);
+        if cache.len < CACHE_PIXELS {
+            cache.values[cache.len] = model;
+            cache.len += 1;
+        } else {
+            cache.complete = false;
+        }
         let w = weight(c, f, model);
         let r = y - model;
         s.cost += w * r * r;
@@ -301,6 +338,42 @@ pub fn cost_change(c: &Consts, f: &ProfileFrame, frame: &[f32], theta: &[f64; NP
         change += w * dm * (dm - 2.0 * (y - m));
     }
     change
+}
+
+/// [`cost_change`] with the model at `theta` from `cache` (filled at `theta` by
+/// [`accumulate_cached`]).
+pub fn cost_change_cached(
+    c: &Consts,
+    f: &ProfileFrame,
+    frame: &[f32],
+    theta: &[f64; NP],
+    trial: &[f64; NP],
+    cache: &ModelCache,
+) -> f64 {
+    if !cache.complete {
+        return cost_change(c, f, frame, theta, trial);
+    }
+    let mut change = 0.0;
+    for ((k, y), &m) in pixels(c, f, frame).zip(&cache.values[..cache.len]) {
+        let w = weight(c, f, m);
+        let dm = model_value(c, f, trial, k) - m;
+        change += w * dm * (dm - 2.0 * (y - m));
+    }
+    change
+}
+
+/// Weighted cost, residual sum of squares and pixel count at `theta` (the values of
+/// [`accumulate`] without the normal equations).
+pub fn residuals(c: &Consts, f: &ProfileFrame, frame: &[f32], theta: &[f64; NP]) -> (f64, f64, u32) {
+    let (mut cost, mut rss, mut n) = (0.0, 0.0, 0);
+    for (k, y) in pixels(c, f, frame) {
+        let m = model_value(c, f, theta, k);
+        let r = y - m;
+        cost += weight(c, f, m) * r * r;
+        rss += r * r;
+        n += 1;
+    }
+    (cost, rss, n)
 }
 
 /// A trial is accepted when the cost rises by at most this fraction (rounding of the sum).
@@ -410,7 +483,8 @@ pub fn fit_frame(p: &ProfileParams, f: &ProfileFrame, frame: &[f32]) -> ProfileO
         _ => f.shape[i - 6] as f64,
     });
     let mut theta = start;
-    let mut sys = accumulate(&c, f, frame, &theta);
+    let mut cache = ModelCache::default();
+    let mut sys = accumulate_cached(&c, f, frame, &theta, &mut cache);
     let mut lambda = c.lambda0;
     let mut iterations = 0;
     let mut status = if sys.n == 0 { PROFILE_NO_PIXELS } else { PROFILE_MAX_ITER };
@@ -424,12 +498,12 @@ pub fn fit_frame(p: &ProfileParams, f: &ProfileFrame, frame: &[f32]) -> ProfileO
         let step: [f64; NP] = std::array::from_fn(|i| trial[i] - theta[i]);
         let small = below(&theta, &step, c.tol_px, c.tol_rel, SHAPE_TOL);
         let trusted = below(&theta, &step, TRUST_STEP, TRUST_STEP, TRUST_STEP);
-        let accept = trusted || cost_change(&c, f, frame, &theta, &trial) <= ACCEPT_REL * sys.cost;
+        let accept = trusted || cost_change_cached(&c, f, frame, &theta, &trial, &cache) <= ACCEPT_REL * sys.cost;
         if accept {
             theta = trial;
             lambda = (lambda * 0.1).max(1e-9);
             if !small {
-                sys = accumulate(&c, f, frame, &theta);
+                sys = accumulate_cached(&c, f, frame, &theta, &mut cache);
             }
         } else {
             lambda *= 10.0;
@@ -442,13 +516,13 @@ pub fn fit_frame(p: &ProfileParams, f: &ProfileFrame, frame: &[f32]) -> ProfileO
             status = PROFILE_MOVED;
         }
     }
-    let fin = accumulate(&c, f, frame, &theta);
-    let n = fin.n.max(1) as f64;
+    let (cost, rss, used) = residuals(&c, f, frame, &theta);
+    let n = used.max(1) as f64;
     ProfileOut {
         amp: f.tie.map(|t| theta[t as usize] as f32),
-        pos: [theta[4] as f32, theta[5] as f32, (fin.rss / n).sqrt() as f32, (fin.cost / n) as f32],
+        pos: [theta[4] as f32, theta[5] as f32, (rss / n).sqrt() as f32, (cost / n) as f32],
         shape: [theta[6] as f32, theta[7] as f32, theta[8] as f32, theta[9] as f32],
-        info: [iterations, status, fin.n, 0],
+        info: [iterations, status, used, 0],
     }
 }
 
@@ -483,6 +557,24 @@ mod tests {
         assert!((lsf(0.0, w, a, c, 0.05)[0] - 1.0).abs() < 1e-12);
         let area: f64 = (-600..=600).map(|i| lsf(i as f64 * 0.01, w, a, c, s)[0] * 0.01).sum();
         assert!((area - w).abs() < 1e-9, "area {area}");
+    }
+
+    #[test]
+    fn cached_passes_equal_the_plain_ones() {
+        let (cs, f) = (consts(), setup());
+        let frame: Vec<f32> = (0..256).map(|k| (70.0 + 50.0 * ((k as f64) * 0.37).sin().abs()) as f32).collect();
+        let theta = [6000.0, 5900.0, 6100.0, 5800.0, 0.3, -0.2, 3.1, 3.2, 0.3, 0.25];
+        let trial = [6010.0, 5890.0, 6100.0, 5805.0, 0.31, -0.21, 3.1, 3.2, 0.29, 0.26];
+        let mut cache = ModelCache::default();
+        let a = accumulate_cached(&cs, &f, &frame, &theta, &mut cache);
+        let b = accumulate(&cs, &f, &frame, &theta);
+        assert_eq!((a.cost, a.rss, a.n), (b.cost, b.rss, b.n));
+        // The value pass sums the eight edge terms in another order: equal to rounding.
+        let (cost, rss, n) = residuals(&cs, &f, &frame, &theta);
+        assert!(n == a.n && (cost / a.cost - 1.0).abs() < 1e-12 && (rss / a.rss - 1.0).abs() < 1e-12);
+        let plain = cost_change(&cs, &f, &frame, &theta, &trial);
+        let cached = cost_change_cached(&cs, &f, &frame, &theta, &trial, &cache);
+        assert!((cached / plain - 1.0).abs() < 1e-9, "{cached} vs {plain}");
     }
 
     #[test]
