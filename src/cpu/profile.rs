@@ -316,10 +316,20 @@ pub fn accumulate_cached(
         s.cost += w * r * r;
         s.rss += r * r;
         s.n += 1;
-        for i in 0..NP {
+        // A pixel sees one or two peaks: only their heights, position, width and softness
+        // have non-zero derivatives, so the outer product runs over those (same sums).
+        let mut nz = [0usize; NP];
+        let mut m = 0;
+        for (i, &v) in row.iter().enumerate() {
+            if v != 0.0 {
+                nz[m] = i;
+                m += 1;
+            }
+        }
+        for (p, &i) in nz[..m].iter().enumerate() {
             let wi = w * row[i];
             s.g[i] += wi * r;
-            for j in i..NP {
+            for &j in &nz[p..m] {
                 s.a[tri(i, j)] += wi * row[j];
             }
         }
