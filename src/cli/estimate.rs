@@ -30,8 +30,8 @@ pub struct EstimateArgs {
     /// Sensor file (TOML); overrides the manifest's sensor (the embedded default without either).
     #[arg(long)]
     pub sensor: Option<PathBuf>,
-    /// Engine for NLSQ: a hardware GPU, else the CPU twins (auto); `gpu` also takes a software
-    /// adapter. Centroid and linear-phase always run on the CPU.
+    /// Engine for NLSQ and profile: a hardware GPU, else the CPU twins (auto); `gpu` also takes a
+    /// software adapter. Centroid and linear-phase always run on the CPU.
     #[arg(long, value_enum, default_value = "auto")]
     pub backend: Backend,
     /// Constant peak width sigma [px] (default 1.15, the thesis' value).

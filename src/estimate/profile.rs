@@ -181,12 +181,10 @@ impl Profile {
         // A family with a saturated pixel in its windows keeps the sensor file's width.
         let hold = |f: usize| -> f32 {
             let sat = self.params.noise[3];
-            let mine = |k: usize| Layout::family(k) == f && !mt.is_blended(k);
-            let hit = (0..4).filter(|&k| mine(k)).any(|k| {
-                let c = m[k].round().clamp(0.0, (frame.len() - 1) as f64) as usize;
-                let half = self.half_window(f);
-                frame[c.saturating_sub(half)..(c + half + 1).min(frame.len())].iter().any(|&v| v >= sat)
-            });
+            // The family's own windows (a blended peak has none), as built above.
+            let hit = (0..4)
+                .filter(|&k| Layout::family(k) == f)
+                .any(|k| frame[ranges[k].0..ranges[k].1].iter().any(|&v| v >= sat));
             if hit {
                 1.0
             } else {
