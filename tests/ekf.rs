@@ -528,6 +528,10 @@ fn args(out: &std::path::Path) -> EkfArgs {
         bias_scale: 1.0,
         sweep_runs: 1,
         no_sweep: false,
+        frames: false,
+        frame_sigma: suncal::ekf::frames::FrameSigma::Repeatability,
+        algorithm: suncal::estimate::Algorithm::Nlsq,
+        backend: suncal::engine::Backend::Cpu,
     }
 }
 

@@ -3,12 +3,15 @@
 
 use super::progress::Reporter;
 use crate::ekf::dynamics::{rates, sun, Vec3};
+use crate::ekf::frames::FrameSigma;
 use crate::ekf::observe::RelModel;
 use crate::ekf::sensors::{SensorModel, GENERIC_SIGMA_DEG, SS411_SIGMA_DEG};
 use crate::ekf::study::{
     four_cases, monte_carlo, paired_difference, summarize, sweep_variants, CaseSummary, FilterSettings, McStats,
     Scenario, DEFAULT_Q_W, DEFAULT_SUN_ZETA_DEG, THESIS,
 };
+use crate::engine::Backend;
+use crate::estimate::Algorithm;
 use crate::io::{num, write_csv, AtomicFile};
 use crate::plot::{line_plot, scatter_map};
 use crate::progress::Progress;
@@ -87,6 +90,23 @@ pub struct EkfArgs {
     /// Skip the sensitivity sweep (--cases only).
     #[arg(long = "no-sweep")]
     pub no_sweep: bool,
+    /// Feed the filter sun vectors estimated from noisy frames rendered along the trajectory by
+    /// the true sensor (`--sensor ss411`: the built-in mismatch's truth; or a sensor TOML),
+    /// estimated with `--nominal` (default: the embedded SS-411); the geometry-fed filter runs on
+    /// the same truths beside it. The filter's sigma comes from a repeatability test on the
+    /// frames unless --sigma-deg is given.
+    #[arg(long)]
+    pub frames: bool,
+    /// Which characterised sigma the filters of --frames assume: image-to-image noise, or the
+    /// total error against truth.
+    #[arg(long = "frame-sigma", value_enum, default_value = "repeatability")]
+    pub frame_sigma: FrameSigma,
+    /// Estimator of --frames.
+    #[arg(long, value_enum, default_value = "nlsq")]
+    pub algorithm: Algorithm,
+    /// Engine of --frames (rendering, NLSQ and profile fits).
+    #[arg(long, value_enum, default_value = "auto")]
+    pub backend: Backend,
 }
 
 /// Check every number and build the scenario and filter settings.
@@ -134,6 +154,12 @@ pub fn setup(args: &EkfArgs) -> Result<(Scenario, FilterSettings)> {
             args.truth_q
         );
     }
+    if args.frames && args.cases {
+        bail!("--frames runs one case beside its geometry-fed twin; drop --cases");
+    }
+    if args.frames && args.bias_scale != 1.0 {
+        bail!("--bias-scale scales a bias map; with --frames the frames carry their own bias");
+    }
     if args.cases && !args.no_sweep && args.sweep_runs == 0 {
         bail!("--sweep-runs must be at least 1 (or pass --no-sweep)");
     }
@@ -161,7 +187,9 @@ pub fn run(args: &EkfArgs, force: bool) -> Result<()> {
     std::fs::create_dir_all(&args.out)
         .with_context(|| format!("{}: cannot create the output directory", args.out.display()))?;
     let out = Out(args.out.clone());
-    if args.cases {
+    if args.frames {
+        super::ekf_frames::run_frames(args, &scn, &fs, &out)
+    } else if args.cases {
         run_cases(args, &scn, &fs, &out)
     } else {
         run_single(args, &scn, &fs, &out)
@@ -169,16 +197,16 @@ pub fn run(args: &EkfArgs, force: bool) -> Result<()> {
 }
 
 /// The output directory.
-struct Out(PathBuf);
+pub(super) struct Out(pub(super) PathBuf);
 
 impl Out {
-    fn path(&self, name: &str) -> PathBuf {
+    pub(super) fn path(&self, name: &str) -> PathBuf {
         self.0.join(name)
     }
-    fn s(&self, name: &str) -> String {
+    pub(super) fn s(&self, name: &str) -> String {
         self.path(name).to_string_lossy().into_owned()
     }
-    fn json(&self, name: &str, v: &Value) -> Result<()> {
+    pub(super) fn json(&self, name: &str, v: &Value) -> Result<()> {
         let mut f = AtomicFile::create(&self.s(name))?;
         let text = serde_json::to_string_pretty(v)?;
         f.write_all(text.as_bytes()).and_then(|_| f.write_all(b"\n")).with_context(|| format!("writing {name}"))?;
@@ -187,13 +215,13 @@ impl Out {
     }
 }
 
-fn progress(total: u64, what: &str) -> Reporter {
+pub(super) fn progress(total: u64, what: &str) -> Reporter {
     let r = Reporter::new();
     r.start(total, what);
     r
 }
 
-fn obs_name(relative: bool) -> &'static str {
+pub(super) fn obs_name(relative: bool) -> &'static str {
     if relative {
         "relative"
     } else {
@@ -307,7 +335,7 @@ fn with_sigma(m: &SensorModel, s: f64) -> SensorModel {
 }
 
 /// Fail early, with one line, if the sun never enters a biased sensor's field of view.
-fn check_in_view(scn: &Scenario, sensor: &SensorModel) -> Result<()> {
+pub(super) fn check_in_view(scn: &Scenario, sensor: &SensorModel) -> Result<()> {
     if sensor.reading(&scn.sun0.normalize()).is_none() {
         bail!(
             "the initial sun direction ({:.1} deg off boresight) is outside the sensor's field of view",
@@ -317,7 +345,7 @@ fn check_in_view(scn: &Scenario, sensor: &SensorModel) -> Result<()> {
     Ok(())
 }
 
-fn print_case(kind: &str, relative: bool, c: &CaseSummary) {
+pub(super) fn print_case(kind: &str, relative: bool, c: &CaseSummary) {
     println!(
         "{kind:<8} {:<9} mean error {:.3e} (std {:.2e}, {} runs)  thesis {}  NEES {:.2} [{:.2}, {:.2}]  NIS {:.2} ({} dof)",
         obs_name(relative),
@@ -333,7 +361,7 @@ fn print_case(kind: &str, relative: bool, c: &CaseSummary) {
     );
 }
 
-fn setup_json(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, sensors: &[&SensorModel]) -> Value {
+pub(super) fn setup_json(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, sensors: &[&SensorModel]) -> Value {
     let sens: Vec<Value> = sensors
         .iter()
         .map(|s| {
@@ -368,23 +396,24 @@ fn setup_json(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, sensors: &[&S
 }
 
 /// `steps_KIND_OBS.csv`, `err_*.png`, `rate_*.png`, and `relx_KIND.png` for relative runs.
-fn write_case(out: &Out, scn: &Scenario, kind: &str, relative: bool, st: &McStats) -> Result<()> {
+pub(super) fn write_case(out: &Out, scn: &Scenario, kind: &str, relative: bool, st: &McStats) -> Result<()> {
     let tag = format!("{kind}_{}", obs_name(relative));
     write_steps_csv(&out.s(&format!("steps_{tag}.csv")), scn, st)?;
     let t = |k: usize| k as f64 * scn.dt;
     let run0: Vec<(f64, f64)> = st.trace.iter().map(|s| (t(s.k), s.err)).collect();
     let mean: Vec<(f64, f64)> = st.err_mean.iter().enumerate().map(|(k, &v)| (t(k), v)).collect();
     let fig = match (kind, relative) {
-        ("generic", false) => "cf. Fig 5.1",
-        ("generic", true) => "cf. Fig 5.3",
-        ("ss411", false) => "cf. Fig 5.4",
-        _ => "cf. Fig 5.6",
+        ("generic", false) => " (cf. Fig 5.1)",
+        ("generic", true) => " (cf. Fig 5.3)",
+        ("ss411", false) => " (cf. Fig 5.4)",
+        ("ss411", true) => " (cf. Fig 5.6)",
+        _ => "",
     };
     let n = st.runs.len();
     let mean_label = format!("mean of {n} runs");
     line_plot(
         out.path(&format!("err_{tag}.png")),
-        &format!("Error vector magnitude in s, {kind}, {} ({fig})", obs_name(relative)),
+        &format!("Error vector magnitude in s, {kind}, {}{fig}", obs_name(relative)),
         "time [s]",
         "|s_est - s| (small angle) [rad]",
         &[("run 0", run0), (&mean_label, mean)],
@@ -403,11 +432,15 @@ fn write_case(out: &Out, scn: &Scenario, kind: &str, relative: bool, st: &McStat
     if relative {
         let meas: Vec<(f64, f64)> = st.trace.iter().filter_map(|s| s.rel.map(|r| (t(s.k), r.0.x))).collect();
         let pred: Vec<(f64, f64)> = st.trace.iter().filter_map(|s| s.rel.map(|r| (t(s.k), r.1.x))).collect();
-        let fig = if kind == "generic" { "cf. Fig 5.2" } else { "cf. Fig 5.5" };
+        let fig = match kind {
+            "generic" => " (cf. Fig 5.2)",
+            "ss411" => " (cf. Fig 5.5)",
+            _ => "",
+        };
         if !meas.is_empty() {
             line_plot(
                 out.path(&format!("relx_{kind}.png")),
-                &format!("x component of the relative observation, {kind} ({fig})"),
+                &format!("x component of the relative observation, {kind}{fig}"),
                 "time [s]",
                 "(ds_n x ds_n-1)_x",
                 &[("measured", meas), ("expected (prior state)", pred)],
@@ -497,7 +530,7 @@ fn write_consistency_plots(out: &Out, scn: &Scenario, fc: &crate::ekf::study::Fo
 }
 
 /// `bias_map.csv` and `bias_map.png` for a biased sensor.
-fn write_sensor_map(out: &Out, sensor: &SensorModel) -> Result<()> {
+pub(super) fn write_sensor_map(out: &Out, sensor: &SensorModel) -> Result<()> {
     if let Some(map) = sensor.map() {
         map.write_csv(&out.s("bias_map.csv"))?;
         scatter_map(

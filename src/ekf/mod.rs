@@ -7,12 +7,15 @@
 //! - [`filter`]: propagation (eq 5.8/5.9), Joseph update, unit-sphere handling, NEES.
 //! - [`sensors`]: generic and SS-411 observation models, field-of-view bias maps.
 //! - [`study`]: truth simulation, Monte Carlo, the four cases, consistency statistics, sweeps.
+//! - [`frames`]: the filter fed by sun vectors estimated from frames rendered along the
+//!   trajectory, beside the geometry-fed filter on the same truths.
 //! - [`cli`]: `suncal ekf` (arguments, CSV/JSON/PNG outputs).
 //!
 //! The choices the thesis leaves open, and how the results compare with it, are in `docs/ekf.md`.
 
 pub mod dynamics;
 pub mod filter;
+pub mod frames;
 pub mod observe;
 pub mod sensors;
 pub mod study;

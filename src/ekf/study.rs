@@ -289,7 +289,7 @@ pub fn monte_carlo(
     (0..modes.len()).map(|m| aggregate(scn, results.iter().map(|r| &r[m]))).collect()
 }
 
-fn aggregate<'a>(
+pub(super) fn aggregate<'a>(
     scn: &Scenario,
     runs: impl Iterator<Item = &'a Result<Vec<Step>, EkfError>>,
 ) -> Result<McStats, EkfError> {
