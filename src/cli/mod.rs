@@ -14,7 +14,6 @@ pub mod bench;
 pub mod calibrate;
 pub mod demo;
 pub mod ekf;
-mod ekf_frames;
 pub mod estimate;
 pub mod fieldpoints;
 pub mod forward;

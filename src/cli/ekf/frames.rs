@@ -1,7 +1,8 @@
 //! `suncal ekf --frames`: the filter fed by sun vectors estimated from rendered frames, beside
 //! the geometry-fed filter on the same truths (docs/ekf.md, "Fed by frames").
 
-use super::ekf::{check_in_view, print_case, progress, setup_json, write_case, write_sensor_map, EkfArgs, Out};
+use super::args::EkfArgs;
+use super::out::{check_in_view, print_case, progress, setup_json, write_case, write_sensor_map, Out};
 use crate::ekf::frames::{monte_carlo_frames, repeat_directions, FrameFed, FrameSensor, REPEAT_PAIRS};
 use crate::ekf::sensors::{Mismatch, SS411_SIGMA_DEG};
 use crate::ekf::study::{paired_difference, summarize, FilterSettings, Scenario};
@@ -38,9 +39,9 @@ fn frame_sensors(spec: &str, nominal: Option<&str>) -> Result<(Sensor, Sensor, S
 pub(super) fn run_frames(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, out: &Out) -> Result<()> {
     let spec = args.sensor.as_deref().expect("checked by run");
     let (truth, believed, tname, bname) = frame_sensors(spec, args.nominal.as_deref())?;
-    let sensor = FrameSensor::new(&truth, &believed, args.algorithm, args.seed ^ 0x5EED_F4A3_E5)?;
+    let sensor = FrameSensor::new(&truth, &believed, args.algorithm, args.seed ^ 0x005E_EDF4_A3E5)?;
     check_in_view(scn, &sensor.geometry_model(SS411_SIGMA_DEG.to_radians()))?;
-    let engine = super::engine(args.backend)?;
+    let engine = crate::cli::engine(args.backend)?;
     let dirs = repeat_directions(scn, &sensor.geometry_model(0.0), args.seed, REPEAT_PAIRS);
     let repeat_id = (args.runs * scn.samples()) as u32; // below 2^31: setup bounds runs x steps
     let noise = sensor.characterise(&engine, &dirs, repeat_id).context("--frames characterisation")?;
@@ -59,7 +60,7 @@ pub(super) fn run_frames(args: &EkfArgs, scn: &Scenario, fs: &FilterSettings, ou
     write_sensor_map(out, &geometry)?;
     write_comparison(out, scn, &ff, args.relative)?;
     let (d, d_sem) = paired_difference(g, f);
-    let obs = super::ekf::obs_name(args.relative);
+    let obs = super::out::obs_name(args.relative);
     let failures: serde_json::Map<String, Value> =
         ff.failures.iter().map(|(s, n)| (s.as_str().to_string(), json!(n))).collect();
     let summary = json!({
@@ -122,7 +123,10 @@ fn write_comparison(out: &Out, scn: &Scenario, ff: &FrameFed, relative: bool) ->
     let runs = ff.frames[0].runs.len();
     line_plot(
         out.path("err_frames_vs_geometry.png"),
-        &format!("Mean error vector magnitude in s over {runs} runs, {}", super::ekf::obs_name(relative)),
+        &format!(
+            "Mean error vector magnitude in s over {runs} runs ({})",
+            if relative { "sun vector + relative observation" } else { "sun-vector observation" }
+        ),
         "time [s]",
         "|s_est - s| (small angle) [rad]",
         &[
