@@ -10,7 +10,7 @@ use suncal::ekf::frames::{
     monte_carlo_frames, repeat_directions, sigma_against_truth, sigma_from_pairs, FrameSensor, FrameSigma,
 };
 use suncal::ekf::observe::RelModel;
-use suncal::ekf::sensors::{mismatch_error, random_tilt, SensorModel};
+use suncal::ekf::sensors::{mismatch_error, random_tilt, Mismatch, SensorModel};
 use suncal::ekf::study::{summarize, FilterSettings, Scenario};
 use suncal::engine::{Backend, Engine};
 use suncal::estimate::Algorithm;
@@ -243,5 +243,34 @@ fn cli_frames_rejects_what_makes_no_frames() {
     ] {
         let e = format!("{:#}", run(&a, true).unwrap_err());
         assert!(e.contains(want) && !e.contains('\n'), "{want}: {e}");
+    }
+}
+
+#[test]
+fn frame_readings_on_the_gpu_match_the_cpu_twins() {
+    // The frame feed on the GPU path (render and NLSQ/profile stages) against the CPU twins:
+    // the same frames (counts are bit-identical or one count off at a rounding edge), the same
+    // readings to f32 precision of the fits. Skips without an adapter unless SUNCAL_REQUIRE_GPU=1.
+    let Some(gpu) = suncal::gpu::gpu_or_skip("ekf_frames frame_readings_on_the_gpu_match_the_cpu_twins") else {
+        return;
+    };
+    let gpu = Engine::Gpu(gpu);
+    let scn = Scenario { duration: 30.0, ..Scenario::default() };
+    for algorithm in [Algorithm::Nlsq, Algorithm::Profile] {
+        let fs = FrameSensor::new(&Mismatch::default().truth(), &Sensor::ss411(), algorithm, 3).unwrap();
+        let dirs = repeat_directions(&scn, &fs.geometry_model(0.0), 1, 100);
+        let (c, g) = (fs.read(&Engine::Cpu, 0, &dirs).unwrap(), fs.read(&gpu, 0, &dirs).unwrap());
+        let (mut both, mut worst) = (0, 0.0f64);
+        for (a, b) in c.z.iter().zip(&g.z) {
+            if let (Some(a), Some(b)) = (a, b) {
+                both += 1;
+                worst = worst.max(ang(a, b));
+            }
+        }
+        eprintln!("{algorithm:?}: {both} of {} read on both, largest difference {worst:e} rad", dirs.len());
+        assert!(both >= 98, "{algorithm:?}: {both}");
+        // The fits' parity tolerance, 1e-4 px on a 63.5 µm pixel over 4 mm of glass, is ~1.6e-6 rad
+        // (lavapipe measured 2e-8 NLSQ, 6e-8 profile).
+        assert!(worst < 1.6e-6, "{algorithm:?}: {worst:e}");
     }
 }
