@@ -1,5 +1,5 @@
 //! `suncal calibrate`: a dataset with truth in, a calibrated sensor file out, and a report
-//! directory (report.json, FOV error maps before and after).
+//! directory (report.json, FOV error maps before and after, per-frame error vectors).
 
 use super::check_outputs;
 use crate::calibrate::params::{parse_params, CalState};
@@ -69,8 +69,9 @@ pub struct CalibrateArgs {
     pub out: PathBuf,
     /// Report directory: report.json (shaped like scipy's least_squares result: success, status,
     /// message, nfev, njev, cost and its definition, parameters with standard errors, covariance,
-    /// residuals against the noise model, warnings, stages) and the FOV error maps before and
-    /// after (PNG).
+    /// residuals against the noise model, warnings, stages), the FOV error maps before and after
+    /// (PNG) and errors.csv (every frame's error vector after calibration: a bias map for
+    /// `suncal ekf --sensor`).
     #[arg(long)]
     pub report: PathBuf,
 }
@@ -233,6 +234,7 @@ fn write_outputs(
     let mut f = AtomicFile::create(&dir.join("report.json").display().to_string())?;
     f.write_all(serde_json::to_string_pretty(&report)?.as_bytes()).context("cannot write the report")?;
     f.commit()?;
+    write_error_vectors(&dir.join("errors.csv").display().to_string(), start, &r.state, obs)?;
     // Before and after on one colour scale (mrad, as every error figure), so they compare at a glance.
     let maps: Vec<(&str, &str, MapPoints)> =
         [("fov_error_before.png", "before", start), ("fov_error_after.png", "after", &r.state)]
@@ -283,6 +285,31 @@ fn write_outputs(
 type MapPoints = Vec<(f64, f64, f64)>;
 
 /// One FOV-map point: where the true sun is (zeta cos az, zeta sin az in degrees) and the error [mrad].
+/// `errors.csv`: every frame's error vector `e = s_est - s_true` after calibration (sensor
+/// frame), beside its true direction, so that `suncal ekf --sensor errors.csv` flies the
+/// calibrated sensor's residual bias map; the angles before and after [rad]. Frames whose
+/// calibrated inverse has no solution are left out.
+fn write_error_vectors(path: &str, start: &CalState, after: &CalState, obs: &[Observation]) -> Result<()> {
+    let num = crate::io::num;
+    let rows = obs.iter().filter_map(|o| {
+        let t = after.true_sun(&o.truth);
+        let est = after.sensor.inverse(o.m).ok()?;
+        let zeta = t[0].hypot(t[1]).atan2(t[2]).to_degrees();
+        let az = t[1].atan2(t[0]).to_degrees();
+        let before = start.angle_error(o).map(num).unwrap_or_default();
+        let mut r = vec![o.id.to_string()];
+        r.extend(t.map(num));
+        r.extend([num(zeta), num(az)]);
+        r.extend([0, 1, 2].map(|k| num(est[k] - t[k])));
+        r.extend([before, num(crate::sensor::geometry::angle_between(t, est))]);
+        Some(r)
+    });
+    let header =
+        ["id", "s0x", "s0y", "s0z", "zeta_deg", "azimuth_deg", "ex", "ey", "ez", "angle_before_rad", "angle_after_rad"];
+    crate::io::write_csv(path, &header, rows)?;
+    Ok(())
+}
+
 fn fov_point(state: &CalState, o: &Observation) -> Option<(f64, f64, f64)> {
     let t = state.true_sun(&o.truth);
     let e = state.angle_error(o)?;
