@@ -342,6 +342,7 @@ fn args(dir: &Path, out: &Path) -> EstimateArgs {
         unweighted: false,
         free_width: false,
         nlsq_cpu: suncal::estimate::nlsq::CpuFit::Lanes,
+        block_frames: suncal::cli::estimate::STREAM_FRAMES,
     }
 }
 
@@ -585,4 +586,23 @@ fn bench_throughput() {
         _ => Engine::Cpu,
     };
     eprintln!("{}", suncal::bench::estimate::bench_estimate(n, &engine));
+}
+
+#[test]
+fn streamed_blocks_write_the_same_csv_as_one_block() {
+    // Without --report the set is read, fitted and written a block at a time; block boundaries
+    // (7 frames: 17 blocks, the last short) must not change a byte of the output.
+    let tmp = tempfile::tempdir().unwrap();
+    let dir = tmp.path().join("set");
+    std::fs::create_dir(&dir).unwrap();
+    dataset(&dir, 120);
+    let (one, many) = (tmp.path().join("one.csv"), tmp.path().join("many.csv"));
+    run(&EstimateArgs { block_frames: 1000, ..args(&dir, &one) }).unwrap();
+    run(&EstimateArgs { block_frames: 7, ..args(&dir, &many) }).unwrap();
+    let (a, b) = (std::fs::read_to_string(&one).unwrap(), std::fs::read_to_string(&many).unwrap());
+    assert_eq!(a, b);
+    let ids: Vec<usize> = a.lines().skip(1).map(|l| l.split(',').next().unwrap().parse().unwrap()).collect();
+    assert_eq!(ids, (0..120).collect::<Vec<_>>());
+    let e = run(&EstimateArgs { block_frames: 0, ..args(&dir, &one) }).unwrap_err().to_string();
+    assert!(e.contains("--block-frames"), "{e}");
 }

@@ -6,7 +6,7 @@
 use super::check_outputs;
 use crate::dataset::Dataset;
 use crate::engine::{Backend, Engine};
-use crate::estimate::report::{accuracy, frame_errors, write_report};
+use crate::estimate::report::{accuracy, accuracy_of, frame_errors, write_report};
 use crate::estimate::width_model::{WidthModel, DEFAULT_SIGMA_PX, MAX_SIGMA_PX, MIN_SIGMA_PX};
 use crate::estimate::{dataset_options, estimate_frames, Algorithm, FrameEstimate, Status};
 use crate::io::{num, write_csv};
@@ -56,6 +56,10 @@ pub struct EstimateArgs {
     /// (the f64 twin frame by frame, the reference).
     #[arg(long = "nlsq-cpu", value_enum, default_value = "lanes")]
     pub nlsq_cpu: crate::estimate::nlsq::CpuFit,
+    /// Frames read and fitted per block when streaming (without --report): memory is about
+    /// 3 x N x pixels x 4 bytes whatever the dataset's size.
+    #[arg(long = "block-frames", default_value_t = STREAM_FRAMES)]
+    pub block_frames: usize,
 }
 
 pub use crate::estimate::COLUMNS;
@@ -109,35 +113,113 @@ fn row(buf: &mut Vec<u8>, id: usize, r: &FrameEstimate, err: Option<f64>) {
     buf.push(b'\n');
 }
 
-/// The estimate CSV: header, then the rows formatted in parallel chunks of [`CSV_CHUNK`] into
-/// byte buffers and written in order (no field needs quoting: numbers and status words).
-fn write_rows(path: &str, results: &[FrameEstimate], errs: Option<&[Option<f64>]>) -> Result<()> {
-    use rayon::prelude::*;
-    use std::io::Write as _;
-    let mut file = crate::io::AtomicFile::create(path)?;
-    let name = file.name().to_string();
-    let io = |error| crate::io::IoError::Io { file: name.clone(), error };
-    file.write_all(format!("{}\n", COLUMNS.join(",")).as_bytes()).map_err(io)?;
-    for (c, block) in results.chunks(CSV_CHUNK * rayon::current_num_threads().max(1)).enumerate() {
-        let base = c * CSV_CHUNK * rayon::current_num_threads().max(1);
-        let bufs: Vec<Vec<u8>> = block
-            .par_chunks(CSV_CHUNK)
-            .enumerate()
-            .map(|(j, rs)| {
-                let mut buf = Vec::with_capacity(rs.len() * 160);
-                for (i, r) in rs.iter().enumerate() {
-                    let id = base + j * CSV_CHUNK + i;
-                    row(&mut buf, id, r, errs.and_then(|e| e[id]));
-                }
-                buf
-            })
-            .collect();
-        for b in &bufs {
-            file.write_all(b).map_err(io)?;
-        }
+/// The estimate CSV, written as blocks of rows arrive: the header, then each block formatted in
+/// parallel chunks of [`CSV_CHUNK`] into byte buffers and written in order (no field needs
+/// quoting: numbers and status words). Committed (renamed into place) at the end only.
+struct CsvOut {
+    file: crate::io::AtomicFile,
+    name: String,
+}
+
+impl CsvOut {
+    fn create(path: &str) -> Result<CsvOut> {
+        use std::io::Write as _;
+        let mut file = crate::io::AtomicFile::create(path)?;
+        let name = file.name().to_string();
+        file.write_all(format!("{}\n", COLUMNS.join(",")).as_bytes())
+            .map_err(|error| crate::io::IoError::Io { file: name.clone(), error })?;
+        Ok(CsvOut { file, name })
     }
-    file.commit()?;
-    Ok(())
+
+    /// Rows of frames `first ..`, with their errors when there is truth.
+    fn block(&mut self, first: usize, results: &[FrameEstimate], errs: Option<&[Option<f64>]>) -> Result<()> {
+        use rayon::prelude::*;
+        use std::io::Write as _;
+        let step = CSV_CHUNK * rayon::current_num_threads().max(1);
+        for (c, block) in results.chunks(step).enumerate() {
+            let bufs: Vec<Vec<u8>> = block
+                .par_chunks(CSV_CHUNK)
+                .enumerate()
+                .map(|(j, rs)| {
+                    let mut buf = Vec::with_capacity(rs.len() * 160);
+                    for (i, r) in rs.iter().enumerate() {
+                        let k = c * step + j * CSV_CHUNK + i;
+                        row(&mut buf, first + k, r, errs.and_then(|e| e[k]));
+                    }
+                    buf
+                })
+                .collect();
+            for b in &bufs {
+                self.file.write_all(b).map_err(|error| crate::io::IoError::Io { file: self.name.clone(), error })?;
+            }
+        }
+        Ok(())
+    }
+
+    fn commit(self) -> Result<()> {
+        self.file.commit()?;
+        Ok(())
+    }
+}
+
+fn write_rows(path: &str, results: &[FrameEstimate], errs: Option<&[Option<f64>]>) -> Result<()> {
+    let mut out = CsvOut::create(path)?;
+    out.block(0, results, errs)?;
+    out.commit()
+}
+
+/// Default frames per block of a streamed run: 16 MiB of f32 frames at 256 pixels, one block
+/// fitted while the next is read.
+pub const STREAM_FRAMES: usize = 16_384;
+
+/// What a streamed run keeps of every frame: its status and, with truth, its error.
+struct Streamed {
+    statuses: Vec<Status>,
+    errs: Vec<Option<f64>>,
+}
+
+/// Read, estimate and write a block at a time: a reader thread keeps one block ahead, so memory
+/// stays flat in the number of frames and reading overlaps fitting.
+fn estimate_streamed(
+    args: &EstimateArgs,
+    ds: &Dataset,
+    source: crate::dataset::npy::FrameSource,
+    opts: &crate::estimate::EstimateOptions,
+    engine: &Engine,
+) -> Result<Streamed> {
+    use crate::progress::Progress as _;
+    let mut out = CsvOut::create(&args.out)?;
+    let mut kept = Streamed { statuses: Vec::with_capacity(ds.n_frames), errs: Vec::new() };
+    let bar = super::progress::Reporter::new();
+    bar.start(ds.n_frames as u64, "estimate");
+    std::thread::scope(|scope| -> Result<()> {
+        let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        scope.spawn(move || {
+            let mut source = source;
+            loop {
+                let next = source.next_rows(args.block_frames).transpose();
+                let stop = !matches!(next, Some(Ok(_)));
+                if next.is_none_or(|b| tx.send(b).is_err()) || stop {
+                    break;
+                }
+            }
+        });
+        let mut first = 0;
+        for block in rx {
+            let block = block?;
+            let results = estimate_frames(&ds.sensor, &block, opts, engine)?;
+            let errs = ds.truth.as_ref().map(|t| frame_errors(&results, &t[first..first + results.len()]));
+            out.block(first, &results, errs.as_deref())?;
+            kept.statuses.extend(results.iter().map(|r| r.status));
+            kept.errs.extend(errs.into_iter().flatten());
+            first += results.len();
+            bar.advance(results.len() as u64);
+        }
+        Ok(())
+    })?;
+    bar.finish();
+    out.commit()?;
+    Ok(kept)
 }
 
 /// Run `suncal estimate`.
@@ -145,15 +227,20 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     if args.report.is_some() && !args.dataset.join("truth.csv").exists() && args.dataset.is_dir() {
         bail!("--report needs truth.csv in {}", args.dataset.display());
     }
+    if args.block_frames == 0 {
+        bail!("--block-frames must be at least 1");
+    }
     if args.unweighted && args.algorithm != Algorithm::Nlsq {
         bail!("--unweighted applies to --algorithm nlsq only (got {})", args.algorithm.name());
     }
     if args.free_width && args.algorithm != Algorithm::Profile {
         bail!("--free-width applies to --algorithm profile only (got {})", args.algorithm.name());
     }
+    // Without --report nothing needs every frame at once: stream (the report's figures and
+    // efficiency study need all results, so it loads the set).
+    let stream = args.report.is_none();
     let t_load = Instant::now();
-    let ds = Dataset::load(&args.dataset, args.sensor.as_deref())?;
-    let load_s = t_load.elapsed().as_secs_f64();
+    let (mut ds, source) = Dataset::open(&args.dataset, args.sensor.as_deref(), stream)?;
     let width = width_of(args, ds.sensor.pixels)?;
     let mut outs = vec![("--out", Path::new(&args.out))];
     if let Some(r) = &args.report {
@@ -164,11 +251,34 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
         eprintln!("suncal: {n}");
     }
     let engine = engine_for(args.algorithm, args.backend)?;
-    let t0 = Instant::now();
     let mut opts = dataset_options(&ds, args.algorithm, width);
     opts.nlsq.weighted = !args.unweighted;
     opts.profile.free_width = args.free_width;
     opts.nlsq.cpu = args.nlsq_cpu;
+    if stream {
+        let t0 = Instant::now();
+        let kept = estimate_streamed(args, &ds, source, &opts, &engine)?;
+        let secs = t0.elapsed().as_secs_f64();
+        eprintln!(
+            "suncal: estimated {} frames of {} with {} in {secs:.2} s ({:.0} frames/s, {}; read, fit and write overlapped)",
+            ds.n_frames,
+            ds.frames_file.display(),
+            args.algorithm.name(),
+            ds.n_frames as f64 / secs.max(1e-9),
+            engine.name()
+        );
+        let summary = match &ds.truth {
+            Some(truth) => accuracy_of(args.algorithm.name(), kept.statuses.iter().copied(), &kept.errs, truth).text(),
+            None => {
+                let ok = kept.statuses.iter().filter(|s| **s == Status::Ok).count();
+                format!("{ok}/{} frames ok (no truth.csv: no errors)\n", kept.statuses.len())
+            }
+        };
+        return print_summary(args, &summary);
+    }
+    ds.frames = source.read_all()?.data;
+    let load_s = t_load.elapsed().as_secs_f64();
+    let t0 = Instant::now();
     let results = estimate_frames(&ds.sensor, &ds.frames, &opts, &engine)?;
     let secs = t0.elapsed().as_secs_f64();
     let t_write = Instant::now();
@@ -184,8 +294,6 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
         engine.name()
     );
     eprintln!("suncal: time: load {load_s:.3} s, estimate {secs:.3} s, errors + csv {write_s:.3} s");
-    // The summary is a result (stdout), unless the CSV itself went to stdout.
-    let to_stdout = args.out != "-";
     let summary = if let Some(truth) = &ds.truth {
         let rep = accuracy(args.algorithm.name(), &results, truth);
         if let Some(dir) = &args.report {
@@ -201,7 +309,12 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
         let ok = results.iter().filter(|r| r.status == Status::Ok).count();
         format!("{ok}/{} frames ok (no truth.csv: no errors)\n", results.len())
     };
-    if to_stdout {
+    print_summary(args, &summary)
+}
+
+/// The summary is a result (stdout), unless the CSV itself went to stdout.
+fn print_summary(args: &EstimateArgs, summary: &str) -> Result<()> {
+    if args.out != "-" {
         say!("{}", summary.trim_end());
     } else {
         eprint!("{summary}");

@@ -13,7 +13,7 @@ pub mod truth;
 use crate::io::IoError;
 use crate::sensor::{load_sensor, ConfigError, Sensor};
 use manifest::Manifest;
-use npy::{read_npy, Dtype};
+use npy::{open_npy, Dtype, FrameSource};
 use std::path::{Path, PathBuf};
 use thiserror::Error;
 pub use truth::Truth;
@@ -65,36 +65,45 @@ pub struct Dataset {
 impl Dataset {
     /// Read a dataset directory; `sensor` overrides the manifest's sensor. Every failure is one line.
     pub fn load(dir: &Path, sensor: Option<&Path>) -> Result<Dataset, DatasetError> {
+        let (mut ds, source) = Dataset::open(dir, sensor, false)?;
+        ds.frames = source.read_all()?.data;
+        Ok(ds)
+    }
+
+    /// [`Dataset::load`] without the frames: every check, the sensor and the truth, and the
+    /// frames as a [`FrameSource`] (streamed from disk with `stream`, for the common layouts).
+    pub fn open(dir: &Path, sensor: Option<&Path>, stream: bool) -> Result<(Dataset, FrameSource), DatasetError> {
         if !dir.is_dir() {
             return Err(invalid(format!("{}: no such dataset directory", dir.display())));
         }
         let mut notes = Vec::new();
         let frames_file = frames_path(dir, &mut notes)?;
-        let npy = read_npy(&frames_file)?;
+        let npy = open_npy(&frames_file, stream)?;
+        let (rows, cols) = npy.shape();
         // Read once: the sensor may come from it, and it must agree with the files.
         let manifest = read_manifest(dir)?;
         let (sensor, sensor_from, from_manifest) = dataset_sensor(dir, manifest.as_ref(), sensor, &mut notes)?;
-        if npy.cols != sensor.pixels as usize {
+        if cols != sensor.pixels as usize {
             return Err(invalid(format!(
                 "{}: frames are {} pixels wide but the sensor ({sensor_from}) has {} pixels",
                 frames_file.display(),
-                npy.cols,
+                cols,
                 sensor.pixels
             )));
         }
-        if npy.rows == 0 {
+        if rows == 0 {
             return Err(invalid(format!("{}: no frames", frames_file.display())));
         }
         if let Some(m) = &manifest {
-            check_manifest(dir, m, &frames_file, npy.rows, npy.cols)?;
+            check_manifest(dir, m, &frames_file, rows, cols)?;
         }
-        let truths = truth::read_truths(dir, npy.rows)?;
+        let truths = truth::read_truths(dir, rows)?;
         let truth = truths.as_ref().map(|t| t.iter().map(|t| t.sensor_sun(&sensor)).collect());
-        Ok(Dataset {
+        let ds = Dataset {
             dir: dir.to_path_buf(),
-            n_frames: npy.rows,
-            dtype: npy.dtype,
-            frames: npy.data,
+            n_frames: rows,
+            dtype: npy.dtype(),
+            frames: Vec::new(),
             frames_file,
             sensor,
             sensor_from,
@@ -103,7 +112,8 @@ impl Dataset {
             truths,
             truth,
             notes,
-        })
+        };
+        Ok((ds, npy))
     }
 
     /// The same frames and truths seen with another sensor (the truth rule applied again).

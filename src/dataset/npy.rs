@@ -110,10 +110,88 @@ const F32_EXACT: f64 = 16_777_216.0;
 /// values that do not fit f32 (integers beyond 2^24, floats beyond f32's range) are errors that
 /// name the file and, for a value, its row and column.
 pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
+    open_npy(path, false)?.read_all()
+}
+
+/// The frames of an `.npy`, either streamed from the file (little-endian uint16 / float32 in
+/// C order, when asked) or read whole (every other layout, and whenever streaming is not asked).
+pub enum FrameSource {
+    Stream(NpyStream),
+    Whole(NpyArray, usize),
+}
+
+/// A C-order uint16 / float32 `.npy` body read a block of rows at a time.
+pub struct NpyStream {
+    f: File,
+    kind: Fast,
+    file: String,
+    pub rows: usize,
+    pub cols: usize,
+    next: usize,
+}
+
+impl FrameSource {
+    /// Frames and pixels per frame.
+    pub fn shape(&self) -> (usize, usize) {
+        match self {
+            FrameSource::Stream(s) => (s.rows, s.cols),
+            FrameSource::Whole(a, _) => (a.rows, a.cols),
+        }
+    }
+
+    /// The element type of the file (integer or float frames).
+    pub fn dtype(&self) -> Dtype {
+        match self {
+            FrameSource::Stream(s) => s.kind.dtype(),
+            FrameSource::Whole(a, _) => a.dtype,
+        }
+    }
+
+    /// The next up to `max_rows` frames, row-major; `None` after the last.
+    pub fn next_rows(&mut self, max_rows: usize) -> Result<Option<Vec<f32>>, IoError> {
+        match self {
+            FrameSource::Stream(s) => {
+                let n = max_rows.min(s.rows - s.next);
+                if n == 0 {
+                    return Ok(None);
+                }
+                let data = read_fast(&mut s.f, s.kind, n * s.cols)
+                    .map_err(|error| IoError::Io { file: s.file.clone(), error })?;
+                s.next += n;
+                Ok(Some(data))
+            }
+            FrameSource::Whole(a, next) => {
+                let n = max_rows.min(a.rows - *next);
+                if n == 0 {
+                    return Ok(None);
+                }
+                let v = a.data[*next * a.cols..(*next + n) * a.cols].to_vec();
+                *next += n;
+                Ok(Some(v))
+            }
+        }
+    }
+
+    /// Every remaining frame at once.
+    pub fn read_all(self) -> Result<NpyArray, IoError> {
+        match self {
+            FrameSource::Whole(a, 0) => Ok(a),
+            mut other => {
+                let (rows, cols, dtype) = (other.shape().0, other.shape().1, other.dtype());
+                let data = other.next_rows(usize::MAX)?.unwrap_or_default();
+                Ok(NpyArray { dtype, rows, cols, data })
+            }
+        }
+    }
+}
+
+/// Open an `.npy` of frames with every check of [`read_npy`]; `stream` keeps the common layouts
+/// on disk (memory flat in the number of frames), else the whole array is read now.
+pub fn open_npy(path: &Path, stream: bool) -> Result<FrameSource, IoError> {
     let file = path.display().to_string();
     let bad = |m: &str| IoError::Csv { file: file.clone(), message: m.to_string() };
     let len = std::fs::metadata(path).map_err(|source| IoError::Io { file: file.clone(), error: source })?.len();
-    if let Some(a) = crate::io::available_memory().filter(|&a| len > a) {
+    if let Some(a) = crate::io::available_memory().filter(|&a| len > a && !stream) {
         return Err(bad(&format!(
             "its {} do not fit in the {} of memory available: split the dataset (render --sun pieces with --first-id)",
             crate::io::gigabytes(len),
@@ -169,6 +247,9 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     if body < need {
         return Err(bad(&format!("truncated: {body} data bytes, the shape needs {need}")));
     }
+    if let (true, Some(kind)) = (stream, Fast::of(&ts).filter(|_| !fortran)) {
+        return Ok(FrameSource::Stream(NpyStream { f, kind, file, rows, cols, next: 0 }));
+    }
     let frames_bytes = (rows * cols) as u64 * 4;
     if let Some(a) = crate::io::available_memory().filter(|&a| frames_bytes > a) {
         return Err(bad(&format!(
@@ -179,7 +260,7 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     }
     if let Some(kind) = Fast::of(&ts).filter(|_| !fortran) {
         let data = read_fast(&mut f, kind, rows * cols).map_err(io)?;
-        return Ok(NpyArray { dtype: kind.dtype(), rows, cols, data });
+        return Ok(FrameSource::Whole(NpyArray { dtype: kind.dtype(), rows, cols, data }, 0));
     }
     bytes.truncate(head_end);
     f.read_to_end(&mut bytes).map_err(io)?;
@@ -190,7 +271,7 @@ pub fn read_npy(path: &Path) -> Result<NpyArray, IoError> {
     let mut data = vec![0.0f32; rows * cols];
     let integer = read_values(npy, &ts, &mut data, (rows, cols, fortran)).map_err(|m| bad(&m))?;
     let dtype = if integer { Dtype::U16 } else { Dtype::F32 };
-    Ok(NpyArray { dtype, rows, cols, data })
+    Ok(FrameSource::Whole(NpyArray { dtype, rows, cols, data }, 0))
 }
 
 /// The layouts `render` writes, read without a whole-file buffer: little-endian uint16 and
@@ -309,6 +390,45 @@ fn parse_shape(header: &str) -> Option<(usize, usize)> {
 
 #[cfg(test)]
 mod tests {
+
+    #[test]
+    fn streamed_rows_equal_the_whole_read() {
+        // A C-order uint16 file streams; a Fortran-order one is read whole and handed out in the
+        // same blocks; both equal read_npy's array, block after block.
+        let dir = tempfile::tempdir().unwrap();
+        let (rows, cols) = (23usize, 5usize);
+        let vals: Vec<u16> = (0..rows * cols).map(|k| (k * 37 % 4001) as u16).collect();
+        for (name, fortran) in [("c.npy", false), ("f.npy", true)] {
+            let p = dir.path().join(name);
+            let data: Vec<u16> = if fortran {
+                (0..rows * cols).map(|k| vals[(k % rows) * cols + k / rows]).collect()
+            } else {
+                vals.clone()
+            };
+            let order = if fortran { "True" } else { "False" };
+            let mut dict = format!("{{'descr': '<u2', 'fortran_order': {order}, 'shape': ({rows}, {cols}), }}");
+            while (10 + dict.len() + 1) % 64 != 0 {
+                dict.push(' ');
+            }
+            dict.push('\n');
+            let mut bytes = b"\x93NUMPY\x01\x00".to_vec();
+            bytes.extend((dict.len() as u16).to_le_bytes());
+            bytes.extend(dict.as_bytes());
+            bytes.extend(data.iter().flat_map(|v| v.to_le_bytes()));
+            std::fs::write(&p, bytes).unwrap();
+            let whole = read_npy(&p).unwrap();
+            let mut src = open_npy(&p, true).unwrap();
+            assert_eq!(matches!(src, FrameSource::Stream(_)), !fortran, "{name}");
+            assert_eq!((src.shape(), src.dtype()), ((rows, cols), Dtype::U16));
+            let mut got = Vec::new();
+            while let Some(b) = src.next_rows(4).unwrap() {
+                assert!(b.len() <= 4 * cols && b.len() % cols == 0);
+                got.extend(b);
+            }
+            assert_eq!(got, whole.data, "{name}");
+        }
+    }
+
     use super::*;
 
     #[test]

@@ -102,11 +102,23 @@ fn zeta_deg(t: &[f64; 3]) -> f64 {
 
 /// Build the report of `results` against `truth` (one truth vector per frame).
 pub fn accuracy(algorithm: &str, results: &[FrameEstimate], truth: &[[f64; 3]]) -> AccuracyReport {
-    let errs = frame_errors(results, truth);
-    let mut statuses = BTreeMap::new();
-    for r in results {
-        *statuses.entry(r.status.as_str().to_string()).or_insert(0) += 1;
+    accuracy_of(algorithm, results.iter().map(|r| r.status), &frame_errors(results, truth), truth)
+}
+
+/// [`accuracy`] from each frame's status and error alone (what a streamed run keeps).
+pub fn accuracy_of(
+    algorithm: &str,
+    statuses: impl IntoIterator<Item = super::Status>,
+    errs: &[Option<f64>],
+    truth: &[[f64; 3]],
+) -> AccuracyReport {
+    let mut frames = 0;
+    let mut counts = BTreeMap::new();
+    for s in statuses {
+        *counts.entry(s.as_str().to_string()).or_insert(0) += 1;
+        frames += 1;
     }
+    let statuses = counts;
     let ok: Vec<f64> = errs.iter().flatten().copied().collect();
     let top = truth.iter().map(zeta_deg).fold(0.0, f64::max);
     let bins = ((top / BIN_DEG).floor() as usize + 1).max(1);
@@ -122,13 +134,7 @@ pub fn accuracy(algorithm: &str, results: &[FrameEstimate], truth: &[[f64; 3]]) 
             AngleBin { zeta_lo_deg: lo, zeta_hi_deg: hi, stats: error_stats(&e) }
         })
         .collect();
-    AccuracyReport {
-        algorithm: algorithm.to_string(),
-        frames: results.len(),
-        statuses,
-        overall: error_stats(&ok),
-        by_angle,
-    }
+    AccuracyReport { algorithm: algorithm.to_string(), frames, statuses, overall: error_stats(&ok), by_angle }
 }
 
 impl AccuracyReport {
