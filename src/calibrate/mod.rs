@@ -8,6 +8,7 @@
 
 pub mod bias;
 pub mod image;
+pub mod image_lm;
 pub mod params;
 pub mod pass;
 pub mod report;

@@ -22,6 +22,8 @@ pub struct PassOptions {
     pub cost: Cost,
     pub solver: SolverKind,
     pub domain: Domain,
+    /// How the image domain evaluates its normal equations (the batched kernel by default).
+    pub image_method: image::ImageMethod,
     /// NLSQ peak widths.
     pub width: WidthModel,
     /// Re-estimate the peaks with the fitted geometry and fit again when a fitted parameter
@@ -47,6 +49,7 @@ impl PassOptions {
             cost: Cost::Sum,
             solver: SolverKind::NelderMead,
             domain: Domain::Vector,
+            image_method: image::ImageMethod::Kernel,
             width: WidthModel::default(),
             refit: true,
             noise_check: true,
@@ -113,7 +116,7 @@ pub fn calibration_pass(
                 frame: ds.frames[i * px..(i + 1) * px].to_vec(),
             })
             .collect();
-        let mut r = image::calibrate_image(start, specs, &frames, &obs, engine, opts.progress)?;
+        let mut r = image::calibrate_image_with(start, specs, &frames, &obs, engine, opts.image_method, opts.progress)?;
         let (after, _) = observations(ds, truths, &r.state.sensor, opts.algorithm, &opts.width, engine)?;
         r.after = error_stats(&r.state, &after);
         r.finish(r.status, r.stop_reason.clone());

@@ -51,6 +51,9 @@ pub const STATUS_MAX_ITERATIONS: i32 = 0;
 /// `status` when the solver's own convergence test held (scipy's 2: the `ftol` test): Gauss–Newton's
 /// change in cost, or the spread of the Nelder–Mead simplex's costs, fell below its tolerance.
 pub const STATUS_CONVERGED: i32 = 2;
+/// `status` when the step fell below its tolerance (scipy's 3: the `xtol` test); the image
+/// domain's Levenberg–Marquardt measures the step in standard errors.
+pub const STATUS_STEP: i32 = 3;
 /// `status` for any other stop (interrupted, timed out, a solver exit), or a fit with no finite
 /// cost or no frame left with a solution.
 pub const STATUS_OTHER: i32 = -1;
@@ -63,6 +66,7 @@ pub fn status_meaning(status: i32) -> &'static str {
             "converged: the change in cost (Gauss-Newton) or the spread of the simplex costs \
                              (Nelder-Mead) fell below the solver's tolerance"
         }
+        STATUS_STEP => "converged: the step fell below the solver's tolerance (image domain: in standard errors)",
         _ => "stopped for another reason (see stop_reason), or no finite cost",
     }
 }
@@ -117,6 +121,11 @@ impl Counter {
     pub(crate) fn jev(&self, columns: usize) {
         self.njev.fetch_add(1, Ordering::Relaxed);
         self.model.fetch_add(2 * columns as u64, Ordering::Relaxed);
+    }
+    /// A forward-difference Jacobian of `columns` (one model evaluation each beyond its base).
+    pub(crate) fn jev_forward(&self, columns: usize) {
+        self.njev.fetch_add(1, Ordering::Relaxed);
+        self.model.fetch_add(columns as u64, Ordering::Relaxed);
     }
     /// Evaluations outside the solver (the statistics at the optimum).
     pub(crate) fn extra(&self, n: u64) {
@@ -292,7 +301,7 @@ impl CalibrationResult {
     /// The one-line summary (`frames` overrides the count in `after`).
     pub(crate) fn compose_message(&self, frames: Option<usize>) -> String {
         let how = match self.status {
-            STATUS_CONVERGED => "converged",
+            STATUS_CONVERGED | STATUS_STEP => "converged",
             STATUS_MAX_ITERATIONS => "stopped at the iteration cap (not converged)",
             _ => "stopped",
         };

@@ -46,6 +46,10 @@ pub struct CalibrateArgs {
     /// Fit against peak positions (vector domain, the thesis) or raw frames (image domain).
     #[arg(long, value_enum, default_value = "vector")]
     pub domain: Domain,
+    /// Image domain: the batched normal-equations kernel with Levenberg–Marquardt (default), or
+    /// the dense reference (full residual vector, central differences, 25 Gauss–Newton iterations).
+    #[arg(long = "image-method", value_enum, default_value = "kernel")]
+    pub image_method: crate::calibrate::image::ImageMethod,
     /// Width model for NLSQ (TOML from `suncal width-fit`); constant 1.15 px when omitted.
     #[arg(long = "width-model")]
     pub width_model: Option<PathBuf>,
@@ -105,6 +109,7 @@ pub fn run(args: &CalibrateArgs, force: bool) -> Result<()> {
     opts.cost = args.cost;
     opts.solver = args.solver;
     opts.domain = args.domain;
+    opts.image_method = args.image_method;
     opts.width = width;
     opts.bias_correction = !args.no_bias_correction;
     opts.progress = true;

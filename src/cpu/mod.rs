@@ -2,6 +2,7 @@
 
 pub mod detector;
 pub mod forward;
+pub mod image_normal;
 pub mod nlsq;
 pub mod nlsq_lanes;
 pub mod profile;

@@ -9,6 +9,7 @@
 use crate::gpu::{Gpu, GpuError};
 use crate::sensor::Sensor;
 use crate::stages::forward::{pack_suns, ForwardOut};
+use crate::stages::image_normal::{ImageNormalFrame, ImageNormalOut, ImageNormalParams};
 use crate::stages::nlsq::{NlsqFrame, NlsqOut, NlsqParams};
 use crate::stages::profile::{ProfileFrame, ProfileOut, ProfileParams};
 use crate::stages::render::{Frames, RenderSetup};
@@ -158,6 +159,34 @@ impl Engine {
             Engine::Cpu => {
                 let mut out = vec![bytemuck::Zeroable::zeroed(); setups.len()];
                 crate::cpu::profile::profile_main(params, setups, frames, &mut out);
+                Ok(out)
+            }
+        }
+    }
+
+    /// Stage `image_normal`: every frame's image-domain normal-equation blocks (`frames[i]` with
+    /// frame `i`'s rows; [`crate::stages::image_normal`]). A software adapter that would end the
+    /// shader's loops early is refused.
+    pub fn image_normal(
+        &self,
+        params: &ImageNormalParams,
+        frames: &[ImageNormalFrame],
+        rows: &[f32],
+    ) -> Result<Vec<ImageNormalOut>, GpuError> {
+        match self {
+            Engine::Gpu(gpu) => {
+                let edges = crate::stages::image_normal::loop_edges(params.counts[0]);
+                if gpu.is_software() && edges > crate::stages::render::SOFTWARE_LOOP_BUDGET {
+                    return Err(GpuError::Unsupported(format!(
+                        "image_normal: {edges} loop iterations per invocation exceed the software adapter's {}",
+                        crate::stages::render::SOFTWARE_LOOP_BUDGET
+                    )));
+                }
+                gpu.image_normal_kernel()?.run(gpu, params, params.row_len(), frames, rows, usize::MAX)
+            }
+            Engine::Cpu => {
+                let mut out = vec![bytemuck::Zeroable::zeroed(); frames.len()];
+                crate::cpu::image_normal::image_normal_main(params, frames, rows, &mut out);
                 Ok(out)
             }
         }

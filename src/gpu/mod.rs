@@ -52,6 +52,7 @@ pub struct Gpu {
     render: KernelSlot<render::RenderKernel>,
     nlsq: KernelSlot<nlsq::NlsqKernel>,
     profile: KernelSlot<ProfileKernel>,
+    image_normal: KernelSlot<ImageNormalKernel>,
     /// The first wgpu error raised outside an error scope (wgpu would otherwise panic on it).
     uncaptured: Arc<Mutex<Option<String>>>,
 }
@@ -61,6 +62,14 @@ pub type ProfileKernel = fit::FitKernel<
     crate::stages::profile::ProfileParams,
     crate::stages::profile::ProfileFrame,
     crate::stages::profile::ProfileOut,
+>;
+
+/// The image-domain normal-equations stage (`shaders/image_normal.wgsl`, contract
+/// [`crate::stages::image_normal`]): a fit stage whose "pixels" are a frame's rows.
+pub type ImageNormalKernel = fit::FitKernel<
+    crate::stages::image_normal::ImageNormalParams,
+    crate::stages::image_normal::ImageNormalFrame,
+    crate::stages::image_normal::ImageNormalOut,
 >;
 
 /// A pipeline compiled on first use and shared afterwards.
@@ -172,6 +181,7 @@ impl Gpu {
             render: Mutex::new(None),
             nlsq: Mutex::new(None),
             profile: Mutex::new(None),
+            image_normal: Mutex::new(None),
             uncaptured,
         })
     }
@@ -204,6 +214,13 @@ impl Gpu {
     /// The profile-matched fit's pipeline, built on first use and shared afterwards.
     pub fn profile_kernel(&self) -> Result<Arc<ProfileKernel>, GpuError> {
         cached(&self.profile, || fit::FitKernel::new(self, "profile.wgsl", crate::stages::profile::PROFILE_WGSL))
+    }
+
+    /// The image-domain normal-equations pipeline, built on first use and shared afterwards.
+    pub fn image_normal_kernel(&self) -> Result<Arc<ImageNormalKernel>, GpuError> {
+        cached(&self.image_normal, || {
+            fit::FitKernel::new(self, "image_normal.wgsl", crate::stages::image_normal::IMAGE_NORMAL_WGSL)
+        })
     }
 
     /// Run `f` inside validation, out-of-memory and internal error scopes; any captured error

@@ -5,6 +5,7 @@
 
 pub mod detector;
 pub mod forward;
+pub mod image_normal;
 pub mod nlsq;
 pub mod profile;
 pub mod render;

@@ -1,0 +1,347 @@
+//! The image-domain fit through the batched normal-equations stage (`image_normal`): the
+//! renderer's prediction and its forward-difference derivative frames for all frames at once,
+//! every frame's `J^T J`, `J^T r`, `r^T r` from the stage (gain and offset eliminated), the sums
+//! in f64 on the host, and Levenberg–Marquardt with step and cost tolerances.
+//!
+//! Derivatives are cheap where they may be: while far from the optimum both the prediction and
+//! its derivative frames come from a coarse disc ([`coarse_sensor`], 8 of the 64 samples); once
+//! a step falls below [`COARSE_TOL_SIGMA`] standard errors the full-quality renderer takes
+//! over, its Jacobian is rendered once there (it also gives the covariance) and reused for the
+//! remaining steps, which re-render only the prediction. The last steps' gradient is then the
+//! full-quality one, so the fit stops at the full model's optimum (to a fraction of a standard
+//! error) and not at the coarse model's.
+
+use super::params::{CalState, ParamSpec};
+use super::solve::{Counter, STATUS_CONVERGED, STATUS_MAX_ITERATIONS, STATUS_OTHER, STATUS_STEP};
+use super::{CalibrateError, Truth};
+use crate::engine::Engine;
+use crate::render::run::Renderer;
+use crate::render::RenderOptions;
+use crate::sensor::Sensor;
+use crate::stages::image_normal::{
+    rows_per_frame, ImageNormalFrame, ImageNormalParams, FRAME_USED, MAX_PARAMS, OUT_FLAT_PREDICTION,
+    ROWS_BEFORE_DERIVATIVES,
+};
+use crate::stages::render::BatchPart;
+use nalgebra::{DMatrix, DVector};
+use rayon::prelude::*;
+
+/// Forward-difference step of the derivative frames, in scaled units (as the dense path's).
+pub const FD_STEP: f64 = 1e-3;
+/// Stop when the Levenberg–Marquardt step is below this many standard errors
+/// (`sqrt(dx^T J^T J dx / s^2)`; scipy's `xtol`, in the metric that matters).
+pub const STEP_TOL_SIGMA: f64 = 0.01;
+/// Leave the coarse disc when its step is below this many standard errors: its optimum lies
+/// tens of standard errors from the full model's (39 on the demo set), so finer is wasted.
+pub const COARSE_TOL_SIGMA: f64 = 5.0;
+/// Stop when an accepted step lowers the cost by less than this fraction (scipy's `ftol`).
+pub const COST_TOL: f64 = 1e-9;
+/// Iteration cap (trial steps, accepted or not).
+pub const MAX_ITERS: u64 = 25;
+
+/// One raw frame [ADU] and its truth.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ImageObservation {
+    pub id: u64,
+    pub truth: Truth,
+    pub frame: Vec<f32>,
+}
+
+/// Weighted least-squares `obs ≈ a pred + b` for one frame (closed form, f64 sums).
+pub fn affine_fit(pred: &[f32], obs: &[f32], w: &[f64]) -> (f64, f64) {
+    let (mut sw, mut sp, mut so, mut spp, mut spo) = (0.0, 0.0, 0.0, 0.0, 0.0);
+    for ((&p, &o), &wi) in pred.iter().zip(obs).zip(w) {
+        let (p, o, w2) = (p as f64, o as f64, wi * wi);
+        sw += w2;
+        sp += w2 * p;
+        so += w2 * o;
+        spp += w2 * p * p;
+        spo += w2 * p * o;
+    }
+    let det = sw * spp - sp * sp;
+    if det.abs() < 1e-12 * sw * spp.max(1e-300) {
+        return (0.0, so / sw.max(1e-300));
+    }
+    ((sw * spo - sp * so) / det, (spp * so - sp * spo) / det)
+}
+
+/// Which renderer a prediction comes from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Quality {
+    /// [`coarse_sensor`]'s disc: the early steps.
+    Coarse,
+    /// The sensor's own disc: the last steps, the covariance and the reported residuals.
+    Full,
+}
+
+/// The sensor with a coarser solar disc: half the rings and a quarter of the sectors (8 of
+/// ss411's 64 samples), so a render costs about an eighth.
+pub fn coarse_sensor(s: &Sensor) -> Sensor {
+    let mut c = s.clone();
+    c.source.rings = s.source.rings.div_ceil(2).max(1);
+    c.source.sectors = s.source.sectors.div_ceil(4).max(4);
+    c
+}
+
+/// The set's normal equations in scaled units, summed over frames in f64.
+#[derive(Debug, Clone)]
+pub struct NormalSystem {
+    pub jtj: DMatrix<f64>,
+    pub jtr: DVector<f64>,
+    /// `r^T r` of the noise-weighted residuals from the stage (f32 per frame).
+    pub rtr: f64,
+    /// The same chi2 in f64 on the host ([`KernelProblem::chi2`]): the accept test and the report.
+    pub chi2: f64,
+    /// Frames whose prediction had no contrast (gain not fitted, no Jacobian).
+    pub flat: usize,
+}
+
+/// What a fit needs to evaluate the stage: the frames, f32 weights and the engine.
+pub(crate) struct KernelProblem<'a> {
+    pub base: &'a CalState,
+    pub specs: &'a [ParamSpec],
+    pub obs: &'a [ImageObservation],
+    /// Per-pixel weights `1/sigma`, and as the stage reads them.
+    pub weights: &'a [f64],
+    pub weights32: Vec<f32>,
+    pub engine: &'a Engine,
+    pub counter: &'a Counter,
+}
+
+impl KernelProblem<'_> {
+    fn pixels(&self) -> usize {
+        self.base.sensor.pixels as usize
+    }
+
+    /// Ideal frames of every state in `xs` (scaled parameters) at `quality`, one batched render;
+    /// `None` for a state that is not a valid sensor.
+    pub fn predict(&self, xs: &[DVector<f64>], quality: Quality) -> Result<Vec<Option<Vec<f32>>>, CalibrateError> {
+        let states: Vec<CalState> = xs.iter().map(|x| self.base.with_scaled(self.specs, x.as_slice())).collect();
+        let valid: Vec<usize> = (0..states.len()).filter(|&i| states[i].is_valid()).collect();
+        let opts = RenderOptions { noise: false, optics_only: false, sample_scale: 1 };
+        let (mut setups, mut parts, mut suns) = (Vec::new(), Vec::new(), Vec::new());
+        for (j, &i) in valid.iter().enumerate() {
+            let s = &states[i];
+            let sensor = if quality == Quality::Coarse { coarse_sensor(&s.sensor) } else { s.sensor.clone() };
+            setups.push(Renderer::new(&sensor, opts, 0).setup());
+            parts.push(BatchPart { setup: j, first_id: 0, frames: self.obs.len() });
+            suns.extend(self.obs.iter().map(|o| s.true_sun(&o.truth)));
+        }
+        let frames = self.engine.render_batch(&setups, &parts, &suns).map_err(render_err)?;
+        let n = self.obs.len() * self.pixels();
+        let mut out = vec![None; xs.len()];
+        for (j, &i) in valid.iter().enumerate() {
+            out[i] = Some(frames.ideal[j * n..(j + 1) * n].to_vec());
+        }
+        Ok(out)
+    }
+
+    /// The prediction at `x` and its forward-difference derivative frames (`P` rows of the set
+    /// each), or `None` where `x` or a step from it is not a valid sensor.
+    pub fn derivatives(&self, x: &DVector<f64>, quality: Quality) -> Result<Option<Derivatives>, CalibrateError> {
+        let mut xs = vec![x.clone()];
+        for k in 0..x.len() {
+            let mut v = x.clone();
+            v[k] += FD_STEP;
+            xs.push(v);
+        }
+        self.counter.fev();
+        self.counter.jev_forward(x.len());
+        let mut frames = self.predict(&xs, quality)?.into_iter();
+        let Some(Some(pred)) = frames.next() else { return Ok(None) };
+        let mut d = Vec::with_capacity(x.len());
+        for f in frames {
+            let Some(f) = f else { return Ok(None) };
+            d.push(f.par_iter().zip(&pred).map(|(a, b)| ((*a as f64 - *b as f64) / FD_STEP) as f32).collect());
+        }
+        Ok(Some(Derivatives { pred, d }))
+    }
+
+    /// The prediction at `x` alone (a trial step that reuses derivative frames).
+    pub fn prediction(&self, x: &DVector<f64>, quality: Quality) -> Result<Option<Vec<f32>>, CalibrateError> {
+        self.counter.fev();
+        Ok(self.predict(std::slice::from_ref(x), quality)?.pop().flatten())
+    }
+
+    /// The stage's blocks for prediction `pred` and derivative frames `d`, summed in f64.
+    pub fn system(&self, pred: &[f32], d: &[Vec<f32>]) -> Result<NormalSystem, CalibrateError> {
+        let (px, np) = (self.pixels(), d.len());
+        if np > MAX_PARAMS {
+            return Err(CalibrateError::Invalid(format!(
+                "the image-domain kernel fits at most {MAX_PARAMS} parameters ({np} asked); use --image-method dense"
+            )));
+        }
+        let params = ImageNormalParams::new(px, np);
+        let len = rows_per_frame(np) * px;
+        let mut rows = vec![0f32; self.obs.len() * len];
+        rows.par_chunks_mut(len).enumerate().for_each(|(f, row)| {
+            let at = f * px..(f + 1) * px;
+            row[..px].copy_from_slice(&self.obs[f].frame);
+            row[px..2 * px].copy_from_slice(&self.weights32[at.clone()]);
+            row[2 * px..3 * px].copy_from_slice(&pred[at.clone()]);
+            for (k, dk) in d.iter().enumerate() {
+                let r = (ROWS_BEFORE_DERIVATIVES + k) * px;
+                row[r..r + px].copy_from_slice(&dk[at.clone()]);
+            }
+        });
+        let frames = vec![ImageNormalFrame { flags: [FRAME_USED, 0, 0, 0] }; self.obs.len()];
+        let out = self.engine.image_normal(&params, &frames, &rows).map_err(|e| CalibrateError::Solver(e.to_string()))?;
+        let chi2 = self.chi2(pred);
+        let mut sys = NormalSystem { jtj: DMatrix::zeros(np, np), jtr: DVector::zeros(np), rtr: 0.0, chi2, flat: 0 };
+        for o in &out {
+            for k in 0..np {
+                for l in 0..np {
+                    sys.jtj[(k, l)] += o.jtj[k][l] as f64;
+                }
+                sys.jtr[k] += o.jtr[k] as f64;
+            }
+            sys.rtr += o.misc[0] as f64;
+            sys.flat += usize::from(o.misc[3] == OUT_FLAT_PREDICTION);
+        }
+        Ok(sys)
+    }
+}
+
+impl KernelProblem<'_> {
+    /// chi2 of prediction `pred` in f64, each frame's gain and offset by [`affine_fit`] (the
+    /// dense path's residuals): the stage's f32 sums resolve chi2 to about 1e-6 of itself,
+    /// more than the cost change of a 0.1-sigma step (measured on the demo set: steps of
+    /// 0.1-0.4 sigma rejected on rounding), so the accept test uses this one.
+    pub fn chi2(&self, pred: &[f32]) -> f64 {
+        let px = self.pixels();
+        self.obs
+            .par_iter()
+            .enumerate()
+            .map(|(f, o)| {
+                let (p, w) = (&pred[f * px..(f + 1) * px], &self.weights[f * px..(f + 1) * px]);
+                let (a, b) = affine_fit(p, &o.frame, w);
+                (0..px).map(|m| (w[m] * (o.frame[m] as f64 - a * p[m] as f64 - b)).powi(2)).sum::<f64>()
+            })
+            .sum()
+    }
+}
+
+fn render_err(e: crate::gpu::GpuError) -> CalibrateError {
+    CalibrateError::Solver(format!("image-domain render failed: {e}"))
+}
+
+/// A prediction and its derivative frames, each `frames × pixels`.
+#[derive(Debug, Clone)]
+pub struct Derivatives {
+    pub pred: Vec<f32>,
+    pub d: Vec<Vec<f32>>,
+}
+
+/// The damped step `(J^T J + lambda diag(J^T J)) dx = -J^T r` (Marquardt's scaling).
+pub fn damped_step(sys: &NormalSystem, lambda: f64) -> DVector<f64> {
+    let mut a = sys.jtj.clone();
+    for k in 0..a.nrows() {
+        a[(k, k)] += lambda * sys.jtj[(k, k)].max(1e-300);
+    }
+    let rhs = -&sys.jtr;
+    match a.clone().cholesky() {
+        Some(c) => c.solve(&rhs),
+        None => a.pseudo_inverse(1e-12).map(|p| p * rhs).unwrap_or_else(|_| DVector::zeros(sys.jtr.len())),
+    }
+}
+
+/// The size of step `dx` in standard errors: `sqrt(dx^T J^T J dx / s^2)`, `s^2 = chi2 / dof`.
+pub fn step_sigma(sys: &NormalSystem, dx: &DVector<f64>, dof: f64) -> f64 {
+    let s2 = (sys.chi2 / dof).max(1e-300);
+    (dx.dot(&(&sys.jtj * dx)) / s2).max(0.0).sqrt()
+}
+
+/// Where the fit ended.
+#[derive(Debug, Clone)]
+pub struct LmRun {
+    pub x: DVector<f64>,
+    /// The full-quality system at `x` (Jacobian from the last full-quality derivative frames).
+    pub sys: NormalSystem,
+    pub iterations: u64,
+    pub status: i32,
+    pub stop_reason: String,
+}
+
+/// The Levenberg–Marquardt state between steps.
+struct Lm {
+    x: DVector<f64>,
+    quality: Quality,
+    der: Derivatives,
+    sys: NormalSystem,
+    lambda: f64,
+    /// Whether `der.d` was rendered at `x` (false after a step that reused it).
+    fresh: bool,
+}
+
+/// Fit from `x0` (scaled units); `dof` = pixels − parameters − 2 frames.
+pub(crate) fn levenberg_marquardt(
+    p: &KernelProblem,
+    x0: DVector<f64>,
+    dof: f64,
+    coarse_first: bool,
+) -> Result<LmRun, CalibrateError> {
+    let quality = if coarse_first { Quality::Coarse } else { Quality::Full };
+    let mut lm = start(p, x0, quality)?;
+    let mut iterations = 0;
+    let (status, stop_reason) = loop {
+        let dx = damped_step(&lm.sys, lm.lambda);
+        let size = step_sigma(&lm.sys, &dx, dof);
+        let tol = if lm.quality == Quality::Coarse { COARSE_TOL_SIGMA } else { STEP_TOL_SIGMA };
+        if size < tol {
+            if lm.quality == Quality::Coarse {
+                lm = start(p, lm.x, Quality::Full)?;
+                continue;
+            }
+            break (STATUS_STEP, format!("step below {STEP_TOL_SIGMA} standard errors ({size:.2e}; xtol)"));
+        }
+        if iterations >= MAX_ITERS {
+            break (STATUS_MAX_ITERATIONS, "Maximum number of iterations reached".to_string());
+        }
+        iterations += 1;
+        log::info!(
+            "calibrate: iter {iterations:>5}  cost {:.6e}  step {size:.3e} sigma  lambda {:.1e}  ({:?})",
+            0.5 * lm.sys.chi2,
+            lm.lambda,
+            lm.quality
+        );
+        match trial(p, &lm, &(&lm.x + &dx))? {
+            Some((der, sys, fresh)) if sys.chi2 < lm.sys.chi2 => {
+                let drop = (lm.sys.chi2 - sys.chi2) / lm.sys.chi2;
+                lm = Lm { x: &lm.x + &dx, der, sys, lambda: (lm.lambda / 10.0).max(1e-9), fresh, ..lm };
+                if lm.quality == Quality::Full && drop < COST_TOL {
+                    break (STATUS_CONVERGED, format!("cost fell by {drop:.1e} < {COST_TOL:e} of itself (ftol)"));
+                }
+            }
+            // A reused Jacobian that no longer points downhill: render a fresh one here.
+            _ if !lm.fresh => lm = start(p, lm.x, lm.quality)?,
+            _ if lm.lambda < 1e6 => lm.lambda *= 10.0,
+            _ => break (STATUS_OTHER, "no damped step lowers the cost (lambda 1e6)".to_string()),
+        }
+    };
+    if lm.quality == Quality::Coarse {
+        lm = start(p, lm.x, Quality::Full)?;
+    }
+    Ok(LmRun { x: lm.x, sys: lm.sys, iterations, status, stop_reason })
+}
+
+/// A fresh Jacobian at `x`.
+fn start(p: &KernelProblem, x: DVector<f64>, quality: Quality) -> Result<Lm, CalibrateError> {
+    let der = p
+        .derivatives(&x, quality)?
+        .ok_or_else(|| CalibrateError::Solver("the image-domain fit left the valid sensors".into()))?;
+    let sys = p.system(&der.pred, &der.d)?;
+    Ok(Lm { x, quality, der, sys, lambda: 1e-4, fresh: true })
+}
+
+/// The trial point's derivatives (fresh on the coarse disc; the full-quality ones reused) and
+/// system; `None` when it is not a valid sensor.
+fn trial(p: &KernelProblem, lm: &Lm, x: &DVector<f64>) -> Result<Option<(Derivatives, NormalSystem, bool)>, CalibrateError> {
+    if lm.quality == Quality::Coarse {
+        let Some(der) = p.derivatives(x, Quality::Coarse)? else { return Ok(None) };
+        let sys = p.system(&der.pred, &der.d)?;
+        return Ok(Some((der, sys, true)));
+    }
+    let Some(pred) = p.prediction(x, Quality::Full)? else { return Ok(None) };
+    let sys = p.system(&pred, &lm.der.d)?;
+    Ok(Some((Derivatives { pred, d: lm.der.d.clone() }, sys, false)))
+}
