@@ -4,7 +4,7 @@
 //! in f64 on the host, and Levenberg–Marquardt with step and cost tolerances.
 //!
 //! Derivatives are cheap where they may be: while far from the optimum both the prediction and
-//! its derivative frames come from a coarse disc ([`coarse_sensor`], 8 of the 64 samples); once
+//! its derivative frames come from a coarse disc ([`coarse_sensor`], 4 of the 64 samples); once
 //! a step falls below [`COARSE_TOL_SIGMA`] standard errors the full-quality renderer takes
 //! over, its Jacobian is rendered once there (it also gives the covariance) and reused for the
 //! remaining steps, which re-render only the prediction. The last steps' gradient is then the
@@ -29,13 +29,16 @@ use rayon::prelude::*;
 /// Forward-difference step of the derivative frames, in scaled units (as the dense path's).
 pub const FD_STEP: f64 = 1e-3;
 /// Stop when the Levenberg–Marquardt step is below this many standard errors
-/// (`sqrt(dx^T J^T J dx / s^2)`; scipy's `xtol`, in the metric that matters).
-pub const STEP_TOL_SIGMA: f64 = 0.01;
+/// (`sqrt(dx^T J^T J dx / s^2)`; scipy's `xtol`, in the metric that matters). A smaller step
+/// changes chi2 by less than the f32 renderer resolves ([`COST_TOL`]: on the demo set steps of
+/// 0.1-0.25 sigma were rejected or accepted at random), so 0.2 is as close as the model allows.
+pub const STEP_TOL_SIGMA: f64 = 0.2;
 /// Leave the coarse disc when its step is below this many standard errors: its optimum lies
 /// tens of standard errors from the full model's (39 on the demo set), so finer is wasted.
 pub const COARSE_TOL_SIGMA: f64 = 5.0;
-/// Stop when an accepted step lowers the cost by less than this fraction (scipy's `ftol`).
-pub const COST_TOL: f64 = 1e-9;
+/// Stop when a step changes the cost by less than this fraction of itself (scipy's `ftol`): the
+/// resolution of the f32 renderer's frames, whose rounding moves chi2 by about 1e-7 of itself.
+pub const COST_TOL: f64 = 2e-7;
 /// Iteration cap (trial steps, accepted or not).
 pub const MAX_ITERS: u64 = 25;
 
@@ -74,11 +77,11 @@ pub enum Quality {
     Full,
 }
 
-/// The sensor with a coarser solar disc: half the rings and a quarter of the sectors (8 of
-/// ss411's 64 samples), so a render costs about an eighth.
+/// The sensor with a coarser solar disc: a quarter of the rings and of the sectors (4 of
+/// ss411's 64 samples), so a render costs about a sixteenth.
 pub fn coarse_sensor(s: &Sensor) -> Sensor {
     let mut c = s.clone();
-    c.source.rings = s.source.rings.div_ceil(2).max(1);
+    c.source.rings = s.source.rings.div_ceil(4).max(1);
     c.source.sectors = s.source.sectors.div_ceil(4).max(4);
     c
 }
@@ -304,18 +307,22 @@ pub(crate) fn levenberg_marquardt(
             lm.lambda,
             lm.quality
         );
-        match trial(p, &lm, &(&lm.x + &dx))? {
-            Some((der, sys, fresh)) if sys.chi2 < lm.sys.chi2 => {
-                let drop = (lm.sys.chi2 - sys.chi2) / lm.sys.chi2;
+        let tried = trial(p, &lm, &(&lm.x + &dx))?;
+        let change = tried.as_ref().map_or(f64::NEG_INFINITY, |t| (lm.sys.chi2 - t.1.chi2) / lm.sys.chi2);
+        let resolved = lm.quality == Quality::Full && change.abs() < COST_TOL;
+        match tried {
+            Some((der, sys, fresh)) if change > 0.0 => {
                 lm = Lm { x: &lm.x + &dx, der, sys, lambda: (lm.lambda / 10.0).max(1e-9), fresh, ..lm };
-                if lm.quality == Quality::Full && drop < COST_TOL {
-                    break (STATUS_CONVERGED, format!("cost fell by {drop:.1e} < {COST_TOL:e} of itself (ftol)"));
-                }
             }
+            _ if resolved => {}
             // A reused Jacobian that no longer points downhill: render a fresh one here.
             _ if !lm.fresh => lm = start(p, lm.x, lm.quality)?,
             _ if lm.lambda < 1e6 => lm.lambda *= 10.0,
             _ => break (STATUS_OTHER, "no damped step lowers the cost (lambda 1e6)".to_string()),
+        }
+        if resolved {
+            let why = format!("a {size:.2} sigma step changed the cost by {change:.1e} of itself, below {COST_TOL:e} (ftol)");
+            break (STATUS_CONVERGED, why);
         }
     };
     if lm.quality == Quality::Coarse {
