@@ -90,7 +90,9 @@ fn gpu_matches_cpu_twin_and_chunking_is_invisible() {
             assert_eq!(*g, bytemuck::Zeroable::zeroed(), "an unused frame's block is zero");
         }
     }
-    eprintln!("image_normal: max relative |gpu - cpu| J^T J {worst_jtj:.2e}, J^T r {worst_jtr:.2e}, r^T r {worst_rtr:.2e}");
+    eprintln!(
+        "image_normal: max relative |gpu - cpu| J^T J {worst_jtj:.2e}, J^T r {worst_jtr:.2e}, r^T r {worst_rtr:.2e}"
+    );
     assert!(worst_jtj < 1e-5 && worst_jtr < 1e-5 && worst_rtr < 1e-5);
     assert_eq!(c[5].misc[3], suncal::stages::image_normal::OUT_FLAT_PREDICTION, "a flat prediction is flagged");
     assert!(c[5].jtj[0][0] == 0.0 && c[0].jtj[0][0] > 0.0);

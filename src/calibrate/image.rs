@@ -10,9 +10,9 @@
 //! convergence ([`super::image_lm`]); the dense path ([`ImageMethod::Dense`]) keeps the full
 //! residual vector and argmin's Gauss–Newton, the reference the kernel path is tested against.
 
-use super::params::{CalState, ParamSpec};
 pub use super::image_lm::{affine_fit, ImageObservation};
 use super::image_lm::{levenberg_marquardt, KernelProblem, COARSE_TOL_SIGMA, STEP_TOL_SIGMA};
+use super::params::{CalState, ParamSpec};
 use super::solve::{
     misfit_warning, statistics_from, CalibrationResult, Counter, Domain, ResidualSummary, Statistics,
     IMAGE_CHI2_DOF_RANGE, STATUS_OTHER,
@@ -342,7 +342,8 @@ mod tests {
             let (a, d) = ((r as f64 * 0.7).sin(), (r as f64 * 1.3).cos());
             [a, 2.0 * a + 1e-5 * d, d + 0.3 * a][c]
         });
-        let (direct, root) = (statistics_from(&specs, &j, 1.3), statistics_from(&specs, &normal_root(&(j.transpose() * &j)), 1.3));
+        let (direct, root) =
+            (statistics_from(&specs, &j, 1.3), statistics_from(&specs, &normal_root(&(j.transpose() * &j)), 1.3));
         assert_eq!(direct.warnings.len(), 1, "{:?}", direct.warnings);
         assert_eq!(direct.warnings, root.warnings);
         for k in 0..3 {

@@ -5,11 +5,12 @@
 //!
 //! Derivatives are cheap where they may be: while far from the optimum both the prediction and
 //! its derivative frames come from a coarse disc ([`coarse_sensor`], 4 of the 64 samples); once
-//! a step falls below [`COARSE_TOL_SIGMA`] standard errors the full-quality renderer takes
-//! over, its Jacobian is rendered once there (it also gives the covariance) and reused for the
-//! remaining steps, which re-render only the prediction. The last steps' gradient is then the
-//! full-quality one, so the fit stops at the full model's optimum (to a fraction of a standard
-//! error) and not at the coarse model's.
+//! a step falls below [`COARSE_TOL_SIGMA`] standard errors the prediction is rendered at full
+//! quality with the coarse derivative frames (the bridge: the coarse optimum lies tens of
+//! standard errors from the full one), and once that step is below the same tolerance the
+//! full-quality Jacobian is rendered (it also gives the covariance) and reused for the remaining
+//! steps, which re-render only the prediction. The last steps' gradient is then the full-quality
+//! one, so the fit stops at the full model's optimum (to a fraction of a standard error).
 
 use super::params::{CalState, ParamSpec};
 use super::solve::{Counter, STATUS_CONVERGED, STATUS_MAX_ITERATIONS, STATUS_OTHER, STATUS_STEP};
@@ -73,6 +74,9 @@ pub fn affine_fit(pred: &[f32], obs: &[f32], w: &[f64]) -> (f64, f64) {
 pub enum Quality {
     /// [`coarse_sensor`]'s disc: the early steps.
     Coarse,
+    /// Full-quality predictions with the coarse derivative frames: the jump from the coarse
+    /// optimum to the full model's, so the full Jacobian is rendered near the answer.
+    Bridge,
     /// The sensor's own disc: the last steps, the covariance and the reported residuals.
     Full,
 }
@@ -188,7 +192,8 @@ impl KernelProblem<'_> {
             }
         });
         let frames = vec![ImageNormalFrame { flags: [FRAME_USED, 0, 0, 0] }; self.obs.len()];
-        let out = self.engine.image_normal(&params, &frames, &rows).map_err(|e| CalibrateError::Solver(e.to_string()))?;
+        let out =
+            self.engine.image_normal(&params, &frames, &rows).map_err(|e| CalibrateError::Solver(e.to_string()))?;
         let chi2 = self.chi2(pred);
         let mut sys = NormalSystem { jtj: DMatrix::zeros(np, np), jtr: DVector::zeros(np), rtr: 0.0, chi2, flat: 0 };
         for o in &out {
@@ -289,11 +294,18 @@ pub(crate) fn levenberg_marquardt(
     let (status, stop_reason) = loop {
         let dx = damped_step(&lm.sys, lm.lambda);
         let size = step_sigma(&lm.sys, &dx, dof);
-        let tol = if lm.quality == Quality::Coarse { COARSE_TOL_SIGMA } else { STEP_TOL_SIGMA };
+        let tol = if lm.quality == Quality::Full { STEP_TOL_SIGMA } else { COARSE_TOL_SIGMA };
         if size < tol {
-            if lm.quality == Quality::Coarse {
-                lm = start(p, lm.x, Quality::Full)?;
-                continue;
+            match lm.quality {
+                Quality::Coarse => {
+                    lm = bridge(p, lm)?;
+                    continue;
+                }
+                Quality::Bridge => {
+                    lm = start(p, lm.x, Quality::Full)?;
+                    continue;
+                }
+                Quality::Full => {}
             }
             break (STATUS_STEP, format!("step below {STEP_TOL_SIGMA} standard errors ({size:.2e}; xtol)"));
         }
@@ -316,16 +328,17 @@ pub(crate) fn levenberg_marquardt(
             }
             _ if resolved => {}
             // A reused Jacobian that no longer points downhill: render a fresh one here.
-            _ if !lm.fresh => lm = start(p, lm.x, lm.quality)?,
+            _ if !lm.fresh => lm = start(p, lm.x, Quality::Full)?,
             _ if lm.lambda < 1e6 => lm.lambda *= 10.0,
             _ => break (STATUS_OTHER, "no damped step lowers the cost (lambda 1e6)".to_string()),
         }
         if resolved {
-            let why = format!("a {size:.2} sigma step changed the cost by {change:.1e} of itself, below {COST_TOL:e} (ftol)");
+            let why =
+                format!("a {size:.2} sigma step changed the cost by {change:.1e} of itself, below {COST_TOL:e} (ftol)");
             break (STATUS_CONVERGED, why);
         }
     };
-    if lm.quality == Quality::Coarse {
+    if lm.quality != Quality::Full {
         lm = start(p, lm.x, Quality::Full)?;
     }
     Ok(LmRun { x: lm.x, sys: lm.sys, iterations, status, stop_reason })
@@ -340,9 +353,22 @@ fn start(p: &KernelProblem, x: DVector<f64>, quality: Quality) -> Result<Lm, Cal
     Ok(Lm { x, quality, der, sys, lambda: 1e-4, fresh: true })
 }
 
+/// From the coarse phase to the bridge: the full-quality prediction at `lm.x` with the coarse
+/// derivative frames.
+fn bridge(p: &KernelProblem, lm: Lm) -> Result<Lm, CalibrateError> {
+    let Some(pred) = p.prediction(&lm.x, Quality::Full)? else { return start(p, lm.x, Quality::Full) };
+    let sys = p.system(&pred, &lm.der.d)?;
+    let der = Derivatives { pred, d: lm.der.d };
+    Ok(Lm { x: lm.x, quality: Quality::Bridge, der, sys, lambda: 1e-4, fresh: false })
+}
+
 /// The trial point's derivatives (fresh on the coarse disc; the full-quality ones reused) and
 /// system; `None` when it is not a valid sensor.
-fn trial(p: &KernelProblem, lm: &Lm, x: &DVector<f64>) -> Result<Option<(Derivatives, NormalSystem, bool)>, CalibrateError> {
+fn trial(
+    p: &KernelProblem,
+    lm: &Lm,
+    x: &DVector<f64>,
+) -> Result<Option<(Derivatives, NormalSystem, bool)>, CalibrateError> {
     if lm.quality == Quality::Coarse {
         let Some(der) = p.derivatives(x, Quality::Coarse)? else { return Ok(None) };
         let sys = p.system(&der.pred, &der.d)?;
