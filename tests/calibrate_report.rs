@@ -157,7 +157,10 @@ fn image_domain_chi2_dof_is_one_on_its_own_renderer_and_flags_a_wrong_model() {
     assert!((c - 1.0).abs() < 0.1, "chi2/dof {c}");
     assert!(!r.residuals.misfit && !r.warnings.iter().any(|w| w.contains("misfit")), "{:?}", r.warnings);
     assert!(r.solver.contains("image domain") && !r.solver.contains("NelderMead"), "{}", r.solver);
-    assert_eq!(r.nfev(), r.iterations + 1, "{:?}", r.evaluations);
+    // The kernel path: every residual one model evaluation, every Jacobian 2 more (forward
+    // differences in rho_x and h); at least one residual beyond the trial steps.
+    assert_eq!(r.evaluations.model_evaluations, r.nfev() + 2 * r.njev(), "{:?}", r.evaluations);
+    assert!(r.nfev() > r.iterations && r.success, "{:?} {}", r.evaluations, r.message);
     // std_error = noise-model std error x sqrt(chi2/dof), exactly.
     let noise = r.std_errors_noise.clone().unwrap();
     for k in 0..2 {
@@ -313,7 +316,7 @@ fn report_json_stages_and_image_domain_end_to_end() {
     ok(&cal(&a, name));
     let rep = json(&dir.path().join("i/report.json"));
     let solver = rep["solver"].as_str().unwrap();
-    assert!(solver.contains("GaussNewton") && solver.contains("image domain"), "{solver}");
+    assert!(solver.contains("Levenberg-Marquardt") && solver.contains("image domain"), "{solver}");
     assert_eq!(rep["domain"], "image");
     let c = rep["residuals"]["chi2_dof"].as_f64().unwrap();
     // rho_x and h fitted, the gap left at the nominal 0 against a 25 µm truth: a misfit.

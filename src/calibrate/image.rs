@@ -11,7 +11,7 @@
 //! residual vector and argmin's Gauss–Newton, the reference the kernel path is tested against.
 
 pub use super::image_lm::{affine_fit, ImageObservation};
-use super::image_lm::{levenberg_marquardt, KernelProblem, COARSE_TOL_SIGMA, STEP_TOL_SIGMA};
+use super::image_lm::{levenberg_marquardt, KernelProblem, COARSE_TOL_SIGMA, COST_TOL, STEP_TOL_SIGMA};
 use super::params::{CalState, ParamSpec};
 use super::solve::{
     misfit_warning, statistics_from, CalibrationResult, Counter, Domain, ResidualSummary, Statistics,
@@ -230,9 +230,10 @@ fn kernel_fit(
         noise_only: statistics_from(specs, &root, 1.0),
         solver: format!(
             "Levenberg-Marquardt on the host (image domain, kernel: stage image_normal for every frame's J^T J, J^T r, \
-             r^T r with the gain and offset eliminated; forward-difference derivative frames, a {}-sample disc until \
-             the step is below {COARSE_TOL_SIGMA} sigma, then the full renderer's Jacobian, reused by the last steps \
-             and the covariance; stops at a step below {STEP_TOL_SIGMA} sigma, at most {} iterations)",
+             r^T r with the gain and offset eliminated; forward-difference derivative frames on a {}-sample disc until \
+             the step is below {COARSE_TOL_SIGMA} sigma, then full-quality predictions with them until it is again, \
+             then the full renderer's Jacobian, reused by the last steps and the covariance; stops at a step below \
+             {STEP_TOL_SIGMA} sigma or a cost change below {COST_TOL:e} of itself, at most {} iterations)",
             {
                 let c = super::image_lm::coarse_sensor(&start.sensor).source;
                 c.rings * c.sectors
