@@ -11,6 +11,9 @@ use suncal::stages::image_normal::{
 };
 use suncal::Sensor;
 
+/// A parameter's setter and its scale (the calibration's scaled units).
+type Step = (fn(&mut Sensor, f64), f64);
+
 /// Rows of `n` frames: noisy counts of a gapped sensor, weights from its noise model, the ideal
 /// frame of a slightly different sensor and its forward-difference derivatives in rho_x, h and
 /// n_glass (scaled as the calibration scales them). Frame 5 is predicted flat (no contrast),
@@ -24,8 +27,7 @@ fn rows(n: usize) -> (ImageNormalParams, Vec<ImageNormalFrame>, Vec<f32>) {
     let mut model = truth.clone();
     model.rho_x += 2e-6;
     let pred = Renderer::new(&model, ideal, 0).render_cpu(0, &suns).ideal;
-    let steps: [(fn(&mut Sensor, f64), f64); 3] =
-        [(|s, v| s.rho_x += v, 1e-7), (|s, v| s.h += v, 1e-7), (|s, v| s.n_glass += v, 1e-5)];
+    let steps: [Step; 3] = [(|s, v| s.rho_x += v, 1e-7), (|s, v| s.h += v, 1e-7), (|s, v| s.n_glass += v, 1e-5)];
     let d: Vec<Vec<f32>> = steps
         .iter()
         .map(|(set, step)| {
