@@ -342,6 +342,7 @@ fn args(dir: &Path, out: &Path) -> EstimateArgs {
         unweighted: false,
         free_width: false,
         nlsq_cpu: suncal::estimate::nlsq::CpuFit::Lanes,
+        profile_cpu: suncal::estimate::nlsq::CpuFit::Lanes,
     }
 }
 

@@ -56,6 +56,10 @@ pub struct EstimateArgs {
     /// (the f64 twin frame by frame, the reference).
     #[arg(long = "nlsq-cpu", value_enum, default_value = "lanes")]
     pub nlsq_cpu: crate::estimate::nlsq::CpuFit,
+    /// Profile fit on the CPU: `lanes` (blocks of 8 frames in f32 SIMD lanes, the default) or
+    /// `scalar` (the f64 twin frame by frame, the reference).
+    #[arg(long = "profile-cpu", value_enum, default_value = "lanes")]
+    pub profile_cpu: crate::estimate::nlsq::CpuFit,
 }
 
 pub use crate::estimate::COLUMNS;
@@ -169,6 +173,7 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     opts.nlsq.weighted = !args.unweighted;
     opts.profile.free_width = args.free_width;
     opts.nlsq.cpu = args.nlsq_cpu;
+    opts.profile.cpu = args.profile_cpu;
     let results = estimate_frames(&ds.sensor, &ds.frames, &opts, &engine)?;
     let secs = t0.elapsed().as_secs_f64();
     let t_write = Instant::now();

@@ -5,4 +5,5 @@ pub mod forward;
 pub mod nlsq;
 pub mod nlsq_lanes;
 pub mod profile;
+pub mod profile_lanes;
 pub mod render;

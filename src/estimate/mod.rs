@@ -433,6 +433,9 @@ pub fn estimate_frames(
     if opts.algorithm == Algorithm::Nlsq && opts.nlsq.cpu == nlsq::CpuFit::Lanes {
         return Ok(nlsq::estimate_lanes(sensor, frames, opts));
     }
+    if opts.algorithm == Algorithm::Profile && opts.profile.cpu == nlsq::CpuFit::Lanes {
+        return Ok(profile::estimate_lanes(sensor, frames, opts));
+    }
     let layout = Layout::new(sensor);
     let est = estimator(sensor, opts);
     Ok(frames

@@ -11,7 +11,10 @@
 //! [`crate::cpu::profile`] (CPU twin) and `shaders/profile.wgsl`; decisions: docs/estimate.md.
 
 use super::batch::{self, FitStage};
-use super::{EstimateOptions, Estimator, FrameContext, FrameEstimate, Refined, Status, Workspace};
+use super::nlsq::{CpuFit, LANE_CHUNK};
+use super::{finalize, prepare, EstimateOptions, Estimator, FrameContext, FrameEstimate, Refined, Status, Workspace};
+use crate::cpu::nlsq_lanes::LANES;
+use crate::cpu::profile_lanes::{fit_block, LaneScratch};
 use crate::detect::Layout;
 use crate::engine::Engine;
 use crate::gpu::GpuError;
@@ -19,6 +22,8 @@ use crate::sensor::Sensor;
 use crate::stages::profile::{
     ProfileFrame, ProfileOut, ProfileParams, FLAG_FREE_SOFTNESS, FLAG_FREE_WIDTH, FLAG_WEIGHTED, PROFILE_CONVERGED,
 };
+use bytemuck::Zeroable;
+use rayon::prelude::*;
 
 /// Solver and model settings of the profile fit.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -47,6 +52,8 @@ pub struct ProfileConfig {
     pub softness_px: f64,
     /// Each window reaches this far beyond a strip's edge [px].
     pub margin_px: f64,
+    /// Which CPU path fits the frames (the GPU runs the kernel whatever this says).
+    pub cpu: CpuFit,
 }
 
 impl Default for ProfileConfig {
@@ -62,6 +69,7 @@ impl Default for ProfileConfig {
             free_softness: true,
             softness_px: 0.2,
             margin_px: 2.0,
+            cpu: CpuFit::Lanes,
         }
     }
 }
@@ -224,6 +232,66 @@ impl Estimator for Profile {
         let setup = self.setup(ctx);
         let out = crate::cpu::profile::fit_frame(&self.params, &setup, ctx.frame);
         self.finish(&setup, &out)
+    }
+}
+
+/// Per-thread scratch of [`estimate_lanes`], reused from chunk to chunk.
+#[derive(Default)]
+struct LaneWork {
+    median: Vec<f32>,
+    lanes: LaneScratch,
+    /// The chunk's frames to fit: row in the chunk, detection and matching, setup.
+    fits: Vec<(usize, super::Prepared, ProfileFrame)>,
+}
+
+/// Profile fits of every frame on the CPU through the lanes path, as NLSQ's
+/// ([`super::nlsq::estimate_lanes`]): chunks of [`LANE_CHUNK`] frames over rayon, prepared
+/// frame by frame, fitted [`LANES`] at a time ([`fit_block`]), finished frame by frame.
+pub fn estimate_lanes(sensor: &Sensor, frames: &[f32], opts: &EstimateOptions) -> Vec<FrameEstimate> {
+    let px = sensor.pixels as usize;
+    let profile = Profile::new(sensor, opts);
+    let mut out = vec![FrameEstimate::failed(Status::NoPeaks, 0); frames.len() / px.max(1)];
+    out.par_chunks_mut(LANE_CHUNK)
+        .zip(frames.par_chunks(LANE_CHUNK * px))
+        .for_each_init(LaneWork::default, |w, (o, chunk)| profile.estimate_chunk(sensor, opts, chunk, o, w));
+    out
+}
+
+impl Profile {
+    /// One chunk of [`estimate_lanes`].
+    fn estimate_chunk(
+        &self,
+        sensor: &Sensor,
+        opts: &EstimateOptions,
+        chunk: &[f32],
+        out: &mut [FrameEstimate],
+        w: &mut LaneWork,
+    ) {
+        let px = self.layout.pixels;
+        w.fits.clear();
+        for (i, frame) in chunk.chunks(px).enumerate() {
+            match prepare(frame, &self.layout, opts, &mut w.median) {
+                Err((f, n)) => out[i] = FrameEstimate::failed(f.into(), n),
+                Ok(prep) => {
+                    let setup = self.setup(&FrameContext { frame, prep: &prep });
+                    w.fits.push((i, prep, setup));
+                }
+            }
+        }
+        for block in w.fits.chunks(LANES) {
+            let setups: [ProfileFrame; LANES] =
+                std::array::from_fn(|l| block.get(l).map(|b| b.2).unwrap_or_else(ProfileFrame::zeroed));
+            let rows: [&[f32]; LANES] =
+                std::array::from_fn(|l| block.get(l).map(|b| &chunk[b.0 * px..(b.0 + 1) * px]).unwrap_or(&[]));
+            let mut fits = [ProfileOut::zeroed(); LANES];
+            fit_block(&self.params, &setups[..block.len()], &rows[..block.len()], &mut fits, &mut w.lanes);
+            for ((i, prep, setup), fit) in block.iter().zip(&fits) {
+                out[*i] = match self.finish(setup, fit) {
+                    Ok(refined) => finalize(sensor, &self.layout, prep, refined),
+                    Err(s) => FrameEstimate::failed(s, prep.det.count),
+                };
+            }
+        }
     }
 }
 

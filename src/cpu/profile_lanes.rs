@@ -1,0 +1,655 @@
+//! Lanes as invocations: the fast CPU path of the profile stage. A block of [`LANES`] frames is
+//! fitted in lockstep, one frame per f32 lane, as [`crate::cpu::nlsq_lanes`] does for NLSQ:
+//! every lane takes the same LM trial and solves its own 10×10 system; a lane whose fit has
+//! converged or failed is masked out of the decisions while the others go on. f32 throughout
+//! with the shader's rational `erfc`; the scalar f64 twin [`crate::cpu::profile`] is the
+//! reference this path is held to (`tests/profile_lanes.rs`).
+//!
+//! Same algorithm, step for step, as [`crate::cpu::profile::fit_frame`] (the bounds, the held
+//! parameters, the shape tolerance, the acceptance rule). Two things make it cheap:
+//! - the slots of a block are aligned by peak: each usable pixel goes to the bucket of its
+//!   nearest fitted peak at the offset from that peak's coarse pixel, so slot `j` sits at
+//!   nearly the same place on the profile in every lane, and a peak whose line-spread function
+//!   is zero in every lane of a slot (beyond its reach), or an edge term that is a step in every
+//!   lane (beyond [`EDGE_CUTOFF`] rms), is skipped; the values are those of the full evaluation.
+//! - the model and weight of every slot at the current parameters are kept by the
+//!   normal-equation pass for the trial's cost change, as the scalar twin's cache.
+
+use crate::cpu::nlsq_lanes::LANES;
+use crate::cpu::profile::{ACCEPT_REL, EDGE_CUTOFF, NT, SHAPE_TOL, TRUST_STEP};
+use crate::stages::profile::{
+    ProfileFrame, ProfileOut, ProfileParams, FLAG_FREE_SOFTNESS, FLAG_FREE_WIDTH, FLAG_WEIGHTED, MIN_SOFTNESS, NP,
+    PROFILE_CONVERGED, PROFILE_MAX_ITER, PROFILE_MOVED, PROFILE_NOT_FINITE, PROFILE_NO_PIXELS,
+};
+use rayon::prelude::*;
+use wide::{f32x8, CmpGe, CmpGt, CmpLe, CmpLt};
+
+type V = f32x8;
+
+const fn tri(i: usize, j: usize) -> usize {
+    i * NP - i * (i + 1) / 2 + j
+}
+
+#[inline(always)]
+fn sp(v: f32) -> V {
+    V::splat(v)
+}
+
+fn lane_splat(f: impl Fn(usize) -> f32) -> V {
+    V::from(std::array::from_fn::<f32, LANES, _>(f))
+}
+
+fn mask(f: impl Fn(usize) -> bool) -> V {
+    lane_splat(|l| if f(l) { 1.0 } else { 0.0 }).cmp_gt(sp(0.5))
+}
+
+fn lanes_of(m: V) -> [bool; LANES] {
+    m.to_array().map(|v| v.to_bits() != 0)
+}
+
+/// `erfc(z)` for `z >= 0`: the rational form of Press et al. that `shaders/profile.wgsl` uses
+/// (fractional error below 1.2e-7 in exact arithmetic), in lanes.
+#[inline(always)]
+pub fn erfc_pos(z: V) -> V {
+    let t = sp(1.0) / (sp(1.0) + sp(0.5) * z);
+    let mut p = sp(0.170_872_77);
+    for c in [-0.822_152_23, 1.488_515_87, -1.135_203_98, 0.278_868_07, -0.186_288_06, 0.096_784_18, 0.374_091_96] {
+        p = p.mul_add(t, sp(c));
+    }
+    let p = p.mul_add(t, sp(1.000_023_68)).mul_add(t, sp(-1.265_512_23));
+    t * (p - z * z).exp()
+}
+
+/// Standard normal CDF and pdf at `u`.
+#[inline(always)]
+fn phi(u: V) -> (V, V) {
+    let q = sp(0.5) * erfc_pos(u.abs() * sp(std::f32::consts::FRAC_1_SQRT_2));
+    let cdf = u.cmp_gt(sp(0.0)).blend(sp(1.0) - q, q);
+    (cdf, (sp(-0.5) * u * u).exp() * sp(0.398_942_28))
+}
+
+/// `(Psi2, Psi1, dPsi2/ds)` at `x` (as [`crate::cpu::profile::edge`]); with `VALUE` only `Psi2`.
+#[inline(always)]
+fn edge<const VALUE: bool>(x: V, s: V, inv_s: V) -> [V; 3] {
+    let zero = sp(0.0);
+    let u = x * inv_s;
+    let hi = u.cmp_gt(sp(EDGE_CUTOFF as f32));
+    let step = hi | u.cmp_lt(sp(-EDGE_CUTOFF as f32));
+    let x2s2 = x * x + s * s;
+    let far = [hi.blend(sp(0.5) * x2s2, zero), hi.blend(x, zero), hi.blend(s, zero)];
+    if step.all() {
+        return far;
+    }
+    let (cdf, pdf) = phi(u);
+    let p2 = sp(0.5) * (x2s2 * cdf + x * s * pdf);
+    if VALUE {
+        return [step.blend(far[0], p2), zero, zero];
+    }
+    let p1 = x * cdf + s * pdf;
+    [step.blend(far[0], p2), step.blend(far[1], p1), step.blend(far[2], s * cdf)]
+}
+
+/// Per-family shape at the parameters, per lane.
+#[derive(Clone, Copy)]
+struct Family {
+    d: V,
+    w: V,
+    s: V,
+    inv_s: V,
+    inv_w: V,
+    /// Half footprint of the line-spread function: zero at and beyond it.
+    reach: V,
+}
+
+/// The line-spread function `(L, dL/de, dL/dW, dL/ds) / W` (as [`crate::cpu::profile::lsf`]
+/// with the heights as fluxes); with `VALUE` only `L / W`. Zero beyond the reach.
+#[inline(always)]
+fn lsf<const VALUE: bool>(e: V, f: &Family, a: f32, c: f32) -> [V; 4] {
+    let (hw, ha, hc) = (sp(0.5) * f.w, sp(0.5 * a), sp(0.5 * c));
+    let mut acc = [sp(0.0); 4];
+    for (sw, pw) in [(1.0f32, hw), (-1.0, -hw)] {
+        for (sa, pa) in [(1.0f32, ha), (-1.0, -ha)] {
+            for (sc, pc) in [(1.0f32, hc), (-1.0, -hc)] {
+                let sign = sp(sw * sa * sc);
+                let t = edge::<VALUE>(e + pw + pa + pc, f.s, f.inv_s);
+                acc[0] += sign * t[0];
+                if !VALUE {
+                    acc[1] += sign * t[1];
+                    acc[2] += sign * sp(0.5 * sw) * t[1];
+                    acc[3] += sign * t[2];
+                }
+            }
+        }
+    }
+    let inside = e.abs().cmp_lt(f.reach);
+    let norm = f.inv_w * sp(1.0 / (a * c));
+    acc.map(|v| inside.blend(v * norm, sp(0.0)))
+}
+
+/// One pixel slot of a block: lane `l` holds one usable pixel of frame `l`.
+#[derive(Debug, Clone, Copy)]
+struct Slot {
+    /// `(centre - ref_f) + delta_f [chip 2]` of both families [px].
+    t: [[f32; LANES]; 2],
+    /// Responsivity of the pixel (the two beside the chip boundary differ).
+    resp: [f32; LANES],
+    /// Pixel value less the background [ADU].
+    y: [f32; LANES],
+    /// 1 for a pixel, 0 for padding.
+    valid: [f32; LANES],
+    /// Model and weight at the current parameters (stored by [`Block::accumulate`]).
+    m: V,
+    w: V,
+}
+
+/// Padding sits far from every peak: its line-spread functions are 0 and it weighs nothing.
+const PAD: Slot = Slot {
+    t: [[1e4; LANES]; 2],
+    resp: [1.0; LANES],
+    y: [0.0; LANES],
+    valid: [0.0; LANES],
+    m: f32x8::ZERO,
+    w: f32x8::ZERO,
+};
+
+/// Per-thread scratch of the lanes path: the block's pixel slots, reused.
+#[derive(Debug, Default)]
+pub struct LaneScratch {
+    slots: Vec<Slot>,
+}
+
+/// Normal equations of every lane: packed `JᵀWJ`, `JᵀWr`, weighted cost.
+#[derive(Clone, Copy)]
+struct System {
+    a: [V; NT],
+    g: [V; NP],
+    cost: V,
+}
+
+/// The uniform block in f32 and the per-lane setup values a block's passes read.
+struct Block<'a> {
+    p: &'a ProfileParams,
+    bg: V,
+    /// Per peak: 1 where the peak owns its height (`tie[j] == j`), 0 where it follows its pair
+    /// partner's.
+    own: [V; 4],
+    /// Per family: 1 where the width is fitted (freed and not held by saturation).
+    free_w: [V; 2],
+    /// The parameters with a non-zero Jacobian column: heights, positions, freed shapes.
+    cols: ([usize; NP], usize),
+    slots: &'a mut [Slot],
+}
+
+impl Block<'_> {
+    fn families(&self, theta: &[V; NP]) -> [Family; 2] {
+        let (a, c) = (self.p.aperture[0], [self.p.aperture[1], self.p.aperture[2]]);
+        std::array::from_fn(|i| {
+            let (w, s) = (theta[6 + i], theta[8 + i]);
+            let reach = sp(0.5) * (w + sp(a + c[i])) + sp(EDGE_CUTOFF as f32) * s;
+            Family { d: theta[4 + i], w, s, inv_s: sp(1.0) / s, inv_w: sp(1.0) / w, reach }
+        })
+    }
+
+    /// Height each peak uses: its own or, when tied, its pair partner's.
+    fn amps(&self, theta: &[V; NP]) -> [V; 4] {
+        std::array::from_fn(|j| self.own[j].cmp_gt(sp(0.5)).blend(theta[j], theta[j ^ 1]))
+    }
+
+    /// The four peaks' `e = t_f - d_f - j S_f` at a slot.
+    #[inline(always)]
+    fn offsets(&self, fam: &[Family; 2], s: &Slot) -> [V; 4] {
+        std::array::from_fn(|p| {
+            let (f, j) = (p / 2, p % 2);
+            V::from(s.t[f]) - fam[f].d - sp(j as f32 * self.p.geom[f])
+        })
+    }
+
+    /// The four peaks' line-spread functions at a slot, skipping a peak out of reach in every lane.
+    #[inline(always)]
+    fn profiles<const VALUE: bool>(&self, fam: &[Family; 2], s: &Slot) -> [[V; 4]; 4] {
+        let e = self.offsets(fam, s);
+        let c = [self.p.aperture[1], self.p.aperture[2]];
+        std::array::from_fn(|p| {
+            let f = &fam[p / 2];
+            if e[p].abs().cmp_lt(f.reach).any() {
+                lsf::<VALUE>(e[p], f, self.p.aperture[0], c[p / 2])
+            } else {
+                [sp(0.0); 4]
+            }
+        })
+    }
+
+    /// Model value at a slot (as [`crate::cpu::profile::model_value`]).
+    #[inline(always)]
+    fn model(&self, fam: &[Family; 2], a: &[V; 4], s: &Slot) -> V {
+        let l = self.profiles::<true>(fam, s);
+        V::from(s.resp) * (a[0] * l[0][0] + a[1] * l[1][0] + a[2] * l[2][0] + a[3] * l[3][0])
+    }
+
+    /// Inverse-variance weight of a model value (1 unweighted), 0 on padding.
+    #[inline(always)]
+    fn weight(&self, m: V, valid: V) -> V {
+        if self.p.counts[3] & FLAG_WEIGHTED == 0 {
+            return valid;
+        }
+        let var = (m + self.bg - sp(self.p.noise[2])).max(sp(0.0)) * sp(self.p.noise[0]) + sp(self.p.noise[1]);
+        valid / var
+    }
+
+    /// Model and Jacobian row at a slot (as [`crate::cpu::profile::model_row`]).
+    #[inline(always)]
+    fn row(&self, fam: &[Family; 2], a: &[V; 4], s: &Slot) -> (V, [V; NP]) {
+        let l = self.profiles::<false>(fam, s);
+        let resp = V::from(s.resp);
+        let mut row = [sp(0.0); NP];
+        // A peak's profile goes to its own height or, tied, to its partner's.
+        for j in 0..4 {
+            row[j] = resp * (self.own[j] * l[j][0] + (sp(1.0) - self.own[j ^ 1]) * l[j ^ 1][0]);
+        }
+        for f in 0..2 {
+            let (p, q) = (&l[2 * f], &l[2 * f + 1]);
+            let (a1, a2) = (a[2 * f], a[2 * f + 1]);
+            row[4 + f] = -resp * (a1 * p[1] + a2 * q[1]);
+            // d(L / W)/dW = (dL/dW) / W - L / W² (both already divided by W once).
+            let iw = fam[f].inv_w;
+            row[6 + f] = self.free_w[f] * resp * (a1 * (p[2] - p[0] * iw) + a2 * (q[2] - q[0] * iw));
+            row[8 + f] = resp * (a1 * p[3] + a2 * q[3]);
+        }
+        let model = resp * (a[0] * l[0][0] + a[1] * l[1][0] + a[2] * l[2][0] + a[3] * l[3][0]);
+        (model, row)
+    }
+
+    /// Normal equations at `theta` (weights from `theta`), storing every slot's model and weight.
+    fn accumulate(&mut self, theta: &[V; NP]) -> System {
+        let fam = self.families(theta);
+        let a = self.amps(theta);
+        let (cols, nc) = self.cols;
+        let mut sys = System { a: [sp(0.0); NT], g: [sp(0.0); NP], cost: sp(0.0) };
+        for k in 0..self.slots.len() {
+            let s = self.slots[k];
+            let (model, row) = self.row(&fam, &a, &s);
+            let w = self.weight(model, V::from(s.valid));
+            let r = V::from(s.y) - model;
+            sys.cost += w * r * r;
+            for (ci, &i) in cols[..nc].iter().enumerate() {
+                let wi = w * row[i];
+                sys.g[i] += wi * r;
+                for &j in &cols[ci..nc] {
+                    sys.a[tri(i, j)] += wi * row[j];
+                }
+            }
+            self.slots[k].m = model;
+            self.slots[k].w = w;
+        }
+        sys
+    }
+
+    /// Cost change from the stored parameters to `trial` with the stored weights (as
+    /// [`crate::cpu::profile::cost_change_cached`]).
+    fn cost_change(&self, trial: &[V; NP]) -> V {
+        let fam = self.families(trial);
+        let a = self.amps(trial);
+        let mut change = sp(0.0);
+        for s in self.slots.iter() {
+            let dm = self.model(&fam, &a, s) - s.m;
+            change += s.w * dm * (dm - sp(2.0) * (V::from(s.y) - s.m));
+        }
+        change
+    }
+
+    /// Weighted cost, residual sum of squares and pixel count at `theta` (value-only pass).
+    fn residuals(&self, theta: &[V; NP]) -> (V, V, V) {
+        let fam = self.families(theta);
+        let a = self.amps(theta);
+        let (mut cost, mut rss, mut n) = (sp(0.0), sp(0.0), sp(0.0));
+        for s in self.slots.iter() {
+            let (m, valid) = (self.model(&fam, &a, s), V::from(s.valid));
+            let r = V::from(s.y) - m;
+            rss += valid * r * r;
+            cost += self.weight(m, valid) * r * r;
+            n += valid;
+        }
+        (cost, rss, n)
+    }
+}
+
+/// Lower bound of parameter `i` (as [`crate::cpu::profile::lower_bound`]).
+fn lower_bound(i: usize) -> f32 {
+    match i {
+        6 | 7 => 0.1,
+        8 | 9 => MIN_SOFTNESS,
+        _ => f32::NEG_INFINITY,
+    }
+}
+
+/// The damped step of every lane with the held parameters dropped (as
+/// [`crate::cpu::profile::damped_step`]) and the mask of lanes whose damped matrix is
+/// positive definite.
+fn damped_step(theta: &[V; NP], a: &[V; NT], g: &[V; NP], lambda: V) -> ([V; NP], V) {
+    let (zero, one) = (sp(0.0), sp(1.0));
+    let hold: [V; NP] = std::array::from_fn(|i| {
+        if i < 6 {
+            zero.cmp_gt(one)
+        } else {
+            theta[i].cmp_le(sp(lower_bound(i))) & g[i].cmp_lt(zero)
+        }
+    });
+    let d: [V; NP] = std::array::from_fn(|i| {
+        let aii = a[tri(i, i)];
+        aii.cmp_gt(zero).blend(one / aii.sqrt(), one)
+    });
+    let mut ok = one.cmp_gt(zero);
+    let mut l = [zero; NT];
+    for i in 0..NP {
+        for j in 0..=i {
+            let mut s = if i == j { one + lambda } else { (hold[i] | hold[j]).blend(zero, a[tri(j, i)] * d[i] * d[j]) };
+            for k in 0..j {
+                s -= l[tri(k, i)] * l[tri(k, j)];
+            }
+            if i == j {
+                ok &= s.cmp_gt(zero);
+                l[tri(i, i)] = s.sqrt();
+            } else {
+                l[tri(j, i)] = s / l[tri(j, j)];
+            }
+        }
+    }
+    let mut x = [zero; NP];
+    for i in 0..NP {
+        let mut s = hold[i].blend(zero, g[i] * d[i]);
+        for k in 0..i {
+            s -= l[tri(k, i)] * x[k];
+        }
+        x[i] = s / l[tri(i, i)];
+    }
+    for i in (0..NP).rev() {
+        let mut s = x[i];
+        for k in i + 1..NP {
+            s -= l[tri(i, k)] * x[k];
+        }
+        x[i] = s / l[tri(i, i)];
+    }
+    (std::array::from_fn(|i| x[i] * d[i]), ok)
+}
+
+/// Lanes whose every step is below its tolerance (as [`crate::cpu::profile::below`]).
+fn below(theta: &[V; NP], step: &[V; NP], tol_px: f32, tol_rel: f32, tol_shape: f32) -> V {
+    let mut m = step[4].abs().cmp_lt(sp(tol_px)) & step[5].abs().cmp_lt(sp(tol_px));
+    for i in 0..4 {
+        m &= step[i].abs().cmp_lt(sp(tol_rel) * theta[i].abs().max(sp(1.0)));
+    }
+    for s in &step[6..] {
+        m &= s.abs().cmp_lt(sp(tol_shape));
+    }
+    m
+}
+
+/// Each lane's pixels in the scalar twin's order: `(k, value)` of the usable window pixels.
+fn pixels<'a>(p: &ProfileParams, f: &'a ProfileFrame, frame: &'a [f32]) -> impl Iterator<Item = (usize, f32)> + 'a {
+    let sat = p.noise[3];
+    (0..4)
+        .flat_map(move |r| f.lo[r] as usize..(f.hi[r] as usize).min(frame.len()))
+        .filter_map(move |k| (frame[k] < sat).then(|| (k, frame[k])))
+}
+
+/// The coarse pixel of each fitted peak of a setup (`None` for a tied peak): where its bucket
+/// of slots is centred.
+fn peak_pixels(p: &ProfileParams, f: &ProfileFrame) -> [Option<i64>; 4] {
+    std::array::from_fn(|q| {
+        let fam = q / 2;
+        let u = f.pos[2 + fam] + f.pos[fam] + (q % 2) as f32 * p.geom[fam];
+        let k = if u >= p.counts[1] as f32 { u - p.geom[2 + fam] } else { u };
+        (f.tie[q] as usize == q).then_some(k.round() as i64)
+    })
+}
+
+/// The bucket and offset of pixel `k`: its nearest fitted peak and the distance to it.
+fn bucket(peaks: &[Option<i64>; 4], k: usize) -> (usize, i64) {
+    let mut best = (0, i64::MAX);
+    for (q, c) in peaks.iter().enumerate() {
+        if let Some(c) = c {
+            let o = k as i64 - c;
+            if o.abs() < best.1.abs() {
+                best = (q, o);
+            }
+        }
+    }
+    best
+}
+
+/// Fill the block's slots: bucket by nearest fitted peak, slot by offset from it, the same
+/// offset of a bucket in the same slot of every lane. Returns each lane's pixel count.
+fn load_slots(p: &ProfileParams, setups: &[ProfileFrame], frames: &[&[f32]], slots: &mut Vec<Slot>) -> [u32; LANES] {
+    let peaks: [[Option<i64>; 4]; LANES] =
+        std::array::from_fn(|l| setups.get(l).map(|f| peak_pixels(p, f)).unwrap_or([None; 4]));
+    let (mut lo, mut hi) = ([i64::MAX; 4], [i64::MIN; 4]);
+    let mut count = [0u32; LANES];
+    for (l, (f, frame)) in setups.iter().zip(frames).enumerate() {
+        for (k, _) in pixels(p, f, frame) {
+            let (q, o) = bucket(&peaks[l], k);
+            lo[q] = lo[q].min(o);
+            hi[q] = hi[q].max(o);
+            count[l] += 1;
+        }
+    }
+    let mut start = [0usize; 4];
+    let mut n = 0;
+    for q in 0..4 {
+        start[q] = n;
+        if hi[q] >= lo[q] {
+            n += (hi[q] - lo[q] + 1) as usize;
+        }
+    }
+    slots.clear();
+    slots.resize(n, PAD);
+    let chip = p.counts[1] as usize;
+    let (edge_resp, edge_shift) = (p.edge[0], p.edge[1]);
+    for (l, (f, frame)) in setups.iter().zip(frames).enumerate() {
+        for (k, v) in pixels(p, f, frame) {
+            let (q, o) = bucket(&peaks[l], k);
+            let s = &mut slots[start[q] + (o - lo[q]) as usize];
+            // The active centre and responsivity (as [`crate::cpu::profile::pixel`]).
+            let (centre, resp) = if k + 1 == chip {
+                (k as f32 - edge_shift, edge_resp)
+            } else if k == chip {
+                (k as f32 + edge_shift, edge_resp)
+            } else {
+                (k as f32, 1.0)
+            };
+            for i in 0..2 {
+                let gap = if k >= chip { p.geom[2 + i] } else { 0.0 };
+                s.t[i][l] = (centre - f.pos[2 + i]) + gap;
+            }
+            s.resp[l] = resp;
+            s.y[l] = v - f.misc[0];
+            s.valid[l] = 1.0;
+        }
+    }
+    count
+}
+
+/// Parameter columns that can be non-zero under the flags.
+fn columns(p: &ProfileParams) -> ([usize; NP], usize) {
+    let flags = p.counts[3];
+    let mut cols = [0; NP];
+    let mut n = 0;
+    for i in 0..NP {
+        let on = match i {
+            6 | 7 => flags & FLAG_FREE_WIDTH != 0,
+            8 | 9 => flags & FLAG_FREE_SOFTNESS != 0,
+            _ => true,
+        };
+        if on {
+            cols[n] = i;
+            n += 1;
+        }
+    }
+    (cols, n)
+}
+
+/// Fit up to [`LANES`] frames in lockstep (`setups[l]` on `frames[l]`), one lane each.
+pub fn fit_block(
+    p: &ProfileParams,
+    setups: &[ProfileFrame],
+    frames: &[&[f32]],
+    out: &mut [ProfileOut],
+    scratch: &mut LaneScratch,
+) {
+    let nl = setups.len().min(frames.len()).min(out.len()).min(LANES);
+    let setups = &setups[..nl];
+    let n0 = load_slots(p, setups, &frames[..nl], &mut scratch.slots);
+    let get = |f: &dyn Fn(&ProfileFrame) -> f32| lane_splat(|l| setups.get(l).map(f).unwrap_or(0.0));
+    let free_width = p.counts[3] & FLAG_FREE_WIDTH != 0;
+    let mut blk = Block {
+        p,
+        bg: get(&|f| f.misc[0]),
+        own: std::array::from_fn(|j| get(&|f| if f.tie[j] as usize == j { 1.0 } else { 0.0 })),
+        free_w: std::array::from_fn(|i| get(&|f| if free_width && f.misc[1 + i] == 0.0 { 1.0 } else { 0.0 })),
+        cols: columns(p),
+        slots: &mut scratch.slots,
+    };
+    // Padding lanes start at a harmless shape (their slots are all padding).
+    let start: [V; NP] = std::array::from_fn(|i| match i {
+        0..4 => get(&|f| f.amp[i]),
+        4 | 5 => get(&|f| f.pos[i - 4]),
+        _ => lane_splat(|l| setups.get(l).map(|f| f.shape[i - 6]).unwrap_or(1.0)),
+    });
+    let mut theta = start;
+    let mut sys = blk.accumulate(&theta);
+    let mut lambda = sp(p.solver[3]);
+    let max_iter = p.counts[2];
+    let mut iterations = [0u32; LANES];
+    let mut status: [u32; LANES] =
+        std::array::from_fn(|l| if l >= nl || n0[l] == 0 { PROFILE_NO_PIXELS } else { PROFILE_MAX_ITER });
+    let (tol_px, tol_rel, max_shift) = (p.solver[0], p.solver[1], p.solver[2]);
+    let lb: [V; NP] = std::array::from_fn(|i| sp(lower_bound(i)));
+    loop {
+        let active: [bool; LANES] = std::array::from_fn(|l| status[l] == PROFILE_MAX_ITER && iterations[l] < max_iter);
+        if !active.iter().any(|&a| a) {
+            break;
+        }
+        for l in 0..LANES {
+            iterations[l] += active[l] as u32;
+        }
+        let act = mask(|l| active[l]);
+        let (proposed, pd) = damped_step(&theta, &sys.a, &sys.g, lambda);
+        let stepping = act & pd;
+        let trial: [V; NP] = std::array::from_fn(|i| (theta[i] + proposed[i]).max(lb[i]));
+        let step: [V; NP] = std::array::from_fn(|i| trial[i] - theta[i]);
+        let small = below(&theta, &step, tol_px, tol_rel, SHAPE_TOL as f32);
+        let trusted = below(&theta, &step, TRUST_STEP as f32, TRUST_STEP as f32, TRUST_STEP as f32);
+        let tested = stepping & !trusted;
+        let passes = if tested.any() {
+            blk.cost_change(&trial).cmp_le(sp(ACCEPT_REL as f32) * sys.cost)
+        } else {
+            sp(0.0).cmp_gt(sp(1.0))
+        };
+        let accept = stepping & (trusted | passes);
+        lambda = accept.blend((lambda * sp(0.1)).max(sp(1e-9)), act.blend(lambda * sp(10.0), lambda));
+        for i in 0..NP {
+            theta[i] = accept.blend(trial[i], theta[i]);
+        }
+        // Lanes that did not move recompute what they had: the pass is shared, the values equal.
+        if (accept & !small).any() {
+            sys = blk.accumulate(&theta);
+        }
+        let finite = lanes_of(theta.iter().fold(sp(0.0).cmp_ge(sp(0.0)), |m, v| m & v.is_finite()));
+        let (stepping, small) = (lanes_of(stepping), lanes_of(small));
+        let (d4, d5) = (theta[4].to_array(), theta[5].to_array());
+        let (s4, s5) = (start[4].to_array(), start[5].to_array());
+        for l in 0..LANES {
+            if !stepping[l] {
+                continue;
+            }
+            if small[l] {
+                status[l] = PROFILE_CONVERGED;
+            } else if !finite[l] {
+                status[l] = PROFILE_NOT_FINITE;
+            } else if (d4[l] - s4[l]).abs() > max_shift || (d5[l] - s5[l]).abs() > max_shift {
+                status[l] = PROFILE_MOVED;
+            }
+        }
+    }
+    let (cost, rss, n) = blk.residuals(&theta);
+    let (cost, rss) = (cost.to_array(), rss.to_array());
+    let n = n.to_array();
+    let th: [[f32; LANES]; NP] = std::array::from_fn(|i| theta[i].to_array());
+    for l in 0..nl {
+        let nn = n[l].max(1.0);
+        out[l] = ProfileOut {
+            amp: setups[l].tie.map(|t| th[t as usize][l]),
+            pos: [th[4][l], th[5][l], (rss[l] / nn).sqrt(), cost[l] / nn],
+            shape: [th[6][l], th[7][l], th[8][l], th[9][l]],
+            info: [iterations[l], status[l], n0[l], 0],
+        };
+    }
+}
+
+/// Fit every frame (the stage's bindings, as [`crate::cpu::profile::profile_main`]): blocks
+/// of [`LANES`] consecutive setups over rayon.
+pub fn profile_lanes_main(params: &ProfileParams, setups: &[ProfileFrame], frames: &[f32], out: &mut [ProfileOut]) {
+    let px = params.counts[0] as usize;
+    let n = setups.len().min(out.len());
+    out[..n].par_chunks_mut(LANES).zip(setups[..n].par_chunks(LANES)).enumerate().for_each_init(
+        LaneScratch::default,
+        |ws, (b, (o, s))| {
+            let rows: [&[f32]; LANES] = std::array::from_fn(|l| {
+                let i = b * LANES + l;
+                if l < s.len() {
+                    &frames[i * px..(i + 1) * px]
+                } else {
+                    &[]
+                }
+            });
+            fit_block(params, s, &rows[..s.len()], o, ws);
+        },
+    );
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The rational erfc against libm's (1 ulp): the Press form's 1.2e-7 fractional error plus
+    /// the f32 rounding of its exponent `p - z²` (|z²| up to 32 at the cutoff: an absolute error
+    /// of a few 2^-24 z² in the exponent, relative in the result).
+    #[test]
+    fn rational_erfc_matches_libm() {
+        let mut worst = 0.0f64;
+        for i in 0..=6000 {
+            let z = i as f32 * 1e-3;
+            let got = erfc_pos(V::splat(z)).to_array()[0] as f64;
+            let want = libm::erfc(z as f64);
+            let rel = (got / want - 1.0).abs();
+            let bound = 1.2e-7 + 4.0 * (1.0 + (z as f64).powi(2)) * f32::EPSILON as f64 / 2.0;
+            assert!(rel <= bound, "z {z}: {got} vs {want} (rel {rel:.2e}, bound {bound:.2e})");
+            worst = worst.max(rel / bound);
+        }
+        assert!(worst > 0.05, "the bound is not vacuous: worst {worst}");
+    }
+
+    /// The lanes' line-spread function against the f64 twin's over the profile and its tails.
+    #[test]
+    fn lsf_matches_the_twin() {
+        let (w, a, c, s) = (3.12f32, 0.874f32, 1.0f32, 0.21f32);
+        let f = Family {
+            d: sp(0.0),
+            w: sp(w),
+            s: sp(s),
+            inv_s: sp(1.0 / s),
+            inv_w: sp(1.0 / w),
+            reach: sp(0.5 * (w + a + c) + EDGE_CUTOFF as f32 * s),
+        };
+        for i in -450..=450 {
+            let e = i as f32 * 0.01;
+            let got = lsf::<false>(sp(e), &f, a, c).map(|v| v.to_array()[0] as f64);
+            let want = crate::cpu::profile::lsf(e as f64, w as f64, a as f64, c as f64, s as f64).map(|v| v / w as f64);
+            // Eight terms up to 0.5 (x² + s²) ~ 6 px² cancel to L ~ 1: f32 rounding of a few 1e-6.
+            for k in 0..4 {
+                assert!((got[k] - want[k]).abs() < 2e-5, "e {e} output {k}: {} vs {}", got[k], want[k]);
+            }
+            let value = lsf::<true>(sp(e), &f, a, c)[0].to_array()[0];
+            assert_eq!(value as f64, got[0], "e {e}: the value pass is the full pass's value");
+        }
+    }
+}
