@@ -61,21 +61,56 @@ fn line(report: &mut String, what: &str, n: usize, secs: f64, pixels: f64) {
     let fps = n as f64 / secs.max(1e-9);
     let _ = writeln!(
         report,
-        "  {what:<40} {n:>8} frames {:>9.3} s {fps:>12.0} frames/s {:>10.3e} pixel-fits/s",
+        "  {what:<50} {n:>8} frames {:>9.3} s {fps:>12.0} frames/s {:>10.3e} pixel-fits/s",
         secs,
         fps * pixels
     );
 }
 
-/// Every CPU line: centroid, the NLSQ scalar twin then its lanes path, linear phase.
-fn runs() -> [(Algorithm, CpuFit); 5] {
+/// Every CPU line: centroid, the NLSQ scalar twin then its lanes path, linear phase, the
+/// profile scalar twin then its lanes path.
+fn runs() -> [(Algorithm, CpuFit); 6] {
     [
         (Algorithm::Centroid, CpuFit::Lanes),
         (Algorithm::Nlsq, CpuFit::Scalar),
         (Algorithm::Nlsq, CpuFit::Lanes),
         (Algorithm::LinearPhase, CpuFit::Lanes),
+        (Algorithm::Profile, CpuFit::Scalar),
         (Algorithm::Profile, CpuFit::Lanes),
     ]
+}
+
+/// Seconds of the NLSQ and profile runs, for the ratios of their lines.
+#[derive(Default)]
+struct Secs {
+    nlsq_scalar: Option<f64>,
+    nlsq_lanes: Option<f64>,
+    profile_scalar: Option<f64>,
+}
+
+/// The label of one CPU line, with its ratios to the runs before it.
+fn label(alg: Algorithm, cpu: CpuFit, secs: f64, t: &mut Secs) -> String {
+    let ratio = |base: Option<f64>| base.map(|b| b / secs.max(1e-9)).unwrap_or(f64::NAN);
+    match (alg, cpu) {
+        (Algorithm::Nlsq, CpuFit::Scalar) => {
+            t.nlsq_scalar = Some(secs);
+            "nlsq (cpu scalar f64 twin)".to_string()
+        }
+        (Algorithm::Nlsq, CpuFit::Lanes) => {
+            t.nlsq_lanes = Some(secs);
+            format!("nlsq (cpu lanes, {:.1}x scalar)", ratio(t.nlsq_scalar))
+        }
+        (Algorithm::Profile, CpuFit::Scalar) => {
+            t.profile_scalar = Some(secs);
+            format!("profile (cpu scalar f64 twin, {:.2}x nlsq scalar)", ratio(t.nlsq_scalar))
+        }
+        (Algorithm::Profile, CpuFit::Lanes) => format!(
+            "profile (cpu lanes, {:.1}x scalar, {:.2}x nlsq lanes)",
+            ratio(t.profile_scalar),
+            ratio(t.nlsq_lanes)
+        ),
+        _ => format!("{} (cpu)", alg.name()),
+    }
 }
 
 /// The throughput report for batches of 10^4, 10^5, 10^6 frames (those up to `n`); the GPU
@@ -95,30 +130,17 @@ pub fn bench_estimate(n: usize, engine: &Engine) -> String {
     );
     for &size in &sizes {
         let batch = &frames[..size * px];
-        let mut scalar_secs = None;
+        let mut secs_of = Secs::default();
         for (alg, cpu) in runs() {
             let mut o = EstimateOptions::new(&sensor, alg);
             o.nlsq.cpu = cpu;
+            o.profile.cpu = cpu;
             let pixels = pixels_used(&sensor, alg, batch);
             let t = Instant::now();
             let r = estimate_frames(&sensor, batch, &o, &Engine::Cpu);
             let secs = t.elapsed().as_secs_f64();
             std::hint::black_box(r.ok());
-            let what = match (alg, cpu) {
-                (Algorithm::Nlsq, CpuFit::Scalar) => {
-                    scalar_secs = Some(secs);
-                    "nlsq (cpu scalar f64 twin)".to_string()
-                }
-                (Algorithm::Nlsq, CpuFit::Lanes) => format!(
-                    "nlsq (cpu lanes, {:.1}x scalar)",
-                    scalar_secs.map(|s| s / secs.max(1e-9)).unwrap_or(f64::NAN)
-                ),
-                (Algorithm::Profile, _) => format!(
-                    "profile (cpu f64 twin, {:.1}x nlsq scalar)",
-                    scalar_secs.map(|s| secs / s.max(1e-9)).unwrap_or(f64::NAN)
-                ),
-                _ => format!("{} (cpu)", alg.name()),
-            };
+            let what = label(alg, cpu, secs, &mut secs_of);
             line(&mut report, &what, size, secs, pixels);
         }
         if let Engine::Gpu(gpu) = engine {

@@ -11,12 +11,12 @@
 //!   nearest fitted peak at the offset from that peak's coarse pixel, so slot `j` sits at
 //!   nearly the same place on the profile in every lane, and a peak whose line-spread function
 //!   is zero in every lane of a slot (beyond its reach), or an edge term that is a step in every
-//!   lane (beyond [`EDGE_CUTOFF`] rms), is skipped; the values are those of the full evaluation.
+//!   lane (beyond [`EDGE_CUTOFF`] rms, where f32 no longer tells the two apart), is skipped; the values are those of the full evaluation.
 //! - the model and weight of every slot at the current parameters are kept by the
 //!   normal-equation pass for the trial's cost change, as the scalar twin's cache.
 
 use crate::cpu::nlsq_lanes::LANES;
-use crate::cpu::profile::{ACCEPT_REL, EDGE_CUTOFF, NT, SHAPE_TOL, TRUST_STEP};
+use crate::cpu::profile::{ACCEPT_REL, NT, SHAPE_TOL, TRUST_STEP};
 use crate::stages::profile::{
     ProfileFrame, ProfileOut, ProfileParams, FLAG_FREE_SOFTNESS, FLAG_FREE_WIDTH, FLAG_WEIGHTED, MIN_SOFTNESS, NP,
     PROFILE_CONVERGED, PROFILE_MAX_ITER, PROFILE_MOVED, PROFILE_NOT_FINITE, PROFILE_NO_PIXELS,
@@ -25,6 +25,13 @@ use rayon::prelude::*;
 use wide::{f32x8, CmpGe, CmpGt, CmpLe, CmpLt};
 
 type V = f32x8;
+
+/// Beyond this many softness rms an edge is a step in f32 (the twin's `EDGE_CUTOFF` is 8, for
+/// f64): at `u = 5.5` the CDF's tail `Phi(-5.5) = 1.9e-8` is below half an ulp of 1 and the
+/// pdf term `x s phi(u)` below half an ulp of `x²`, so the erf branch rounds to the step's
+/// closed form; on the low side the dropped value, ~1e-8 s², is far below the rounding of the
+/// edge terms it is summed with (up to ~6 px²).
+pub const EDGE_CUTOFF: f32 = 5.5;
 
 const fn tri(i: usize, j: usize) -> usize {
     i * NP - i * (i + 1) / 2 + j
@@ -73,8 +80,8 @@ fn phi(u: V) -> (V, V) {
 fn edge<const VALUE: bool>(x: V, s: V, inv_s: V) -> [V; 3] {
     let zero = sp(0.0);
     let u = x * inv_s;
-    let hi = u.cmp_gt(sp(EDGE_CUTOFF as f32));
-    let step = hi | u.cmp_lt(sp(-EDGE_CUTOFF as f32));
+    let hi = u.cmp_gt(sp(EDGE_CUTOFF));
+    let step = hi | u.cmp_lt(sp(-EDGE_CUTOFF));
     let x2s2 = x * x + s * s;
     let far = [hi.blend(sp(0.5) * x2s2, zero), hi.blend(x, zero), hi.blend(s, zero)];
     if step.all() {
@@ -185,7 +192,7 @@ impl Block<'_> {
         let (a, c) = (self.p.aperture[0], [self.p.aperture[1], self.p.aperture[2]]);
         std::array::from_fn(|i| {
             let (w, s) = (theta[6 + i], theta[8 + i]);
-            let reach = sp(0.5) * (w + sp(a + c[i])) + sp(EDGE_CUTOFF as f32) * s;
+            let reach = sp(0.5) * (w + sp(a + c[i])) + sp(EDGE_CUTOFF) * s;
             Family { d: theta[4 + i], w, s, inv_s: sp(1.0) / s, inv_w: sp(1.0) / w, reach }
         })
     }
@@ -206,24 +213,33 @@ impl Block<'_> {
 
     /// The four peaks' line-spread functions at a slot, skipping a peak out of reach in every lane.
     #[inline(always)]
-    fn profiles<const VALUE: bool>(&self, fam: &[Family; 2], s: &Slot) -> [[V; 4]; 4] {
+    fn profiles(&self, fam: &[Family; 2], s: &Slot) -> [[V; 4]; 4] {
         let e = self.offsets(fam, s);
         let c = [self.p.aperture[1], self.p.aperture[2]];
         std::array::from_fn(|p| {
             let f = &fam[p / 2];
             if e[p].abs().cmp_lt(f.reach).any() {
-                lsf::<VALUE>(e[p], f, self.p.aperture[0], c[p / 2])
+                lsf::<false>(e[p], f, self.p.aperture[0], c[p / 2])
             } else {
                 [sp(0.0); 4]
             }
         })
     }
 
-    /// Model value at a slot (as [`crate::cpu::profile::model_value`]).
+    /// Model value at a slot (as [`crate::cpu::profile::model_value`]): the value pass of
+    /// [`Block::profiles`], summed as it goes.
     #[inline(always)]
     fn model(&self, fam: &[Family; 2], a: &[V; 4], s: &Slot) -> V {
-        let l = self.profiles::<true>(fam, s);
-        V::from(s.resp) * (a[0] * l[0][0] + a[1] * l[1][0] + a[2] * l[2][0] + a[3] * l[3][0])
+        let e = self.offsets(fam, s);
+        let c = [self.p.aperture[1], self.p.aperture[2]];
+        let mut m = sp(0.0);
+        for p in 0..4 {
+            let f = &fam[p / 2];
+            if e[p].abs().cmp_lt(f.reach).any() {
+                m += a[p] * lsf::<true>(e[p], f, self.p.aperture[0], c[p / 2])[0];
+            }
+        }
+        V::from(s.resp) * m
     }
 
     /// Inverse-variance weight of a model value (1 unweighted), 0 on padding.
@@ -239,7 +255,7 @@ impl Block<'_> {
     /// Model and Jacobian row at a slot (as [`crate::cpu::profile::model_row`]).
     #[inline(always)]
     fn row(&self, fam: &[Family; 2], a: &[V; 4], s: &Slot) -> (V, [V; NP]) {
-        let l = self.profiles::<false>(fam, s);
+        let l = self.profiles(fam, s);
         let resp = V::from(s.resp);
         let mut row = [sp(0.0); NP];
         // A peak's profile goes to its own height or, tied, to its partner's.
@@ -638,7 +654,7 @@ mod tests {
             s: sp(s),
             inv_s: sp(1.0 / s),
             inv_w: sp(1.0 / w),
-            reach: sp(0.5 * (w + a + c) + EDGE_CUTOFF as f32 * s),
+            reach: sp(0.5 * (w + a + c) + EDGE_CUTOFF * s),
         };
         for i in -450..=450 {
             let e = i as f32 * 0.01;
