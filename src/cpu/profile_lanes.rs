@@ -1,8 +1,9 @@
 //! Lanes as invocations: the fast CPU path of the profile stage. A block of [`LANES`] frames is
 //! fitted in lockstep, one frame per f32 lane, as [`crate::cpu::nlsq_lanes`] does for NLSQ:
 //! every lane takes the same LM trial and solves its own 10×10 system; a lane whose fit has
-//! converged or failed is masked out of the decisions while the others go on. f32 throughout
-//! with the shader's rational `erfc`; the scalar f64 twin [`crate::cpu::profile`] is the
+//! converged or failed is masked out of the decisions while the others go on. f32 throughout,
+//! with an `erfc` that shares its `exp` with the pdf ([`erfc_pos`]; the shader's needs two);
+//! the scalar f64 twin [`crate::cpu::profile`] is the
 //! reference this path is held to (`tests/profile_lanes.rs`).
 //!
 //! Same algorithm, step for step, as [`crate::cpu::profile::fit_frame`] (the bounds, the held
@@ -54,25 +55,36 @@ fn lanes_of(m: V) -> [bool; LANES] {
     m.to_array().map(|v| v.to_bits() != 0)
 }
 
-/// `erfc(z)` for `z >= 0`: the rational form of Press et al. that `shaders/profile.wgsl` uses
-/// (fractional error below 1.2e-7 in exact arithmetic), in lanes.
+/// `erfc(z) exp(z²)` for `z >= 0`: `t P(t)` with `t = 1 / (1 + 0.3275911 z)` (Abramowitz &
+/// Stegun 7.1.26: `erfc` to an absolute error below 1.5e-7 in exact arithmetic).
 #[inline(always)]
-pub fn erfc_pos(z: V) -> V {
-    let t = sp(1.0) / (sp(1.0) + sp(0.5) * z);
-    let mut p = sp(0.170_872_77);
-    for c in [-0.822_152_23, 1.488_515_87, -1.135_203_98, 0.278_868_07, -0.186_288_06, 0.096_784_18, 0.374_091_96] {
-        p = p.mul_add(t, sp(c));
-    }
-    let p = p.mul_add(t, sp(1.000_023_68)).mul_add(t, sp(-1.265_512_23));
-    t * (p - z * z).exp()
+fn erfc_scaled(z: V) -> V {
+    let t = sp(1.0) / (sp(1.0) + sp(0.327_591_1) * z);
+    sp(1.061_405_429)
+        .mul_add(t, sp(-1.453_152_027))
+        .mul_add(t, sp(1.421_413_741))
+        .mul_add(t, sp(-0.284_496_736))
+        .mul_add(t, sp(0.254_829_592))
+        * t
 }
 
-/// Standard normal CDF and pdf at `u`.
+/// `erfc(z)` for `z >= 0` in lanes ([`erfc_scaled`] times `exp(-z²)`).
+pub fn erfc_pos(z: V) -> V {
+    erfc_scaled(z) * (-z * z).exp()
+}
+
+/// Standard normal CDF and pdf at `u`, one `exp` for both: [`erfc_scaled`] shares
+/// `exp(-z²) = exp(-u²/2)` with the pdf (the shader's Press et al. form, `t exp(p(t) - z²)`,
+/// needs an `exp` of its own; its relative accuracy in the far tail is not needed here). Absolute, not relative, error
+/// is what the edge terms need: inside [`EDGE_CUTOFF`] a CDF error of 7.5e-8 moves `Psi2` by
+/// at most `0.5 (x² + s²) 7.5e-8 < 1.2e-6 s²`, below the rounding of the terms it is summed with.
 #[inline(always)]
 fn phi(u: V) -> (V, V) {
-    let q = sp(0.5) * erfc_pos(u.abs() * sp(std::f32::consts::FRAC_1_SQRT_2));
+    let z = u.abs() * sp(std::f32::consts::FRAC_1_SQRT_2);
+    let e = (sp(-0.5) * u * u).exp();
+    let q = sp(0.5) * erfc_scaled(z) * e;
     let cdf = u.cmp_gt(sp(0.0)).blend(sp(1.0) - q, q);
-    (cdf, (sp(-0.5) * u * u).exp() * sp(0.398_942_28))
+    (cdf, e * sp(0.398_942_28))
 }
 
 /// `(Psi2, Psi1, dPsi2/ds)` at `x` (as [`crate::cpu::profile::edge`]); with `VALUE` only `Psi2`.
@@ -626,22 +638,21 @@ pub fn profile_lanes_main(params: &ProfileParams, setups: &[ProfileFrame], frame
 mod tests {
     use super::*;
 
-    /// The rational erfc against libm's (1 ulp): the Press form's 1.2e-7 fractional error plus
-    /// the f32 rounding of its exponent `p - z²` (|z²| up to 32 at the cutoff: an absolute error
-    /// of a few 2^-24 z² in the exponent, relative in the result).
+    /// The lanes' erfc against libm's (1 ulp), absolute error: A&S's 1.5e-7 plus the f32
+    /// roundings of its evaluation, ten (the Horner steps, `t`, the `exp`) of values below 2
+    /// (the polynomial's terms alternate in sign up to 1.5), each at most 2^-23.
     #[test]
-    fn rational_erfc_matches_libm() {
+    fn erfc_matches_libm() {
         let mut worst = 0.0f64;
         for i in 0..=6000 {
             let z = i as f32 * 1e-3;
             let got = erfc_pos(V::splat(z)).to_array()[0] as f64;
             let want = libm::erfc(z as f64);
-            let rel = (got / want - 1.0).abs();
-            let bound = 1.2e-7 + 4.0 * (1.0 + (z as f64).powi(2)) * f32::EPSILON as f64 / 2.0;
-            assert!(rel <= bound, "z {z}: {got} vs {want} (rel {rel:.2e}, bound {bound:.2e})");
-            worst = worst.max(rel / bound);
+            let bound = 1.5e-7 + 10.0 * f32::EPSILON as f64;
+            assert!((got - want).abs() <= bound, "z {z}: {got} vs {want}");
+            worst = worst.max((got - want).abs() / bound);
         }
-        assert!(worst > 0.05, "the bound is not vacuous: worst {worst}");
+        assert!(worst > 0.1, "the bound is not vacuous: worst {worst}");
     }
 
     /// The lanes' line-spread function against the f64 twin's over the profile and its tails.
