@@ -58,6 +58,7 @@ fn lanes_of(m: V) -> [bool; LANES] {
 /// `erfc(z) exp(z²)` for `z >= 0`: `t P(t)` with `t = 1 / (1 + 0.3275911 z)` (Abramowitz &
 /// Stegun 7.1.26: `erfc` to an absolute error below 1.5e-7 in exact arithmetic).
 #[inline(always)]
+#[allow(clippy::excessive_precision)] // the coefficients as published
 fn erfc_scaled(z: V) -> V {
     let t = sp(1.0) / (sp(1.0) + sp(0.327_591_1) * z);
     sp(1.061_405_429)
@@ -84,7 +85,7 @@ fn phi(u: V) -> (V, V) {
     let e = (sp(-0.5) * u * u).exp();
     let q = sp(0.5) * erfc_scaled(z) * e;
     let cdf = u.cmp_gt(sp(0.0)).blend(sp(1.0) - q, q);
-    (cdf, e * sp(0.398_942_28))
+    (cdf, e * sp(0.398_942_3))
 }
 
 /// `(Psi2, Psi1, dPsi2/ds)` at `x` (as [`crate::cpu::profile::edge`]); with `VALUE` only `Psi2`.
@@ -417,7 +418,8 @@ fn pixels<'a>(p: &ProfileParams, f: &'a ProfileFrame, frame: &'a [f32]) -> impl 
     let sat = p.noise[3];
     (0..4)
         .flat_map(move |r| f.lo[r] as usize..(f.hi[r] as usize).min(frame.len()))
-        .filter_map(move |k| (frame[k] < sat).then(|| (k, frame[k])))
+        .filter(move |&k| frame[k] < sat)
+        .map(move |k| (k, frame[k]))
 }
 
 /// The coarse pixel of each fitted peak of a setup (`None` for a tied peak): where its bucket
