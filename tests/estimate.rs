@@ -343,6 +343,7 @@ fn args(dir: &Path, out: &Path) -> EstimateArgs {
         free_width: false,
         nlsq_cpu: suncal::estimate::nlsq::CpuFit::Lanes,
         block_frames: suncal::cli::estimate::STREAM_FRAMES,
+        profile_cpu: suncal::estimate::nlsq::CpuFit::Lanes,
     }
 }
 

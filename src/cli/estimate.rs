@@ -60,6 +60,10 @@ pub struct EstimateArgs {
     /// 3 x N x pixels x 4 bytes whatever the dataset's size.
     #[arg(long = "block-frames", default_value_t = STREAM_FRAMES)]
     pub block_frames: usize,
+    /// Profile fit on the CPU: `lanes` (blocks of 8 frames in f32 SIMD lanes, the default) or
+    /// `scalar` (the f64 twin frame by frame, the reference).
+    #[arg(long = "profile-cpu", value_enum, default_value = "lanes")]
+    pub profile_cpu: crate::estimate::nlsq::CpuFit,
 }
 
 pub use crate::estimate::COLUMNS;
@@ -255,6 +259,7 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     opts.nlsq.weighted = !args.unweighted;
     opts.profile.free_width = args.free_width;
     opts.nlsq.cpu = args.nlsq_cpu;
+    opts.profile.cpu = args.profile_cpu;
     if stream {
         let t0 = Instant::now();
         let kept = estimate_streamed(args, &ds, source, &opts, &engine)?;

@@ -6,4 +6,5 @@ pub mod image_normal;
 pub mod nlsq;
 pub mod nlsq_lanes;
 pub mod profile;
+pub mod profile_lanes;
 pub mod render;
