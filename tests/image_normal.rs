@@ -182,12 +182,11 @@ fn kernel_fit_matches_the_dense_fit_within_its_standard_errors() {
         // The kernel stops within 0.2 se of the optimum (its step test, at the f32 renderer's
         // resolution), the dense path bounces by about 0.1 se at its cap: 0.3 se.
         assert!((xk[k] - xd[k]).abs() < 0.3 * se, "{}: {} vs {} (se {se})", specs[k].name, xk[k], xd[k]);
-        // Kaufman's J^T J and forward differences against the exact central one. The bound
-        // first written here was 2%; measured 0.95 for gap_long (and 0.90 for rho_y on the demo
-        // set), with the kernel's standard errors the smaller, although Kaufman's dropped term
-        // alone would make them the larger: the cause is open (BENCHMARKS.md, issue 12), and
-        // this bound, 10%, is set from those measurements, not derived.
-        assert!((ratio - 1.0).abs() < 0.10, "{}: se ratio {ratio}", specs[k].name);
+        // Both covariances come from central-difference Jacobians at the optimum (the kernel's
+        // forward differences, used for the steps only, carry f32 rendering noise that adds to
+        // J^T J and shrank the standard errors by up to 10%); Kaufman's dropped term is second
+        // order at a fitting model: 2%. Measured 0.2%.
+        assert!((ratio - 1.0).abs() < 0.02, "{}: se ratio {ratio}", specs[k].name);
     }
     assert!(kernel.success && [STATUS_STEP, STATUS_CONVERGED].contains(&kernel.status), "{}", kernel.message);
     assert!(kernel.iterations < 25 && !kernel.stop_reason.is_empty(), "{}", kernel.message);

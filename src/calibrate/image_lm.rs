@@ -1,5 +1,5 @@
 //! The image-domain fit through the batched normal-equations stage (`image_normal`): the
-//! renderer's prediction and its forward-difference derivative frames for all frames at once,
+//! renderer's prediction and its finite-difference derivative frames for all frames at once,
 //! every frame's `J^T J`, `J^T r`, `r^T r` from the stage (gain and offset eliminated), the sums
 //! in f64 on the host, and Levenberg–Marquardt with step and cost tolerances.
 //!
@@ -8,8 +8,9 @@
 //! a step falls below [`COARSE_TOL_SIGMA`] standard errors the prediction is rendered at full
 //! quality with the coarse derivative frames (the bridge: the coarse optimum lies tens of
 //! standard errors from the full one), and once that step is below the same tolerance the
-//! full-quality Jacobian is rendered (it also gives the covariance) and reused for the remaining
-//! steps, which re-render only the prediction. The last steps' gradient is then the full-quality
+//! full-quality Jacobian is rendered by *central* differences (it also gives the covariance:
+//! forward differences' f32 rendering noise adds to `JᵀJ` and shrank the standard errors by up
+//! to 10%) and reused for the remaining steps, which re-render only the prediction. The last steps' gradient is then the full-quality
 //! one, so the fit stops at the full model's optimum (to a fraction of a standard error).
 
 use super::params::{CalState, ParamSpec};
@@ -160,6 +161,32 @@ impl KernelProblem<'_> {
         for f in frames {
             let Some(f) = f else { return Ok(None) };
             d.push(f.par_iter().zip(&pred).map(|(a, b)| ((*a as f64 - *b as f64) / FD_STEP) as f32).collect());
+        }
+        Ok(Some(Derivatives { pred, d }))
+    }
+
+    /// The prediction at `x` and its central-difference derivative frames at full quality, for
+    /// the last steps and the covariance: central differences have no O(h) truncation bias and a
+    /// quarter of the forward differences' f32 rendering noise, which would otherwise add its own
+    /// variance to `JᵀJ` and shrink the standard errors.
+    pub fn central_derivatives(&self, x: &DVector<f64>) -> Result<Option<Derivatives>, CalibrateError> {
+        let mut xs = vec![x.clone()];
+        for sign in [1.0, -1.0] {
+            for k in 0..x.len() {
+                let mut v = x.clone();
+                v[k] += sign * FD_STEP;
+                xs.push(v);
+            }
+        }
+        self.counter.fev();
+        self.counter.jev(x.len());
+        let frames = self.predict(&xs, Quality::Full)?;
+        let Some(pred) = frames[0].clone() else { return Ok(None) };
+        let np = x.len();
+        let mut d = Vec::with_capacity(np);
+        for k in 0..np {
+            let (Some(a), Some(b)) = (&frames[1 + k], &frames[1 + np + k]) else { return Ok(None) };
+            d.push(a.par_iter().zip(b).map(|(a, b)| ((*a as f64 - *b as f64) / (2.0 * FD_STEP)) as f32).collect());
         }
         Ok(Some(Derivatives { pred, d }))
     }
@@ -338,17 +365,21 @@ pub(crate) fn levenberg_marquardt(
             break (STATUS_CONVERGED, why);
         }
     };
+    // The covariance uses the full phase's central Jacobian, rendered up to 5 standard errors
+    // from the optimum; one rendered at the optimum itself was measured on the demo set: its
+    // standard errors move by 0.97-1.05x (the f32 renderer's resolution of a derivative), for
+    // 60% more time.
     if lm.quality != Quality::Full {
         lm = start(p, lm.x, Quality::Full)?;
     }
     Ok(LmRun { x: lm.x, sys: lm.sys, iterations, status, stop_reason })
 }
 
-/// A fresh Jacobian at `x`.
+/// A fresh Jacobian at `x`: forward differences on the coarse disc, central ones at full
+/// quality (the last steps and the covariance use it; see [`KernelProblem::central_derivatives`]).
 fn start(p: &KernelProblem, x: DVector<f64>, quality: Quality) -> Result<Lm, CalibrateError> {
-    let der = p
-        .derivatives(&x, quality)?
-        .ok_or_else(|| CalibrateError::Solver("the image-domain fit left the valid sensors".into()))?;
+    let der = if quality == Quality::Full { p.central_derivatives(&x)? } else { p.derivatives(&x, quality)? };
+    let der = der.ok_or_else(|| CalibrateError::Solver("the image-domain fit left the valid sensors".into()))?;
     let sys = p.system(&der.pred, &der.d)?;
     Ok(Lm { x, quality, der, sys, lambda: 1e-4, fresh: true })
 }
