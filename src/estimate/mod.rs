@@ -10,6 +10,7 @@ pub mod batch;
 pub mod centroid;
 pub mod crlb;
 pub mod efficiency;
+pub mod lanes;
 pub mod linear_phase;
 pub mod nlsq;
 pub mod profile;

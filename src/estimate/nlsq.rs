@@ -8,14 +8,13 @@
 //! windows ([`Nlsq::setup`]), reads the result back ([`Nlsq::finish`]) and runs batches.
 
 use super::{finalize, prepare, EstimateOptions, Estimator, FrameContext, FrameEstimate, Refined, Status, Workspace};
-use crate::cpu::nlsq_lanes::{fit_block, LaneScratch, LANES};
+use crate::cpu::nlsq_lanes::{fit_block, LaneScratch};
 use crate::detect::Layout;
 use crate::engine::Engine;
 use crate::estimate::width_model::WidthModel;
 use crate::gpu::GpuError;
 use crate::sensor::{NoiseModel, Sensor};
 use crate::stages::nlsq::{NlsqFrame, NlsqOut, NlsqParams, FLAG_WEIGHTED, NLSQ_CONVERGED};
-use bytemuck::Zeroable;
 use rayon::prelude::*;
 
 /// Solver settings of the NLSQ fit.
@@ -210,68 +209,27 @@ impl Estimator for Nlsq {
     }
 }
 
-/// Frames per rayon task of the lanes path: detection and matching of the chunk frame by frame,
-/// then the fits of the frames that matched, compacted into blocks of [`LANES`].
-pub const LANE_CHUNK: usize = 64;
-
-/// Per-thread scratch of [`estimate_lanes`], reused from chunk to chunk.
-#[derive(Default)]
-struct LaneWork {
-    median: Vec<f32>,
-    lanes: LaneScratch,
-    /// The chunk's frames to fit: row in the chunk, detection and matching, setup.
-    fits: Vec<(usize, super::Prepared, NlsqFrame)>,
-}
-
-/// NLSQ of every frame on the CPU through the lanes path: chunks of [`LANE_CHUNK`] frames over
-/// rayon, each prepared frame by frame, fitted [`LANES`] at a time ([`fit_block`]) and finished
-/// frame by frame; no allocation per frame or chunk once the scratch has grown.
+/// NLSQ of every frame on the CPU through the lanes path ([`super::lanes`]; [`fit_block`] fits
+/// eight frames in lockstep).
 pub fn estimate_lanes(sensor: &Sensor, frames: &[f32], opts: &EstimateOptions) -> Vec<FrameEstimate> {
-    let px = sensor.pixels as usize;
-    let layout = Layout::new(sensor);
-    let nlsq = Nlsq::new(layout, opts);
-    let mut out = vec![FrameEstimate::failed(Status::NoPeaks, 0); frames.len() / px.max(1)];
-    out.par_chunks_mut(LANE_CHUNK)
-        .zip(frames.par_chunks(LANE_CHUNK * px))
-        .for_each_init(LaneWork::default, |w, (o, chunk)| nlsq.estimate_chunk(sensor, opts, chunk, o, w));
-    out
+    super::lanes::estimate_lanes(&Nlsq::new(Layout::new(sensor), opts), sensor, frames, opts)
 }
 
-impl Nlsq {
-    /// One chunk of [`estimate_lanes`].
-    fn estimate_chunk(
-        &self,
-        sensor: &Sensor,
-        opts: &EstimateOptions,
-        chunk: &[f32],
-        out: &mut [FrameEstimate],
-        w: &mut LaneWork,
-    ) {
-        let px = self.layout.pixels;
-        w.fits.clear();
-        for (i, frame) in chunk.chunks(px).enumerate() {
-            match prepare(frame, &self.layout, opts, &mut w.median) {
-                Err((f, n)) => out[i] = FrameEstimate::failed(f.into(), n),
-                Ok(prep) => {
-                    let setup = self.setup(&FrameContext { frame, prep: &prep });
-                    w.fits.push((i, prep, setup));
-                }
-            }
-        }
-        for block in w.fits.chunks(LANES) {
-            let setups: [NlsqFrame; LANES] =
-                std::array::from_fn(|l| block.get(l).map(|b| b.2).unwrap_or_else(NlsqFrame::zeroed));
-            let rows: [&[f32]; LANES] =
-                std::array::from_fn(|l| block.get(l).map(|b| &chunk[b.0 * px..(b.0 + 1) * px]).unwrap_or(&[]));
-            let mut fits = [NlsqOut::zeroed(); LANES];
-            fit_block(&self.params, &setups[..block.len()], &rows[..block.len()], &mut fits, &mut w.lanes);
-            for ((i, prep, setup), fit) in block.iter().zip(&fits) {
-                out[*i] = match self.finish(setup, fit) {
-                    Ok(refined) => finalize(sensor, &self.layout, prep, refined),
-                    Err(s) => FrameEstimate::failed(s, prep.det.count),
-                };
-            }
-        }
+impl super::lanes::LaneFit for Nlsq {
+    type Setup = NlsqFrame;
+    type Out = NlsqOut;
+    type Scratch = LaneScratch;
+    fn layout(&self) -> &Layout {
+        &self.layout
+    }
+    fn lane_setup(&self, ctx: &FrameContext<'_>) -> NlsqFrame {
+        self.setup(ctx)
+    }
+    fn fit_lanes(&self, setups: &[NlsqFrame], rows: &[&[f32]], out: &mut [NlsqOut], scratch: &mut LaneScratch) {
+        fit_block(&self.params, setups, rows, out, scratch)
+    }
+    fn lane_finish(&self, setup: &NlsqFrame, out: &NlsqOut) -> Result<Refined, Status> {
+        self.finish(setup, out)
     }
 }
 

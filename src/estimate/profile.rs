@@ -11,9 +11,8 @@
 //! [`crate::cpu::profile`] (CPU twin) and `shaders/profile.wgsl`; decisions: docs/estimate.md.
 
 use super::batch::{self, FitStage};
-use super::nlsq::{CpuFit, LANE_CHUNK};
-use super::{finalize, prepare, EstimateOptions, Estimator, FrameContext, FrameEstimate, Refined, Status, Workspace};
-use crate::cpu::nlsq_lanes::LANES;
+use super::nlsq::CpuFit;
+use super::{EstimateOptions, Estimator, FrameContext, FrameEstimate, Refined, Status, Workspace};
 use crate::cpu::profile_lanes::{fit_block, LaneScratch};
 use crate::detect::Layout;
 use crate::engine::Engine;
@@ -22,8 +21,6 @@ use crate::sensor::Sensor;
 use crate::stages::profile::{
     ProfileFrame, ProfileOut, ProfileParams, FLAG_FREE_SOFTNESS, FLAG_FREE_WIDTH, FLAG_WEIGHTED, PROFILE_CONVERGED,
 };
-use bytemuck::Zeroable;
-use rayon::prelude::*;
 
 /// Solver and model settings of the profile fit.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -235,63 +232,27 @@ impl Estimator for Profile {
     }
 }
 
-/// Per-thread scratch of [`estimate_lanes`], reused from chunk to chunk.
-#[derive(Default)]
-struct LaneWork {
-    median: Vec<f32>,
-    lanes: LaneScratch,
-    /// The chunk's frames to fit: row in the chunk, detection and matching, setup.
-    fits: Vec<(usize, super::Prepared, ProfileFrame)>,
-}
-
-/// Profile fits of every frame on the CPU through the lanes path, as NLSQ's
-/// ([`super::nlsq::estimate_lanes`]): chunks of [`LANE_CHUNK`] frames over rayon, prepared
-/// frame by frame, fitted [`LANES`] at a time ([`fit_block`]), finished frame by frame.
+/// Profile fits of every frame on the CPU through the lanes path ([`super::lanes`];
+/// [`fit_block`] fits eight frames in lockstep).
 pub fn estimate_lanes(sensor: &Sensor, frames: &[f32], opts: &EstimateOptions) -> Vec<FrameEstimate> {
-    let px = sensor.pixels as usize;
-    let profile = Profile::new(sensor, opts);
-    let mut out = vec![FrameEstimate::failed(Status::NoPeaks, 0); frames.len() / px.max(1)];
-    out.par_chunks_mut(LANE_CHUNK)
-        .zip(frames.par_chunks(LANE_CHUNK * px))
-        .for_each_init(LaneWork::default, |w, (o, chunk)| profile.estimate_chunk(sensor, opts, chunk, o, w));
-    out
+    super::lanes::estimate_lanes(&Profile::new(sensor, opts), sensor, frames, opts)
 }
 
-impl Profile {
-    /// One chunk of [`estimate_lanes`].
-    fn estimate_chunk(
-        &self,
-        sensor: &Sensor,
-        opts: &EstimateOptions,
-        chunk: &[f32],
-        out: &mut [FrameEstimate],
-        w: &mut LaneWork,
-    ) {
-        let px = self.layout.pixels;
-        w.fits.clear();
-        for (i, frame) in chunk.chunks(px).enumerate() {
-            match prepare(frame, &self.layout, opts, &mut w.median) {
-                Err((f, n)) => out[i] = FrameEstimate::failed(f.into(), n),
-                Ok(prep) => {
-                    let setup = self.setup(&FrameContext { frame, prep: &prep });
-                    w.fits.push((i, prep, setup));
-                }
-            }
-        }
-        for block in w.fits.chunks(LANES) {
-            let setups: [ProfileFrame; LANES] =
-                std::array::from_fn(|l| block.get(l).map(|b| b.2).unwrap_or_else(ProfileFrame::zeroed));
-            let rows: [&[f32]; LANES] =
-                std::array::from_fn(|l| block.get(l).map(|b| &chunk[b.0 * px..(b.0 + 1) * px]).unwrap_or(&[]));
-            let mut fits = [ProfileOut::zeroed(); LANES];
-            fit_block(&self.params, &setups[..block.len()], &rows[..block.len()], &mut fits, &mut w.lanes);
-            for ((i, prep, setup), fit) in block.iter().zip(&fits) {
-                out[*i] = match self.finish(setup, fit) {
-                    Ok(refined) => finalize(sensor, &self.layout, prep, refined),
-                    Err(s) => FrameEstimate::failed(s, prep.det.count),
-                };
-            }
-        }
+impl super::lanes::LaneFit for Profile {
+    type Setup = ProfileFrame;
+    type Out = ProfileOut;
+    type Scratch = LaneScratch;
+    fn layout(&self) -> &Layout {
+        &self.layout
+    }
+    fn lane_setup(&self, ctx: &FrameContext<'_>) -> ProfileFrame {
+        self.setup(ctx)
+    }
+    fn fit_lanes(&self, setups: &[ProfileFrame], rows: &[&[f32]], out: &mut [ProfileOut], scratch: &mut LaneScratch) {
+        fit_block(&self.params, setups, rows, out, scratch)
+    }
+    fn lane_finish(&self, setup: &ProfileFrame, out: &ProfileOut) -> Result<Refined, Status> {
+        self.finish(setup, out)
     }
 }
 
