@@ -158,8 +158,10 @@ fn image_domain_chi2_dof_is_one_on_its_own_renderer_and_flags_a_wrong_model() {
     assert!(!r.residuals.misfit && !r.warnings.iter().any(|w| w.contains("misfit")), "{:?}", r.warnings);
     assert!(r.solver.contains("image domain") && !r.solver.contains("NelderMead"), "{}", r.solver);
     // The kernel path: every residual one model evaluation, every Jacobian 2 more (forward
-    // differences in rho_x and h); at least one residual beyond the trial steps.
-    assert_eq!(r.evaluations.model_evaluations, r.nfev() + 2 * r.njev(), "{:?}", r.evaluations);
+    // differences in rho_x and h on the coarse disc) or 4 more (central ones at full quality, at
+    // least one: the covariance's); at least one residual beyond the trial steps.
+    let (m, lo, hi) = (r.evaluations.model_evaluations, r.nfev() + 2 * r.njev(), r.nfev() + 4 * r.njev());
+    assert!(m > lo && m <= hi && (m - lo) % 2 == 0, "{:?}", r.evaluations);
     assert!(r.nfev() > r.iterations && r.success, "{:?} {}", r.evaluations, r.message);
     // std_error = noise-model std error x sqrt(chi2/dof), exactly.
     let noise = r.std_errors_noise.clone().unwrap();
