@@ -64,9 +64,13 @@ def test_image_domain_reports_what_ran(manufactured):
     r = suncal.calibrate((ds.frames[:40], ds.truth[:40]), suncal.Sensor.default(), params="h", domain="image",
                          backend="cpu")  # fmt: skip
     assert "image domain" in r.solver and "NelderMead" not in r.solver
-    assert r.nfev == r.nit + 1 and r.njev == r.nit
+    # The kernel path (Levenberg-Marquardt): a residual to start and one per trial step (a coarse
+    # trial renders its Jacobian with it, so nfev counts it once), every Jacobian with its base
+    # residual, at least one (the covariance's); stopped by the step test (3), the cost test (2),
+    # the iteration cap (0) or a failure (-1).
+    assert r.njev >= 1 and r.nfev > r.nit and r.nfev >= r.njev
     assert r.chi2_dof > 0 and r.misfit == any("model misfit" in w for w in r.warnings)
-    assert r.std_errors_noise.shape == (1,) and r.status in (-1, 0, 2)
+    assert r.std_errors_noise.shape == (1,) and r.status in (-1, 0, 2, 3)
 
 
 def test_arrays_and_dataset_inputs_agree(manufactured):
