@@ -264,20 +264,10 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
         let t0 = Instant::now();
         let kept = estimate_streamed(args, &ds, source, &opts, &engine)?;
         let secs = t0.elapsed().as_secs_f64();
-        eprintln!(
-            "suncal: estimated {} frames of {} with {} in {secs:.2} s ({:.0} frames/s, {}; read, fit and write overlapped)",
-            ds.n_frames,
-            ds.frames_file.display(),
-            args.algorithm.name(),
-            ds.n_frames as f64 / secs.max(1e-9),
-            engine.name()
-        );
+        log_rate(args, &ds, secs, &engine, "; read, fit and write overlapped");
         let summary = match &ds.truth {
             Some(truth) => accuracy_of(args.algorithm.name(), kept.statuses.iter().copied(), &kept.errs, truth).text(),
-            None => {
-                let ok = kept.statuses.iter().filter(|s| **s == Status::Ok).count();
-                format!("{ok}/{} frames ok (no truth.csv: no errors)\n", kept.statuses.len())
-            }
+            None => no_truth_summary(kept.statuses.iter().copied()),
         };
         return print_summary(args, &summary);
     }
@@ -290,14 +280,7 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     let errs = ds.truth.as_ref().map(|t| frame_errors(&results, t));
     write_rows(&args.out, &results, errs.as_deref())?;
     let write_s = t_write.elapsed().as_secs_f64();
-    eprintln!(
-        "suncal: estimated {} frames of {} with {} in {secs:.2} s ({:.0} frames/s, {})",
-        ds.n_frames,
-        ds.frames_file.display(),
-        args.algorithm.name(),
-        ds.n_frames as f64 / secs.max(1e-9),
-        engine.name()
-    );
+    log_rate(args, &ds, secs, &engine, "");
     eprintln!("suncal: time: load {load_s:.3} s, estimate {secs:.3} s, errors + csv {write_s:.3} s");
     let summary = if let Some(truth) = &ds.truth {
         let rep = accuracy(args.algorithm.name(), &results, truth);
@@ -311,10 +294,31 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
             rep.text()
         }
     } else {
-        let ok = results.iter().filter(|r| r.status == Status::Ok).count();
-        format!("{ok}/{} frames ok (no truth.csv: no errors)\n", results.len())
+        no_truth_summary(results.iter().map(|r| r.status))
     };
     print_summary(args, &summary)
+}
+
+/// The one log line of a run: frames, file, algorithm, time, rate, engine (and `note`).
+fn log_rate(args: &EstimateArgs, ds: &Dataset, secs: f64, engine: &Engine, note: &str) {
+    eprintln!(
+        "suncal: estimated {} frames of {} with {} in {secs:.2} s ({:.0} frames/s, {}{note})",
+        ds.n_frames,
+        ds.frames_file.display(),
+        args.algorithm.name(),
+        ds.n_frames as f64 / secs.max(1e-9),
+        engine.name()
+    );
+}
+
+/// The summary without truth: how many frames gave a sun vector.
+fn no_truth_summary(statuses: impl Iterator<Item = Status>) -> String {
+    let (mut ok, mut all) = (0, 0);
+    for s in statuses {
+        ok += usize::from(s == Status::Ok);
+        all += 1;
+    }
+    format!("{ok}/{all} frames ok (no truth.csv: no errors)\n")
 }
 
 /// The summary is a result (stdout), unless the CSV itself went to stdout.
