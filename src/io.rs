@@ -28,7 +28,23 @@ pub struct CsvTable {
     /// The name used in messages.
     pub file: String,
     header: Vec<String>,
-    rows: Vec<csv::StringRecord>,
+    rows: Rows,
+}
+
+/// The data rows: a file without quotes is kept as its text and one span per row, split in
+/// parallel and cut into cells on access (a truth table of 1e6 rows has 13e6 cells, and most
+/// callers read four columns); a file with quotes goes through the `csv` crate's records.
+enum Rows {
+    Plain { text: String, spans: Vec<RowSpan> },
+    Quoted(Vec<csv::StringRecord>),
+}
+
+/// One data row of a plain file: its bytes `start..end` (no line terminator) and its line number.
+#[derive(Clone, Copy)]
+struct RowSpan {
+    start: usize,
+    end: usize,
+    line: u64,
 }
 
 /// Read a CSV file, or stdin for `-`.
@@ -41,9 +57,22 @@ pub fn read_csv(path: &str) -> Result<CsvTable, IoError> {
     } else {
         File::open(path).and_then(|mut f| f.read_to_string(&mut text)).map_err(io)?;
     }
-    let mut rd = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(text.as_bytes());
-    let csv_err = |e: csv::Error| IoError::Csv { file: file.clone(), message: e.to_string() };
-    let header: Vec<String> = rd.headers().map_err(csv_err)?.iter().map(str::to_string).collect();
+    parse_csv(file, text)
+}
+
+/// Parse CSV `text` read from `file`: the plain splitter when there is no quote character, the
+/// `csv` crate otherwise; both trim cells, skip blank lines and refuse ragged rows.
+fn parse_csv(file: String, text: String) -> Result<CsvTable, IoError> {
+    let (header, rows) = if memchr::memchr(b'"', text.as_bytes()).is_none() {
+        plain_rows(&file, text)?
+    } else {
+        quoted_rows(&file, &text)?
+    };
+    checked(file, header, rows)
+}
+
+/// The table, if its header is usable.
+fn checked(file: String, header: Vec<String>, rows: Rows) -> Result<CsvTable, IoError> {
     if header.iter().all(|h| h.is_empty()) {
         return Err(IoError::Csv { file, message: "empty file: no header row".into() });
     }
@@ -53,18 +82,87 @@ pub fn read_csv(path: &str) -> Result<CsvTable, IoError> {
             return Err(IoError::Csv { file, message: format!("duplicate column `{h}` in the header") });
         }
     }
-    let rows = rd.records().collect::<Result<Vec<_>, _>>().map_err(csv_err)?;
     Ok(CsvTable { file, header, rows })
+}
+
+fn quoted_rows(file: &str, text: &str) -> Result<(Vec<String>, Rows), IoError> {
+    let mut rd = csv::ReaderBuilder::new().trim(csv::Trim::All).from_reader(text.as_bytes());
+    let csv_err = |e: csv::Error| IoError::Csv { file: file.to_string(), message: e.to_string() };
+    let header: Vec<String> = rd.headers().map_err(csv_err)?.iter().map(str::to_string).collect();
+    let rows = rd.records().collect::<Result<Vec<_>, _>>().map_err(csv_err)?;
+    Ok((header, Rows::Quoted(rows)))
+}
+
+/// Lines of `text[from..to]` (which starts at a line start), numbered from `line`: the
+/// non-empty ones as spans (the `csv` crate skips empty lines too, but reads a line of spaces as
+/// a row), and how many lines there were.
+fn line_spans(text: &[u8], from: usize, to: usize, line: u64) -> (Vec<RowSpan>, u64) {
+    let mut spans = Vec::with_capacity((to - from) / 64 + 1);
+    let mut start = from;
+    let mut n = 0;
+    while start < to {
+        let end = memchr::memchr(b'\n', &text[start..to]).map_or(to, |k| start + k);
+        let body = if end > start && text[end - 1] == b'\r' { end - 1 } else { end };
+        if body > start {
+            spans.push(RowSpan { start, end: body, line: line + n });
+        }
+        n += 1;
+        start = end + 1;
+    }
+    (spans, n)
+}
+
+fn plain_rows(file: &str, text: String) -> Result<(Vec<String>, Rows), IoError> {
+    use rayon::prelude::*;
+    let bytes = text.as_bytes();
+    let first = line_spans(bytes, 0, bytes.len(), 1);
+    let Some(head) = first.0.first().copied() else {
+        return Ok((vec![String::new()], Rows::Plain { text, spans: Vec::new() }));
+    };
+    let header: Vec<String> = text[head.start..head.end].split(',').map(|h| h.trim().to_string()).collect();
+    // The body cut at newlines into one piece per ~1 MiB, split in parallel, numbered after.
+    let body = bytes[head.start..].iter().position(|&b| b == b'\n').map_or(bytes.len(), |k| head.start + k + 1);
+    let mut cuts = vec![body];
+    while let Some(&last) = cuts.last() {
+        let probe = last + (1 << 20);
+        if probe >= bytes.len() {
+            break;
+        }
+        let next = memchr::memchr(b'\n', &bytes[probe..]).map_or(bytes.len(), |k| probe + k + 1);
+        cuts.push(next);
+    }
+    cuts.push(bytes.len());
+    cuts.dedup();
+    let pieces: Vec<(Vec<RowSpan>, u64)> = cuts.par_windows(2).map(|w| line_spans(bytes, w[0], w[1], 0)).collect();
+    let mut line = head.line + 1;
+    let mut spans = Vec::with_capacity(pieces.iter().map(|p| p.0.len()).sum());
+    for (piece, lines) in pieces {
+        spans.extend(piece.into_iter().map(|s| RowSpan { line: s.line + line, ..s }));
+        line += lines;
+    }
+    let want = header.len() - 1;
+    let ragged = spans.par_iter().find_first(|s| memchr::memchr_iter(b',', &bytes[s.start..s.end]).count() != want);
+    if let Some(s) = ragged {
+        let got = memchr::memchr_iter(b',', &bytes[s.start..s.end]).count() + 1;
+        return Err(IoError::Csv {
+            file: file.to_string(),
+            message: format!("line {}: {got} fields, but the header has {}", s.line, header.len()),
+        });
+    }
+    Ok((header, Rows::Plain { text, spans }))
 }
 
 impl CsvTable {
     /// Number of data rows.
     pub fn len(&self) -> usize {
-        self.rows.len()
+        match &self.rows {
+            Rows::Plain { spans, .. } => spans.len(),
+            Rows::Quoted(r) => r.len(),
+        }
     }
     /// Whether there are no data rows.
     pub fn is_empty(&self) -> bool {
-        self.rows.is_empty()
+        self.len() == 0
     }
     /// Index of a required column.
     pub fn column(&self, name: &str) -> Result<usize, IoError> {
@@ -81,13 +179,22 @@ impl CsvTable {
     }
 
     fn cell_error(&self, row: usize, col: usize, message: String) -> IoError {
-        let line = self.rows[row].position().map(|p| p.line()).unwrap_or(0);
+        let line = match &self.rows {
+            Rows::Plain { spans, .. } => spans[row].line,
+            Rows::Quoted(r) => r[row].position().map(|p| p.line()).unwrap_or(0),
+        };
         IoError::Cell { file: self.file.clone(), row: row + 1, line, column: self.header[col].clone(), message }
     }
 
     /// The raw text of a cell.
     pub fn text(&self, row: usize, col: usize) -> &str {
-        self.rows[row].get(col).unwrap_or("")
+        match &self.rows {
+            Rows::Plain { text, spans } => {
+                let s = spans[row];
+                text[s.start..s.end].split(',').nth(col).unwrap_or("").trim()
+            }
+            Rows::Quoted(r) => r[row].get(col).unwrap_or(""),
+        }
     }
 
     /// A finite number; empty, non-numeric, NaN and infinite cells are errors naming the row.
@@ -107,37 +214,44 @@ impl CsvTable {
         t.parse::<u64>().map_err(|_| self.cell_error(row, col, format!("'{t}' is not a non-negative integer id")))
     }
 
-    /// Several named f64 columns at once for every row.
+    /// Several named f64 columns at once for every row (rows parsed in parallel; the error is
+    /// the first bad row's).
     pub fn f64_columns<const N: usize>(&self, names: [&str; N]) -> Result<Vec<[f64; N]>, IoError> {
         let cols = names.map(|n| self.column(n));
         let mut idx = [0usize; N];
         for (i, c) in cols.into_iter().enumerate() {
             idx[i] = c?;
         }
-        (0..self.len())
-            .map(|r| {
-                let mut v = [0.0; N];
-                for (k, &c) in idx.iter().enumerate() {
-                    v[k] = self.f64(r, c)?;
-                }
-                Ok(v)
-            })
-            .collect()
+        by_row(self.len(), |r| {
+            let mut v = [0.0; N];
+            for (k, &c) in idx.iter().enumerate() {
+                v[k] = self.f64(r, c)?;
+            }
+            Ok(v)
+        })
     }
 
-    /// The `id` column, checked for duplicates.
+    /// The `id` column, checked for duplicates (the error names the later row of a pair).
     pub fn ids(&self) -> Result<Vec<u64>, IoError> {
+        use rayon::prelude::*;
         let c = self.column("id")?;
-        let mut seen = std::collections::HashSet::new();
-        (0..self.len())
-            .map(|r| {
-                let id = self.id(r, c)?;
-                if !seen.insert(id) {
-                    return Err(self.cell_error(r, c, format!("duplicate id {id}")));
-                }
-                Ok(id)
-            })
-            .collect()
+        let ids = by_row(self.len(), |r| self.id(r, c))?;
+        let mut order: Vec<usize> = (0..ids.len()).collect();
+        order.par_sort_unstable_by_key(|&r| (ids[r], r));
+        let dup = order.windows(2).filter(|w| ids[w[0]] == ids[w[1]]).map(|w| w[1]).min();
+        if let Some(r) = dup {
+            return Err(self.cell_error(r, c, format!("duplicate id {}", ids[r])));
+        }
+        Ok(ids)
+    }
+}
+
+/// `f` of rows `0..n` in parallel; on failure the first bad row's error, as a serial read gives.
+fn by_row<T: Send>(n: usize, f: impl Fn(usize) -> Result<T, IoError> + Sync) -> Result<Vec<T>, IoError> {
+    use rayon::prelude::*;
+    match (0..n).into_par_iter().with_min_len(4096).map(&f).collect() {
+        Ok(v) => Ok(v),
+        Err(_) => (0..n).map(f).collect(),
     }
 }
 
@@ -311,6 +425,93 @@ mod tests {
         assert!(t.f64(3, 1).unwrap_err().to_string().contains("empty cell"));
         let e = t.column("c").err().unwrap().to_string();
         assert!(e.contains("missing column `c`"), "{e}");
+    }
+
+    fn blank_line(text: &str) -> bool {
+        text.split('\n').rev().skip(1).any(|l| l.trim().is_empty())
+    }
+
+    #[test]
+    fn plain_rows_are_numbered_by_their_real_line() {
+        let t = table("a,b\n1,2\n\n3,4\n");
+        assert!(t.f64(1, 0).is_ok());
+        let e = t.cell_error(1, 0, "x".into()).to_string();
+        assert!(e.contains("row 2 (line 4)"), "{e}");
+        let t = table("a,b\r\n1,2\r\n3,x\r\n");
+        let e = t.f64(1, 1).unwrap_err().to_string();
+        assert!(e.contains("row 2 (line 3)") && e.contains("'x'"), "{e}");
+    }
+
+    /// The plain splitter against the `csv` crate on the same text: same header, cells and line
+    /// numbers, or both refuse it (blank and whitespace lines, CRLF, spaces, ragged rows, no
+    /// final newline, pieces longer than the 1 MiB cut).
+    #[test]
+    fn plain_splitter_matches_the_csv_crate() {
+        use rand::{Rng as _, SeedableRng as _};
+        let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+        let mut cases = vec![
+            "a,b\n1,2\n\n3,4\n".to_string(),
+            "a,b\r\n1,2\r\n3,4".to_string(),
+            " a , b \n 1 ,2\n".to_string(),
+            "a,b\n1,2,3\n".to_string(),
+            "a,b\n1\n".to_string(),
+            "\n\na,b\n1,2\n".to_string(),
+            "a,b\n1,2\n   \n".to_string(),
+            "a\n\n\n1\n".to_string(),
+            "a,b\n".to_string(),
+            "".to_string(),
+        ];
+        for _ in 0..200 {
+            let cols = 1 + (rng.random::<u32>() % 4) as usize;
+            let mut t = String::new();
+            // Case 0 is longer than three of the splitter's 1 MiB pieces.
+            let rows = if cases.len() == 10 { 300_000 } else { rng.random::<u32>() % 20 };
+            for r in 0..=rows {
+                let n = if rng.random::<u32>() % 40 == 0 { cols + 1 } else { cols };
+                let cells: Vec<String> = (0..n)
+                    .map(|c| match rng.random::<u32>() % 8 {
+                        0 => String::new(),
+                        1 => format!(" {r}.{c} "),
+                        _ => format!("{}", rng.random::<u32>() % 1000),
+                    })
+                    .collect();
+                t += &cells.join(",");
+                t += match rng.random::<u32>() % 12 {
+                    0 => "\r\n",
+                    1 => "\n\n",
+                    _ => "\n",
+                };
+            }
+            cases.push(t);
+        }
+        assert!(cases.iter().any(|c| c.len() > 3 << 20), "no case spans several pieces");
+        for text in cases {
+            let plain = parse_csv("t".into(), text.clone());
+            let quoted = quoted_rows("t", &text).and_then(|(h, rows)| checked("t".into(), h, rows));
+            match (plain, quoted) {
+                (Ok(p), Ok(q)) => {
+                    assert_eq!(p.header, q.header, "{text:?}");
+                    assert_eq!(p.len(), q.len(), "{text:?}");
+                    for r in 0..p.len() {
+                        for c in 0..p.header.len() {
+                            assert_eq!(p.text(r, c), q.text(r, c), "row {r} col {c} of {text:?}");
+                        }
+                        // The csv crate does not count skipped blank lines, nor lines ended by
+                        // CRLF, in its record positions; the splitter does.
+                        if !blank_line(&text) && !text.contains('\r') {
+                            let (pe, qe) = (p.cell_error(r, 0, String::new()), q.cell_error(r, 0, String::new()));
+                            assert_eq!(pe.to_string(), qe.to_string(), "{text:?}");
+                        }
+                    }
+                }
+                (Err(_), Err(_)) => {}
+                (p, q) => panic!(
+                    "{text:?}: plain {:?}, csv crate {:?}",
+                    p.err().map(|e| e.to_string()),
+                    q.err().map(|e| e.to_string())
+                ),
+            }
+        }
     }
 
     #[test]
