@@ -160,11 +160,56 @@ pub struct Background {
 /// into `scratch` (no allocation once it has grown) and selected there. Both give the same
 /// numbers.
 pub fn background(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
-    // One branch-free pass (it vectorises), not a short-circuiting one.
-    if frame.iter().fold(true, |ok, &v| ok & ((0.0..=65535.0).contains(&v) & ((v as u32) as f32 == v))) {
-        return background_counts(frame, scratch);
+    let stats = FrameStats::of(frame);
+    stats.background(frame, scratch)
+}
+
+/// What one pass over a frame tells detection: whether every pixel is finite, the brightest and
+/// faintest pixel, and whether every pixel is an integer count in `[0, 65535]`.
+struct FrameStats {
+    finite: bool,
+    top: f32,
+    low: f32,
+    counts: bool,
+}
+
+impl FrameStats {
+    /// One pass in `f32x8` lanes (branch-free; the tail scalar).
+    fn of(frame: &[f32]) -> FrameStats {
+        use wide::{f32x8, CmpEq, CmpGe, CmpLe};
+        let chunks = frame.chunks_exact(8);
+        let tail = chunks.remainder();
+        let (mut finite, mut counts) = (f32x8::splat(f32::from_bits(!0)), f32x8::splat(f32::from_bits(!0)));
+        let (mut top, mut low) = (f32x8::splat(f32::NEG_INFINITY), f32x8::splat(f32::INFINITY));
+        for c in chunks {
+            let v = f32x8::new(c.try_into().expect("chunks of 8"));
+            finite &= v.is_finite();
+            counts &= v.cmp_ge(0.0) & v.cmp_le(65535.0) & v.floor().cmp_eq(v);
+            top = top.max(v);
+            low = low.min(v);
+        }
+        let mut st = FrameStats {
+            finite: finite.all(),
+            top: top.to_array().into_iter().fold(f32::NEG_INFINITY, f32::max),
+            low: low.to_array().into_iter().fold(f32::INFINITY, f32::min),
+            counts: counts.all(),
+        };
+        for &v in tail {
+            st.finite &= v.is_finite();
+            st.counts &= (0.0..=65535.0).contains(&v) && v.floor() == v;
+            st.top = st.top.max(v);
+            st.low = st.low.min(v);
+        }
+        st
     }
-    background_select(frame, scratch)
+
+    /// Median and MAD: [`counts_background`] for a frame of counts, else copy and select.
+    fn background(&self, frame: &[f32], scratch: &mut Vec<f32>) -> Background {
+        if self.counts {
+            return counts_background(frame, self.low as u32, scratch);
+        }
+        background_select(frame, scratch)
+    }
 }
 
 /// Median and MAD by copy and select (any finite frame).
@@ -203,11 +248,16 @@ const COUNT_BINS: usize = 1024;
 /// reaches past [`COUNT_BINS`] above its minimum (mostly bright, or wildly spread) is selected
 /// by copy instead.
 pub fn background_counts(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
+    let lo = frame.iter().copied().fold(f32::INFINITY, f32::min) as u32;
+    counts_background(frame, lo, scratch)
+}
+
+/// [`background_counts`] given the frame's minimum `lo`.
+fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Background {
     let n = frame.len();
     if n == 0 || n > u16::MAX as usize {
         return background_select(frame, scratch);
     }
-    let lo = frame.iter().copied().fold(f32::INFINITY, f32::min) as u32;
     let mut hist = [0u16; COUNT_BINS + 1];
     for &v in frame {
         hist[((v as u32 - lo) as usize).min(COUNT_BINS)] += 1;
@@ -315,20 +365,36 @@ fn vertex(frame: &[f32], n: usize) -> f64 {
 /// `level + max(k_sigma noise, rel_height (max - level))`, then eq 2.10 above it. Fails only for
 /// a non-finite pixel or more than [`MAX_PEAKS`] maxima; see [`detect`] for the count check.
 pub fn find_peaks(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> Result<Detection, Failure> {
-    // Finiteness and the brightest pixel in one branch-free pass.
-    let (finite, top) = frame
-        .iter()
-        .fold((true, f32::NEG_INFINITY), |(ok, top), &v| (ok & v.is_finite(), if v > top { v } else { top }));
-    if !finite {
+    let stats = FrameStats::of(frame);
+    if !stats.finite {
         return Err(Failure::BadFrame);
     }
-    let background = background(frame, scratch);
-    let top = top as f64;
+    let background = stats.background(frame, scratch);
+    let top = stats.top as f64;
     let rise = (cfg.k_sigma * background.noise).max(cfg.rel_height * (top - background.level));
     let threshold = background.level + rise;
     let mut det = Detection { background, threshold, peaks: [PhysicalPeak::default(); MAX_PEAKS], count: 0 };
-    for n in 0..frame.len() {
-        if (frame[n] as f64) <= threshold || !is_maximum(frame, n) {
+    // `v as f64 > threshold` is `v > t` for the largest f32 `t` not above the threshold, so
+    // eight pixels at a time give a mask of the candidates, exactly.
+    let t = threshold as f32;
+    let t = if t as f64 > threshold { t.next_down() } else { t };
+    let candidates = frame.chunks(8).enumerate().flat_map(|(c, chunk)| {
+        let mut bits = if let Ok(full) = <[f32; 8]>::try_from(chunk) {
+            use wide::CmpGt;
+            wide::f32x8::new(full).cmp_gt(t).move_mask() as u32
+        } else {
+            chunk.iter().enumerate().fold(0u32, |m, (k, &v)| m | ((v > t) as u32) << k)
+        };
+        std::iter::from_fn(move || {
+            (bits != 0).then(|| {
+                let k = bits.trailing_zeros() as usize;
+                bits &= bits - 1;
+                8 * c + k
+            })
+        })
+    });
+    for n in candidates {
+        if !is_maximum(frame, n) {
             continue;
         }
         if det.count == MAX_PEAKS {
@@ -413,6 +479,11 @@ struct Candidate {
 /// consistent one as complete that moves a logical peak by more than `ambiguity_px` makes the
 /// match ambiguous.
 pub fn match_peaks(layout: &Layout, det: &Detection, cfg: &DetectConfig) -> Result<Match, Failure> {
+    match_pruned(layout, det, cfg, cfg.spacing_tol_px + cfg.merge_px)
+}
+
+/// [`match_peaks`] enumerating only pairs whose spacing error is within `widest` (infinite: all).
+fn match_pruned(layout: &Layout, det: &Detection, cfg: &DetectConfig, widest: f64) -> Result<Match, Failure> {
     let mut order = [0usize; MAX_PEAKS];
     let n = det.count.min(MAX_PEAKS);
     for (i, o) in order.iter_mut().enumerate().take(n) {
@@ -426,9 +497,22 @@ pub fn match_peaks(layout: &Layout, det: &Detection, cfg: &DetectConfig) -> Resu
         n
     };
     let order = &order[..n];
+    // Each peak's chip-1 coordinate in either family, once; then only the pairs whose spacing
+    // error is within the widest tolerance (the others `candidate` refuses anyway), in the
+    // order of the full enumeration, so ties fall as they would.
+    let mut u = [[0.0; MATCH_CANDIDATES]; 2];
+    for (f, uf) in u.iter_mut().enumerate() {
+        for (p, &i) in order.iter().enumerate() {
+            uf[p] = layout.u_of_m(f, det.peaks[i].position);
+        }
+    }
+    let near = |f: usize| {
+        let (u, spacing) = (u[f], layout.spacing[f]);
+        pairs(n).filter(move |&(i, j)| (u[j] - u[i] - spacing).abs() <= widest)
+    };
     let candidates = || {
-        pairs(n).flat_map(move |(x1, x2)| {
-            pairs(n).filter_map(move |(y1, y2)| candidate(layout, det, order, [x1, x2, y1, y2], cfg))
+        near(0).flat_map(move |(x1, x2)| {
+            near(1).filter_map(move |(y1, y2)| candidate(layout, &u, order, [x1, x2, y1, y2], cfg))
         })
     };
     let best = candidates().fold(None, |best: Option<Candidate>, c| match best {
@@ -456,7 +540,7 @@ fn pairs(n: usize) -> impl Iterator<Item = (usize, usize)> {
 /// Evaluate one assignment (positions into `order`); `None` unless it is consistent.
 fn candidate(
     layout: &Layout,
-    det: &Detection,
+    u_of: &[[f64; MATCH_CANDIDATES]; 2],
     order: &[usize],
     pos: [usize; 4],
     cfg: &DetectConfig,
@@ -472,7 +556,7 @@ fn candidate(
         (true, true) => return None,
     };
     let idx = pos.map(|p| order[p]);
-    let mut u: [f64; 4] = std::array::from_fn(|k| layout.u_of_m(Layout::family(k), det.peaks[idx[k]].position));
+    let mut u: [f64; 4] = std::array::from_fn(|k| u_of[Layout::family(k)][pos[k]]);
     let e = [u[1] - u[0] - layout.spacing[0], u[3] - u[2] - layout.spacing[1]];
     for (f, ef) in e.iter().enumerate() {
         let merged = shared.is_some_and(|(i, j)| Layout::family(i) == f || Layout::family(j) == f);
@@ -519,6 +603,78 @@ mod tests {
         // A non-integer frame goes through the copy; both agree on it too.
         let f = [1.5f32, 2.25, 9.0, 3.0];
         assert_eq!(background(&f, &mut Vec::new()), background_select(&f, &mut Vec::new()));
+    }
+
+    /// Pruning the pair enumeration changes no match, failure or tie against the full one.
+    #[test]
+    fn pruned_matching_equals_the_full_enumeration() {
+        let mut x = 99u64;
+        let mut next = move || {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let layout = Layout { pixels: 256, chip: 128, spacing: [33.4, 11.1], delta: [-1.3, 0.7] };
+        let cfg = DetectConfig::default();
+        let mut outcomes = std::collections::HashMap::new();
+        for case in 0..20_000 {
+            let count = 3 + case % 7;
+            let mut pos: Vec<f64> = (0..count).map(|_| 5.0 + 245.0 * next()).collect();
+            // Plant near-consistent pairs so that matches, ties and ambiguities all occur.
+            let (a, b) = (10.0 + 180.0 * next(), 10.0 + 200.0 * next());
+            pos[0] = a;
+            pos[1] = a + 33.4 + 3.0 * (next() - 0.5);
+            pos[2] = b;
+            if count > 3 {
+                pos[3] = b + 11.1 + 3.0 * (next() - 0.5);
+            }
+            pos.sort_by(f64::total_cmp);
+            let mut det = Detection {
+                background: Background { level: 0.0, noise: 1.0 },
+                threshold: 1.0,
+                peaks: [PhysicalPeak::default(); MAX_PEAKS],
+                count,
+            };
+            for (k, &p) in pos.iter().enumerate() {
+                det.peaks[k] = PhysicalPeak { index: p as usize, position: p, height: 100.0 + 900.0 * next() };
+            }
+            let pruned = match_pruned(&layout, &det, &cfg, cfg.spacing_tol_px + cfg.merge_px);
+            let full = match_pruned(&layout, &det, &cfg, f64::INFINITY);
+            assert_eq!(pruned, full, "case {case}: {pos:?}");
+            *outcomes.entry(pruned.map(|m| m.used).map_err(|e| e.status())).or_insert(0) += 1;
+        }
+        // The cases reach every outcome the enumeration decides.
+        for o in [Ok(3), Ok(4), Err("no_match"), Err("ambiguous_match"), Err("too_few_peaks")] {
+            assert!(outcomes.get(&o).copied().unwrap_or(0) > 20, "{o:?}: {outcomes:?}");
+        }
+    }
+
+    /// The eight-pixel candidate mask finds exactly the maxima of the scalar rule, thresholds on
+    /// integer counts included.
+    #[test]
+    fn masked_scan_equals_the_scalar_rule() {
+        let mut x = 5u64;
+        let mut next = move || {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (x >> 33) as u32
+        };
+        let cfg = DetectConfig { k_sigma: 2.0, rel_height: 0.01, ..DetectConfig::default() };
+        let mut exact_hits = 0;
+        for case in 0..3000 {
+            let n = [256usize, 255, 13, 8, 3][case % 5];
+            let spread = [2u32, 5, 40][case % 3];
+            let frame: Vec<f32> =
+                (0..n).map(|_| (50 + next() % spread + (next() % 20 == 0) as u32 * (next() % 300)) as f32).collect();
+            let Ok(det) = find_peaks(&frame, &cfg, &mut Vec::new()) else { continue };
+            let scalar: Vec<usize> = (0..n)
+                .filter(|&k| frame[k] as f64 > det.threshold && is_maximum(&frame, k))
+                .take(MAX_PEAKS + 1)
+                .collect();
+            if scalar.len() <= MAX_PEAKS {
+                assert_eq!(det.peaks().iter().map(|p| p.index).collect::<Vec<_>>(), scalar, "case {case}");
+            }
+            exact_hits += frame.iter().any(|&v| v as f64 == det.threshold) as usize;
+        }
+        assert!(exact_hits > 50, "thresholds equal to a pixel value: {exact_hits}");
     }
 
     fn gauss_frame(centres: &[(f64, f64)], n: usize, bg: f32) -> Vec<f32> {

@@ -98,10 +98,13 @@ const CSV_CHUNK: usize = 8192;
 /// Append one output row (the columns of [`COLUMNS`]) to `buf`, numbers as `crate::io::num` writes them.
 fn row(buf: &mut Vec<u8>, id: usize, r: &FrameEstimate, err: Option<f64>) {
     use std::io::Write as _;
-    let opt = |buf: &mut Vec<u8>, v: Option<f64>| {
+    let mut fmt = ryu::Buffer::new();
+    let mut opt = |buf: &mut Vec<u8>, v: Option<f64>| {
         buf.push(b',');
         if let Some(v) = v {
-            let _ = write!(buf, "{v:?}");
+            // Shortest round trip, as `{v:?}`; finite by the estimators' contract, and `ryu`
+            // would print a NaN as "NaN" too.
+            buf.extend_from_slice(fmt.format(v).as_bytes());
         }
     };
     let _ = write!(buf, "{id},{},{}", r.status.as_str(), r.peaks);
