@@ -10,6 +10,7 @@
 //! chip 2 — where a strip would cross chip 1's line extended. In `u` the two peaks of a pair are
 //! always exactly `spacing[f]` apart, whichever chips they fall on (see [`Layout`]).
 
+use crate::cpu::simd::{F32x8, Isa, LANES};
 use crate::sensor::Sensor;
 use thiserror::Error;
 
@@ -164,6 +165,31 @@ pub fn background(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
     stats.background(frame, scratch)
 }
 
+crate::cpu::simd::dispatch! {
+    fn frame_stats(frame: &[f32]) -> FrameStats {
+        let chunks = frame.chunks_exact(LANES);
+        let tail = chunks.remainder();
+        let set = F32x8::splat(0.0).cmp_le(0.0);
+        let (mut finite, mut counts) = (set, set);
+        let (mut top, mut low) = (F32x8::splat(f32::NEG_INFINITY), F32x8::splat(f32::INFINITY));
+        for c in chunks {
+            let v = F32x8::from(<[f32; LANES]>::try_from(c).expect("chunks of 8"));
+            finite &= v.is_finite();
+            counts &= v.cmp_ge(0.0) & v.cmp_le(65535.0) & v.is_integer();
+            top = top.max(v);
+            low = low.min(v);
+        }
+        let mut st = FrameStats { finite: finite.all(), top: top.max_lane(), low: low.min_lane(), counts: counts.all() };
+        for &v in tail {
+            st.finite &= v.is_finite();
+            st.counts &= (0.0..=65535.0).contains(&v) && v.floor() == v;
+            st.top = st.top.max(v);
+            st.low = st.low.min(v);
+        }
+        st
+    }
+}
+
 /// What one pass over a frame tells detection: whether every pixel is finite, the brightest and
 /// faintest pixel, and whether every pixel is an integer count in `[0, 65535]`.
 struct FrameStats {
@@ -174,33 +200,9 @@ struct FrameStats {
 }
 
 impl FrameStats {
-    /// One pass in `f32x8` lanes (branch-free; the tail scalar).
+    /// One pass in eight lanes (branch-free; the tail scalar), on this CPU's best instruction set.
     fn of(frame: &[f32]) -> FrameStats {
-        use wide::{f32x8, CmpEq, CmpGe, CmpLe};
-        let chunks = frame.chunks_exact(8);
-        let tail = chunks.remainder();
-        let (mut finite, mut counts) = (f32x8::splat(f32::from_bits(!0)), f32x8::splat(f32::from_bits(!0)));
-        let (mut top, mut low) = (f32x8::splat(f32::NEG_INFINITY), f32x8::splat(f32::INFINITY));
-        for c in chunks {
-            let v = f32x8::new(c.try_into().expect("chunks of 8"));
-            finite &= v.is_finite();
-            counts &= v.cmp_ge(0.0) & v.cmp_le(65535.0) & v.floor().cmp_eq(v);
-            top = top.max(v);
-            low = low.min(v);
-        }
-        let mut st = FrameStats {
-            finite: finite.all(),
-            top: top.to_array().into_iter().fold(f32::NEG_INFINITY, f32::max),
-            low: low.to_array().into_iter().fold(f32::INFINITY, f32::min),
-            counts: counts.all(),
-        };
-        for &v in tail {
-            st.finite &= v.is_finite();
-            st.counts &= (0.0..=65535.0).contains(&v) && v.floor() == v;
-            st.top = st.top.max(v);
-            st.low = st.low.min(v);
-        }
-        st
+        frame_stats(Isa::current(), frame)
     }
 
     /// Median and MAD: [`counts_background`] for a frame of counts, else copy and select.
@@ -379,9 +381,8 @@ pub fn find_peaks(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> 
     let t = threshold as f32;
     let t = if t as f64 > threshold { t.next_down() } else { t };
     let candidates = frame.chunks(8).enumerate().flat_map(|(c, chunk)| {
-        let mut bits = if let Ok(full) = <[f32; 8]>::try_from(chunk) {
-            use wide::CmpGt;
-            wide::f32x8::new(full).cmp_gt(t).move_mask() as u32
+        let mut bits = if let Ok(full) = <[f32; LANES]>::try_from(chunk) {
+            F32x8::from(full).cmp_gt(t).bitmask()
         } else {
             chunk.iter().enumerate().fold(0u32, |m, (k, &v)| m | ((v > t) as u32) << k)
         };

@@ -221,3 +221,24 @@ fn estimate_frames_lanes_match_scalar() {
     assert!(worst <= TOL_PX);
     assert!(lanes.iter().filter(|e| e.status == Status::Ok).count() > 350);
 }
+
+/// The AVX2 + FMA clone of the lanes and the baseline (SSE2) build of the same code give the
+/// same bits: no operation contracts to a fused multiply-add and `exp` is one polynomial.
+#[test]
+fn instruction_sets_agree_bit_for_bit() {
+    let s = gapped();
+    let frames = rendered(&s, 300, 13);
+    for weighted in [true, false] {
+        let mut o = EstimateOptions::new(&s, Algorithm::Profile);
+        o.profile.weighted = weighted;
+        o.profile.cpu = CpuFit::LanesBaseline;
+        let base = estimate_frames(&s, &frames, &o, &Engine::Cpu).unwrap();
+        o.profile.cpu = CpuFit::Lanes;
+        let best = estimate_frames(&s, &frames, &o, &Engine::Cpu).unwrap();
+        assert_eq!(format!("{base:?}"), format!("{best:?}"), "weighted {weighted}");
+        assert!(base.iter().filter(|e| e.status == Status::Ok).count() > 300 * 8 / 10);
+    }
+    if !suncal::cpu::simd::avx2_available() {
+        eprintln!("this CPU has no AVX2+FMA: both runs took the baseline");
+    }
+}

@@ -4,6 +4,7 @@
 //! NLSQ on the CPU twin and, when an adapter exists, on the GPU both end to end (detection,
 //! matching, fit, inverse) and kernel only (upload, fits, readback of prepared setups).
 
+use crate::cpu::simd::Isa;
 use crate::detect::Layout;
 use crate::engine::Engine;
 use crate::estimate::nlsq::{CpuFit, Nlsq};
@@ -67,15 +68,17 @@ fn line(report: &mut String, what: &str, n: usize, secs: f64, pixels: f64) {
     );
 }
 
-/// Every CPU line: centroid, the NLSQ scalar twin then its lanes path, linear phase, the
-/// profile scalar twin then its lanes path.
-fn runs() -> [(Algorithm, CpuFit); 6] {
+/// Every CPU line: centroid, the NLSQ scalar twin then its lanes path on the baseline
+/// instruction set and on this CPU's best, linear phase, the same three for the profile fit.
+fn runs() -> [(Algorithm, CpuFit); 8] {
     [
         (Algorithm::Centroid, CpuFit::Lanes),
         (Algorithm::Nlsq, CpuFit::Scalar),
+        (Algorithm::Nlsq, CpuFit::LanesBaseline),
         (Algorithm::Nlsq, CpuFit::Lanes),
         (Algorithm::LinearPhase, CpuFit::Lanes),
         (Algorithm::Profile, CpuFit::Scalar),
+        (Algorithm::Profile, CpuFit::LanesBaseline),
         (Algorithm::Profile, CpuFit::Lanes),
     ]
 }
@@ -84,29 +87,45 @@ fn runs() -> [(Algorithm, CpuFit); 6] {
 #[derive(Default)]
 struct Secs {
     nlsq_scalar: Option<f64>,
+    nlsq_baseline: Option<f64>,
     nlsq_lanes: Option<f64>,
     profile_scalar: Option<f64>,
+    profile_baseline: Option<f64>,
 }
 
 /// The label of one CPU line, with its ratios to the runs before it.
 fn label(alg: Algorithm, cpu: CpuFit, secs: f64, t: &mut Secs) -> String {
     let ratio = |base: Option<f64>| base.map(|b| b / secs.max(1e-9)).unwrap_or(f64::NAN);
+    let (base, best) = (Isa::Baseline.name(), cpu.isa().name());
     match (alg, cpu) {
         (Algorithm::Nlsq, CpuFit::Scalar) => {
             t.nlsq_scalar = Some(secs);
             "nlsq (cpu scalar f64 twin)".to_string()
         }
+        (Algorithm::Nlsq, CpuFit::LanesBaseline) => {
+            t.nlsq_baseline = Some(secs);
+            format!("nlsq (cpu lanes {base}, {:.1}x scalar)", ratio(t.nlsq_scalar))
+        }
         (Algorithm::Nlsq, CpuFit::Lanes) => {
             t.nlsq_lanes = Some(secs);
-            format!("nlsq (cpu lanes, {:.1}x scalar)", ratio(t.nlsq_scalar))
+            format!(
+                "nlsq (cpu lanes {best}, {:.1}x scalar, {:.2}x {base})",
+                ratio(t.nlsq_scalar),
+                ratio(t.nlsq_baseline)
+            )
         }
         (Algorithm::Profile, CpuFit::Scalar) => {
             t.profile_scalar = Some(secs);
             format!("profile (cpu scalar f64 twin, {:.2}x nlsq scalar)", ratio(t.nlsq_scalar))
         }
+        (Algorithm::Profile, CpuFit::LanesBaseline) => {
+            t.profile_baseline = Some(secs);
+            format!("profile (cpu lanes {base}, {:.1}x scalar)", ratio(t.profile_scalar))
+        }
         (Algorithm::Profile, CpuFit::Lanes) => format!(
-            "profile (cpu lanes, {:.1}x scalar, {:.2}x nlsq lanes)",
+            "profile (cpu lanes {best}, {:.1}x scalar, {:.2}x {base}, {:.2}x nlsq lanes)",
             ratio(t.profile_scalar),
+            ratio(t.profile_baseline),
             ratio(t.nlsq_lanes)
         ),
         _ => format!("{} (cpu)", alg.name()),
@@ -123,10 +142,12 @@ pub fn bench_estimate(n: usize, engine: &Engine) -> String {
     let px = sensor.pixels as usize;
     let mut report = String::new();
     let threads = rayon::current_num_threads();
-    let (simd, avx2) = crate::cpu::nlsq_lanes::simd_level();
     let _ = writeln!(
         report,
-        "suncal bench estimate: default sensor, noisy rendered frames, {threads} CPU threads, lanes built for {simd} (CPU has AVX2+FMA: {avx2})"
+        "suncal bench estimate: default sensor, noisy rendered frames, {threads} CPU threads, lanes on {} (baseline {}; CPU has AVX2+FMA: {})",
+        Isa::current().name(),
+        Isa::Baseline.name(),
+        crate::cpu::simd::avx2_available()
     );
     for &size in &sizes {
         let batch = &frames[..size * px];

@@ -242,11 +242,11 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str) -> 
     let exe = std::env::current_exe()?;
     let tmp = std::env::temp_dir().join(format!("suncal-bench-numpy-{}", std::process::id()));
     std::fs::create_dir_all(&tmp)?;
-    let (simd, cpu_avx2) = crate::cpu::nlsq_lanes::simd_level();
+    let (simd, cpu_avx2) = (crate::cpu::simd::Isa::current().name(), crate::cpu::simd::avx2_available());
     let mut report = String::new();
     let _ = writeln!(
         report,
-        "bench numpy: {n} frames of {}, whole processes, best of 2 (1 past a minute), {} CPU threads; lanes built for {simd} (CPU has AVX2+FMA: {cpu_avx2})",
+        "bench numpy: {n} frames of {}, whole processes, best of 2 (1 past a minute), {} CPU threads; lanes on {simd} (CPU has AVX2+FMA: {cpu_avx2})",
         ds.display(),
         rayon::current_num_threads()
     );

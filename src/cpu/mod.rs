@@ -1,4 +1,5 @@
-//! CPU twins of the WGSL shaders, one file per shader stage, same names and binding order.
+//! CPU twins of the WGSL shaders, one file per shader stage, same names and binding order; the
+//! lanes paths of two of them, and `simd`, the eight-lane type they share.
 
 pub mod detector;
 pub mod forward;
@@ -8,3 +9,4 @@ pub mod nlsq_lanes;
 pub mod profile;
 pub mod profile_lanes;
 pub mod render;
+pub mod simd;

@@ -1,5 +1,5 @@
 //! Lanes as invocations: the fast CPU path of the NLSQ stage (eq 2.17–2.27). A block of
-//! [`LANES`] frames is fitted in lockstep, one frame per f32 lane of [`f32x8`], as a workgroup
+//! [`LANES`] frames is fitted in lockstep, one frame per f32 lane of [`F32x8`], as a workgroup
 //! runs its invocations: every lane takes the same LM trial, evaluates the same model over its
 //! own pixels and solves its own 6×6 system; a lane whose fit has converged or failed is masked
 //! out of the decisions (its state no longer changes) while the others go on. f32 throughout,
@@ -15,41 +15,20 @@
 //! pass evaluates only the trial's model; after convergence one value-only pass gives the
 //! residuals (no further normal equations).
 //!
-//! SIMD through the portable `wide` crate (stable Rust): `f32x8` is one AVX register when the
-//! crate is built with AVX enabled (`-C target-cpu=x86-64-v3`, or `target-feature=+avx2,+fma`),
-//! otherwise two SSE2 registers; [`simd_level`] says which this build is.
+//! SIMD through [`crate::cpu::simd`]: the block fit is compiled for the baseline (two SSE2
+//! halves per vector) and for AVX2 + FMA (one register), and the CPU picks at run time; both give
+//! the same bits.
 
 use crate::cpu::nlsq::{ACCEPT_REL, CUTOFF, NP, NT, TRUST_STEP};
+pub use crate::cpu::simd::LANES;
+use crate::cpu::simd::{F32x8, Isa};
 use crate::stages::nlsq::{
     NlsqFrame, NlsqOut, NlsqParams, FLAG_WEIGHTED, NLSQ_CONVERGED, NLSQ_MAX_ITER, NLSQ_MOVED, NLSQ_NOT_FINITE,
     NLSQ_NO_PIXELS,
 };
 use rayon::prelude::*;
-use wide::{f32x8, CmpGt, CmpLe, CmpLt};
 
-/// Frames per block: the f32 lanes of one AVX register.
-pub const LANES: usize = 8;
-
-type V = f32x8;
-
-/// The instruction set `f32x8` compiles to in this build: `"avx2+fma"`, `"avx"` or `"sse2"`
-/// (two 4-lane halves), with whether the running CPU has AVX2 (the bench reports both).
-pub fn simd_level() -> (&'static str, bool) {
-    let built = if cfg!(all(target_feature = "avx2", target_feature = "fma")) {
-        "avx2+fma"
-    } else if cfg!(target_feature = "avx") {
-        "avx"
-    } else if cfg!(target_arch = "x86_64") {
-        "sse2"
-    } else {
-        "portable"
-    };
-    #[cfg(target_arch = "x86_64")]
-    let cpu = std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma");
-    #[cfg(not(target_arch = "x86_64"))]
-    let cpu = false;
-    (built, cpu)
-}
+type V = F32x8;
 
 /// Packed index of `(i, j)`, `i <= j` (as [`crate::cpu::nlsq::tri`]).
 const fn tri(i: usize, j: usize) -> usize {
@@ -106,8 +85,9 @@ struct Block<'a> {
     slots: &'a mut [Slot],
 }
 
+#[inline(always)]
 fn lane_splat(f: impl Fn(usize) -> f32) -> V {
-    V::from(std::array::from_fn::<f32, LANES, _>(f))
+    V::from(crate::cpu::simd::array::<f32, LANES>(f))
 }
 
 /// `exp(-q)` for `q >= 0`, 0 beyond [`CUTOFF`] (as [`crate::cpu::nlsq::gauss`]).
@@ -118,8 +98,9 @@ fn gauss(q: V) -> V {
 
 impl Block<'_> {
     /// Eq 3.4 at `ref_f + d_f` for both families.
+    #[inline(always)]
     fn families(&self, theta: &[V; NP]) -> [Family; 2] {
-        std::array::from_fn(|i| {
+        crate::cpu::simd::array(|i| {
             let q = if i == 0 { self.p.width_x } else { self.p.width_y };
             let d = theta[4 + i];
             let x = self.refs[i] + d - V::splat(q[3]);
@@ -131,8 +112,9 @@ impl Block<'_> {
     }
 
     /// Amplitude each peak uses: its own or, when tied, its pair partner's.
+    #[inline(always)]
     fn amps(&self, theta: &[V; NP]) -> [V; 4] {
-        std::array::from_fn(|j| self.own[j].blend_f(theta[j], theta[j ^ 1]))
+        crate::cpu::simd::array(|j| self.own[j].blend_f(theta[j], theta[j ^ 1]))
     }
 
     /// Inverse-variance weight of a model value (1 unweighted), 0 on padding.
@@ -160,6 +142,7 @@ impl Block<'_> {
     }
 
     /// Normal equations at `theta` (weights from `theta`), storing every slot's model and weight.
+    #[inline(always)]
     fn accumulate(&mut self, theta: &[V; NP]) -> System {
         let fam = self.families(theta);
         let a = self.amps(theta);
@@ -212,6 +195,7 @@ impl Block<'_> {
     /// Cost change from the stored parameters to `trial`, with the stored weights:
     /// `sum w dm (dm - 2 r)` (as [`crate::cpu::nlsq::cost_change`], without re-evaluating the
     /// model at the current parameters).
+    #[inline(always)]
     fn cost_change(&self, trial: &[V; NP]) -> V {
         let fam = self.families(trial);
         let a = self.amps(trial);
@@ -224,6 +208,7 @@ impl Block<'_> {
     }
 
     /// Residual sum of squares, weighted cost and pixel count at `theta` (value-only pass).
+    #[inline(always)]
     fn residuals(&self, theta: &[V; NP]) -> (V, V, V) {
         let fam = self.families(theta);
         let a = self.amps(theta);
@@ -253,10 +238,11 @@ impl BlendF for V {
 
 /// The damped step of every lane (as [`crate::cpu::nlsq::damped_step`]) and the mask of lanes
 /// whose damped matrix is positive definite.
+#[inline(always)]
 fn damped_step(a: &[V; NT], g: &[V; NP], lambda: V) -> ([V; NP], V) {
     let zero = V::splat(0.0);
     let one = V::splat(1.0);
-    let d: [V; NP] = std::array::from_fn(|i| {
+    let d: [V; NP] = crate::cpu::simd::array(|i| {
         let aii = a[tri(i, i)];
         aii.cmp_gt(zero).blend(one / aii.sqrt(), one)
     });
@@ -291,11 +277,12 @@ fn damped_step(a: &[V; NT], g: &[V; NP], lambda: V) -> ([V; NP], V) {
         }
         x[i] = s / l[tri(i, i)];
     }
-    (std::array::from_fn(|i| x[i] * d[i]), ok)
+    (crate::cpu::simd::array(|i| x[i] * d[i]), ok)
 }
 
 /// Lanes whose step is below `tol_pos` [px] in both positions and `tol_rel` relatively in
 /// every amplitude (as [`crate::cpu::nlsq::is_small`] and [`crate::cpu::nlsq::is_trusted`]).
+#[inline(always)]
 fn below(theta: &[V; NP], step: &[V; NP], tol_pos: f32, tol_rel: f32) -> V {
     let mut m = step[4].abs().cmp_lt(V::splat(tol_pos)) & step[5].abs().cmp_lt(V::splat(tol_pos));
     for i in 0..4 {
@@ -304,11 +291,13 @@ fn below(theta: &[V; NP], step: &[V; NP], tol_pos: f32, tol_rel: f32) -> V {
     m
 }
 
+#[inline(always)]
 fn lanes_of(m: V) -> [bool; LANES] {
     m.to_array().map(|v| v.to_bits() != 0)
 }
 
 /// Fill the block's slots from up to [`LANES`] setups and frames; returns each lane's pixel count.
+#[inline(always)]
 fn load_slots(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], slots: &mut Vec<Slot>) -> [usize; LANES] {
     let chip = p.counts[1] as usize;
     let sat = p.noise[3];
@@ -343,7 +332,8 @@ fn load_slots(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], slots: &m
     count
 }
 
-/// Fit up to [`LANES`] frames in lockstep (`setups[l]` on `frames[l]`), one lane each.
+/// Fit up to [`LANES`] frames in lockstep (`setups[l]` on `frames[l]`), one lane each, on the
+/// best instruction set of this CPU.
 pub fn fit_block(
     p: &NlsqParams,
     setups: &[NlsqFrame],
@@ -351,6 +341,18 @@ pub fn fit_block(
     out: &mut [NlsqOut],
     scratch: &mut LaneScratch,
 ) {
+    fit_block_on(Isa::current(), p, setups, frames, out, scratch)
+}
+
+crate::cpu::simd::dispatch! {
+    /// [`fit_block`] on a chosen instruction set (the parity tests run each).
+    pub fn fit_block_on(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], out: &mut [NlsqOut], scratch: &mut LaneScratch) {
+        block_fit(p, setups, frames, out, scratch)
+    }
+}
+
+#[inline(always)]
+fn block_fit(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], out: &mut [NlsqOut], scratch: &mut LaneScratch) {
     let nl = setups.len().min(frames.len()).min(out.len()).min(LANES);
     let setups = &setups[..nl];
     let n0 = load_slots(p, setups, &frames[..nl], &mut scratch.slots);
@@ -359,10 +361,10 @@ pub fn fit_block(
         p,
         refs: [get(&|f| f.pos[2]), get(&|f| f.pos[3])],
         bg: get(&|f| f.misc[0]),
-        own: std::array::from_fn(|j| get(&|f| if f.tie[j] as usize == j { 1.0 } else { 0.0 })),
+        own: crate::cpu::simd::array(|j| get(&|f| if f.tie[j] as usize == j { 1.0 } else { 0.0 })),
         slots: &mut scratch.slots,
     };
-    let start: [V; NP] = std::array::from_fn(|i| get(&|f| if i < 4 { f.amp[i] } else { f.pos[i - 4] }));
+    let start: [V; NP] = crate::cpu::simd::array(|i| get(&|f| if i < 4 { f.amp[i] } else { f.pos[i - 4] }));
     let mut theta = start;
     let mut sys = blk.accumulate(&theta);
     let mut lambda = V::splat(p.solver[3]);
@@ -377,7 +379,7 @@ pub fn fit_block(
     let (tol_px, tol_rel, max_shift) = (p.solver[0], p.solver[1], p.solver[2]);
     let ten = V::splat(10.0);
     loop {
-        let active: [bool; LANES] = std::array::from_fn(|l| status[l] == NLSQ_MAX_ITER && iterations[l] < max_iter);
+        let active: [bool; LANES] = crate::cpu::simd::array(|l| status[l] == NLSQ_MAX_ITER && iterations[l] < max_iter);
         if !active.iter().any(|&a| a) {
             break;
         }
@@ -387,7 +389,7 @@ pub fn fit_block(
         let act = lane_splat(|l| if active[l] { 1.0 } else { 0.0 }).cmp_gt(V::splat(0.5));
         let (step, pd) = damped_step(&sys.a, &sys.g, lambda);
         let stepping = act & pd;
-        let trial: [V; NP] = std::array::from_fn(|i| theta[i] + step[i]);
+        let trial: [V; NP] = crate::cpu::simd::array(|i| theta[i] + step[i]);
         let small = below(&theta, &step, tol_px, tol_rel);
         let trusted = below(&theta, &step, TRUST_STEP as f32, TRUST_STEP as f32);
         let tested = stepping & !trusted;
@@ -424,7 +426,7 @@ pub fn fit_block(
     }
     let (rss, cost, n) = blk.residuals(&theta);
     let (rss, cost, n) = (rss.to_array(), cost.to_array(), n.to_array());
-    let th: [[f32; LANES]; NP] = std::array::from_fn(|i| theta[i].to_array());
+    let th: [[f32; LANES]; NP] = crate::cpu::simd::array(|i| theta[i].to_array());
     for l in 0..nl {
         let nn = n[l].max(1.0);
         out[l] = NlsqOut {
@@ -443,7 +445,7 @@ pub fn nlsq_lanes_main(params: &NlsqParams, setups: &[NlsqFrame], frames: &[f32]
     out[..n].par_chunks_mut(LANES).zip(setups[..n].par_chunks(LANES)).enumerate().for_each_init(
         LaneScratch::default,
         |ws, (b, (o, s))| {
-            let rows: [&[f32]; LANES] = std::array::from_fn(|l| {
+            let rows: [&[f32]; LANES] = crate::cpu::simd::array(|l| {
                 let i = b * LANES + l;
                 if l < s.len() {
                     &frames[i * px..(i + 1) * px]

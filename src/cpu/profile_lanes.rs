@@ -16,16 +16,14 @@
 //! - the model and weight of every slot at the current parameters are kept by the
 //!   normal-equation pass for the trial's cost change, as the scalar twin's cache.
 
-use crate::cpu::nlsq_lanes::LANES;
 use crate::cpu::profile::{ACCEPT_REL, NT, SHAPE_TOL, TRUST_STEP};
+use crate::cpu::simd::{F32x8, Isa, LANES};
 use crate::stages::profile::{
     ProfileFrame, ProfileOut, ProfileParams, FLAG_FREE_SOFTNESS, FLAG_FREE_WIDTH, FLAG_WEIGHTED, MIN_SOFTNESS, NP,
     PROFILE_CONVERGED, PROFILE_MAX_ITER, PROFILE_MOVED, PROFILE_NOT_FINITE, PROFILE_NO_PIXELS,
 };
 use rayon::prelude::*;
-use wide::{f32x8, CmpGe, CmpGt, CmpLe, CmpLt};
-
-type V = f32x8;
+type V = F32x8;
 
 /// Beyond this many softness rms an edge is a step in f32 (the twin's `EDGE_CUTOFF` is 8, for
 /// f64): at `u = 5.5` the CDF's tail `Phi(-5.5) = 1.9e-8` is below half an ulp of 1 and the
@@ -43,14 +41,17 @@ fn sp(v: f32) -> V {
     V::splat(v)
 }
 
+#[inline(always)]
 fn lane_splat(f: impl Fn(usize) -> f32) -> V {
-    V::from(std::array::from_fn::<f32, LANES, _>(f))
+    V::from(crate::cpu::simd::array::<f32, LANES>(f))
 }
 
+#[inline(always)]
 fn mask(f: impl Fn(usize) -> bool) -> V {
     lane_splat(|l| if f(l) { 1.0 } else { 0.0 }).cmp_gt(sp(0.5))
 }
 
+#[inline(always)]
 fn lanes_of(m: V) -> [bool; LANES] {
     m.to_array().map(|v| v.to_bits() != 0)
 }
@@ -70,6 +71,7 @@ fn erfc_scaled(z: V) -> V {
 }
 
 /// `erfc(z)` for `z >= 0` in lanes ([`erfc_scaled`] times `exp(-z²)`).
+#[inline(always)]
 pub fn erfc_pos(z: V) -> V {
     erfc_scaled(z) * (-z * z).exp()
 }
@@ -168,8 +170,8 @@ const PAD: Slot = Slot {
     resp: [1.0; LANES],
     y: [0.0; LANES],
     valid: [0.0; LANES],
-    m: f32x8::ZERO,
-    w: f32x8::ZERO,
+    m: F32x8::ZERO,
+    w: F32x8::ZERO,
 };
 
 /// Per-thread scratch of the lanes path: the block's pixel slots, reused.
@@ -201,9 +203,10 @@ struct Block<'a> {
 }
 
 impl Block<'_> {
+    #[inline(always)]
     fn families(&self, theta: &[V; NP]) -> [Family; 2] {
         let (a, c) = (self.p.aperture[0], [self.p.aperture[1], self.p.aperture[2]]);
-        std::array::from_fn(|i| {
+        crate::cpu::simd::array(|i| {
             let (w, s) = (theta[6 + i], theta[8 + i]);
             let reach = sp(0.5) * (w + sp(a + c[i])) + sp(EDGE_CUTOFF) * s;
             Family { d: theta[4 + i], w, s, inv_s: sp(1.0) / s, inv_w: sp(1.0) / w, reach }
@@ -211,14 +214,15 @@ impl Block<'_> {
     }
 
     /// Height each peak uses: its own or, when tied, its pair partner's.
+    #[inline(always)]
     fn amps(&self, theta: &[V; NP]) -> [V; 4] {
-        std::array::from_fn(|j| self.own[j].cmp_gt(sp(0.5)).blend(theta[j], theta[j ^ 1]))
+        crate::cpu::simd::array(|j| self.own[j].cmp_gt(sp(0.5)).blend(theta[j], theta[j ^ 1]))
     }
 
     /// The four peaks' `e = t_f - d_f - j S_f` at a slot.
     #[inline(always)]
     fn offsets(&self, fam: &[Family; 2], s: &Slot) -> [V; 4] {
-        std::array::from_fn(|p| {
+        crate::cpu::simd::array(|p| {
             let (f, j) = (p / 2, p % 2);
             V::from(s.t[f]) - fam[f].d - sp(j as f32 * self.p.geom[f])
         })
@@ -229,14 +233,15 @@ impl Block<'_> {
     fn profiles(&self, fam: &[Family; 2], s: &Slot) -> [[V; 4]; 4] {
         let e = self.offsets(fam, s);
         let c = [self.p.aperture[1], self.p.aperture[2]];
-        std::array::from_fn(|p| {
+        // A loop, not a closure: the closure would be too large to inline into the clone.
+        let mut out = [[sp(0.0); 4]; 4];
+        for (p, o) in out.iter_mut().enumerate() {
             let f = &fam[p / 2];
             if e[p].abs().cmp_lt(f.reach).any() {
-                lsf::<false>(e[p], f, self.p.aperture[0], c[p / 2])
-            } else {
-                [sp(0.0); 4]
+                *o = lsf::<false>(e[p], f, self.p.aperture[0], c[p / 2]);
             }
-        })
+        }
+        out
     }
 
     /// Model value at a slot (as [`crate::cpu::profile::model_value`]): the value pass of
@@ -289,6 +294,7 @@ impl Block<'_> {
     }
 
     /// Normal equations at `theta` (weights from `theta`), storing every slot's model and weight.
+    #[inline(always)]
     fn accumulate(&mut self, theta: &[V; NP]) -> System {
         let fam = self.families(theta);
         let a = self.amps(theta);
@@ -315,6 +321,7 @@ impl Block<'_> {
 
     /// Cost change from the stored parameters to `trial` with the stored weights (as
     /// [`crate::cpu::profile::cost_change_cached`]).
+    #[inline(always)]
     fn cost_change(&self, trial: &[V; NP]) -> V {
         let fam = self.families(trial);
         let a = self.amps(trial);
@@ -327,6 +334,7 @@ impl Block<'_> {
     }
 
     /// Weighted cost, residual sum of squares and pixel count at `theta` (value-only pass).
+    #[inline(always)]
     fn residuals(&self, theta: &[V; NP]) -> (V, V, V) {
         let fam = self.families(theta);
         let a = self.amps(theta);
@@ -343,6 +351,7 @@ impl Block<'_> {
 }
 
 /// Lower bound of parameter `i` (as [`crate::cpu::profile::lower_bound`]).
+#[inline(always)]
 fn lower_bound(i: usize) -> f32 {
     match i {
         6 | 7 => 0.1,
@@ -354,16 +363,17 @@ fn lower_bound(i: usize) -> f32 {
 /// The damped step of every lane with the held parameters dropped (as
 /// [`crate::cpu::profile::damped_step`]) and the mask of lanes whose damped matrix is
 /// positive definite.
+#[inline(always)]
 fn damped_step(theta: &[V; NP], a: &[V; NT], g: &[V; NP], lambda: V) -> ([V; NP], V) {
     let (zero, one) = (sp(0.0), sp(1.0));
-    let hold: [V; NP] = std::array::from_fn(|i| {
+    let hold: [V; NP] = crate::cpu::simd::array(|i| {
         if i < 6 {
             zero.cmp_gt(one)
         } else {
             theta[i].cmp_le(sp(lower_bound(i))) & g[i].cmp_lt(zero)
         }
     });
-    let d: [V; NP] = std::array::from_fn(|i| {
+    let d: [V; NP] = crate::cpu::simd::array(|i| {
         let aii = a[tri(i, i)];
         aii.cmp_gt(zero).blend(one / aii.sqrt(), one)
     });
@@ -398,10 +408,11 @@ fn damped_step(theta: &[V; NP], a: &[V; NT], g: &[V; NP], lambda: V) -> ([V; NP]
         }
         x[i] = s / l[tri(i, i)];
     }
-    (std::array::from_fn(|i| x[i] * d[i]), ok)
+    (crate::cpu::simd::array(|i| x[i] * d[i]), ok)
 }
 
 /// Lanes whose every step is below its tolerance (as [`crate::cpu::profile::below`]).
+#[inline(always)]
 fn below(theta: &[V; NP], step: &[V; NP], tol_px: f32, tol_rel: f32, tol_shape: f32) -> V {
     let mut m = step[4].abs().cmp_lt(sp(tol_px)) & step[5].abs().cmp_lt(sp(tol_px));
     for i in 0..4 {
@@ -414,6 +425,7 @@ fn below(theta: &[V; NP], step: &[V; NP], tol_px: f32, tol_rel: f32, tol_shape: 
 }
 
 /// Each lane's pixels in the scalar twin's order: `(k, value)` of the usable window pixels.
+#[inline(always)]
 fn pixels<'a>(p: &ProfileParams, f: &'a ProfileFrame, frame: &'a [f32]) -> impl Iterator<Item = (usize, f32)> + 'a {
     let sat = p.noise[3];
     (0..4)
@@ -424,8 +436,9 @@ fn pixels<'a>(p: &ProfileParams, f: &'a ProfileFrame, frame: &'a [f32]) -> impl 
 
 /// The coarse pixel of each fitted peak of a setup (`None` for a tied peak): where its bucket
 /// of slots is centred.
+#[inline(always)]
 fn peak_pixels(p: &ProfileParams, f: &ProfileFrame) -> [Option<i64>; 4] {
-    std::array::from_fn(|q| {
+    crate::cpu::simd::array(|q| {
         let fam = q / 2;
         let u = f.pos[2 + fam] + f.pos[fam] + (q % 2) as f32 * p.geom[fam];
         let k = if u >= p.counts[1] as f32 { u - p.geom[2 + fam] } else { u };
@@ -434,6 +447,7 @@ fn peak_pixels(p: &ProfileParams, f: &ProfileFrame) -> [Option<i64>; 4] {
 }
 
 /// The bucket and offset of pixel `k`: its nearest fitted peak and the distance to it.
+#[inline(always)]
 fn bucket(peaks: &[Option<i64>; 4], k: usize) -> (usize, i64) {
     let mut best = (0, i64::MAX);
     for (q, c) in peaks.iter().enumerate() {
@@ -449,9 +463,10 @@ fn bucket(peaks: &[Option<i64>; 4], k: usize) -> (usize, i64) {
 
 /// Fill the block's slots: bucket by nearest fitted peak, slot by offset from it, the same
 /// offset of a bucket in the same slot of every lane. Returns each lane's pixel count.
+#[inline(always)]
 fn load_slots(p: &ProfileParams, setups: &[ProfileFrame], frames: &[&[f32]], slots: &mut Vec<Slot>) -> [u32; LANES] {
     let peaks: [[Option<i64>; 4]; LANES] =
-        std::array::from_fn(|l| setups.get(l).map(|f| peak_pixels(p, f)).unwrap_or([None; 4]));
+        crate::cpu::simd::array(|l| setups.get(l).map(|f| peak_pixels(p, f)).unwrap_or([None; 4]));
     let (mut lo, mut hi) = ([i64::MAX; 4], [i64::MIN; 4]);
     let mut count = [0u32; LANES];
     for (l, (f, frame)) in setups.iter().zip(frames).enumerate() {
@@ -499,6 +514,7 @@ fn load_slots(p: &ProfileParams, setups: &[ProfileFrame], frames: &[&[f32]], slo
 }
 
 /// Parameter columns that can be non-zero under the flags.
+#[inline(always)]
 fn columns(p: &ProfileParams) -> ([usize; NP], usize) {
     let flags = p.counts[3];
     let mut cols = [0; NP];
@@ -517,8 +533,27 @@ fn columns(p: &ProfileParams) -> ([usize; NP], usize) {
     (cols, n)
 }
 
-/// Fit up to [`LANES`] frames in lockstep (`setups[l]` on `frames[l]`), one lane each.
+/// Fit up to [`LANES`] frames in lockstep (`setups[l]` on `frames[l]`), one lane each, on the
+/// best instruction set of this CPU.
 pub fn fit_block(
+    p: &ProfileParams,
+    setups: &[ProfileFrame],
+    frames: &[&[f32]],
+    out: &mut [ProfileOut],
+    scratch: &mut LaneScratch,
+) {
+    fit_block_on(Isa::current(), p, setups, frames, out, scratch)
+}
+
+crate::cpu::simd::dispatch! {
+    /// [`fit_block`] on a chosen instruction set (the parity tests run each).
+    pub fn fit_block_on(p: &ProfileParams, setups: &[ProfileFrame], frames: &[&[f32]], out: &mut [ProfileOut], scratch: &mut LaneScratch) {
+        block_fit(p, setups, frames, out, scratch)
+    }
+}
+
+#[inline(always)]
+fn block_fit(
     p: &ProfileParams,
     setups: &[ProfileFrame],
     frames: &[&[f32]],
@@ -533,13 +568,13 @@ pub fn fit_block(
     let mut blk = Block {
         p,
         bg: get(&|f| f.misc[0]),
-        own: std::array::from_fn(|j| get(&|f| if f.tie[j] as usize == j { 1.0 } else { 0.0 })),
-        free_w: std::array::from_fn(|i| get(&|f| if free_width && f.misc[1 + i] == 0.0 { 1.0 } else { 0.0 })),
+        own: crate::cpu::simd::array(|j| get(&|f| if f.tie[j] as usize == j { 1.0 } else { 0.0 })),
+        free_w: crate::cpu::simd::array(|i| get(&|f| if free_width && f.misc[1 + i] == 0.0 { 1.0 } else { 0.0 })),
         cols: columns(p),
         slots: &mut scratch.slots,
     };
     // Padding lanes start at a harmless shape (their slots are all padding).
-    let start: [V; NP] = std::array::from_fn(|i| match i {
+    let start: [V; NP] = crate::cpu::simd::array(|i| match i {
         0..4 => get(&|f| f.amp[i]),
         4 | 5 => get(&|f| f.pos[i - 4]),
         _ => lane_splat(|l| setups.get(l).map(|f| f.shape[i - 6]).unwrap_or(1.0)),
@@ -550,11 +585,12 @@ pub fn fit_block(
     let max_iter = p.counts[2];
     let mut iterations = [0u32; LANES];
     let mut status: [u32; LANES] =
-        std::array::from_fn(|l| if l >= nl || n0[l] == 0 { PROFILE_NO_PIXELS } else { PROFILE_MAX_ITER });
+        crate::cpu::simd::array(|l| if l >= nl || n0[l] == 0 { PROFILE_NO_PIXELS } else { PROFILE_MAX_ITER });
     let (tol_px, tol_rel, max_shift) = (p.solver[0], p.solver[1], p.solver[2]);
-    let lb: [V; NP] = std::array::from_fn(|i| sp(lower_bound(i)));
+    let lb: [V; NP] = crate::cpu::simd::array(|i| sp(lower_bound(i)));
     loop {
-        let active: [bool; LANES] = std::array::from_fn(|l| status[l] == PROFILE_MAX_ITER && iterations[l] < max_iter);
+        let active: [bool; LANES] =
+            crate::cpu::simd::array(|l| status[l] == PROFILE_MAX_ITER && iterations[l] < max_iter);
         if !active.iter().any(|&a| a) {
             break;
         }
@@ -564,8 +600,8 @@ pub fn fit_block(
         let act = mask(|l| active[l]);
         let (proposed, pd) = damped_step(&theta, &sys.a, &sys.g, lambda);
         let stepping = act & pd;
-        let trial: [V; NP] = std::array::from_fn(|i| (theta[i] + proposed[i]).max(lb[i]));
-        let step: [V; NP] = std::array::from_fn(|i| trial[i] - theta[i]);
+        let trial: [V; NP] = crate::cpu::simd::array(|i| (theta[i] + proposed[i]).max(lb[i]));
+        let step: [V; NP] = crate::cpu::simd::array(|i| trial[i] - theta[i]);
         let small = below(&theta, &step, tol_px, tol_rel, SHAPE_TOL as f32);
         let trusted = below(&theta, &step, TRUST_STEP as f32, TRUST_STEP as f32, TRUST_STEP as f32);
         let tested = stepping & !trusted;
@@ -603,7 +639,7 @@ pub fn fit_block(
     let (cost, rss, n) = blk.residuals(&theta);
     let (cost, rss) = (cost.to_array(), rss.to_array());
     let n = n.to_array();
-    let th: [[f32; LANES]; NP] = std::array::from_fn(|i| theta[i].to_array());
+    let th: [[f32; LANES]; NP] = crate::cpu::simd::array(|i| theta[i].to_array());
     for l in 0..nl {
         let nn = n[l].max(1.0);
         out[l] = ProfileOut {
@@ -623,7 +659,7 @@ pub fn profile_lanes_main(params: &ProfileParams, setups: &[ProfileFrame], frame
     out[..n].par_chunks_mut(LANES).zip(setups[..n].par_chunks(LANES)).enumerate().for_each_init(
         LaneScratch::default,
         |ws, (b, (o, s))| {
-            let rows: [&[f32]; LANES] = std::array::from_fn(|l| {
+            let rows: [&[f32]; LANES] = crate::cpu::simd::array(|l| {
                 let i = b * LANES + l;
                 if l < s.len() {
                     &frames[i * px..(i + 1) * px]

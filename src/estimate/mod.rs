@@ -431,10 +431,10 @@ pub fn estimate_frames(
     if opts.algorithm == Algorithm::Profile && engine.gpu().is_some() {
         return profile::estimate_batched(engine, sensor, frames, opts);
     }
-    if opts.algorithm == Algorithm::Nlsq && opts.nlsq.cpu == nlsq::CpuFit::Lanes {
+    if opts.algorithm == Algorithm::Nlsq && opts.nlsq.cpu.is_lanes() {
         return Ok(nlsq::estimate_lanes(sensor, frames, opts));
     }
-    if opts.algorithm == Algorithm::Profile && opts.profile.cpu == nlsq::CpuFit::Lanes {
+    if opts.algorithm == Algorithm::Profile && opts.profile.cpu.is_lanes() {
         return Ok(profile::estimate_lanes(sensor, frames, opts));
     }
     let layout = Layout::new(sensor);

@@ -8,7 +8,7 @@
 //! windows ([`Nlsq::setup`]), reads the result back ([`Nlsq::finish`]) and runs batches.
 
 use super::{finalize, prepare, EstimateOptions, Estimator, FrameContext, FrameEstimate, Refined, Status, Workspace};
-use crate::cpu::nlsq_lanes::{fit_block, LaneScratch};
+use crate::cpu::nlsq_lanes::{fit_block_on, LaneScratch};
 use crate::detect::Layout;
 use crate::engine::Engine;
 use crate::estimate::width_model::WidthModel;
@@ -42,11 +42,30 @@ pub struct NlsqConfig {
 /// The CPU path of a batch's NLSQ fits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum CpuFit {
-    /// Blocks of [`LANES`] frames in f32 lanes, in lockstep ([`crate::cpu::nlsq_lanes`]).
+    /// Blocks of [`LANES`] frames in f32 lanes, in lockstep ([`crate::cpu::nlsq_lanes`]), on
+    /// the best instruction set of this CPU (AVX2 + FMA where it has them).
     #[default]
     Lanes,
+    /// The same lanes on the build's baseline instruction set (SSE2 on x86-64), for
+    /// comparisons; same results bit for bit.
+    LanesBaseline,
     /// The scalar f64 twin frame by frame ([`crate::cpu::nlsq`]): the reference.
     Scalar,
+}
+
+impl CpuFit {
+    /// Whether this is a lanes path.
+    pub fn is_lanes(self) -> bool {
+        self != CpuFit::Scalar
+    }
+
+    /// The instruction set the lanes run on.
+    pub fn isa(self) -> crate::cpu::simd::Isa {
+        match self {
+            CpuFit::LanesBaseline => crate::cpu::simd::Isa::Baseline,
+            _ => crate::cpu::simd::Isa::current(),
+        }
+    }
 }
 
 impl Default for NlsqConfig {
@@ -209,7 +228,7 @@ impl Estimator for Nlsq {
     }
 }
 
-/// NLSQ of every frame on the CPU through the lanes path ([`super::lanes`]; [`fit_block`] fits
+/// NLSQ of every frame on the CPU through the lanes path ([`super::lanes`]; [`fit_block_on`] fits
 /// eight frames in lockstep).
 pub fn estimate_lanes(sensor: &Sensor, frames: &[f32], opts: &EstimateOptions) -> Vec<FrameEstimate> {
     super::lanes::estimate_lanes(&Nlsq::new(Layout::new(sensor), opts), sensor, frames, opts)
@@ -226,7 +245,7 @@ impl super::lanes::LaneFit for Nlsq {
         self.setup(ctx)
     }
     fn fit_lanes(&self, setups: &[NlsqFrame], rows: &[&[f32]], out: &mut [NlsqOut], scratch: &mut LaneScratch) {
-        fit_block(&self.params, setups, rows, out, scratch)
+        fit_block_on(self.config.cpu.isa(), &self.params, setups, rows, out, scratch)
     }
     fn lane_finish(&self, setup: &NlsqFrame, out: &NlsqOut) -> Result<Refined, Status> {
         self.finish(setup, out)

@@ -13,7 +13,7 @@
 use super::batch::{self, FitStage};
 use super::nlsq::CpuFit;
 use super::{EstimateOptions, Estimator, FrameContext, FrameEstimate, Refined, Status, Workspace};
-use crate::cpu::profile_lanes::{fit_block, LaneScratch};
+use crate::cpu::profile_lanes::{fit_block_on, LaneScratch};
 use crate::detect::Layout;
 use crate::engine::Engine;
 use crate::gpu::GpuError;
@@ -233,7 +233,7 @@ impl Estimator for Profile {
 }
 
 /// Profile fits of every frame on the CPU through the lanes path ([`super::lanes`];
-/// [`fit_block`] fits eight frames in lockstep).
+/// [`fit_block_on`] fits eight frames in lockstep).
 pub fn estimate_lanes(sensor: &Sensor, frames: &[f32], opts: &EstimateOptions) -> Vec<FrameEstimate> {
     super::lanes::estimate_lanes(&Profile::new(sensor, opts), sensor, frames, opts)
 }
@@ -249,7 +249,7 @@ impl super::lanes::LaneFit for Profile {
         self.setup(ctx)
     }
     fn fit_lanes(&self, setups: &[ProfileFrame], rows: &[&[f32]], out: &mut [ProfileOut], scratch: &mut LaneScratch) {
-        fit_block(&self.params, setups, rows, out, scratch)
+        fit_block_on(self.config.cpu.isa(), &self.params, setups, rows, out, scratch)
     }
     fn lane_finish(&self, setup: &ProfileFrame, out: &ProfileOut) -> Result<Refined, Status> {
         self.finish(setup, out)
