@@ -254,6 +254,48 @@ fn clip_area(rect: array<vec2<f32>, 4>, b: vec4<f32>) -> f32 {
     return 0.5 * abs(twice);
 }
 
+// Share of a centred rectangle's area between t0 <= t1 along an axis on which its sides project
+// to half-widths a and b (the twin's slab_share: the trapezoid of two uniforms, one-sided tails).
+fn slab_tail(t: f32, hi: f32, lo: f32) -> f32 {
+    if t >= hi + lo {
+        return 0.0;
+    }
+    if t >= hi - lo {
+        let r = hi + lo - t;
+        return r * r / (8.0 * hi * lo);
+    }
+    return 0.5 - t / (2.0 * hi);
+}
+
+fn slab_share(t0: f32, t1: f32, a: f32, b: f32) -> f32 {
+    let hi = max(a, b);
+    let lo = min(a, b);
+    var share: f32;
+    if t0 >= 0.0 {
+        share = slab_tail(t0, hi, lo) - slab_tail(t1, hi, lo);
+    } else if t1 <= 0.0 {
+        share = slab_tail(-t1, hi, lo) - slab_tail(-t0, hi, lo);
+    } else {
+        share = 1.0 - slab_tail(-t0, hi, lo) - slab_tail(t1, hi, lo);
+    }
+    return max(share, 0.0);
+}
+
+// Area of the pixel rectangle inside box b (the twin's box_area): a box spanning the pixel's
+// whole extent across one axis is a slab along the other (closed form), else clip_area.
+fn box_area(rect: array<vec2<f32>, 4>, b: vec4<f32>, e: vec2<f32>) -> f32 {
+    let hl = p.half_active_length;
+    let hh = p.half_active_height;
+    let area = 4.0 * hl * hh;
+    if b.z <= -e.y && b.w >= e.y {
+        return area * slab_share(b.x, b.y, hl * p.cos_psi, hh * p.sin_psi);
+    }
+    if b.x <= -e.x && b.y >= e.x {
+        return area * slab_share(b.z, b.w, hl * p.sin_psi, hh * p.cos_psi);
+    }
+    return clip_area(rect, b);
+}
+
 // Whether box b misses the bounds [-e.x, e.x] x [-e.y, e.y] (the pixel centre is the origin).
 fn misses(b: vec4<f32>, e: vec2<f32>) -> bool {
     return b.y < -e.x || b.x > e.x || b.w < -e.y || b.z > e.y;
@@ -305,7 +347,7 @@ fn lit_area(rect: array<vec2<f32>, 4>, c: vec2<f32>, e: vec2<f32>, ray: vec4<f32
             take = take && b.x < b.y && b.z < b.w && !misses(b, e);
         }
         if take {
-            let a = clip_area(rect, b);
+            let a = box_area(rect, b, e);
             if crossed {
                 area -= a;
             } else {

@@ -94,6 +94,51 @@ pub fn clip_area(rect: &[[f32; 2]; 4], b: [f32; 4]) -> f32 {
     0.5 * twice.abs()
 }
 
+/// Area of the pixel rectangle (relative to its centre, bounds `±e`) inside box `b`. A box that
+/// spans the pixel's whole extent across one axis is a slab along the other, and its area is the
+/// rectangle's area times the slab's share of the rectangle's projection on that axis, a closed
+/// form ([`slab_share`]); this is every x strip whose ends lie beyond the pixel, and likewise
+/// for y, so the clipping of [`clip_area`] is left to boxes that end inside the pixel (the strip
+/// ends and the x/y crossings).
+pub fn box_area(p: &OpticsParams, rect: &[[f32; 2]; 4], b: [f32; 4], e: [f32; 2]) -> f32 {
+    let (hl, hh) = (p.half_active_length, p.half_active_height);
+    let area = 4.0 * hl * hh;
+    if b[2] <= -e[1] && b[3] >= e[1] {
+        return area * slab_share(b[0], b[1], hl * p.cos_psi, hh * p.sin_psi);
+    }
+    if b[0] <= -e[0] && b[1] >= e[0] {
+        return area * slab_share(b[2], b[3], hl * p.sin_psi, hh * p.cos_psi);
+    }
+    clip_area(rect, b)
+}
+
+/// Share of a centred rectangle's area between `t0 <= t1` along an axis on which its sides
+/// project to half-widths `a` and `b`: the projection's density is the trapezoid of the sum of
+/// two uniforms on `[-a, a]` and `[-b, b]`. Differences of one-sided tails (no cancellation
+/// near 1 for a slab beside the centre).
+pub fn slab_share(t0: f32, t1: f32, a: f32, b: f32) -> f32 {
+    let (hi, lo) = if a >= b { (a, b) } else { (b, a) };
+    // Share beyond `t >= 0` on one side.
+    let tail = |t: f32| {
+        if t >= hi + lo {
+            0.0
+        } else if t >= hi - lo {
+            let r = hi + lo - t;
+            r * r / (8.0 * hi * lo)
+        } else {
+            0.5 - t / (2.0 * hi)
+        }
+    };
+    let share = if t0 >= 0.0 {
+        tail(t0) - tail(t1)
+    } else if t1 <= 0.0 {
+        tail(-t1) - tail(-t0)
+    } else {
+        1.0 - tail(-t0) - tail(t1)
+    };
+    share.max(0.0)
+}
+
 /// Signed distance inside edge `e` of box `[x0, x1, y0, y1]` (positive = inside).
 fn edge_dist(q: [f32; 2], b: [f32; 4], e: usize) -> f32 {
     match e {
@@ -126,18 +171,18 @@ pub fn lit_area(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 2]
     let mut area = 0.0;
     for bx in xs {
         if !misses(bx, c, e) {
-            area += clip_area(rect, bx);
+            area += box_area(p, rect, bx, e);
         }
     }
     for by in ys {
         if misses(by, c, e) {
             continue;
         }
-        area += clip_area(rect, by);
+        area += box_area(p, rect, by, e);
         for bx in xs {
             let both = [bx[0].max(by[0]), bx[1].min(by[1]), bx[2].max(by[2]), bx[3].min(by[3])];
             if both[0] < both[1] && both[2] < both[3] && !misses(both, c, e) {
-                area -= clip_area(rect, both);
+                area -= box_area(p, rect, both, e);
             }
         }
     }
@@ -431,6 +476,40 @@ mod tests {
         let dia = square([0.0, 0.0], 1.0, std::f32::consts::FRAC_PI_4);
         let tip = (2f32.sqrt() - 0.5).powi(2);
         assert!((clip_area(&dia, [-5.0, 0.5, -5.0, 5.0]) - (4.0 - tip)).abs() < 1e-5);
+    }
+
+    /// The slab closed form against Sutherland–Hodgman on boxes that span the pixel across one
+    /// axis, for pixels turned by any psi and of any aspect; and boxes that do not span it go
+    /// to the clip unchanged.
+    #[test]
+    fn slab_area_equals_the_clipped_area() {
+        use bytemuck::Zeroable;
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(8);
+        let mut p = OpticsParams::zeroed();
+        let mut slabs = 0;
+        for case in 0..4000 {
+            let psi: f32 = rng.random_range(0.01..1.56);
+            (p.cos_psi, p.sin_psi) = (psi.cos(), psi.sin());
+            p.half_active_length = rng.random_range(1e-6..2e-5);
+            p.half_active_height = p.half_active_length * rng.random_range(0.05..20.0);
+            let (rect, e) = pixel_rect(&p);
+            let area = 4.0 * p.half_active_length * p.half_active_height;
+            let (t0, t1) = (rng.random_range(-1.3..1.3), rng.random_range(-1.3..1.3));
+            let (lo, hi) = (f32::min(t0, t1), f32::max(t0, t1));
+            // About a fifth of the boxes end inside the pixel and take the clip.
+            let far = rng.random_range(0.6..2.5);
+            let b = if case % 2 == 0 {
+                [lo * e[0], hi * e[0], -far * e[1], 2.0 * e[1]]
+            } else {
+                [-2.0 * e[0], far * e[0], lo * e[1], hi * e[1]]
+            };
+            let fast = box_area(&p, &rect, b, e);
+            let clip = clip_area(&rect, b);
+            slabs += (b[2] <= -e[1] && b[3] >= e[1] || b[0] <= -e[0] && b[1] >= e[0]) as usize;
+            assert!((fast - clip).abs() <= 2e-6 * area, "case {case}: {fast} vs {clip} of {area}");
+        }
+        assert!((2800..3500).contains(&slabs), "{slabs} slabs");
     }
 
     #[test]
