@@ -17,6 +17,7 @@ use crate::stages::render::{DiscSample, Frames, OpticsParams, RenderSetup, DIFFR
 use rayon::prelude::*;
 
 pub mod fresnel;
+pub mod lanes;
 
 /// A direction's contribution: glass slopes `(s_x/s_z, s_y/s_z)`, relative irradiance and the
 /// wavelength in the glass `lambda / n` [m] (diffraction).
@@ -407,8 +408,9 @@ pub fn render_main(p: &OpticsParams, disc: &[DiscSample], suns: &[[f32; 4]], out
     out.par_chunks_mut(px).zip(suns.par_iter()).for_each(|(frame, &sun)| match frame_rays(p, disc, sun) {
         Some((s, rays)) => {
             let reach = frame_reach(p, &rays);
+            let lanes = lanes::RayLanes::new(&rays);
             for (m, v) in frame.iter_mut().enumerate() {
-                *v = pixel_from_rays_culled(p, s[2], &rays, &reach, m as u32);
+                *v = lanes::pixel_from_lanes(p, s[2], &rays, &lanes, &reach, m as u32);
             }
         }
         None => frame.fill(0.0),

@@ -1,0 +1,206 @@
+//! Lanes for the optics twin: a pixel's lit sum over the frame's rays eight rays at a time, in
+//! [`F32x8`] lanes (AVX2 where the CPU has it), with no branch on which strips a ray's light
+//! falls. Each lane does the scalar [`super::lit_area`]'s arithmetic in its order, the boxes that
+//! end inside the pixel (strip ends, x/y crossings) are clipped lane by lane with
+//! [`super::clip_area`], and the lanes' areas are added to the sum ray by ray as the scalar loop
+//! adds them, so the lit sum is the scalar twin's bit for bit (`tests` below, and
+//! `tests/render_cull.rs` over whole frames). Geometric optics only: with diffraction the
+//! scalar path runs.
+
+use super::{clip_area, pixel_centre, pixel_rect, pixel_value, Ray, Reach};
+use crate::cpu::simd::{F32x8, Isa, LANES};
+use crate::stages::render::{OpticsParams, DIFFRACTION_FRESNEL};
+
+type V = F32x8;
+
+/// A frame's rays eight to a vector: glass slopes and irradiance (padding: irradiance 0, which
+/// the sum skips as the scalar loop skips unlit rays).
+#[derive(Debug, Default)]
+pub struct RayLanes {
+    tx: Vec<V>,
+    ty: Vec<V>,
+    irradiance: Vec<[f32; LANES]>,
+}
+
+impl RayLanes {
+    /// The rays of one frame.
+    pub fn new(rays: &[Ray]) -> RayLanes {
+        let mut r = RayLanes::default();
+        for chunk in rays.chunks(LANES) {
+            let get = |f: fn(&Ray) -> f32| crate::cpu::simd::array::<f32, LANES>(|l| chunk.get(l).map_or(0.0, f));
+            r.tx.push(V::from(get(|r| r.tx)));
+            r.ty.push(V::from(get(|r| r.ty)));
+            r.irradiance.push(get(|r| r.irradiance));
+        }
+        r
+    }
+}
+
+/// [`super::pixel_from_rays_culled`] with the lit sum in lanes (geometric optics; the scalar
+/// path with diffraction).
+pub fn pixel_from_lanes(p: &OpticsParams, sz: f32, rays: &[Ray], lanes: &RayLanes, reach: &Reach, m: u32) -> f32 {
+    if p.diffraction == DIFFRACTION_FRESNEL {
+        return super::pixel_from_rays_culled(p, sz, rays, reach, m);
+    }
+    let (c, response) = pixel_centre(p, m);
+    let (rect, e) = pixel_rect(p);
+    let lit = if reach.touches(c, e) { lit_sum_lanes(Isa::current(), p, &rect, c, e, lanes) } else { 0.0 };
+    pixel_value(p, sz, m, response, lit)
+}
+
+crate::cpu::simd::dispatch! {
+    /// Every ray's lit area of one pixel, direct then ghost, weighted by irradiance (as
+    /// [`super::lit_sum`], bit for bit), on a chosen instruction set.
+    pub fn lit_sum_lanes(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 2], rays: &RayLanes) -> f32 {
+        let mut lit = 0.0f32;
+        for (k, irr) in rays.irradiance.iter().enumerate() {
+            let direct = lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 1.0).to_array();
+            let ghost = if p.ghost_gain > 0.0 {
+                lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 3.0).to_array()
+            } else {
+                [0.0; LANES]
+            };
+            for l in 0..LANES {
+                if irr[l] == 0.0 {
+                    continue;
+                }
+                lit += irr[l] * direct[l];
+                if p.ghost_gain > 0.0 {
+                    lit += p.ghost_gain * irr[l] * ghost[l];
+                }
+            }
+        }
+        lit
+    }
+}
+
+/// Mask of the lanes where box `b` meets the pixel bounds `±e` (the scalar `!misses`).
+#[inline(always)]
+fn meets(b: &[V; 4], e: [f32; 2]) -> V {
+    !(b[1].cmp_lt(-e[0]) | b[0].cmp_gt(e[0]) | b[3].cmp_lt(-e[1]) | b[2].cmp_gt(e[1]))
+}
+
+/// [`super::slab_share`] in lanes: every branch computed, the scalar's choice selected.
+#[inline(always)]
+fn slab_share(t0: V, t1: V, a: f32, b: f32) -> V {
+    let (hi, lo) = if a >= b { (a, b) } else { (b, a) };
+    let zero = V::ZERO;
+    let tail = |t: V| {
+        let r = V::splat(hi + lo) - t;
+        let quad = r * r / V::splat(8.0 * hi * lo);
+        let lin = V::splat(0.5) - t / V::splat(2.0 * hi);
+        t.cmp_ge(hi + lo).blend(zero, t.cmp_ge(hi - lo).blend(quad, lin))
+    };
+    let right = tail(t0) - tail(t1);
+    let left = tail(-t1) - tail(-t0);
+    let across = V::splat(1.0) - tail(-t0) - tail(t1);
+    let share = t0.cmp_ge(0.0).blend(right, t1.cmp_le(0.0).blend(left, across));
+    share.cmp_gt(0.0).blend(share, zero)
+}
+
+/// [`super::box_area`] in the lanes of `take`, 0 elsewhere: the slab closed forms in lanes, the
+/// boxes that end inside the pixel clipped lane by lane.
+#[inline(always)]
+fn box_area(p: &OpticsParams, rect: &[[f32; 2]; 4], b: &[V; 4], e: [f32; 2], take: V) -> V {
+    let (hl, hh) = (p.half_active_length, p.half_active_height);
+    let area = V::splat(4.0 * hl * hh);
+    let slab_x = b[2].cmp_le(-e[1]) & b[3].cmp_ge(e[1]);
+    let slab_y = b[0].cmp_le(-e[0]) & b[1].cmp_ge(e[0]);
+    let ax = area * slab_share(b[0], b[1], hl * p.cos_psi, hh * p.sin_psi);
+    let ay = area * slab_share(b[2], b[3], hl * p.sin_psi, hh * p.cos_psi);
+    let mut out = take.blend(slab_x.blend(ax, slab_y.blend(ay, V::ZERO)), V::ZERO);
+    let clip = take & !slab_x & !slab_y;
+    if clip.any() {
+        let (bits, mut v) = (clip.bitmask(), out.to_array());
+        let bl = b.map(|x| x.to_array());
+        for (l, vl) in v.iter_mut().enumerate() {
+            if bits >> l & 1 == 1 {
+                *vl = clip_area(rect, [bl[0][l], bl[1][l], bl[2][l], bl[3][l]]);
+            }
+        }
+        out = V::from(v);
+    }
+    out
+}
+
+/// [`super::lit_area`] (geometric) for eight rays with slopes `tx`, `ty`.
+#[inline(always)]
+fn lit_area_lanes(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 2], tx: V, ty: V, depth: f32) -> V {
+    let s = V::splat(-depth * p.h);
+    let ox = s * tx - V::splat(c[0]);
+    let oy = s * ty - V::splat(c[1]);
+    let (w, l) = (V::splat(p.slit_half_width), V::splat(p.slit_half_length));
+    let xs = [-p.d_x, p.d_x].map(|x| {
+        let xo = V::splat(x) + ox;
+        [xo - w, xo + w, oy - l, oy + l]
+    });
+    let ys = [-p.d_y, p.d_y].map(|y| {
+        let yo = V::splat(y) + oy;
+        [ox - l, ox + l, yo - w, yo + w]
+    });
+    let mut area = V::ZERO;
+    let xhit = [meets(&xs[0], e), meets(&xs[1], e)];
+    for (bx, hit) in xs.iter().zip(xhit) {
+        if hit.any() {
+            area += box_area(p, rect, bx, e, hit);
+        }
+    }
+    for by in &ys {
+        let hit = meets(by, e);
+        if !hit.any() {
+            continue;
+        }
+        area += box_area(p, rect, by, e, hit);
+        for bx in &xs {
+            let both = [bx[0].max(by[0]), bx[1].min(by[1]), bx[2].max(by[2]), bx[3].min(by[3])];
+            let take = hit & both[0].cmp_lt(both[1]) & both[2].cmp_lt(both[3]) & meets(&both, e);
+            if take.any() {
+                area -= box_area(p, rect, &both, e, take);
+            }
+        }
+    }
+    area
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::cpu::render::{frame_rays, frame_reach, lit_sum};
+    use crate::sensor::Sensor;
+
+    /// Lit sums of every pixel of frames over the field, lanes against the scalar twin, on both
+    /// instruction sets: equal bit for bit.
+    #[test]
+    fn lanes_equal_the_scalar_lit_sum() {
+        let mut sensor = Sensor::ss411();
+        sensor.gap_long = 25e-6;
+        sensor.gap_trans = 12e-6;
+        let opts = crate::render::RenderOptions { noise: false, optics_only: true, sample_scale: 1 };
+        let setup = crate::render::run::Renderer::new(&sensor, opts, 1).setup();
+        let (p, _) = setup.params(0, 1);
+        let (mut lit, mut clipped) = (0, 0);
+        for k in 0..300 {
+            let (z, az) = (70f32.to_radians() * (k as f32 / 300.0).sqrt(), k as f32 * 2.4);
+            let sun = [z.sin() * az.cos(), z.sin() * az.sin(), z.cos(), 0.0];
+            let Some((_, rays)) = frame_rays(&p, &setup.disc, sun) else { continue };
+            let lanes = RayLanes::new(&rays);
+            let reach = frame_reach(&p, &rays);
+            let (rect, e) = pixel_rect(&p);
+            for m in 0..p.pixels {
+                let (c, _) = pixel_centre(&p, m);
+                if !reach.touches(c, e) {
+                    continue;
+                }
+                let scalar = lit_sum(&p, &rect, c, e, &rays);
+                for isa in [Isa::Baseline, Isa::Avx2] {
+                    let v = lit_sum_lanes(isa, &p, &rect, c, e, &lanes);
+                    assert_eq!(v.to_bits(), scalar.to_bits(), "frame {k} pixel {m} {isa:?}: {v} vs {scalar}");
+                }
+                lit += (scalar > 0.0) as usize;
+                clipped +=
+                    (scalar > 0.0 && scalar < 0.99 * 64.0 * 4.0 * p.half_active_length * p.half_active_height) as usize;
+            }
+        }
+        assert!(lit > 5000 && clipped > 1000, "{lit} lit pixels, {clipped} partly lit");
+    }
+}
