@@ -201,12 +201,19 @@ fn estimate_streamed(
     bar.start(ds.n_frames as u64, "estimate");
     std::thread::scope(|scope| -> Result<()> {
         let (tx, rx) = std::sync::mpsc::sync_channel(1);
+        // Fitted blocks go back to the reader to be filled again: no fresh pages per block.
+        let (give_back, returned) = std::sync::mpsc::channel::<Vec<f32>>();
         scope.spawn(move || {
             let mut source = source;
             loop {
-                let next = source.next_rows(args.block_frames).transpose();
-                let stop = !matches!(next, Some(Ok(_)));
-                if next.is_none_or(|b| tx.send(b).is_err()) || stop {
+                let mut buf = returned.try_recv().unwrap_or_default();
+                let next = match source.next_rows_into(args.block_frames, &mut buf) {
+                    Ok(true) => Ok(buf),
+                    Ok(false) => break,
+                    Err(e) => Err(e),
+                };
+                let stop = next.is_err();
+                if tx.send(next).is_err() || stop {
                     break;
                 }
             }
@@ -221,6 +228,7 @@ fn estimate_streamed(
             kept.errs.extend(errs.into_iter().flatten());
             first += results.len();
             bar.advance(results.len() as u64);
+            let _ = give_back.send(block);
         }
         Ok(())
     })?;

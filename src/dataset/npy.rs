@@ -149,25 +149,33 @@ impl FrameSource {
 
     /// The next up to `max_rows` frames, row-major; `None` after the last.
     pub fn next_rows(&mut self, max_rows: usize) -> Result<Option<Vec<f32>>, IoError> {
+        let mut v = Vec::new();
+        Ok(self.next_rows_into(max_rows, &mut v)?.then_some(v))
+    }
+
+    /// [`FrameSource::next_rows`] into `out` (cleared; its allocation reused, so a streamed run
+    /// that hands its blocks back touches no fresh pages); `false` after the last.
+    pub fn next_rows_into(&mut self, max_rows: usize, out: &mut Vec<f32>) -> Result<bool, IoError> {
+        out.clear();
         match self {
             FrameSource::Stream(s) => {
                 let n = max_rows.min(s.rows - s.next);
                 if n == 0 {
-                    return Ok(None);
+                    return Ok(false);
                 }
-                let data = read_fast(&mut s.f, s.kind, n * s.cols)
+                read_fast(&mut s.f, s.kind, n * s.cols, out)
                     .map_err(|error| IoError::Io { file: s.file.clone(), error })?;
                 s.next += n;
-                Ok(Some(data))
+                Ok(true)
             }
             FrameSource::Whole(a, next) => {
                 let n = max_rows.min(a.rows - *next);
                 if n == 0 {
-                    return Ok(None);
+                    return Ok(false);
                 }
-                let v = a.data[*next * a.cols..(*next + n) * a.cols].to_vec();
+                out.extend_from_slice(&a.data[*next * a.cols..(*next + n) * a.cols]);
                 *next += n;
-                Ok(Some(v))
+                Ok(true)
             }
         }
     }
@@ -259,7 +267,8 @@ pub fn open_npy(path: &Path, stream: bool) -> Result<FrameSource, IoError> {
         )));
     }
     if let Some(kind) = Fast::of(&ts).filter(|_| !fortran) {
-        let data = read_fast(&mut f, kind, rows * cols).map_err(io)?;
+        let mut data = Vec::new();
+        read_fast(&mut f, kind, rows * cols, &mut data).map_err(io)?;
         return Ok(FrameSource::Whole(NpyArray { dtype: kind.dtype(), rows, cols, data }, 0));
     }
     bytes.truncate(head_end);
@@ -304,14 +313,14 @@ impl Fast {
 /// Bytes read and converted per step of [`read_fast`].
 const FAST_CHUNK: usize = 1 << 20;
 
-/// `n` values of a [`Fast`] layout from `f` (positioned at the body) into f32, a chunk at a time
-/// (a float32 file's values are f32 already and always fit).
-fn read_fast(f: &mut File, kind: Fast, n: usize) -> std::io::Result<Vec<f32>> {
+/// `n` values of a [`Fast`] layout from `f` (positioned at the body) appended to `data` as f32,
+/// a chunk at a time (a float32 file's values are f32 already and always fit).
+fn read_fast(f: &mut File, kind: Fast, n: usize, data: &mut Vec<f32>) -> std::io::Result<()> {
     let item = match kind {
         Fast::U16 => 2,
         Fast::F32 => 4,
     };
-    let mut data = Vec::with_capacity(n);
+    data.reserve(n);
     let mut buf = vec![0u8; FAST_CHUNK];
     let mut left = n * item;
     while left > 0 {
@@ -323,7 +332,7 @@ fn read_fast(f: &mut File, kind: Fast, n: usize) -> std::io::Result<Vec<f32>> {
         }
         left -= take;
     }
-    Ok(data)
+    Ok(())
 }
 
 /// Read every element into `data` (row-major `rows × cols`), converting to f32 with a check

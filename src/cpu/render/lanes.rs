@@ -112,7 +112,7 @@ fn box_area(p: &OpticsParams, rect: &[[f32; 2]; 4], b: &[V; 4], e: [f32; 2], tak
     let clip = take & !slab_x & !slab_y;
     if clip.any() {
         let (bits, mut v) = (clip.bitmask(), out.to_array());
-        let bl = b.map(|x| x.to_array());
+        let bl = [b[0].to_array(), b[1].to_array(), b[2].to_array(), b[3].to_array()];
         for (l, vl) in v.iter_mut().enumerate() {
             if bits >> l & 1 == 1 {
                 *vl = clip_area(rect, [bl[0][l], bl[1][l], bl[2][l], bl[3][l]]);
@@ -130,14 +130,11 @@ fn lit_area_lanes(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 
     let ox = s * tx - V::splat(c[0]);
     let oy = s * ty - V::splat(c[1]);
     let (w, l) = (V::splat(p.slit_half_width), V::splat(p.slit_half_length));
-    let xs = [-p.d_x, p.d_x].map(|x| {
-        let xo = V::splat(x) + ox;
-        [xo - w, xo + w, oy - l, oy + l]
-    });
-    let ys = [-p.d_y, p.d_y].map(|y| {
-        let yo = V::splat(y) + oy;
-        [ox - l, ox + l, yo - w, yo + w]
-    });
+    // Written out, not `[_; 2].map`: an out-of-line `map` would run on the baseline.
+    let (x0, x1) = (V::splat(-p.d_x) + ox, V::splat(p.d_x) + ox);
+    let (y0, y1) = (V::splat(-p.d_y) + oy, V::splat(p.d_y) + oy);
+    let xs = [[x0 - w, x0 + w, oy - l, oy + l], [x1 - w, x1 + w, oy - l, oy + l]];
+    let ys = [[ox - l, ox + l, y0 - w, y0 + w], [ox - l, ox + l, y1 - w, y1 + w]];
     let mut area = V::ZERO;
     let xhit = [meets(&xs[0], e), meets(&xs[1], e)];
     for (bx, hit) in xs.iter().zip(xhit) {
