@@ -101,6 +101,7 @@ pub fn clip_area(rect: &[[f32; 2]; 4], b: [f32; 4]) -> f32 {
 /// form ([`slab_share`]); this is every x strip whose ends lie beyond the pixel, and likewise
 /// for y, so the clipping of [`clip_area`] is left to boxes that end inside the pixel (the strip
 /// ends and the x/y crossings).
+#[inline(never)]
 pub fn box_area(p: &OpticsParams, rect: &[[f32; 2]; 4], b: [f32; 4], e: [f32; 2]) -> f32 {
     let (hl, hh) = (p.half_active_length, p.half_active_height);
     let area = 4.0 * hl * hh;
