@@ -90,10 +90,16 @@ fn lane_splat(f: impl Fn(usize) -> f32) -> V {
     V::from(crate::cpu::simd::array::<f32, LANES>(f))
 }
 
-/// `exp(-q)` for `q >= 0`, 0 beyond [`CUTOFF`] (as [`crate::cpu::nlsq::gauss`]).
+/// `exp(-q)` for `q >= 0`, 0 beyond [`CUTOFF`] (as [`crate::cpu::nlsq::gauss`]). A slot lies in
+/// one peak's window, so most of its four Gaussians are beyond the cutoff in every lane: the
+/// exponential is skipped then (the result is the same 0 either way).
 #[inline(always)]
 fn gauss(q: V) -> V {
-    q.cmp_gt(V::splat(CUTOFF as f32)).blend(V::splat(0.0), (-q).exp())
+    let beyond = q.cmp_gt(V::splat(CUTOFF as f32));
+    if beyond.all() {
+        return V::splat(0.0);
+    }
+    beyond.blend(V::splat(0.0), (-q).exp())
 }
 
 impl Block<'_> {
@@ -181,11 +187,19 @@ impl Block<'_> {
             s.w = w;
             let r = y - model;
             sys.cost += w * r * r;
+            // A slot sees one or two of the four peaks: the columns that are 0 in every lane add
+            // exactly 0 (weights are finite), so only the others are accumulated.
+            let nz = row.iter().enumerate().fold(0u32, |m, (i, v)| m | (v.cmp_ne_zero() as u32) << i);
             for i in 0..NP {
+                if nz & (1 << i) == 0 {
+                    continue;
+                }
                 let wi = w * row[i];
                 sys.g[i] += wi * r;
                 for j in i..NP {
-                    sys.a[tri(i, j)] += wi * row[j];
+                    if nz & (1 << j) != 0 {
+                        sys.a[tri(i, j)] += wi * row[j];
+                    }
                 }
             }
         }
@@ -221,6 +235,18 @@ impl Block<'_> {
             n += valid;
         }
         (rss, cost, n)
+    }
+}
+
+/// Whether any lane is not ±0 (a NaN counts as not 0).
+trait NonZero {
+    fn cmp_ne_zero(self) -> bool;
+}
+
+impl NonZero for V {
+    #[inline(always)]
+    fn cmp_ne_zero(self) -> bool {
+        !(self.cmp_ge(V::splat(0.0)) & self.cmp_le(V::splat(0.0))).all()
     }
 }
 
