@@ -260,17 +260,26 @@ fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Backgrou
     if n == 0 || n > u16::MAX as usize {
         return background_select(frame, scratch);
     }
-    let mut hist = [0u16; COUNT_BINS + 1];
-    for &v in frame {
-        hist[((v as u32 - lo) as usize).min(COUNT_BINS)] += 1;
+    // Four interleaved histograms: runs of equal dark pixels would otherwise chain every
+    // increment through one counter's store and load.
+    let mut parts = [[0u16; COUNT_BINS + 1]; 4];
+    let quads = frame.chunks_exact(4);
+    for (k, &v) in quads.remainder().iter().enumerate() {
+        parts[k][((v as u32 - lo) as usize).min(COUNT_BINS)] += 1;
     }
+    for q in quads {
+        for (part, &v) in parts.iter_mut().zip(q) {
+            part[((v as u32 - lo) as usize).min(COUNT_BINS)] += 1;
+        }
+    }
+    let hist = |b: usize| parts.iter().map(|p| p[b] as usize).sum::<usize>();
     // Ranks of the two middle order statistics (equal for odd n).
     let ranks = if n % 2 == 1 { [n / 2, n / 2] } else { [n / 2 - 1, n / 2] };
     let mut at = [0usize; 2];
     let mut cum = 0usize;
     let mut r = 0;
-    for (b, &c) in hist[..COUNT_BINS].iter().enumerate() {
-        cum += c as usize;
+    for b in 0..COUNT_BINS {
+        cum += hist(b);
         while r < 2 && cum > ranks[r] {
             at[r] = b;
             r += 1;
@@ -295,7 +304,7 @@ fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Backgrou
         // Bins at exactly d half-units: 2 b = s - d and 2 b = s + d (one bin when d = 0).
         for two_b in if d == 0 { [s, -1] } else { [s - d, s + d] } {
             if two_b >= 0 && two_b % 2 == 0 && (two_b / 2) < COUNT_BINS as i64 {
-                cum += hist[(two_b / 2) as usize] as usize;
+                cum += hist((two_b / 2) as usize);
             }
         }
         while r < 2 && cum > ranks[r] {
