@@ -100,6 +100,21 @@ fn zeta_deg(t: &[f64; 3]) -> f64 {
     angle_between(*t, [0.0, 0.0, 1.0]).to_degrees()
 }
 
+/// The ring `b < bins` with `b BIN_DEG <= zeta < (b + 1) BIN_DEG`, exactly (the quotient's
+/// rounding corrected against the ring's edges), if any.
+fn ring_of(zeta: f64, bins: usize) -> Option<usize> {
+    if !(zeta >= 0.0) {
+        return None;
+    }
+    let mut b = (zeta / BIN_DEG).floor() as usize;
+    if b > 0 && zeta < b as f64 * BIN_DEG {
+        b -= 1;
+    } else if zeta >= (b + 1) as f64 * BIN_DEG {
+        b += 1;
+    }
+    (b < bins).then_some(b)
+}
+
 /// Build the report of `results` against `truth` (one truth vector per frame).
 pub fn accuracy(algorithm: &str, results: &[FrameEstimate], truth: &[[f64; 3]]) -> AccuracyReport {
     accuracy_of(algorithm, results.iter().map(|r| r.status), &frame_errors(results, truth), truth)
@@ -113,25 +128,30 @@ pub fn accuracy_of(
     truth: &[[f64; 3]],
 ) -> AccuracyReport {
     let mut frames = 0;
-    let mut counts = BTreeMap::new();
+    let mut counts: BTreeMap<&'static str, usize> = BTreeMap::new();
     for s in statuses {
-        *counts.entry(s.as_str().to_string()).or_insert(0) += 1;
+        *counts.entry(s.as_str()).or_insert(0) += 1;
         frames += 1;
     }
-    let statuses = counts;
+    let statuses = counts.into_iter().map(|(k, v)| (k.to_string(), v)).collect();
     let ok: Vec<f64> = errs.iter().flatten().copied().collect();
-    let top = truth.iter().map(zeta_deg).fold(0.0, f64::max);
+    // Each truth's ring once (not one pass over the set per ring).
+    let zetas: Vec<f64> = truth.iter().map(zeta_deg).collect();
+    let top = zetas.iter().copied().fold(0.0, f64::max);
     let bins = ((top / BIN_DEG).floor() as usize + 1).max(1);
-    let by_angle = (0..bins)
-        .map(|b| {
-            let (lo, hi) = (b as f64 * BIN_DEG, (b + 1) as f64 * BIN_DEG);
-            let e: Vec<f64> = errs
-                .iter()
-                .zip(truth)
-                .filter(|(_, t)| (lo..hi).contains(&zeta_deg(t)))
-                .filter_map(|(e, _)| *e)
-                .collect();
-            AngleBin { zeta_lo_deg: lo, zeta_hi_deg: hi, stats: error_stats(&e) }
+    let mut rings: Vec<Vec<f64>> = vec![Vec::new(); bins];
+    for (e, &z) in errs.iter().zip(&zetas) {
+        if let (Some(e), Some(b)) = (e, ring_of(z, bins)) {
+            rings[b].push(*e);
+        }
+    }
+    let by_angle = rings
+        .iter()
+        .enumerate()
+        .map(|(b, e)| AngleBin {
+            zeta_lo_deg: b as f64 * BIN_DEG,
+            zeta_hi_deg: (b + 1) as f64 * BIN_DEG,
+            stats: error_stats(e),
         })
         .collect();
     AccuracyReport { algorithm: algorithm.to_string(), frames, statuses, overall: error_stats(&ok), by_angle }
@@ -267,6 +287,23 @@ mod tests {
         assert!((s.mean_mrad - 50.5).abs() < 1e-9);
         assert!((s.rms_mrad - (338_350.0f64 / 100.0).sqrt()).abs() < 1e-9);
         assert!(error_stats(&[]).is_none());
+    }
+
+    #[test]
+    fn rings_follow_the_half_open_ranges_at_their_edges() {
+        // The rule the ring index must equal: `lo <= zeta < hi` for lo = 5 b, hi = 5 (b + 1).
+        let by_range =
+            |z: f64, bins: usize| (0..bins).find(|&b| (b as f64 * BIN_DEG..(b + 1) as f64 * BIN_DEG).contains(&z));
+        let mut zs = vec![0.0, -0.0, -1e-300, 90.0, 1e9, f64::NAN];
+        for b in 0..20 {
+            let edge = b as f64 * BIN_DEG;
+            zs.extend([edge, edge.next_down(), edge.next_up(), edge + 2.5, (edge / 3.0) * 3.0]);
+        }
+        for z in zs {
+            for bins in [1, 7, 19] {
+                assert_eq!(ring_of(z, bins), by_range(z, bins), "zeta {z:e}, {bins} rings");
+            }
+        }
     }
 
     #[test]
