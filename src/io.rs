@@ -197,9 +197,34 @@ impl CsvTable {
         }
     }
 
+    /// The raw text of several cells of one row, the row split once.
+    fn texts<const N: usize>(&self, row: usize, cols: [usize; N]) -> [&str; N] {
+        let Rows::Plain { text, spans } = &self.rows else {
+            return cols.map(|c| self.text(row, c));
+        };
+        let s = spans[row];
+        let line = &text[s.start..s.end];
+        let mut out = [""; N];
+        let mut from = 0;
+        let commas = memchr::memchr_iter(b',', line.as_bytes()).chain(std::iter::once(line.len()));
+        for (c, to) in commas.enumerate() {
+            for (k, &want) in cols.iter().enumerate() {
+                if want == c {
+                    out[k] = line[from..to].trim();
+                }
+            }
+            from = to + 1;
+        }
+        out
+    }
+
     /// A finite number; empty, non-numeric, NaN and infinite cells are errors naming the row.
     pub fn f64(&self, row: usize, col: usize) -> Result<f64, IoError> {
-        let t = self.text(row, col);
+        self.f64_of(self.text(row, col), row, col)
+    }
+
+    /// [`Self::f64`] of a cell's text `t` (at `row`, `col` for the error).
+    fn f64_of(&self, t: &str, row: usize, col: usize) -> Result<f64, IoError> {
         match t.parse::<f64>() {
             Ok(v) if v.is_finite() => Ok(v),
             Ok(v) => Err(self.cell_error(row, col, format!("{v} is not a finite number"))),
@@ -223,9 +248,10 @@ impl CsvTable {
             idx[i] = c?;
         }
         by_row(self.len(), |r| {
+            let cells = self.texts(r, idx);
             let mut v = [0.0; N];
             for (k, &c) in idx.iter().enumerate() {
-                v[k] = self.f64(r, c)?;
+                v[k] = self.f64_of(cells[k], r, c)?;
             }
             Ok(v)
         })
@@ -236,9 +262,22 @@ impl CsvTable {
         use rayon::prelude::*;
         let c = self.column("id")?;
         let ids = by_row(self.len(), |r| self.id(r, c))?;
-        let mut order: Vec<usize> = (0..ids.len()).collect();
-        order.par_sort_unstable_by_key(|&r| (ids[r], r));
-        let dup = order.windows(2).filter(|w| ids[w[0]] == ids[w[1]]).map(|w| w[1]).min();
+        let top = ids.iter().copied().max().unwrap_or(0);
+        let dup = if top < 4 * ids.len() as u64 + 1024 {
+            // Dense ids (the usual 0..N-1): one pass with a seen-bit per id; the first repeat in
+            // row order is the smallest later row of a pair.
+            let mut seen = vec![0u64; (top / 64 + 1) as usize];
+            ids.iter().position(|&id| {
+                let (w, b) = ((id / 64) as usize, 1u64 << (id % 64));
+                let again = seen[w] & b != 0;
+                seen[w] |= b;
+                again
+            })
+        } else {
+            let mut order: Vec<usize> = (0..ids.len()).collect();
+            order.par_sort_unstable_by_key(|&r| (ids[r], r));
+            order.windows(2).filter(|w| ids[w[0]] == ids[w[1]]).map(|w| w[1]).min()
+        };
         if let Some(r) = dup {
             return Err(self.cell_error(r, c, format!("duplicate id {}", ids[r])));
         }
@@ -518,6 +557,23 @@ mod tests {
     fn duplicate_ids_are_rejected() {
         let t = table("id,a\n0,1\n0,2\n");
         assert!(t.ids().unwrap_err().to_string().contains("duplicate id 0"));
+        // The dense (seen-bits) and sparse (sorted) checks name the same row: the smallest
+        // later row of a pair (row 4 repeats id 3 before row 5 repeats id 5).
+        for scale in [1u64, 1_000_000_000_007] {
+            let ids = [5, 3, 7, 3, 5, 9].map(|i| i * scale);
+            let text = ids.iter().fold("id\n".to_string(), |t, i| format!("{t}{i}\n"));
+            let e = table(&text).ids().unwrap_err().to_string();
+            assert!(e.contains(&format!("duplicate id {}", 3 * scale)) && e.contains("row 4"), "{e}");
+        }
+    }
+
+    #[test]
+    fn one_split_of_a_row_gives_each_cell() {
+        let t = table("a,b,c,d\n 1 ,, 3,4\nx,y,z,w \n");
+        for r in 0..2 {
+            let cols = [3, 0, 2, 1, 0];
+            assert_eq!(t.texts(r, cols), cols.map(|c| t.text(r, c)), "row {r}");
+        }
     }
 
     #[test]
