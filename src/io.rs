@@ -294,6 +294,59 @@ fn by_row<T: Send>(n: usize, f: impl Fn(usize) -> Result<T, IoError> + Sync) -> 
     }
 }
 
+/// Bytes after which [`WriteBack`] hands what it has written to the disk.
+const WRITE_BACK_BYTES: u64 = 8 << 20;
+
+/// A buffered file writer that starts the disk write of every [`WRITE_BACK_BYTES`] as they
+/// are written (Linux `sync_file_range`, asynchronous), so the `fsync` of
+/// [`AtomicFile::commit`] waits for the tail only, not for the whole file after the work is done.
+pub struct WriteBack {
+    out: BufWriter<File>,
+    written: u64,
+    started: u64,
+}
+
+impl WriteBack {
+    /// Buffered writes to `f`.
+    pub fn new(f: File) -> WriteBack {
+        WriteBack { out: BufWriter::with_capacity(1 << 16, f), written: 0, started: 0 }
+    }
+
+    /// Start writing bytes `started..written` to the disk (a hint: errors surface at the fsync).
+    fn start_write_back(&mut self) -> std::io::Result<()> {
+        self.out.flush()?;
+        #[cfg(target_os = "linux")]
+        {
+            use std::os::fd::AsRawFd as _;
+            let (from, len) = (self.started as libc::off64_t, (self.written - self.started) as libc::off64_t);
+            // SAFETY: a valid open descriptor of our own file; the call reads no memory of ours.
+            unsafe { libc::sync_file_range(self.out.get_ref().as_raw_fd(), from, len, libc::SYNC_FILE_RANGE_WRITE) };
+        }
+        self.started = self.written;
+        Ok(())
+    }
+
+    /// Flush and `fsync`.
+    pub fn sync(&mut self) -> std::io::Result<()> {
+        self.out.flush()?;
+        self.out.get_ref().sync_all()
+    }
+}
+
+impl Write for WriteBack {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        let n = self.out.write(buf)?;
+        self.written += n as u64;
+        if self.written - self.started >= WRITE_BACK_BYTES {
+            self.start_write_back()?;
+        }
+        Ok(n)
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        self.out.flush()
+    }
+}
+
 /// An output that appears under its final name only when complete: written to a hidden
 /// temporary file in the same directory and renamed by [`AtomicFile::commit`]. Dropping it
 /// uncommitted removes the temporary file. `-` writes straight to stdout.
@@ -314,7 +367,7 @@ impl AtomicFile {
         let tmp = temp_name(&final_path);
         let f = File::create(&tmp).map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
         temps::track(&tmp);
-        let out: Box<dyn Write> = Box::new(BufWriter::new(f));
+        let out: Box<dyn Write> = Box::new(WriteBack::new(f));
         Ok(AtomicFile { target: Some((tmp, final_path)), out: Some(out), name: path.to_string() })
     }
 
@@ -574,6 +627,21 @@ mod tests {
             let cols = [3, 0, 2, 1, 0];
             assert_eq!(t.texts(r, cols), cols.map(|c| t.text(r, c)), "row {r}");
         }
+    }
+
+    #[test]
+    fn write_back_keeps_every_byte_across_its_hand_offs() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("big.bin");
+        let mut f = AtomicFile::create(p.to_str().unwrap()).unwrap();
+        // Pieces of odd sizes, so the hand-offs fall inside pieces; 2.5 thresholds in all.
+        let total = (WRITE_BACK_BYTES * 5 / 2) as usize;
+        let data: Vec<u8> = (0..total).map(|i| (i * 7 + i / 251) as u8).collect();
+        for piece in data.chunks(1_000_003) {
+            f.write_all(piece).unwrap();
+        }
+        f.commit().unwrap();
+        assert!(std::fs::read(&p).unwrap() == data, "bytes differ after write-back");
     }
 
     #[test]

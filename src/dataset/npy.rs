@@ -2,7 +2,7 @@
 
 use crate::io::IoError;
 use std::fs::File;
-use std::io::{BufWriter, Read, Write};
+use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
 /// Element types of the `.npy` files suncal reads and writes.
@@ -41,7 +41,7 @@ fn header_from_dict(dict: &str) -> Vec<u8> {
 
 /// A streaming `.npy` writer: header first (the shape is known), then rows in chunks.
 pub struct NpyWriter {
-    out: BufWriter<File>,
+    out: crate::io::WriteBack,
     path: PathBuf,
     dtype: Dtype,
     remaining: usize,
@@ -51,7 +51,7 @@ impl NpyWriter {
     /// Create `path` for `rows × cols` elements of `dtype`.
     pub fn create(path: &Path, dtype: Dtype, rows: usize, cols: usize) -> Result<NpyWriter, IoError> {
         let err = |source| IoError::Io { file: path.display().to_string(), error: source };
-        let mut out = BufWriter::new(File::create(path).map_err(err)?);
+        let mut out = crate::io::WriteBack::new(File::create(path).map_err(err)?);
         out.write_all(&npy_header(dtype, rows, cols)).map_err(err)?;
         Ok(NpyWriter { out, path: path.to_path_buf(), dtype, remaining: rows * cols })
     }
@@ -86,8 +86,7 @@ impl NpyWriter {
                 message: format!("{} elements short of the header's shape", self.remaining),
             });
         }
-        self.out.flush().map_err(|source| IoError::Io { file: file.clone(), error: source })?;
-        self.out.get_ref().sync_all().map_err(|source| IoError::Io { file, error: source })
+        self.out.sync().map_err(|source| IoError::Io { file, error: source })
     }
 }
 
