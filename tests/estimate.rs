@@ -458,6 +458,8 @@ fn bad_datasets_are_clean_errors() {
     assert!(err(&args(&dir, &out)).contains("9 rows but frames.npy has 10 frames"));
     std::fs::write(&truth, t.replace("\n3,", "\n2,")).unwrap();
     assert!(err(&args(&dir, &out)).contains("duplicate id 2"));
+    // The truth is parsed beside the first block's fit: its failure still commits no output.
+    assert!(!out.exists(), "a failed run left {out:?}");
     std::fs::write(&truth, &t).unwrap();
     // Missing files and directories; a bad manifest; bad width settings.
     assert!(err(&args(&tmp.path().join("nope"), &out)).contains("no such dataset directory"));

@@ -179,14 +179,18 @@ fn write_rows(path: &str, results: &[FrameEstimate], errs: Option<&[Option<f64>]
 /// fitted while the next is read.
 pub const STREAM_FRAMES: usize = 16_384;
 
-/// What a streamed run keeps of every frame: its status and, with truth, its error.
+/// What a streamed run keeps of every frame: its status and, with truth, its error; and the
+/// truth (read beside the first block's fit).
 struct Streamed {
     statuses: Vec<Status>,
     errs: Vec<Option<f64>>,
+    truth: Option<Vec<[f64; 3]>>,
 }
 
 /// Read, estimate and write a block at a time: a reader thread keeps one block ahead, so memory
-/// stays flat in the number of frames and reading overlaps fitting.
+/// stays flat in the number of frames and reading overlaps fitting. `ds` comes without its
+/// truth: truth.csv is parsed on another thread while the first block is fitted (its rows
+/// need the errors), and a bad truth file fails the run there, before anything is committed.
 fn estimate_streamed(
     args: &EstimateArgs,
     ds: &Dataset,
@@ -196,10 +200,11 @@ fn estimate_streamed(
 ) -> Result<Streamed> {
     use crate::progress::Progress as _;
     let mut out = CsvOut::create(&args.out)?;
-    let mut kept = Streamed { statuses: Vec::with_capacity(ds.n_frames), errs: Vec::new() };
+    let mut kept = Streamed { statuses: Vec::with_capacity(ds.n_frames), errs: Vec::new(), truth: None };
     let bar = super::progress::Reporter::new();
     bar.start(ds.n_frames as u64, "estimate");
     std::thread::scope(|scope| -> Result<()> {
+        let mut truth_job = Some(scope.spawn(|| ds.read_truth()));
         let (tx, rx) = std::sync::mpsc::sync_channel(1);
         // Fitted blocks go back to the reader to be filled again: no fresh pages per block.
         let (give_back, returned) = std::sync::mpsc::channel::<Vec<f32>>();
@@ -222,7 +227,10 @@ fn estimate_streamed(
         for block in rx {
             let block = block?;
             let results = estimate_frames(&ds.sensor, &block, opts, engine)?;
-            let errs = ds.truth.as_ref().map(|t| frame_errors(&results, &t[first..first + results.len()]));
+            if let Some(job) = truth_job.take() {
+                kept.truth = job.join().map_err(|_| anyhow::anyhow!("the truth.csv reader panicked"))??.1;
+            }
+            let errs = kept.truth.as_ref().map(|t| frame_errors(&results, &t[first..first + results.len()]));
             out.block(first, &results, errs.as_deref())?;
             kept.statuses.extend(results.iter().map(|r| r.status));
             kept.errs.extend(errs.into_iter().flatten());
@@ -255,7 +263,10 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     // efficiency study need all results, so it loads the set).
     let stream = args.report.is_none();
     let t_load = Instant::now();
-    let (mut ds, source) = Dataset::open(&args.dataset, args.sensor.as_deref(), stream)?;
+    let (mut ds, source) = Dataset::open_without_truth(&args.dataset, args.sensor.as_deref(), stream)?;
+    if !stream {
+        (ds.truths, ds.truth) = ds.read_truth()?;
+    }
     let width = width_of(args, ds.sensor.pixels)?;
     let mut outs = vec![("--out", Path::new(&args.out))];
     if let Some(r) = &args.report {
@@ -276,7 +287,7 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
         let kept = estimate_streamed(args, &ds, source, &opts, &engine)?;
         let secs = t0.elapsed().as_secs_f64();
         log_rate(args, &ds, secs, &engine, "; read, fit and write overlapped");
-        let summary = match &ds.truth {
+        let summary = match &kept.truth {
             Some(truth) => accuracy_of(args.algorithm.name(), kept.statuses.iter().copied(), &kept.errs, truth).text(),
             None => no_truth_summary(kept.statuses.iter().copied()),
         };

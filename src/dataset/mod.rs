@@ -73,6 +73,28 @@ impl Dataset {
     /// [`Dataset::load`] without the frames: every check, the sensor and the truth, and the
     /// frames as a [`FrameSource`] (streamed from disk with `stream`, for the common layouts).
     pub fn open(dir: &Path, sensor: Option<&Path>, stream: bool) -> Result<(Dataset, FrameSource), DatasetError> {
+        let (mut ds, source) = Dataset::open_without_truth(dir, sensor, stream)?;
+        (ds.truths, ds.truth) = ds.read_truth()?;
+        Ok((ds, source))
+    }
+
+    /// The dataset's truth (`truth.csv`, when there is one), as [`Dataset::truths`] and
+    /// [`Dataset::truth`] hold it; apart from [`Dataset::open_without_truth`] so that a caller
+    /// can parse it while it starts on the frames.
+    #[allow(clippy::type_complexity)]
+    pub fn read_truth(&self) -> Result<(Option<Vec<Truth>>, Option<Vec<[f64; 3]>>), DatasetError> {
+        let truths = truth::read_truths(&self.dir, self.n_frames)?;
+        let truth = truths.as_ref().map(|t| t.iter().map(|t| t.sensor_sun(&self.sensor)).collect());
+        Ok((truths, truth))
+    }
+
+    /// [`Dataset::open`] with the truth left unread (`truths` and `truth` are `None`; see
+    /// [`Dataset::read_truth`]).
+    pub fn open_without_truth(
+        dir: &Path,
+        sensor: Option<&Path>,
+        stream: bool,
+    ) -> Result<(Dataset, FrameSource), DatasetError> {
         if !dir.is_dir() {
             return Err(invalid(format!("{}: no such dataset directory", dir.display())));
         }
@@ -97,8 +119,6 @@ impl Dataset {
         if let Some(m) = &manifest {
             check_manifest(dir, m, &frames_file, rows, cols)?;
         }
-        let truths = truth::read_truths(dir, rows)?;
-        let truth = truths.as_ref().map(|t| t.iter().map(|t| t.sensor_sun(&sensor)).collect());
         let ds = Dataset {
             dir: dir.to_path_buf(),
             n_frames: rows,
@@ -109,8 +129,8 @@ impl Dataset {
             sensor_from,
             sensor_is_manifest: from_manifest,
             manifest,
-            truths,
-            truth,
+            truths: None,
+            truth: None,
             notes,
         };
         Ok((ds, npy))
