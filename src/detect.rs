@@ -254,22 +254,34 @@ pub fn background_counts(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
     counts_background(frame, lo, scratch)
 }
 
-/// [`background_counts`] given the frame's minimum `lo`.
+/// [`background_counts`] given the frame's minimum `lo`: a narrow histogram first (the dark
+/// background of a sun-sensor frame spans a few tens of counts; 64 bins are cheap to clear),
+/// the full [`COUNT_BINS`] when the median or MAD lies beyond it, copy and select past that.
 fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Background {
     let n = frame.len();
     if n == 0 || n > u16::MAX as usize {
         return background_select(frame, scratch);
     }
+    histogram_background::<65>(frame, lo)
+        .or_else(|| histogram_background::<{ COUNT_BINS + 1 }>(frame, lo))
+        .unwrap_or_else(|| background_select(frame, scratch))
+}
+
+/// The histogram rule of [`background_counts`] over `LEN - 1` bins above `lo` and one overflow
+/// bin; `None` where the median or the MAD reaches the overflow bin.
+fn histogram_background<const LEN: usize>(frame: &[f32], lo: u32) -> Option<Background> {
+    let n = frame.len();
+    let bins = LEN - 1;
     // Four interleaved histograms: runs of equal dark pixels would otherwise chain every
     // increment through one counter's store and load.
-    let mut parts = [[0u16; COUNT_BINS + 1]; 4];
+    let mut parts = [[0u16; LEN]; 4];
     let quads = frame.chunks_exact(4);
     for (k, &v) in quads.remainder().iter().enumerate() {
-        parts[k][((v as u32 - lo) as usize).min(COUNT_BINS)] += 1;
+        parts[k][((v as u32 - lo) as usize).min(bins)] += 1;
     }
     for q in quads {
         for (part, &v) in parts.iter_mut().zip(q) {
-            part[((v as u32 - lo) as usize).min(COUNT_BINS)] += 1;
+            part[((v as u32 - lo) as usize).min(bins)] += 1;
         }
     }
     let hist = |b: usize| parts.iter().map(|p| p[b] as usize).sum::<usize>();
@@ -278,7 +290,7 @@ fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Backgrou
     let mut at = [0usize; 2];
     let mut cum = 0usize;
     let mut r = 0;
-    for b in 0..COUNT_BINS {
+    for b in 0..bins {
         cum += hist(b);
         while r < 2 && cum > ranks[r] {
             at[r] = b;
@@ -289,21 +301,21 @@ fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Backgrou
         }
     }
     if r < 2 {
-        return background_select(frame, scratch);
+        return None;
     }
     let level = lo as f64 + 0.5 * (at[0] + at[1]) as f64;
     // Deviations: bin b lies |2 b - s| half-units from the median, s = at[0] + at[1].
     let s = (at[0] + at[1]) as i64;
     let mut dev = [0i64; 2];
     let (mut cum, mut r) = (0usize, 0);
-    for d in 0..=2 * COUNT_BINS as i64 {
+    for d in 0..=2 * bins as i64 {
         // Past the histogram's top on the high side the overflow bin hides the order.
-        if s + d >= 2 * COUNT_BINS as i64 {
-            return background_select(frame, scratch);
+        if s + d >= 2 * bins as i64 {
+            return None;
         }
         // Bins at exactly d half-units: 2 b = s - d and 2 b = s + d (one bin when d = 0).
         for two_b in if d == 0 { [s, -1] } else { [s - d, s + d] } {
-            if two_b >= 0 && two_b % 2 == 0 && (two_b / 2) < COUNT_BINS as i64 {
+            if two_b >= 0 && two_b % 2 == 0 && (two_b / 2) < bins as i64 {
                 cum += hist((two_b / 2) as usize);
             }
         }
@@ -316,7 +328,7 @@ fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Backgrou
         }
     }
     let mad = 0.25 * (dev[0] + dev[1]) as f64;
-    Background { level, noise: 1.4826 * mad }
+    Some(Background { level, noise: 1.4826 * mad })
 }
 
 /// One physical peak: the pixel of the maximum and a 3-point refined position.
@@ -597,9 +609,11 @@ mod tests {
             x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             (x >> 33) as u32
         };
-        for case in 0..400 {
+        for case in 0..700 {
             let n = [256usize, 255, 1, 2, 7, 64][case % 6];
-            let spread = [3u32, 40, 1000, 1500, 65536][case % 5];
+            // 3 and 40 stay in the narrow histogram; 100 and 130 put the median or the MAD at
+            // its edge (the wide one takes over); past 1024 the copy does.
+            let spread = [3u32, 40, 100, 130, 1000, 1500, 65536][case % 7];
             let frame: Vec<f32> = (0..n)
                 .map(|_| {
                     let v = if next() % 10 == 0 { next() % 65536 } else { 100 + next() % spread };
