@@ -401,7 +401,7 @@ pub fn find_peaks(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> 
     // eight pixels at a time give a mask of the candidates, exactly.
     let t = threshold as f32;
     let t = if t as f64 > threshold { t.next_down() } else { t };
-    let candidates = frame.chunks(8).enumerate().flat_map(|(c, chunk)| {
+    let candidates = frame.chunks(LANES).enumerate().flat_map(|(c, chunk)| {
         let mut bits = if let Ok(full) = <[f32; LANES]>::try_from(chunk) {
             F32x8::from(full).cmp_gt(t).bitmask()
         } else {
@@ -411,7 +411,7 @@ pub fn find_peaks(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> 
             (bits != 0).then(|| {
                 let k = bits.trailing_zeros() as usize;
                 bits &= bits - 1;
-                8 * c + k
+                LANES * c + k
             })
         })
     });
@@ -601,14 +601,20 @@ fn candidate(
 mod tests {
     use super::*;
 
+    /// Knuth's MMIX linear congruential generator from `seed`: each call the next state.
+    fn lcg(seed: u64) -> impl FnMut() -> u64 {
+        let mut x = seed;
+        move || {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            x
+        }
+    }
+
     #[test]
     fn counts_select_equals_copy_and_select() {
         // Background-like frames with peaks, odd and even lengths, heavy ties, full range.
-        let mut x = 12345u64;
-        let mut next = move || {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (x >> 33) as u32
-        };
+        let mut lcg = lcg(12345);
+        let mut next = move || (lcg() >> 33) as u32;
         for case in 0..700 {
             let n = [256usize, 255, 1, 2, 7, 64][case % 6];
             // 3 and 40 stay in the narrow histogram; 100 and 130 put the median or the MAD at
@@ -632,11 +638,8 @@ mod tests {
     /// Pruning the pair enumeration changes no match, failure or tie against the full one.
     #[test]
     fn pruned_matching_equals_the_full_enumeration() {
-        let mut x = 99u64;
-        let mut next = move || {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (x >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut lcg = lcg(99);
+        let mut next = move || (lcg() >> 11) as f64 / (1u64 << 53) as f64;
         let layout = Layout { pixels: 256, chip: 128, spacing: [33.4, 11.1], delta: [-1.3, 0.7] };
         let cfg = DetectConfig::default();
         let mut outcomes = std::collections::HashMap::new();
@@ -676,11 +679,8 @@ mod tests {
     /// integer counts included.
     #[test]
     fn masked_scan_equals_the_scalar_rule() {
-        let mut x = 5u64;
-        let mut next = move || {
-            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            (x >> 33) as u32
-        };
+        let mut lcg = lcg(5);
+        let mut next = move || (lcg() >> 33) as u32;
         let cfg = DetectConfig { k_sigma: 2.0, rel_height: 0.01, ..DetectConfig::default() };
         let mut exact_hits = 0;
         for case in 0..3000 {

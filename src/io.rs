@@ -98,25 +98,39 @@ fn quoted_rows(file: &str, text: &str) -> Result<(Vec<String>, Rows), IoError> {
 /// a row), and how many lines there were.
 fn line_spans(text: &[u8], from: usize, to: usize, line: u64) -> (Vec<RowSpan>, u64) {
     let mut spans = Vec::with_capacity((to - from) / 64 + 1);
-    let mut start = from;
     let mut n = 0;
-    while start < to {
-        let end = memchr::memchr(b'\n', &text[start..to]).map_or(to, |k| start + k);
-        let body = if end > start && text[end - 1] == b'\r' { end - 1 } else { end };
-        if body > start {
-            spans.push(RowSpan { start, end: body, line: line + n });
+    for s in lines(text, from, to, line) {
+        if s.end > s.start {
+            spans.push(s);
         }
         n += 1;
-        start = end + 1;
     }
     (spans, n)
+}
+
+/// Every line of `text[from..to]`, empty ones included, as a span without its terminator
+/// (`\n` or `\r\n`), numbered from `line`.
+fn lines(text: &[u8], from: usize, to: usize, line: u64) -> impl Iterator<Item = RowSpan> + '_ {
+    let mut start = from;
+    let mut n = 0;
+    std::iter::from_fn(move || {
+        if start >= to {
+            return None;
+        }
+        let end = memchr::memchr(b'\n', &text[start..to]).map_or(to, |k| start + k);
+        let body = if end > start && text[end - 1] == b'\r' { end - 1 } else { end };
+        let span = RowSpan { start, end: body, line: line + n };
+        n += 1;
+        start = end + 1;
+        Some(span)
+    })
 }
 
 fn plain_rows(file: &str, text: String) -> Result<(Vec<String>, Rows), IoError> {
     use rayon::prelude::*;
     let bytes = text.as_bytes();
-    let first = line_spans(bytes, 0, bytes.len(), 1);
-    let Some(head) = first.0.first().copied() else {
+    // The header is the first non-empty line (only that far is read here).
+    let Some(head) = lines(bytes, 0, bytes.len(), 1).find(|s| s.end > s.start) else {
         return Ok((vec![String::new()], Rows::Plain { text, spans: Vec::new() }));
     };
     let header: Vec<String> = text[head.start..head.end].split(',').map(|h| h.trim().to_string()).collect();
@@ -189,10 +203,7 @@ impl CsvTable {
     /// The raw text of a cell.
     pub fn text(&self, row: usize, col: usize) -> &str {
         match &self.rows {
-            Rows::Plain { text, spans } => {
-                let s = spans[row];
-                text[s.start..s.end].split(',').nth(col).unwrap_or("").trim()
-            }
+            Rows::Plain { .. } => self.texts(row, [col])[0],
             Rows::Quoted(r) => r[row].get(col).unwrap_or(""),
         }
     }
@@ -202,6 +213,7 @@ impl CsvTable {
         let Rows::Plain { text, spans } = &self.rows else {
             return cols.map(|c| self.text(row, c));
         };
+        // (`text` of a plain row comes here: one rule for cutting a row into cells.)
         let s = spans[row];
         let line = &text[s.start..s.end];
         let mut out = [""; N];

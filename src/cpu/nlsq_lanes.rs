@@ -85,11 +85,6 @@ struct Block<'a> {
     slots: &'a mut [Slot],
 }
 
-#[inline(always)]
-fn lane_splat(f: impl Fn(usize) -> f32) -> V {
-    V::from(crate::cpu::simd::array::<f32, LANES>(f))
-}
-
 /// `exp(-q)` for `q >= 0`, 0 beyond [`CUTOFF`] (as [`crate::cpu::nlsq::gauss`]). A slot lies in
 /// one peak's window, so most of its four Gaussians are beyond the cutoff in every lane: the
 /// exponential is skipped then (the result is the same 0 either way).
@@ -189,7 +184,7 @@ impl Block<'_> {
             sys.cost += w * r * r;
             // A slot sees one or two of the four peaks: the columns that are 0 in every lane add
             // exactly 0 (weights are finite), so only the others are accumulated.
-            let nz = row.iter().enumerate().fold(0u32, |m, (i, v)| m | (v.cmp_ne_zero() as u32) << i);
+            let nz = row.iter().enumerate().fold(0u32, |m, (i, v)| m | (v.any_nonzero() as u32) << i);
             for i in 0..NP {
                 if nz & (1 << i) == 0 {
                     continue;
@@ -235,18 +230,6 @@ impl Block<'_> {
             n += valid;
         }
         (rss, cost, n)
-    }
-}
-
-/// Whether any lane is not ±0 (a NaN counts as not 0).
-trait NonZero {
-    fn cmp_ne_zero(self) -> bool;
-}
-
-impl NonZero for V {
-    #[inline(always)]
-    fn cmp_ne_zero(self) -> bool {
-        !(self.cmp_ge(V::splat(0.0)) & self.cmp_le(V::splat(0.0))).all()
     }
 }
 
@@ -317,11 +300,6 @@ fn below(theta: &[V; NP], step: &[V; NP], tol_pos: f32, tol_rel: f32) -> V {
     m
 }
 
-#[inline(always)]
-fn lanes_of(m: V) -> [bool; LANES] {
-    m.to_array().map(|v| v.to_bits() != 0)
-}
-
 /// Fill the block's slots from up to [`LANES`] setups and frames; returns each lane's pixel count.
 #[inline(always)]
 fn load_slots(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], slots: &mut Vec<Slot>) -> [usize; LANES] {
@@ -382,7 +360,7 @@ fn block_fit(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], out: &mut 
     let nl = setups.len().min(frames.len()).min(out.len()).min(LANES);
     let setups = &setups[..nl];
     let n0 = load_slots(p, setups, &frames[..nl], &mut scratch.slots);
-    let get = |f: &dyn Fn(&NlsqFrame) -> f32| lane_splat(|l| setups.get(l).map(f).unwrap_or(0.0));
+    let get = |f: &dyn Fn(&NlsqFrame) -> f32| V::from_fn(|l| setups.get(l).map(f).unwrap_or(0.0));
     let mut blk = Block {
         p,
         refs: [get(&|f| f.pos[2]), get(&|f| f.pos[3])],
@@ -412,7 +390,7 @@ fn block_fit(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], out: &mut 
         for l in 0..LANES {
             iterations[l] += active[l] as u32;
         }
-        let act = lane_splat(|l| if active[l] { 1.0 } else { 0.0 }).cmp_gt(V::splat(0.5));
+        let act = V::mask_from_fn(|l| active[l]);
         let (step, pd) = damped_step(&sys.a, &sys.g, lambda);
         let stepping = act & pd;
         let trial: [V; NP] = crate::cpu::simd::array(|i| theta[i] + step[i]);
@@ -433,8 +411,8 @@ fn block_fit(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], out: &mut 
         if (accept & !small).any() {
             sys = blk.accumulate(&theta);
         }
-        let (stepping, small) = (lanes_of(stepping), lanes_of(small));
-        let finite = lanes_of(theta.iter().fold(V::splat(0.0).cmp_le(V::splat(0.0)), |m, v| m & v.is_finite()));
+        let (stepping, small) = (stepping.lanes(), small.lanes());
+        let finite = theta.iter().fold(V::splat(0.0).cmp_le(V::splat(0.0)), |m, v| m & v.is_finite()).lanes();
         let (d4, d5) = (theta[4].to_array(), theta[5].to_array());
         let (s4, s5) = (start[4].to_array(), start[5].to_array());
         for l in 0..LANES {

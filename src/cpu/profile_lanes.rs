@@ -41,21 +41,6 @@ fn sp(v: f32) -> V {
     V::splat(v)
 }
 
-#[inline(always)]
-fn lane_splat(f: impl Fn(usize) -> f32) -> V {
-    V::from(crate::cpu::simd::array::<f32, LANES>(f))
-}
-
-#[inline(always)]
-fn mask(f: impl Fn(usize) -> bool) -> V {
-    lane_splat(|l| if f(l) { 1.0 } else { 0.0 }).cmp_gt(sp(0.5))
-}
-
-#[inline(always)]
-fn lanes_of(m: V) -> [bool; LANES] {
-    m.to_array().map(|v| v.to_bits() != 0)
-}
-
 /// `erfc(z) exp(z²)` for `z >= 0`: `t P(t)` with `t = 1 / (1 + 0.3275911 z)` (Abramowitz &
 /// Stegun 7.1.26: `erfc` to an absolute error below 1.5e-7 in exact arithmetic).
 #[inline(always)]
@@ -563,7 +548,7 @@ fn block_fit(
     let nl = setups.len().min(frames.len()).min(out.len()).min(LANES);
     let setups = &setups[..nl];
     let n0 = load_slots(p, setups, &frames[..nl], &mut scratch.slots);
-    let get = |f: &dyn Fn(&ProfileFrame) -> f32| lane_splat(|l| setups.get(l).map(f).unwrap_or(0.0));
+    let get = |f: &dyn Fn(&ProfileFrame) -> f32| V::from_fn(|l| setups.get(l).map(f).unwrap_or(0.0));
     let free_width = p.counts[3] & FLAG_FREE_WIDTH != 0;
     let mut blk = Block {
         p,
@@ -577,7 +562,7 @@ fn block_fit(
     let start: [V; NP] = crate::cpu::simd::array(|i| match i {
         0..4 => get(&|f| f.amp[i]),
         4 | 5 => get(&|f| f.pos[i - 4]),
-        _ => lane_splat(|l| setups.get(l).map(|f| f.shape[i - 6]).unwrap_or(1.0)),
+        _ => V::from_fn(|l| setups.get(l).map(|f| f.shape[i - 6]).unwrap_or(1.0)),
     });
     let mut theta = start;
     let mut sys = blk.accumulate(&theta);
@@ -597,7 +582,7 @@ fn block_fit(
         for l in 0..LANES {
             iterations[l] += active[l] as u32;
         }
-        let act = mask(|l| active[l]);
+        let act = V::mask_from_fn(|l| active[l]);
         let (proposed, pd) = damped_step(&theta, &sys.a, &sys.g, lambda);
         let stepping = act & pd;
         let trial: [V; NP] = crate::cpu::simd::array(|i| (theta[i] + proposed[i]).max(lb[i]));
@@ -619,8 +604,8 @@ fn block_fit(
         if (accept & !small).any() {
             sys = blk.accumulate(&theta);
         }
-        let finite = lanes_of(theta.iter().fold(sp(0.0).cmp_ge(sp(0.0)), |m, v| m & v.is_finite()));
-        let (stepping, small) = (lanes_of(stepping), lanes_of(small));
+        let finite = theta.iter().fold(sp(0.0).cmp_ge(sp(0.0)), |m, v| m & v.is_finite()).lanes();
+        let (stepping, small) = (stepping.lanes(), small.lanes());
         let (d4, d5) = (theta[4].to_array(), theta[5].to_array());
         let (s4, s5) = (start[4].to_array(), start[5].to_array());
         for l in 0..LANES {

@@ -71,6 +71,24 @@ impl F32x8 {
         self.0
     }
 
+    /// Lane `l` is `f(l)` (a loop that inlines into the instruction set's clone).
+    #[inline(always)]
+    pub fn from_fn(f: impl Fn(usize) -> f32) -> F32x8 {
+        F32x8(array(f))
+    }
+
+    /// The mask set in lanes `l` where `f(l)`.
+    #[inline(always)]
+    pub fn mask_from_fn(f: impl Fn(usize) -> bool) -> F32x8 {
+        F32x8(array(|l| mask(f(l))))
+    }
+
+    /// A mask's lanes as booleans.
+    #[inline(always)]
+    pub fn lanes(self) -> [bool; LANES] {
+        self.0.map(|v| v.to_bits() != 0)
+    }
+
     /// Mask of lanes where `self > o` (and so on below; false where either is NaN).
     #[inline(always)]
     pub fn cmp_gt(self, o: impl Into<F32x8>) -> F32x8 {
@@ -110,6 +128,12 @@ impl F32x8 {
     #[inline(always)]
     pub fn all(self) -> bool {
         self.0.iter().fold(TRUE, |m, v| m & v.to_bits()) == TRUE
+    }
+
+    /// Whether any lane is not ±0 (a NaN counts as not 0).
+    #[inline(always)]
+    pub fn any_nonzero(self) -> bool {
+        !(self.cmp_ge(0.0) & self.cmp_le(0.0)).all()
     }
 
     /// Bit `i` set where lane `i` of a mask is (SSE's `movmskps`).
