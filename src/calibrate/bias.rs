@@ -134,7 +134,8 @@ fn scaled_sigma(state: &CalState, specs: &[ParamSpec], obs: &[Observation]) -> V
 }
 
 fn residuals(state: &CalState, obs: &[Observation]) -> DVector<f64> {
-    let r: Vec<[f64; 2]> = obs.par_iter().map(|o| state.residual(o)).collect();
+    let model = state.model();
+    let r: Vec<[f64; 2]> = obs.par_iter().map(|o| model.residual(o)).collect();
     DVector::from_iterator(r.len() * 2, r.into_iter().flatten())
 }
 

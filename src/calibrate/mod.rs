@@ -61,7 +61,40 @@ impl CalState {
 
     /// Angular error of one observation (eq 2.40 as `atan2(|a×b|, a·b)`), `None` without solution.
     pub fn angle_error(&self, o: &Observation) -> Option<f64> {
-        let est = self.sensor.inverse(o.m).ok()?;
+        self.model().angle_error(o)
+    }
+
+    /// The two components of the error rotation `s_true × s_est` (see [`StateModel::residual`]).
+    pub fn residual(&self, o: &Observation) -> [f64; 2] {
+        self.model().residual(o)
+    }
+
+    /// This state made ready for many observations (a cost evaluation over the whole set).
+    pub fn model(&self) -> StateModel<'_> {
+        StateModel { state: self, inverse: self.sensor.inverse_model(), boresight: self.boresight.rotation() }
+    }
+}
+
+/// A [`CalState`] with what is the same for every observation evaluated once: the inverse
+/// model's trigonometry and the boresight rotation. The same bits as the state's own methods.
+pub struct StateModel<'a> {
+    state: &'a CalState,
+    inverse: crate::sensor::geometry::InverseModel<'a>,
+    boresight: glam::DMat3,
+}
+
+impl StateModel<'_> {
+    /// [`CalState::true_sun`].
+    pub fn true_sun(&self, truth: &Truth) -> [f64; 3] {
+        match truth {
+            Truth::Sun(s) => (self.boresight * glam::DVec3::from_array(*s)).to_array(),
+            Truth::Platform(_) => self.state.true_sun(truth),
+        }
+    }
+
+    /// [`CalState::angle_error`].
+    pub fn angle_error(&self, o: &Observation) -> Option<f64> {
+        let est = self.inverse.apply(o.m).ok()?;
         Some(angle_between(self.true_sun(&o.truth), est))
     }
 
@@ -73,16 +106,13 @@ impl CalState {
     /// move the residual components the same way they move the angles.
     pub fn residual(&self, o: &Observation) -> [f64; 2] {
         let t = self.true_sun(&o.truth);
-        let Ok(e) = self.sensor.inverse(o.m) else { return [NO_SOLUTION_PENALTY; 2] };
+        let Ok(e) = self.inverse.apply(o.m) else { return [NO_SOLUTION_PENALTY; 2] };
         let c = cross(t, e);
         let s = norm(c);
         let theta = s.atan2(dot(t, e));
         let k = if s > 0.0 { theta / s } else { 1.0 };
         let (c, anchor) = match o.truth {
-            Truth::Sun(st) => {
-                let back = self.boresight.rotation().transpose() * glam::DVec3::from_array(c);
-                (back.to_array(), st)
-            }
+            Truth::Sun(st) => ((self.boresight.transpose() * glam::DVec3::from_array(c)).to_array(), st),
             Truth::Platform(_) => (c, t),
         };
         let (e1, e2) = tangent_basis(anchor);
@@ -113,7 +143,8 @@ pub struct ErrorStats {
 
 /// Mean, RMS, 95th percentile and max of the observations' errors under `state`.
 pub fn error_stats(state: &CalState, obs: &[Observation]) -> ErrorStats {
-    let mut e: Vec<f64> = obs.iter().filter_map(|o| state.angle_error(o)).collect();
+    let model = state.model();
+    let mut e: Vec<f64> = obs.iter().filter_map(|o| model.angle_error(o)).collect();
     let failed = obs.len() - e.len();
     e.sort_by(f64::total_cmp);
     let n = e.len().max(1) as f64;

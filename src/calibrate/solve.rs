@@ -372,7 +372,8 @@ impl Problem<'_> {
 
     fn residuals(&self, x: &DVector<f64>) -> DVector<f64> {
         let s = self.state(x);
-        let r: Vec<[f64; 2]> = self.obs.par_iter().map(|o| s.residual(o)).collect();
+        let model = s.model();
+        let r: Vec<[f64; 2]> = self.obs.par_iter().map(|o| model.residual(o)).collect();
         DVector::from_iterator(2 * r.len(), r.into_iter().flatten())
     }
 }
@@ -387,7 +388,8 @@ impl CostFunction for Problem<'_> {
             return Ok(1e3 * self.obs.len() as f64);
         }
         let miss = NO_SOLUTION_PENALTY * std::f64::consts::SQRT_2;
-        let e: Vec<f64> = self.obs.par_iter().map(|o| s.angle_error(o).unwrap_or(miss)).collect();
+        let model = s.model();
+        let e: Vec<f64> = self.obs.par_iter().map(|o| model.angle_error(o).unwrap_or(miss)).collect();
         Ok(match self.cost {
             Cost::Sum => e.iter().sum(),
             Cost::SumSq => e.iter().map(|v| v * v).sum(),
@@ -516,7 +518,8 @@ pub fn calibrate_with(
         ),
         SolverKind::NelderMead => {
             let miss = NO_SOLUTION_PENALTY * std::f64::consts::SQRT_2;
-            let e = obs.iter().map(|o| state.angle_error(o).unwrap_or(miss));
+            let model = state.model();
+            let e = obs.iter().map(|o| model.angle_error(o).unwrap_or(miss));
             match opts.cost {
                 Cost::Sum => (e.sum(), "sum of angular errors [rad] (eq 2.41)"),
                 Cost::SumSq => (e.map(|v| v * v).sum(), "sum of squared angular errors [rad^2]"),

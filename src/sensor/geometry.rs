@@ -77,6 +77,12 @@ impl PeakSet {
 impl Sensor {
     /// Normalise `s0` and check that the sun is in front and inside the field of view.
     pub fn check_sun(&self, s0: [f64; 3]) -> Result<[f64; 3], GeometryError> {
+        self.check_sun_within(s0, f64::INFINITY)
+    }
+
+    /// [`Sensor::check_sun`], taking `s_z > surely_inside` (a cosine a margin above the edge's,
+    /// see [`InverseModel`]) as inside without the exact `atan2` test: the same answer.
+    fn check_sun_within(&self, s0: [f64; 3], surely_inside: f64) -> Result<[f64; 3], GeometryError> {
         if s0.iter().any(|c| !c.is_finite()) {
             return Err(GeometryError::NotFinite);
         }
@@ -87,6 +93,9 @@ impl Sensor {
         let s = s0.map(|c| c / norm);
         if s[2] <= 0.0 {
             return Err(GeometryError::BehindSensor);
+        }
+        if s[2] > surely_inside {
+            return Ok(s);
         }
         let zeta = s[0].hypot(s[1]).atan2(s[2]);
         if zeta > self.fov_half_angle() {
@@ -179,7 +188,11 @@ impl Sensor {
     /// Array-plane coordinate (x for x peaks, y for y peaks) of the pixel position `m`:
     /// the inverse of [`Sensor::crossing`], with the chip taken from `m` itself.
     pub fn pixel_to_plane(&self, peak: usize, m: f64) -> f64 {
-        let (s, c) = self.psi.sin_cos();
+        self.plane_coordinate(peak, m, self.psi.sin_cos())
+    }
+
+    /// [`Sensor::pixel_to_plane`] with `(sin psi, cos psi)` given.
+    fn plane_coordinate(&self, peak: usize, m: f64, (s, c): (f64, f64)) -> f64 {
         let chip2 = m >= self.chip_pixels() as f64 - 0.5;
         let tau = m * self.pixel_pitch + if chip2 { self.gap_long } else { 0.0 }; // eq 3.9
         let g = if chip2 { self.gap_trans } else { 0.0 }; // eq 3.10, f(G, G_T) made explicit
@@ -191,34 +204,68 @@ impl Sensor {
     }
 
     /// Inverse model (eq 2.5–2.9, then eq 2.2 inverted): peak positions `[m_x1, m_x2, m_y1, m_y2]`
-    /// → unit sun vector in the mounting frame.
+    /// → unit sun vector in the mounting frame. For many peak sets, [`Sensor::inverse_model`].
     pub fn inverse(&self, m: [f64; 4]) -> Result<[f64; 3], GeometryError> {
+        self.inverse_model().apply(m)
+    }
+
+    /// Eq 2.7–2.9 and inverse refraction: glass slopes `(s_x/s_z, s_y/s_z)` → unit `s0`.
+    pub fn sun_from_slopes(&self, t: [f64; 2]) -> Result<[f64; 3], GeometryError> {
+        self.inverse_model().sun_from_slopes(t)
+    }
+
+    /// The inverse model of this parameter set with its trigonometry evaluated once.
+    pub fn inverse_model(&self) -> InverseModel<'_> {
+        // A unit vector with s_z more than 1e-12 above cos(FOV) lies over 1e-12 rad inside the
+        // edge: far beyond the few-ulp error of the exact test, so both tests agree there.
+        let fov = self.fov_half_angle();
+        let surely_inside = if fov < 1.5 { fov.cos() + 1e-12 } else { f64::INFINITY };
+        InverseModel { sensor: self, psi: self.psi.sin_cos(), phi: self.phi.sin_cos(), surely_inside }
+    }
+}
+
+/// [`Sensor::inverse`] for many peak sets of one parameter set (a calibration's cost, a dataset's
+/// estimates): `sin`/`cos` of psi and phi and the FOV edge's cosine evaluated once, the same bits.
+#[derive(Debug, Clone, Copy)]
+pub struct InverseModel<'a> {
+    sensor: &'a Sensor,
+    psi: (f64, f64),
+    phi: (f64, f64),
+    surely_inside: f64,
+}
+
+impl InverseModel<'_> {
+    /// Eq 2.5–2.9, then eq 2.2 inverted: `[m_x1, m_x2, m_y1, m_y2]` → unit sun vector.
+    pub fn apply(&self, m: [f64; 4]) -> Result<[f64; 3], GeometryError> {
+        let sensor = self.sensor;
         if m.iter().any(|v| !v.is_finite()) {
             return Err(GeometryError::NotFinite);
         }
-        let hi = self.pixels as f64 - 0.5;
+        let hi = sensor.pixels as f64 - 0.5;
         if let Some(k) = (0..4).find(|&k| m[k] < -0.5 || m[k] > hi) {
             return Err(GeometryError::OffArray { peak: k, m: m[k] });
         }
         // Eq 2.5/2.6 generalised to the split array: A = -h s_x/s_z, B = -h s_y/s_z.
-        let a = 0.5 * (self.pixel_to_plane(0, m[0]) + self.pixel_to_plane(1, m[1]));
-        let b = 0.5 * (self.pixel_to_plane(2, m[2]) + self.pixel_to_plane(3, m[3]));
-        self.sun_from_slopes([-a / self.h, -b / self.h])
+        let plane = |k: usize| sensor.plane_coordinate(k, m[k], self.psi);
+        let a = 0.5 * (plane(0) + plane(1));
+        let b = 0.5 * (plane(2) + plane(3));
+        self.sun_from_slopes([-a / sensor.h, -b / sensor.h])
     }
 
     /// Eq 2.7–2.9 and inverse refraction: glass slopes `(s_x/s_z, s_y/s_z)` → unit `s0`.
     pub fn sun_from_slopes(&self, t: [f64; 2]) -> Result<[f64; 3], GeometryError> {
         let sz = 1.0 / (1.0 + t[0] * t[0] + t[1] * t[1]).sqrt(); // eq 2.7, s_z > 0 convention
         let (sx, sy) = (t[0] * sz, t[1] * sz); // eq 2.8, 2.9
-        let (sp, cp) = self.phi.sin_cos();
-        let x = self.n_glass * (sx * cp - sy * sp);
-        let y = self.n_glass * (sx * sp + sy * cp);
+        let (sp, cp) = self.phi;
+        let n_glass = self.sensor.n_glass;
+        let x = n_glass * (sx * cp - sy * sp);
+        let y = n_glass * (sx * sp + sy * cp);
         let tan2 = x * x + y * y;
         if tan2 >= 1.0 {
             return Err(GeometryError::NoRefraction);
         }
         let s = [x, y, (1.0 - tan2).sqrt()];
-        self.check_sun(s)
+        self.sensor.check_sun_within(s, self.surely_inside)
     }
 }
 
@@ -270,6 +317,43 @@ fn cross3(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
 #[cfg(test)]
 mod unit_tests {
     use super::*;
+
+    /// The inverse model's shortcut inside the FOV gives the exact `atan2` test's answer, on
+    /// vectors within 1e-9 rad of the edge and a few ulp inside it (a shortcut that reaches even
+    /// 1e-15 beyond the edge fails here).
+    #[test]
+    fn fov_shortcut_agrees_with_the_exact_test_at_the_edge() {
+        let sensor = Sensor::ss411();
+        let model = sensor.inverse_model();
+        let fov = sensor.fov_half_angle();
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        let (mut inside, mut outside) = (0, 0);
+        for i in 0..200_000 {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            let u = (x >> 11) as f64 / (1u64 << 53) as f64;
+            // Offsets from 1e-17 to 1e-9 rad either side, and some scaled off unit length.
+            let d = (if i % 2 == 0 { 1.0 } else { -1.0 }) * 10f64.powf(-17.0 + 8.0 * u);
+            let v = if i % 4 < 2 {
+                sun_from_angles(fov + d, 7.0 * u).map(|c| c * (1.0 + (i % 3) as f64 * 1e-3))
+            } else {
+                // s_z a few ulp above cos(FOV) with the tangential part a few ulp off unit length:
+                // the vectors where s_z alone and the rounded atan2 disagree.
+                let z = f64::from_bits(fov.cos().to_bits() + (x >> 60));
+                let r = (1.0 - z * z).sqrt() * (1.0 + ((x >> 56) & 15) as f64 * f64::EPSILON - 4.0 * f64::EPSILON);
+                [r * (7.0 * u).cos(), r * (7.0 * u).sin(), z]
+            };
+            let exact = sensor.check_sun(v);
+            assert_eq!(sensor.check_sun_within(v, model.surely_inside), exact, "offset {d:e}");
+            if exact.is_ok() {
+                inside += 1
+            } else {
+                outside += 1
+            }
+        }
+        assert!(inside > 50_000 && outside > 50_000, "{inside} inside, {outside} outside");
+    }
 
     #[test]
     fn unit_keeps_direction_at_any_scale() {
