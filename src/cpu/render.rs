@@ -360,6 +360,13 @@ impl Reach {
     pub fn touches(&self, c: [f32; 2], e: [f32; 2]) -> bool {
         self.boxes[..self.n].iter().any(|&b| !misses(b, c, e))
     }
+
+    /// Whether the pixel bounds meet a strip at each depth, `[direct, ghost]`: a depth the pixel
+    /// misses adds exactly nothing to its lit sum (ghost `false` without a ghost).
+    pub fn touches_by_depth(&self, c: [f32; 2], e: [f32; 2]) -> [bool; 2] {
+        let at = |k: usize| self.boxes[(4 * k).min(self.n)..(4 * k + 4).min(self.n)].iter().any(|&b| !misses(b, c, e));
+        [at(0), at(1)]
+    }
 }
 
 /// The frame's [`Reach`] from its rays (the rays [`lit_sum`] would integrate).

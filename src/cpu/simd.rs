@@ -106,6 +106,10 @@ impl F32x8 {
     pub fn cmp_le(self, o: impl Into<F32x8>) -> F32x8 {
         zip(self, o.into(), |a, b| mask(a <= b))
     }
+    #[inline(always)]
+    pub fn cmp_eq(self, o: impl Into<F32x8>) -> F32x8 {
+        zip(self, o.into(), |a, b| mask(a == b))
+    }
 
     /// `self` is a mask: `t` where set, `f` elsewhere.
     #[inline(always)]

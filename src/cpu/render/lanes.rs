@@ -19,7 +19,7 @@ type V = F32x8;
 pub struct RayLanes {
     tx: Vec<V>,
     ty: Vec<V>,
-    irradiance: Vec<[f32; LANES]>,
+    irradiance: Vec<V>,
 }
 
 impl RayLanes {
@@ -30,7 +30,7 @@ impl RayLanes {
             let get = |f: fn(&Ray) -> f32| crate::cpu::simd::array::<f32, LANES>(|l| chunk.get(l).map_or(0.0, f));
             r.tx.push(V::from(get(|r| r.tx)));
             r.ty.push(V::from(get(|r| r.ty)));
-            r.irradiance.push(get(|r| r.irradiance));
+            r.irradiance.push(V::from(get(|r| r.irradiance)));
         }
         r
     }
@@ -44,29 +44,47 @@ pub fn pixel_from_lanes(p: &OpticsParams, sz: f32, rays: &[Ray], lanes: &RayLane
     }
     let (c, response) = pixel_centre(p, m);
     let (rect, e) = pixel_rect(p);
-    let lit = if reach.touches(c, e) { lit_sum_lanes(Isa::current(), p, &rect, c, e, lanes) } else { 0.0 };
+    let depths = reach.touches_by_depth(c, e);
+    let lit = if depths != [false; 2] { lit_sum_lanes(Isa::current(), p, &rect, c, e, lanes, depths) } else { 0.0 };
     pixel_value(p, sz, m, response, lit)
 }
 
 crate::cpu::simd::dispatch! {
     /// Every ray's lit area of one pixel, direct then ghost, weighted by irradiance (as
-    /// [`super::lit_sum`], bit for bit), on a chosen instruction set.
-    pub fn lit_sum_lanes(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 2], rays: &RayLanes) -> f32 {
+    /// [`super::lit_sum`], bit for bit), on a chosen instruction set. A depth left out of
+    /// `depths` (the pixel misses its [`Reach`]) is not clipped: its areas are the exact zeros the
+    /// full sum would add (the sum is never -0, so adding +0 leaves its bits).
+    pub fn lit_sum_lanes(
+        p: &OpticsParams,
+        rect: &[[f32; 2]; 4],
+        c: [f32; 2],
+        e: [f32; 2],
+        rays: &RayLanes,
+        depths: [bool; 2],
+    ) -> f32 {
+        // The products in lanes (each the scalar's own product, so the same bits), then added
+        // to the sum one ray at a time in the scalar's order: the one serial part, kept short.
+        // Unlit rays (padding) give +0 terms, which leave the sum as the scalar's skip does.
+        let ghosts = p.ghost_gain > 0.0 && depths[1];
         let mut lit = 0.0f32;
-        for (k, irr) in rays.irradiance.iter().enumerate() {
-            let direct = lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 1.0).to_array();
-            let ghost = if p.ghost_gain > 0.0 {
-                lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 3.0).to_array()
+        for (k, &irr) in rays.irradiance.iter().enumerate() {
+            let dark = irr.cmp_eq(0.0);
+            let direct = if depths[0] {
+                dark.blend(V::ZERO, irr * lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 1.0))
             } else {
-                [0.0; LANES]
+                V::ZERO
             };
-            for l in 0..LANES {
-                if irr[l] == 0.0 {
-                    continue;
+            let d = direct.to_array();
+            if ghosts {
+                let area = lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 3.0);
+                let g = dark.blend(V::ZERO, V::splat(p.ghost_gain) * irr * area).to_array();
+                for l in 0..LANES {
+                    lit += d[l];
+                    lit += g[l];
                 }
-                lit += irr[l] * direct[l];
-                if p.ghost_gain > 0.0 {
-                    lit += p.ghost_gain * irr[l] * ghost[l];
+            } else {
+                for v in d {
+                    lit += v;
                 }
             }
         }
@@ -190,7 +208,7 @@ mod tests {
                 }
                 let scalar = lit_sum(&p, &rect, c, e, &rays);
                 for isa in [Isa::Baseline, Isa::Avx2] {
-                    let v = lit_sum_lanes(isa, &p, &rect, c, e, &lanes);
+                    let v = lit_sum_lanes(isa, &p, &rect, c, e, &lanes, reach.touches_by_depth(c, e));
                     assert_eq!(v.to_bits(), scalar.to_bits(), "frame {k} pixel {m} {isa:?}: {v} vs {scalar}");
                 }
                 lit += (scalar > 0.0) as usize;
