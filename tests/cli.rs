@@ -467,3 +467,39 @@ fn sigterm_removes_the_runs_temporaries() {
     assert_eq!(hidden(dir.path()), 0, "temporaries or lock left behind");
     assert!(!set.exists(), "an interrupted render leaves no dataset");
 }
+
+/// Runs without XDG_RUNTIME_DIR share one private runtime directory per user in the temp
+/// directory (they do not leave one per run behind), and one that others may enter is not used.
+#[test]
+fn the_runtime_directory_is_one_per_user_and_private() {
+    use std::os::unix::fs::PermissionsExt;
+    let tmp = tempfile::tempdir().unwrap();
+    let run = || {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_suncal"))
+            .args(["forward", "--sun", "-", "--out", "-"])
+            .env_remove("XDG_RUNTIME_DIR")
+            .env("TMPDIR", tmp.path())
+            .stdin(Stdio::piped())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .unwrap();
+        child.stdin.take().unwrap().write_all(b"id,s0x,s0y,s0z\n0,0.1,0.2,0.97\n").unwrap();
+        let out = child.wait_with_output().unwrap();
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    };
+    for _ in 0..3 {
+        run();
+    }
+    let names: Vec<String> =
+        std::fs::read_dir(tmp.path()).unwrap().map(|e| e.unwrap().file_name().to_string_lossy().into_owned()).collect();
+    assert_eq!(names.len(), 1, "{names:?}");
+    assert!(names[0].starts_with("suncal-runtime-"), "{names:?}");
+    let dir = tmp.path().join(&names[0]);
+    assert_eq!(std::fs::metadata(&dir).unwrap().permissions().mode() & 0o777, 0o700);
+    // Opened up by someone: left alone (not re-permissioned, not used, nothing added beside it).
+    std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o755)).unwrap();
+    run();
+    assert_eq!(std::fs::metadata(&dir).unwrap().permissions().mode() & 0o777, 0o755);
+    assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 1);
+}

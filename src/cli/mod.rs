@@ -115,23 +115,37 @@ pub fn engine(backend: Backend) -> Result<Engine> {
 }
 
 /// Mesa's Vulkan loader warns on stderr when `XDG_RUNTIME_DIR` is unset (headless CI, Slurm);
-/// a compute-only run needs no runtime directory, so point it at a private one before wgpu starts.
+/// a compute-only run needs no runtime directory, so point it at a private one before wgpu starts:
+/// one per user, made once and reused (a directory per run would pile up in the temp directory
+/// over a cluster's jobs), and only if it is a real directory of ours that no one else can enter.
 pub fn quiet_mesa() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         if std::env::var_os("XDG_RUNTIME_DIR").is_none() {
-            let dir = std::env::temp_dir().join(format!("suncal-runtime-{}", std::process::id()));
-            if std::fs::create_dir_all(&dir).is_ok() {
-                #[cfg(unix)]
-                {
-                    use std::os::unix::fs::PermissionsExt;
-                    let _ = std::fs::set_permissions(&dir, std::fs::Permissions::from_mode(0o700));
-                }
+            if let Some(dir) = private_runtime_dir() {
                 // SAFETY of the env write: called before any engine thread exists (first use).
                 std::env::set_var("XDG_RUNTIME_DIR", &dir);
             }
         }
     });
+}
+
+#[cfg(target_os = "linux")]
+fn private_runtime_dir() -> Option<PathBuf> {
+    use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
+    // SAFETY: geteuid has no preconditions and cannot fail.
+    let uid = unsafe { libc::geteuid() };
+    let dir = std::env::temp_dir().join(format!("suncal-runtime-{uid}"));
+    let _ = std::fs::DirBuilder::new().mode(0o700).create(&dir);
+    // Not followed through a link, and refused unless ours alone: another user's directory (or a
+    // link planted under this name) is not taken.
+    let meta = std::fs::symlink_metadata(&dir).ok()?;
+    (meta.is_dir() && meta.uid() == uid && meta.permissions().mode() & 0o077 == 0).then_some(dir)
+}
+
+#[cfg(not(target_os = "linux"))]
+fn private_runtime_dir() -> Option<PathBuf> {
+    None
 }
 
 /// The global `--remove-stale`, set once by [`run`].
