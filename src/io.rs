@@ -364,7 +364,7 @@ impl Write for WriteBack {
 /// uncommitted removes the temporary file. `-` writes straight to stdout.
 pub struct AtomicFile {
     target: Option<(PathBuf, PathBuf)>,
-    out: Option<Box<dyn Write>>,
+    out: Option<Box<dyn Write + Send>>,
     name: String,
 }
 
@@ -372,14 +372,14 @@ impl AtomicFile {
     /// Open `path` (or stdout for `-`) for writing.
     pub fn create(path: &str) -> Result<AtomicFile, IoError> {
         if path == "-" {
-            let out: Box<dyn Write> = Box::new(BufWriter::new(std::io::stdout()));
+            let out: Box<dyn Write + Send> = Box::new(BufWriter::new(std::io::stdout()));
             return Ok(AtomicFile { target: None, out: Some(out), name: "<stdout>".into() });
         }
         let final_path = PathBuf::from(path);
         let tmp = temp_name(&final_path);
         let f = File::create(&tmp).map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
         temps::track(&tmp);
-        let out: Box<dyn Write> = Box::new(WriteBack::new(f));
+        let out: Box<dyn Write + Send> = Box::new(WriteBack::new(f));
         Ok(AtomicFile { target: Some((tmp, final_path)), out: Some(out), name: path.to_string() })
     }
 

@@ -92,8 +92,8 @@ fn engine_for(algorithm: Algorithm, backend: Backend) -> Result<Engine> {
     Ok(Engine::Cpu)
 }
 
-/// Rows formatted per parallel task: each task fills one byte buffer, written in order.
-const CSV_CHUNK: usize = 8192;
+/// Rows formatted per parallel task of [`CsvOut::block`]: each task fills one byte buffer, written in order.
+const CSV_CHUNK: usize = 1024;
 
 /// Append one output row (the columns of [`COLUMNS`]) to `buf`, numbers as `crate::io::num` writes them.
 fn row(buf: &mut Vec<u8>, id: usize, r: &FrameEstimate, err: Option<f64>) {
@@ -120,8 +120,14 @@ fn row(buf: &mut Vec<u8>, id: usize, r: &FrameEstimate, err: Option<f64>) {
     buf.push(b'\n');
 }
 
-/// The estimate CSV, written as blocks of rows arrive: the header, then each block formatted in
-/// parallel chunks of [`CSV_CHUNK`] into byte buffers and written in order (no field needs
+/// The rows of frames `first ..` appended to `buf`, with their errors when there is truth.
+fn rows(buf: &mut Vec<u8>, first: usize, results: &[FrameEstimate], errs: Option<&[Option<f64>]>) {
+    for (k, r) in results.iter().enumerate() {
+        row(buf, first + k, r, errs.and_then(|e| e[k]));
+    }
+}
+
+/// The estimate CSV, written as blocks of rows arrive: the header, then the rows (no field needs
 /// quoting: numbers and status words). Committed (renamed into place) at the end only.
 struct CsvOut {
     file: crate::io::AtomicFile,
@@ -130,34 +136,35 @@ struct CsvOut {
 
 impl CsvOut {
     fn create(path: &str) -> Result<CsvOut> {
-        use std::io::Write as _;
-        let mut file = crate::io::AtomicFile::create(path)?;
-        let name = file.name().to_string();
-        file.write_all(format!("{}\n", COLUMNS.join(",")).as_bytes())
-            .map_err(|error| crate::io::IoError::Io { file: name.clone(), error })?;
-        Ok(CsvOut { file, name })
+        let mut out = CsvOut { file: crate::io::AtomicFile::create(path)?, name: String::new() };
+        out.name = out.file.name().to_string();
+        out.write(format!("{}\n", COLUMNS.join(",")).as_bytes())?;
+        Ok(out)
     }
 
-    /// Rows of frames `first ..`, with their errors when there is truth.
+    fn write(&mut self, bytes: &[u8]) -> Result<()> {
+        use std::io::Write as _;
+        self.file.write_all(bytes).map_err(|error| crate::io::IoError::Io { file: self.name.clone(), error })?;
+        Ok(())
+    }
+
+    /// Rows of frames `first ..` formatted in parallel chunks of [`CSV_CHUNK`], written in order.
     fn block(&mut self, first: usize, results: &[FrameEstimate], errs: Option<&[Option<f64>]>) -> Result<()> {
         use rayon::prelude::*;
-        use std::io::Write as _;
         let step = CSV_CHUNK * rayon::current_num_threads().max(1);
         for (c, block) in results.chunks(step).enumerate() {
             let bufs: Vec<Vec<u8>> = block
                 .par_chunks(CSV_CHUNK)
                 .enumerate()
                 .map(|(j, rs)| {
+                    let at = c * step + j * CSV_CHUNK;
                     let mut buf = Vec::with_capacity(rs.len() * 160);
-                    for (i, r) in rs.iter().enumerate() {
-                        let k = c * step + j * CSV_CHUNK + i;
-                        row(&mut buf, first + k, r, errs.and_then(|e| e[k]));
-                    }
+                    rows(&mut buf, first + at, rs, errs.map(|e| &e[at..at + rs.len()]));
                     buf
                 })
                 .collect();
             for b in &bufs {
-                self.file.write_all(b).map_err(|error| crate::io::IoError::Io { file: self.name.clone(), error })?;
+                self.write(b)?;
             }
         }
         Ok(())
@@ -175,22 +182,35 @@ fn write_rows(path: &str, results: &[FrameEstimate], errs: Option<&[Option<f64>]
     out.commit()
 }
 
-/// Default frames per block of a streamed run: 16 MiB of f32 frames at 256 pixels, one block
-/// fitted while the next is read.
-pub const STREAM_FRAMES: usize = 16_384;
+/// Default frames per block of a streamed run: 4 MiB of f32 frames at 256 pixels (a block is
+/// fitted while the next is read and the last is written; small enough to stay in cache).
+pub const STREAM_FRAMES: usize = 4096;
 
-/// What a streamed run keeps of every frame: its status and, with truth, its error; and the
-/// truth (read beside the first block's fit).
+/// Frames of a streamed run's first block: fitting starts after a few hundred kilobytes are
+/// read, not a whole block.
+const FIRST_BLOCK_FRAMES: usize = 1024;
+
+/// What a streamed run keeps of every frame: its status and, with truth, its error; the truth
+/// (read beside the first blocks' fit); and the written, not yet committed, CSV.
 struct Streamed {
     statuses: Vec<Status>,
     errs: Vec<Option<f64>>,
     truth: Option<Vec<[f64; 3]>>,
+    out: CsvOut,
 }
 
-/// Read, estimate and write a block at a time: a reader thread keeps one block ahead, so memory
-/// stays flat in the number of frames and reading overlaps fitting. `ds` comes without its
-/// truth: truth.csv is parsed on another thread while the first block is fitted (its rows
-/// need the errors), and a bad truth file fails the run there, before anything is committed.
+/// A fitted block on its way to the writer: its first frame and results.
+type Fitted = (usize, Vec<FrameEstimate>);
+
+/// Fitted blocks that may wait for the writer (about 8 MB of results at the default block): the
+/// fit runs on while truth.csv, which the first rows' errors need, is still being parsed.
+const WRITER_QUEUE: usize = 16;
+
+/// Read, estimate and write a block at a time: a reader thread keeps one block ahead and a writer
+/// thread formats and writes the blocks fitted before, so memory stays flat in the number of
+/// frames and reading, fitting and writing overlap. `ds` comes without its truth: the writer
+/// parses truth.csv (the errors of its rows need it) while the first blocks are fitted, and a bad
+/// truth file fails the run there, before anything is committed. The CSV comes back uncommitted.
 fn estimate_streamed(
     args: &EstimateArgs,
     ds: &Dataset,
@@ -199,50 +219,71 @@ fn estimate_streamed(
     engine: &Engine,
 ) -> Result<Streamed> {
     use crate::progress::Progress as _;
-    let mut out = CsvOut::create(&args.out)?;
-    let mut kept = Streamed { statuses: Vec::with_capacity(ds.n_frames), errs: Vec::new(), truth: None };
+    let out = CsvOut::create(&args.out)?;
+    let mut statuses = Vec::with_capacity(ds.n_frames);
     let bar = super::progress::Reporter::new();
     bar.start(ds.n_frames as u64, "estimate");
-    std::thread::scope(|scope| -> Result<()> {
-        let mut truth_job = Some(scope.spawn(|| ds.read_truth()));
+    let mut streamed = std::thread::scope(|scope| -> Result<Streamed> {
         let (tx, rx) = std::sync::mpsc::sync_channel(1);
         // Fitted blocks go back to the reader to be filled again: no fresh pages per block.
         let (give_back, returned) = std::sync::mpsc::channel::<Vec<f32>>();
+        let block_frames = args.block_frames;
         scope.spawn(move || {
             let mut source = source;
+            let mut rows = block_frames.min(FIRST_BLOCK_FRAMES);
             loop {
                 let mut buf = returned.try_recv().unwrap_or_default();
-                let next = match source.next_rows_into(args.block_frames, &mut buf) {
+                let next = match source.next_rows_into(rows, &mut buf) {
                     Ok(true) => Ok(buf),
                     Ok(false) => break,
                     Err(e) => Err(e),
                 };
+                rows = block_frames;
                 let stop = next.is_err();
                 if tx.send(next).is_err() || stop {
                     break;
                 }
             }
         });
-        let mut first = 0;
-        for block in rx {
-            let block = block?;
-            let results = estimate_frames(&ds.sensor, &block, opts, engine)?;
-            if let Some(job) = truth_job.take() {
-                kept.truth = job.join().map_err(|_| anyhow::anyhow!("the truth.csv reader panicked"))??.1;
+        let (to_writer, fitted) = std::sync::mpsc::sync_channel::<Fitted>(WRITER_QUEUE);
+        // The writer's part of the result: everything but the statuses.
+        let writer = scope.spawn(move || -> Result<Streamed> {
+            let (mut out, mut buf) = (out, Vec::new());
+            let truth = ds.read_truth()?.1;
+            let mut errs = Vec::new();
+            for (first, results) in fitted {
+                let e = truth.as_ref().map(|t| frame_errors(&results, &t[first..first + results.len()]));
+                buf.clear();
+                rows(&mut buf, first, &results, e.as_deref());
+                out.write(&buf)?;
+                errs.extend(e.into_iter().flatten());
             }
-            let errs = kept.truth.as_ref().map(|t| frame_errors(&results, &t[first..first + results.len()]));
-            out.block(first, &results, errs.as_deref())?;
-            kept.statuses.extend(results.iter().map(|r| r.status));
-            kept.errs.extend(errs.into_iter().flatten());
-            first += results.len();
-            bar.advance(results.len() as u64);
-            let _ = give_back.send(block);
-        }
-        Ok(())
+            Ok(Streamed { statuses: Vec::new(), errs, truth, out })
+        });
+        let fit = || -> Result<()> {
+            let mut first = 0;
+            for block in rx {
+                let block = block?;
+                let results = estimate_frames(&ds.sensor, &block, opts, engine)?;
+                let _ = give_back.send(block);
+                statuses.extend(results.iter().map(|r| r.status));
+                let n = results.len();
+                if to_writer.send((first, results)).is_err() {
+                    break; // the writer failed: its error is the run's
+                }
+                first += n;
+                bar.advance(n as u64);
+            }
+            Ok(())
+        };
+        let fitted = fit();
+        drop(to_writer);
+        let written = writer.join().map_err(|_| anyhow::anyhow!("the CSV writer panicked"))??;
+        fitted.map(|()| written)
     })?;
     bar.finish();
-    out.commit()?;
-    Ok(kept)
+    streamed.statuses = statuses;
+    Ok(streamed)
 }
 
 /// Run `suncal estimate`.
@@ -284,13 +325,18 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     opts.profile.cpu = args.profile_cpu;
     if stream {
         let t0 = Instant::now();
-        let kept = estimate_streamed(args, &ds, source, &opts, &engine)?;
-        let secs = t0.elapsed().as_secs_f64();
-        log_rate(args, &ds, secs, &engine, "; read, fit and write overlapped");
-        let summary = match &kept.truth {
-            Some(truth) => accuracy_of(args.algorithm.name(), kept.statuses.iter().copied(), &kept.errs, truth).text(),
-            None => no_truth_summary(kept.statuses.iter().copied()),
-        };
+        let Streamed { statuses, errs, truth, out } = estimate_streamed(args, &ds, source, &opts, &engine)?;
+        // The summary is worked out while the CSV goes to disk, and printed once it is in place.
+        let summary = std::thread::scope(|scope| -> Result<String> {
+            let commit = scope.spawn(move || out.commit());
+            let summary = match &truth {
+                Some(truth) => accuracy_of(args.algorithm.name(), statuses.iter().copied(), &errs, truth).text(),
+                None => no_truth_summary(statuses.iter().copied()),
+            };
+            commit.join().map_err(|_| anyhow::anyhow!("the CSV commit panicked"))??;
+            Ok(summary)
+        })?;
+        log_rate(args, &ds, t0.elapsed().as_secs_f64(), &engine, "; read, fit and write overlapped");
         return print_summary(args, &summary);
     }
     ds.frames = source.read_all()?.data;

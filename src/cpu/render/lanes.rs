@@ -124,8 +124,10 @@ fn box_area(p: &OpticsParams, rect: &[[f32; 2]; 4], b: &[V; 4], e: [f32; 2], tak
     let area = V::splat(4.0 * hl * hh);
     let slab_x = b[2].cmp_le(-e[1]) & b[3].cmp_ge(e[1]);
     let slab_y = b[0].cmp_le(-e[0]) & b[1].cmp_ge(e[0]);
-    let ax = area * slab_share(b[0], b[1], hl * p.cos_psi, hh * p.sin_psi);
-    let ay = area * slab_share(b[2], b[3], hl * p.sin_psi, hh * p.cos_psi);
+    // Each closed form only where some lane takes it (an x strip is rarely a y slab).
+    let (in_x, in_y) = (take & slab_x, take & slab_y & !slab_x);
+    let ax = if in_x.any() { area * slab_share(b[0], b[1], hl * p.cos_psi, hh * p.sin_psi) } else { V::ZERO };
+    let ay = if in_y.any() { area * slab_share(b[2], b[3], hl * p.sin_psi, hh * p.cos_psi) } else { V::ZERO };
     let mut out = take.blend(slab_x.blend(ax, slab_y.blend(ay, V::ZERO)), V::ZERO);
     let clip = take & !slab_x & !slab_y;
     if clip.any() {
