@@ -361,11 +361,16 @@ impl Reach {
         self.boxes[..self.n].iter().any(|&b| !misses(b, c, e))
     }
 
-    /// Whether the pixel bounds meet a strip at each depth, `[direct, ghost]`: a depth the pixel
-    /// misses adds exactly nothing to its lit sum (ghost `false` without a ghost).
-    pub fn touches_by_depth(&self, c: [f32; 2], e: [f32; 2]) -> [bool; 2] {
-        let at = |k: usize| self.boxes[(4 * k).min(self.n)..(4 * k + 4).min(self.n)].iter().any(|&b| !misses(b, c, e));
-        [at(0), at(1)]
+    /// The strips whose boxes the pixel bounds meet at each depth, `[direct, ghost]`, as bit
+    /// masks (bits 0, 1: the x strips at `-d_x`, `+d_x`; bits 2, 3: the y strips at `-d_y`, `+d_y`;
+    /// no ghost bits without a ghost). A strip (or a depth) the pixel misses adds exactly nothing
+    /// to its lit sum.
+    pub fn strips_by_depth(&self, c: [f32; 2], e: [f32; 2]) -> [u8; 2] {
+        let mut bits = [0u8; 2];
+        for (k, &b) in self.boxes[..self.n].iter().enumerate() {
+            bits[k / 4] |= u8::from(!misses(b, c, e)) << (k % 4);
+        }
+        bits
     }
 }
 

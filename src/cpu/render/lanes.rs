@@ -44,39 +44,39 @@ pub fn pixel_from_lanes(p: &OpticsParams, sz: f32, rays: &[Ray], lanes: &RayLane
     }
     let (c, response) = pixel_centre(p, m);
     let (rect, e) = pixel_rect(p);
-    let depths = reach.touches_by_depth(c, e);
-    let lit = if depths != [false; 2] { lit_sum_lanes(Isa::current(), p, &rect, c, e, lanes, depths) } else { 0.0 };
+    let strips = reach.strips_by_depth(c, e);
+    let lit = if strips != [0; 2] { lit_sum_lanes(Isa::current(), p, &rect, c, e, lanes, strips) } else { 0.0 };
     pixel_value(p, sz, m, response, lit)
 }
 
 crate::cpu::simd::dispatch! {
     /// Every ray's lit area of one pixel, direct then ghost, weighted by irradiance (as
-    /// [`super::lit_sum`], bit for bit), on a chosen instruction set. A depth left out of
-    /// `depths` (the pixel misses its [`Reach`]) is not clipped: its areas are the exact zeros the
-    /// full sum would add (the sum is never -0, so adding +0 leaves its bits).
+    /// [`super::lit_sum`], bit for bit), on a chosen instruction set. `strips` are the pixel's
+    /// [`Reach::strips_by_depth`]: a strip or depth left out is not clipped, its areas being the
+    /// exact zeros the full sum would add (the sum is never -0, so adding +0 leaves its bits).
     pub fn lit_sum_lanes(
         p: &OpticsParams,
         rect: &[[f32; 2]; 4],
         c: [f32; 2],
         e: [f32; 2],
         rays: &RayLanes,
-        depths: [bool; 2],
+        strips: [u8; 2],
     ) -> f32 {
         // The products in lanes (each the scalar's own product, so the same bits), then added
         // to the sum one ray at a time in the scalar's order: the one serial part, kept short.
         // Unlit rays (padding) give +0 terms, which leave the sum as the scalar's skip does.
-        let ghosts = p.ghost_gain > 0.0 && depths[1];
+        let ghosts = p.ghost_gain > 0.0 && strips[1] != 0;
         let mut lit = 0.0f32;
         for (k, &irr) in rays.irradiance.iter().enumerate() {
             let dark = irr.cmp_eq(0.0);
-            let direct = if depths[0] {
-                dark.blend(V::ZERO, irr * lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 1.0))
+            let direct = if strips[0] != 0 {
+                dark.blend(V::ZERO, irr * lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 1.0, strips[0]))
             } else {
                 V::ZERO
             };
             let d = direct.to_array();
             if ghosts {
-                let area = lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 3.0);
+                let area = lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 3.0, strips[1]);
                 let g = dark.blend(V::ZERO, V::splat(p.ghost_gain) * irr * area).to_array();
                 for l in 0..LANES {
                     lit += d[l];
@@ -143,9 +143,21 @@ fn box_area(p: &OpticsParams, rect: &[[f32; 2]; 4], b: &[V; 4], e: [f32; 2], tak
     out
 }
 
-/// [`super::lit_area`] (geometric) for eight rays with slopes `tx`, `ty`.
+/// [`super::lit_area`] (geometric) for eight rays with slopes `tx`, `ty`, over the strips of
+/// the mask `strips` (bit `k`: x strip `k`, bit `2 + k`: y strip `k`; the others miss the pixel,
+/// and so do their crossings).
+#[allow(clippy::too_many_arguments)]
 #[inline(always)]
-fn lit_area_lanes(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 2], tx: V, ty: V, depth: f32) -> V {
+fn lit_area_lanes(
+    p: &OpticsParams,
+    rect: &[[f32; 2]; 4],
+    c: [f32; 2],
+    e: [f32; 2],
+    tx: V,
+    ty: V,
+    depth: f32,
+    strips: u8,
+) -> V {
     let s = V::splat(-depth * p.h);
     let ox = s * tx - V::splat(c[0]);
     let oy = s * ty - V::splat(c[1]);
@@ -155,20 +167,30 @@ fn lit_area_lanes(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 
     let (y0, y1) = (V::splat(-p.d_y) + oy, V::splat(p.d_y) + oy);
     let xs = [[x0 - w, x0 + w, oy - l, oy + l], [x1 - w, x1 + w, oy - l, oy + l]];
     let ys = [[ox - l, ox + l, y0 - w, y0 + w], [ox - l, ox + l, y1 - w, y1 + w]];
+    let on = |k: usize| strips >> k & 1 == 1;
     let mut area = V::ZERO;
-    let xhit = [meets(&xs[0], e), meets(&xs[1], e)];
-    for (bx, hit) in xs.iter().zip(xhit) {
+    for (k, bx) in xs.iter().enumerate() {
+        if !on(k) {
+            continue;
+        }
+        let hit = meets(bx, e);
         if hit.any() {
             area += box_area(p, rect, bx, e, hit);
         }
     }
-    for by in &ys {
+    for (k, by) in ys.iter().enumerate() {
+        if !on(2 + k) {
+            continue;
+        }
         let hit = meets(by, e);
         if !hit.any() {
             continue;
         }
         area += box_area(p, rect, by, e, hit);
-        for bx in &xs {
+        for (kx, bx) in xs.iter().enumerate() {
+            if !on(kx) {
+                continue;
+            }
             let both = [bx[0].max(by[0]), bx[1].min(by[1]), bx[2].max(by[2]), bx[3].min(by[3])];
             let take = hit & both[0].cmp_lt(both[1]) & both[2].cmp_lt(both[3]) & meets(&both, e);
             if take.any() {
@@ -210,7 +232,7 @@ mod tests {
                 }
                 let scalar = lit_sum(&p, &rect, c, e, &rays);
                 for isa in [Isa::Baseline, Isa::Avx2] {
-                    let v = lit_sum_lanes(isa, &p, &rect, c, e, &lanes, reach.touches_by_depth(c, e));
+                    let v = lit_sum_lanes(isa, &p, &rect, c, e, &lanes, reach.strips_by_depth(c, e));
                     assert_eq!(v.to_bits(), scalar.to_bits(), "frame {k} pixel {m} {isa:?}: {v} vs {scalar}");
                 }
                 lit += (scalar > 0.0) as usize;
