@@ -12,7 +12,6 @@ use crate::estimate::width_model::WidthModel;
 use crate::estimate::{Algorithm, NoiseModel};
 use crate::render::run::Renderer;
 use crate::render::RenderOptions;
-use rayon::prelude::*;
 
 /// How a pass runs.
 #[derive(Debug, Clone, PartialEq)]
@@ -70,19 +69,14 @@ pub const NOISE_FRAMES: usize = 96;
 /// 1.33x of it (docs/estimate.md); it assumes the sensor file's source and detector describe the
 /// frames.
 pub fn peak_noise_bound(state: &CalState, obs: &[Observation]) -> PeakNoise {
-    let renderer = Renderer::new(&state.sensor, RenderOptions::default(), 0);
+    // The bound reads the ideal frames only: no noise is drawn for them (the same ideal frames).
+    let renderer = Renderer::new(&state.sensor, RenderOptions { noise: false, ..RenderOptions::default() }, 0);
     let noise = NoiseModel::from_sensor(&state.sensor);
     let stride = obs.len().div_ceil(NOISE_FRAMES).max(1);
-    let sigma: Vec<Option<[f64; 2]>> = obs
-        .par_iter()
-        .enumerate()
-        .map(|(i, o)| {
-            if i % stride != 0 {
-                return None;
-            }
-            crate::estimate::crlb::rendered_bound(&renderer, &noise, state.true_sun(&o.truth))
-        })
-        .collect();
+    let suns: Vec<[f64; 3]> = obs.iter().step_by(stride).map(|o| state.true_sun(&o.truth)).collect();
+    let mut bounds = crate::estimate::crlb::rendered_bounds(&renderer, &noise, &suns).into_iter();
+    let sigma: Vec<Option<[f64; 2]>> =
+        (0..obs.len()).map(|i| if i % stride == 0 { bounds.next().flatten() } else { None }).collect();
     PeakNoise::PairMeans {
         sigma,
         source: "Cramer-Rao bound of the pair-mean positions for the renderer's ideal frame at each truth \

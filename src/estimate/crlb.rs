@@ -249,9 +249,37 @@ fn summarise(configs: &[Config], per_point: &[Option<Vec<Sums>>], repeats: usize
 /// axes) and a brightness scale, by central differences of renders; mapped to the pair
 /// positions through the forward model; the brightness marginalised. `[sd(u_x1), sd(u_y1)]` [px].
 pub fn rendered_bound(renderer: &crate::render::run::Renderer, noise: &NoiseModel, s0: [f64; 3]) -> Option<[f64; 2]> {
-    let sensor = &renderer.sensor;
-    let layout = Layout::new(sensor);
-    let eps = 1e-4;
+    rendered_bounds(renderer, noise, &[s0])[0]
+}
+
+/// [`rendered_bound`] of every direction in `s0s`, their frames rendered in one batch (each
+/// frame is the same whatever the batch).
+pub fn rendered_bounds(
+    renderer: &crate::render::run::Renderer,
+    noise: &NoiseModel,
+    s0s: &[[f64; 3]],
+) -> Vec<Option<[f64; 2]>> {
+    let suns: Vec<[f64; 3]> = s0s.iter().flat_map(|&s0| bound_suns(s0)).collect();
+    let frames = renderer.render_cpu(0, &suns).ideal;
+    let per = BOUND_SUNS * renderer.sensor.pixels as usize;
+    let layout = Layout::new(&renderer.sensor);
+    (0..s0s.len())
+        .into_par_iter()
+        .map(|i| {
+            let suns = &suns[i * BOUND_SUNS..(i + 1) * BOUND_SUNS];
+            bound_from_frames(&renderer.sensor, &layout, noise, suns, &frames[i * per..(i + 1) * per])
+        })
+        .collect()
+}
+
+/// Renders per [`rendered_bound`]: the sun and a turn either way about two axes.
+const BOUND_SUNS: usize = 5;
+
+/// Step of the turns of [`bound_suns`] [rad].
+const BOUND_EPS: f64 = 1e-4;
+
+/// `s0`, then `s0` turned by `±`[`BOUND_EPS`] about the mounting x axis, then about y.
+fn bound_suns(s0: [f64; 3]) -> [[f64; 3]; BOUND_SUNS] {
     let turn = |axis: usize, a: f64| -> [f64; 3] {
         let (s, c) = a.sin_cos();
         match axis {
@@ -259,8 +287,19 @@ pub fn rendered_bound(renderer: &crate::render::run::Renderer, noise: &NoiseMode
             _ => [c * s0[0] + s * s0[2], s0[1], -s * s0[0] + c * s0[2]],
         }
     };
-    let suns = [s0, turn(0, eps), turn(0, -eps), turn(1, eps), turn(1, -eps)];
-    let frames = renderer.render_cpu(0, &suns).ideal;
+    let eps = BOUND_EPS;
+    [s0, turn(0, eps), turn(0, -eps), turn(1, eps), turn(1, -eps)]
+}
+
+/// The bound of [`rendered_bound`] from the ideal frames of [`bound_suns`].
+fn bound_from_frames(
+    sensor: &Sensor,
+    layout: &Layout,
+    noise: &NoiseModel,
+    suns: &[[f64; 3]],
+    frames: &[f32],
+) -> Option<[f64; 2]> {
+    let eps = BOUND_EPS;
     let px = sensor.pixels as usize;
     let f = |i: usize| &frames[i * px..(i + 1) * px];
     let bg = crate::detect::background(f(0), &mut Vec::new()).level;
@@ -279,7 +318,7 @@ pub fn rendered_bound(renderer: &crate::render::run::Renderer, noise: &NoiseMode
     let pair = |s: [f64; 3]| -> Option<[f64; 2]> {
         let m = sensor.forward(s).ok()?.positions();
         let u: [f64; 4] = std::array::from_fn(|k| layout.u_of_m(Layout::family(k), m[k]));
-        Some([pair_position(&u, &layout, 0), pair_position(&u, &layout, 1)])
+        Some([pair_position(&u, layout, 0), pair_position(&u, layout, 1)])
     };
     let mut j = nalgebra::Matrix2::<f64>::zeros();
     for a in 0..2 {
@@ -365,6 +404,24 @@ pub fn rendered_study(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// One batch of many directions gives each direction's own bound, bit for bit.
+    #[test]
+    fn batched_bounds_equal_single_ones() {
+        let sensor = Sensor::ss411();
+        let opts = crate::render::RenderOptions { noise: false, ..Default::default() };
+        let renderer = crate::render::run::Renderer::new(&sensor, opts, 0);
+        let noise = NoiseModel::from_sensor(&sensor);
+        let s0s: Vec<[f64; 3]> = (0..7)
+            .map(|i| crate::sensor::geometry::sun_from_angles((8.0 * i as f64).to_radians(), 0.9 * i as f64))
+            .collect();
+        let batch = rendered_bounds(&renderer, &noise, &s0s);
+        assert!(batch.iter().filter(|b| b.is_some()).count() >= 6, "{batch:?}");
+        for (s0, b) in s0s.iter().zip(&batch) {
+            let one = rendered_bound(&renderer, &noise, *s0);
+            assert_eq!(one.map(|v| v.map(f64::to_bits)), b.map(|v| v.map(f64::to_bits)), "{s0:?}");
+        }
+    }
 
     /// White noise, equal isolated peaks: `var(u) = sigma_w sigma_n^2 / (a^2 sqrt(pi))` per
     /// pair (two peaks of `a^2 sqrt(pi) / (2 sigma_w sigma_n^2)` information each), the
