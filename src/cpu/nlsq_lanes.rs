@@ -48,6 +48,10 @@ struct Slot {
     m: V,
     /// Weight at the current parameters (0 on padding).
     w: V,
+    /// The four Gaussians at the current parameters (stored by [`Block::accumulate`]).
+    g: [V; 4],
+    /// The four Gaussians at the last trial (stored by [`Block::cost_change`]).
+    g_trial: [V; 4],
 }
 
 /// Per-thread scratch of the lanes path: the block's pixel slots, reused.
@@ -142,9 +146,13 @@ impl Block<'_> {
         m
     }
 
-    /// Normal equations at `theta` (weights from `theta`), storing every slot's model and weight.
+    /// Normal equations at `theta` (weights from `theta`), storing every slot's model, weight and
+    /// Gaussians. With `reuse`, the lanes of that mask take the Gaussians the last
+    /// [`Block::cost_change`] stored (theta is its trial there) and the others those stored by
+    /// the last pass (theta unchanged there; a lane that is no longer fitted may keep stale
+    /// ones, which nothing reads): the values the exponentials would give again, bit for bit.
     #[inline(always)]
-    fn accumulate(&mut self, theta: &[V; NP]) -> System {
+    fn accumulate(&mut self, theta: &[V; NP], reuse: Option<V>) -> System {
         let fam = self.families(theta);
         let a = self.amps(theta);
         let own = self.own;
@@ -161,9 +169,15 @@ impl Block<'_> {
             for i in 0..2 {
                 let e1 = t[i] - fam[i].d;
                 let e2 = e1 - spacing[i];
-                let h = V::splat(0.5) * fam[i].inv_s2;
-                let g1 = gauss(h * e1 * e1);
-                let g2 = gauss(h * e2 * e2);
+                let (g1, g2) = match reuse {
+                    Some(take) => {
+                        (take.blend(s.g_trial[2 * i], s.g[2 * i]), take.blend(s.g_trial[2 * i + 1], s.g[2 * i + 1]))
+                    }
+                    None => {
+                        let h = V::splat(0.5) * fam[i].inv_s2;
+                        (gauss(h * e1 * e1), gauss(h * e2 * e2))
+                    }
+                };
                 let one = V::splat(1.0);
                 let dg1 = g1 * e1 * fam[i].inv_s2 * (one + e1 * fam[i].rel_slope);
                 let dg2 = g2 * e2 * fam[i].inv_s2 * (one + e2 * fam[i].rel_slope);
@@ -180,6 +194,7 @@ impl Block<'_> {
             let w = if weighted { valid / ((model + bg - bias).max(V::splat(0.0)) * inv_gain + floor) } else { valid };
             s.m = model;
             s.w = w;
+            s.g = g;
             let r = y - model;
             sys.cost += w * r * r;
             // A slot sees one or two of the four peaks: the columns that are 0 in every lane add
@@ -204,13 +219,26 @@ impl Block<'_> {
     /// Cost change from the stored parameters to `trial`, with the stored weights:
     /// `sum w dm (dm - 2 r)` (as [`crate::cpu::nlsq::cost_change`], without re-evaluating the
     /// model at the current parameters).
+    /// The trial's Gaussians are stored for the next [`Block::accumulate`].
     #[inline(always)]
-    fn cost_change(&self, trial: &[V; NP]) -> V {
+    fn cost_change(&mut self, trial: &[V; NP]) -> V {
         let fam = self.families(trial);
         let a = self.amps(trial);
+        let spacing = [V::splat(self.p.geom[0]), V::splat(self.p.geom[1])];
         let mut change = V::splat(0.0);
-        for s in self.slots.iter() {
-            let dm = self.model(&fam, &a, s) - s.m;
+        for s in self.slots.iter_mut() {
+            // The model of eq 2.18 as [`Block::model`] computes it, keeping the Gaussians.
+            let mut m = V::splat(0.0);
+            for i in 0..2 {
+                let e1 = V::from(s.t[i]) - fam[i].d;
+                let e2 = e1 - spacing[i];
+                let h = V::splat(0.5) * fam[i].inv_s2;
+                let (g1, g2) = (gauss(h * e1 * e1), gauss(h * e2 * e2));
+                m += a[2 * i] * g1 + a[2 * i + 1] * g2;
+                s.g_trial[2 * i] = g1;
+                s.g_trial[2 * i + 1] = g2;
+            }
+            let dm = m - s.m;
             change += s.w * dm * (dm - V::splat(2.0) * (V::from(s.y) - s.m));
         }
         change
@@ -307,7 +335,15 @@ fn load_slots(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], slots: &m
     let sat = p.noise[3];
     let zero = V::splat(0.0);
     // Padding sits far from every peak, so its Gaussians are 0 and it contributes nothing.
-    let pad = Slot { t: [[1e4; LANES]; 2], y: [0.0; LANES], valid: [0.0; LANES], m: zero, w: zero };
+    let pad = Slot {
+        t: [[1e4; LANES]; 2],
+        y: [0.0; LANES],
+        valid: [0.0; LANES],
+        m: zero,
+        w: zero,
+        g: [zero; 4],
+        g_trial: [zero; 4],
+    };
     let mut count = [0; LANES];
     slots.clear();
     for (l, (f, frame)) in setups.iter().zip(frames).enumerate() {
@@ -370,7 +406,7 @@ fn block_fit(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], out: &mut 
     };
     let start: [V; NP] = crate::cpu::simd::array(|i| get(&|f| if i < 4 { f.amp[i] } else { f.pos[i - 4] }));
     let mut theta = start;
-    let mut sys = blk.accumulate(&theta);
+    let mut sys = blk.accumulate(&theta, None);
     let mut lambda = V::splat(p.solver[3]);
     let max_iter = p.counts[2];
     let mut iterations = [0u32; LANES];
@@ -402,6 +438,7 @@ fn block_fit(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], out: &mut 
         } else {
             V::splat(0.0).cmp_gt(V::splat(1.0))
         };
+        let trial_gaussians = tested.any();
         let accept = stepping & (trusted | passes);
         lambda = accept.blend((lambda * V::splat(0.1)).max(V::splat(1e-9)), act.blend(lambda * ten, lambda));
         for i in 0..NP {
@@ -409,7 +446,7 @@ fn block_fit(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], out: &mut 
         }
         // Lanes that did not move recompute what they had: the pass is shared, the values equal.
         if (accept & !small).any() {
-            sys = blk.accumulate(&theta);
+            sys = blk.accumulate(&theta, trial_gaussians.then_some(accept));
         }
         let (stepping, small) = (stepping.lanes(), small.lanes());
         let finite = theta.iter().fold(V::splat(0.0).cmp_le(V::splat(0.0)), |m, v| m & v.is_finite()).lanes();
