@@ -248,17 +248,21 @@ fn write_outputs(
             .collect();
     let all: Vec<(f64, f64, f64)> = maps.iter().flat_map(|m| m.2.iter().copied()).collect();
     let range = crate::plot::value_range(&all);
-    for (file, when, pts) in &maps {
-        let title = format!("Angular error over the FOV {when} calibration ({} frames)", pts.len());
-        crate::plot::scatter_map_on(
-            dir.join(file),
-            &title,
-            "zeta cos(azimuth) [deg]",
-            "zeta sin(azimuth) [deg]",
-            "error [mrad]",
-            pts,
-            range,
-        )?;
+    // The two maps drawn and encoded side by side (each is a few milliseconds of PNG work).
+    {
+        use rayon::prelude::*;
+        maps.par_iter().try_for_each(|(file, when, pts)| {
+            let title = format!("Angular error over the FOV {when} calibration ({} frames)", pts.len());
+            crate::plot::scatter_map_on(
+                dir.join(file),
+                &title,
+                "zeta cos(azimuth) [deg]",
+                "zeta sin(azimuth) [deg]",
+                "error [mrad]",
+                pts,
+                range,
+            )
+        })?;
     }
     say!(
         "calibrate: mean error {:.4e} -> {:.4e} rad over {} frames ({} iterations)",
