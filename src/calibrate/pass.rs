@@ -122,21 +122,24 @@ pub fn calibration_pass(
             obs.len()
         )));
     }
-    let solve = |state: &CalState, obs: &[Observation]| {
+    let refits = opts.refit && specs.iter().any(|p| p.refits_peaks);
+    // The noise model only judges the fit that is reported: a first pass that a re-fit replaces
+    // (it passes on its counts alone) does not need one.
+    let solve = |state: &CalState, obs: &[Observation], reported: bool| {
         let mut so = SolveOptions::new(opts.cost, opts.solver);
         so.progress = opts.progress;
-        if opts.noise_check {
+        if opts.noise_check && reported {
             so.peak_noise = peak_noise_bound(state, obs);
         }
         calibrate_with(state, specs, obs, &so)
     };
-    let r = solve(start, &obs)?;
-    if !(opts.refit && specs.iter().any(|p| p.refits_peaks)) {
+    let r = solve(start, &obs, !refits)?;
+    if !refits {
         return correct_bias(ds, truths, start, specs, opts, engine, r, obs);
     }
     log::info!("calibrate: re-fitting peaks with the updated geometry");
     let (again, _) = observations(ds, truths, &r.state.sensor, opts.algorithm, &opts.width, engine)?;
-    let mut r2 = solve(&r.state, &again)?;
+    let mut r2 = solve(&r.state, &again, true)?;
     // Before/after on the same frames: the start's errors on the final set.
     r2.set_before(start, &again);
     r2.absorb_earlier_pass(&r);
