@@ -14,6 +14,7 @@ fn mulhilo(a: u32, b: u32) -> (u32, u32) {
 }
 
 /// Ten rounds of Philox4x32 on `counter` under `key`.
+#[inline(always)]
 pub fn philox4x32(counter: [u32; 4], key: [u32; 2]) -> [u32; 4] {
     let (mut c, mut k) = (counter, key);
     for _ in 0..10 {
@@ -26,6 +27,7 @@ pub fn philox4x32(counter: [u32; 4], key: [u32; 2]) -> [u32; 4] {
 }
 
 /// A uniform in the open interval (0, 1) from the top 24 bits, exact in f32.
+#[inline(always)]
 pub fn uniform(x: u32) -> f32 {
     ((x >> 8) as f32 + 0.5) * (1.0 / 16_777_216.0)
 }
@@ -41,6 +43,7 @@ pub fn uniforms4(key: [u32; 2], frame: u32, pixel: u32, draw: u32) -> [f32; 4] {
 }
 
 /// Two standard normals from two uniforms (Box–Muller), in f32 as the shader computes them.
+#[inline(always)]
 pub fn box_muller(u0: f32, u1: f32) -> (f32, f32) {
     let r = (-2.0 * u0.ln()).sqrt();
     let a = std::f32::consts::TAU * u1;

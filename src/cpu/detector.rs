@@ -17,6 +17,7 @@ use rayon::prelude::*;
 pub const POISSON_EXACT_BELOW: f32 = 30.0;
 
 /// Poisson draw of mean `lambda` from uniforms `u` (inversion) or `(u, u2)` (Cornish–Fisher).
+#[inline(always)]
 pub fn poisson(lambda: f32, u: f32, u2: f32) -> f32 {
     if lambda <= 0.0 {
         return 0.0;
@@ -42,6 +43,7 @@ pub fn poisson(lambda: f32, u: f32, u2: f32) -> f32 {
 
 /// One invocation: (count, ideal ADU) of pixel `m` in frame `f` of the batch.
 /// `gain` and `dark` are the pixel's entries of the gain and dark patterns.
+#[inline(always)]
 pub fn detector_pixel(p: &DetectorParams, gain: f32, dark: f32, electrons: f32, f: u32, m: u32) -> (u32, f32) {
     let lambda = gain * electrons + p.dark_e * dark;
     let ideal = lambda * p.inv_e_per_adu + p.bias_adu;
@@ -63,19 +65,67 @@ pub fn detector_pixel(p: &DetectorParams, gain: f32, dark: f32, electrons: f32, 
 /// dark factors, `2 * pixels`).
 pub fn detector_main(p: &DetectorParams, gain: &[f32], electrons: &[f32], counts: &mut [u32], ideal: &mut [f32]) {
     let px = p.pixels as usize;
-    let (gain, dark) = gain.split_at(px);
-    counts.par_chunks_mut(px).zip(ideal.par_chunks_mut(px)).enumerate().for_each(|(f, (c, i))| {
-        for m in 0..px {
-            let (q, x) = detector_pixel(p, gain[m], dark[m], electrons[f * px + m], f as u32, m as u32);
-            c[m] = q;
-            i[m] = x;
+    let isa = crate::cpu::simd::Isa::current();
+    counts
+        .par_chunks_mut(px)
+        .zip(ideal.par_chunks_mut(px))
+        .enumerate()
+        .for_each(|(f, (c, i))| detector_frame(isa, p, gain, &electrons[f * px..(f + 1) * px], f as u32, c, i));
+}
+
+crate::cpu::simd::dispatch! {
+    /// One frame of [`detector_main`] on a chosen instruction set: the same operations either way
+    /// (no FMA contraction; `floor` is exact), so the same counts. With AVX2 the rounding is one
+    /// instruction instead of a libm call.
+    fn detector_frame(p: &DetectorParams, gain: &[f32], electrons: &[f32], f: u32, counts: &mut [u32], ideal: &mut [f32]) {
+        let (gain, dark) = gain.split_at(electrons.len());
+        for m in 0..electrons.len() {
+            let (q, x) = detector_pixel(p, gain[m], dark[m], electrons[m], f, m as u32);
+            counts[m] = q;
+            ideal[m] = x;
         }
-    });
+    }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Both instruction sets of the stage give the same counts and ideal values, bit for bit, over
+    /// charges from 0 to far above the Poisson switch, with each noise source on and off.
+    #[test]
+    fn instruction_sets_give_the_same_frames() {
+        use crate::cpu::simd::Isa;
+        let px = 256;
+        let electrons: Vec<f32> = (0..px).map(|m| (m as f32 * 0.37).powi(3) * (1.0 + (m % 7) as f32)).collect();
+        let gain: Vec<f32> = (0..2 * px).map(|k| 0.9 + 0.2 * ((k * 37 % 101) as f32 / 101.0)).collect();
+        for flags in [0, FLAG_SHOT, FLAG_READ, FLAG_SHOT | FLAG_READ] {
+            let p = DetectorParams {
+                inv_e_per_adu: 1.0 / 15.0,
+                bias_adu: 40.0,
+                read_noise_e: 30.0,
+                dark_e: 12.0,
+                full_scale: 4095.0,
+                key0: 7,
+                key1: 9,
+                first_id: 3,
+                pixels: px as u32,
+                n_frames: 1,
+                flags,
+                gain_offset: 0,
+                first_frame: 0,
+                n_blocks: 1,
+                _pad: [0; 2],
+            };
+            let run = |isa| {
+                let (mut c, mut i) = (vec![0u32; px], vec![0f32; px]);
+                detector_frame(isa, &p, &gain, &electrons, 5, &mut c, &mut i);
+                (c, i.iter().map(|v| v.to_bits()).collect::<Vec<_>>())
+            };
+            assert_eq!(run(Isa::Baseline), run(Isa::Avx2), "flags {flags}");
+        }
+        assert!(electrons.iter().any(|&e| e > 1e5) && electrons.iter().filter(|&&e| e < 30.0).count() > 5);
+    }
 
     #[test]
     fn poisson_moments_match_on_both_branches() {
