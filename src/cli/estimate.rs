@@ -57,7 +57,8 @@ pub struct EstimateArgs {
     #[arg(long = "nlsq-cpu", value_enum, default_value = "lanes")]
     pub nlsq_cpu: crate::estimate::nlsq::CpuFit,
     /// Frames read and fitted per block when streaming (without --report): memory is about
-    /// 3 x N x pixels x 4 bytes whatever the dataset's size.
+    /// 3 x N x pixels x 4 bytes of frames, and the results of up to 16 blocks waiting to be
+    /// written, whatever the dataset's size.
     #[arg(long = "block-frames", default_value_t = STREAM_FRAMES)]
     pub block_frames: usize,
     /// Profile fit on the CPU: `lanes` (blocks of 8 frames in f32 SIMD lanes, the default) or
