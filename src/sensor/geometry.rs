@@ -339,7 +339,7 @@ mod unit_tests {
                 sun_from_angles(fov + d, 7.0 * u).map(|c| c * (1.0 + (i % 3) as f64 * 1e-3))
             } else {
                 // s_z a few ulp above cos(FOV) with the tangential part a few ulp off unit length:
-                // the vectors where s_z alone and the rounded atan2 disagree.
+                // the vectors nearest the edge that a shortcut on s_z alone could take.
                 let z = f64::from_bits(fov.cos().to_bits() + (x >> 60));
                 let r = (1.0 - z * z).sqrt() * (1.0 + ((x >> 56) & 15) as f64 * f64::EPSILON - 4.0 * f64::EPSILON);
                 [r * (7.0 * u).cos(), r * (7.0 * u).sin(), z]
