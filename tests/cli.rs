@@ -470,6 +470,7 @@ fn sigterm_removes_the_runs_temporaries() {
 
 /// Runs without XDG_RUNTIME_DIR share one private runtime directory per user in the temp
 /// directory (they do not leave one per run behind), and one that others may enter is not used.
+#[cfg(unix)]
 #[test]
 fn the_runtime_directory_is_one_per_user_and_private() {
     use std::os::unix::fs::PermissionsExt;

@@ -130,7 +130,7 @@ pub fn quiet_mesa() {
     });
 }
 
-#[cfg(target_os = "linux")]
+#[cfg(unix)]
 fn private_runtime_dir() -> Option<PathBuf> {
     use std::os::unix::fs::{DirBuilderExt, MetadataExt, PermissionsExt};
     // SAFETY: geteuid has no preconditions and cannot fail.
@@ -143,7 +143,7 @@ fn private_runtime_dir() -> Option<PathBuf> {
     (meta.is_dir() && meta.uid() == uid && meta.permissions().mode() & 0o077 == 0).then_some(dir)
 }
 
-#[cfg(not(target_os = "linux"))]
+#[cfg(not(unix))]
 fn private_runtime_dir() -> Option<PathBuf> {
     None
 }
