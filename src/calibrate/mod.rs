@@ -83,7 +83,12 @@ pub struct StateModel<'a> {
     boresight: glam::DMat3,
 }
 
-impl StateModel<'_> {
+impl<'a> StateModel<'a> {
+    /// The state's inverse model.
+    pub fn inverse(&self) -> &crate::sensor::geometry::InverseModel<'a> {
+        &self.inverse
+    }
+
     /// [`CalState::true_sun`].
     pub fn true_sun(&self, truth: &Truth) -> [f64; 3] {
         match truth {

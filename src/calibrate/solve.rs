@@ -621,6 +621,7 @@ fn vector_misfit(
         ),
         PeakNoise::PairMeans { sigma, source } => (sigma.clone(), source.clone()),
     };
+    let model = state.model();
     let per: Vec<Option<Matrix2<f64>>> = obs
         .par_iter()
         .zip(&sigma)
@@ -634,9 +635,9 @@ fn vector_misfit(
                     a.m[k] += d;
                     b.m[k] -= d;
                 }
-                state.sensor.inverse(a.m).ok()?;
-                state.sensor.inverse(b.m).ok()?;
-                let (ra, rb) = (state.residual(&a), state.residual(&b));
+                model.inverse().apply(a.m).ok()?;
+                model.inverse().apply(b.m).ok()?;
+                let (ra, rb) = (model.residual(&a), model.residual(&b));
                 for c in 0..2 {
                     jm[(c, f)] = (ra[c] - rb[c]) / (2.0 * d);
                 }

@@ -244,7 +244,10 @@ fn write_outputs(
     let maps: Vec<(&str, &str, MapPoints)> =
         [("fov_error_before.png", "before", start), ("fov_error_after.png", "after", &r.state)]
             .into_iter()
-            .map(|(file, when, state)| (file, when, obs.iter().filter_map(|o| fov_point(state, o)).collect()))
+            .map(|(file, when, state)| {
+                let model = state.model();
+                (file, when, obs.iter().filter_map(|o| fov_point(&model, o)).collect())
+            })
             .collect();
     let all: Vec<(f64, f64, f64)> = maps.iter().flat_map(|m| m.2.iter().copied()).collect();
     let range = crate::plot::value_range(&all);
@@ -300,9 +303,10 @@ type MapPoints = Vec<(f64, f64, f64)>;
 /// calibrated inverse has no solution are left out.
 fn write_error_vectors(path: &str, start: &CalState, after: &CalState, obs: &[Observation]) -> Result<()> {
     let num = crate::io::num;
+    let (start, after) = (start.model(), after.model());
     let rows = obs.iter().filter_map(|o| {
         let t = after.true_sun(&o.truth);
-        let est = after.sensor.inverse(o.m).ok()?;
+        let est = after.inverse().apply(o.m).ok()?;
         let zeta = t[0].hypot(t[1]).atan2(t[2]).to_degrees();
         let az = t[1].atan2(t[0]).to_degrees();
         let before = start.angle_error(o).map(num).unwrap_or_default();
@@ -319,7 +323,7 @@ fn write_error_vectors(path: &str, start: &CalState, after: &CalState, obs: &[Ob
     Ok(())
 }
 
-fn fov_point(state: &CalState, o: &Observation) -> Option<(f64, f64, f64)> {
+fn fov_point(state: &crate::calibrate::StateModel, o: &Observation) -> Option<(f64, f64, f64)> {
     let t = state.true_sun(&o.truth);
     let e = state.angle_error(o)?;
     let zeta = t[0].hypot(t[1]).atan2(t[2]).to_degrees();

@@ -133,17 +133,19 @@ impl Block<'_> {
         valid / var
     }
 
-    /// Model value at one slot (eq 2.18).
+    /// Model value at one slot (eq 2.18) and its four Gaussians.
     #[inline(always)]
-    fn model(&self, fam: &[Family; 2], a: &[V; 4], s: &Slot) -> V {
+    fn model(&self, fam: &[Family; 2], a: &[V; 4], s: &Slot) -> (V, [V; 4]) {
         let mut m = V::splat(0.0);
+        let mut g = [V::splat(0.0); 4];
         for i in 0..2 {
             let e1 = V::from(s.t[i]) - fam[i].d;
             let e2 = e1 - V::splat(self.p.geom[i]);
             let h = V::splat(0.5) * fam[i].inv_s2;
-            m += a[2 * i] * gauss(h * e1 * e1) + a[2 * i + 1] * gauss(h * e2 * e2);
+            (g[2 * i], g[2 * i + 1]) = (gauss(h * e1 * e1), gauss(h * e2 * e2));
+            m += a[2 * i] * g[2 * i] + a[2 * i + 1] * g[2 * i + 1];
         }
-        m
+        (m, g)
     }
 
     /// Normal equations at `theta` (weights from `theta`), storing every slot's model, weight and
@@ -224,20 +226,11 @@ impl Block<'_> {
     fn cost_change(&mut self, trial: &[V; NP]) -> V {
         let fam = self.families(trial);
         let a = self.amps(trial);
-        let spacing = [V::splat(self.p.geom[0]), V::splat(self.p.geom[1])];
         let mut change = V::splat(0.0);
-        for s in self.slots.iter_mut() {
-            // The model of eq 2.18 as [`Block::model`] computes it, keeping the Gaussians.
-            let mut m = V::splat(0.0);
-            for i in 0..2 {
-                let e1 = V::from(s.t[i]) - fam[i].d;
-                let e2 = e1 - spacing[i];
-                let h = V::splat(0.5) * fam[i].inv_s2;
-                let (g1, g2) = (gauss(h * e1 * e1), gauss(h * e2 * e2));
-                m += a[2 * i] * g1 + a[2 * i + 1] * g2;
-                s.g_trial[2 * i] = g1;
-                s.g_trial[2 * i + 1] = g2;
-            }
+        for j in 0..self.slots.len() {
+            let (m, g) = self.model(&fam, &a, &self.slots[j]);
+            let s = &mut self.slots[j];
+            s.g_trial = g;
             let dm = m - s.m;
             change += s.w * dm * (dm - V::splat(2.0) * (V::from(s.y) - s.m));
         }
@@ -251,7 +244,7 @@ impl Block<'_> {
         let a = self.amps(theta);
         let (mut rss, mut cost, mut n) = (V::splat(0.0), V::splat(0.0), V::splat(0.0));
         for s in self.slots.iter() {
-            let (m, valid) = (self.model(&fam, &a, s), V::from(s.valid));
+            let (m, valid) = (self.model(&fam, &a, s).0, V::from(s.valid));
             let r = V::from(s.y) - m;
             rss += valid * r * r;
             cost += self.weight(m, valid) * r * r;

@@ -358,7 +358,7 @@ pub struct Reach {
 impl Reach {
     /// Whether the pixel bounds `c ± e` meet any box.
     pub fn touches(&self, c: [f32; 2], e: [f32; 2]) -> bool {
-        self.boxes[..self.n].iter().any(|&b| !misses(b, c, e))
+        self.strips_by_depth(c, e) != [0; 2]
     }
 
     /// The strips whose boxes the pixel bounds meet at each depth, `[direct, ghost]`, as bit
