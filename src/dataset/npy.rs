@@ -127,6 +127,8 @@ pub struct NpyStream {
     pub rows: usize,
     pub cols: usize,
     next: usize,
+    /// The raw bytes of the chunk being converted (kept: a fresh one per block would be fresh pages).
+    raw: Vec<u8>,
 }
 
 impl FrameSource {
@@ -162,7 +164,7 @@ impl FrameSource {
                 if n == 0 {
                     return Ok(false);
                 }
-                read_fast(&mut s.f, s.kind, n * s.cols, out)
+                read_fast(&mut s.f, s.kind, n * s.cols, out, &mut s.raw)
                     .map_err(|error| IoError::Io { file: s.file.clone(), error })?;
                 s.next += n;
                 Ok(true)
@@ -255,7 +257,7 @@ pub fn open_npy(path: &Path, stream: bool) -> Result<FrameSource, IoError> {
         return Err(bad(&format!("truncated: {body} data bytes, the shape needs {need}")));
     }
     if let (true, Some(kind)) = (stream, Fast::of(&ts).filter(|_| !fortran)) {
-        return Ok(FrameSource::Stream(NpyStream { f, kind, file, rows, cols, next: 0 }));
+        return Ok(FrameSource::Stream(NpyStream { f, kind, file, rows, cols, next: 0, raw: Vec::new() }));
     }
     let frames_bytes = (rows * cols) as u64 * 4;
     if let Some(a) = crate::io::available_memory().filter(|&a| frames_bytes > a) {
@@ -267,7 +269,7 @@ pub fn open_npy(path: &Path, stream: bool) -> Result<FrameSource, IoError> {
     }
     if let Some(kind) = Fast::of(&ts).filter(|_| !fortran) {
         let mut data = Vec::new();
-        read_fast(&mut f, kind, rows * cols, &mut data).map_err(io)?;
+        read_fast(&mut f, kind, rows * cols, &mut data, &mut Vec::new()).map_err(io)?;
         return Ok(FrameSource::Whole(NpyArray { dtype: kind.dtype(), rows, cols, data }, 0));
     }
     bytes.truncate(head_end);
@@ -309,18 +311,20 @@ impl Fast {
     }
 }
 
-/// Bytes read and converted per step of [`read_fast`].
-const FAST_CHUNK: usize = 1 << 20;
+/// Bytes read and converted per step of [`read_fast`]: small enough that the kernel's copy is
+/// still in the first-level cache when it is converted.
+const FAST_CHUNK: usize = 1 << 15;
 
 /// `n` values of a [`Fast`] layout from `f` (positioned at the body) appended to `data` as f32,
-/// a chunk at a time (a float32 file's values are f32 already and always fit).
-fn read_fast(f: &mut File, kind: Fast, n: usize, data: &mut Vec<f32>) -> std::io::Result<()> {
+/// a chunk at a time through `raw` (a float32 file's values are f32 already and always fit).
+fn read_fast(f: &mut File, kind: Fast, n: usize, data: &mut Vec<f32>, raw: &mut Vec<u8>) -> std::io::Result<()> {
     let item = match kind {
         Fast::U16 => 2,
         Fast::F32 => 4,
     };
     data.reserve(n);
-    let mut buf = vec![0u8; FAST_CHUNK];
+    raw.resize(FAST_CHUNK, 0);
+    let buf = raw;
     let mut left = n * item;
     while left > 0 {
         let take = left.min(FAST_CHUNK);
