@@ -166,28 +166,47 @@ pub fn background(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
 }
 
 crate::cpu::simd::dispatch! {
-    fn frame_stats(frame: &[f32]) -> FrameStats {
+    /// The pass over a frame of counts, in integer lanes: the bits of non-negative floats order
+    /// as the floats do, so the brightest and faintest pixel are a `max` and `min` of bits, and a
+    /// count is a bit pattern at most 65535.0's that is an integer. `None` for any other frame.
+    fn counts_stats(frame: &[f32]) -> Option<FrameStats> {
+        const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: `(v + ROUND) - ROUND == v` for integers below 2^22
+        const TOP: u32 = 0x477f_ff00; // 65535.0
         let chunks = frame.chunks_exact(LANES);
-        let tail = chunks.remainder();
-        let set = F32x8::splat(0.0).cmp_le(0.0);
-        let (mut finite, mut counts) = (set, set);
-        let (mut top, mut low) = (F32x8::splat(f32::NEG_INFINITY), F32x8::splat(f32::INFINITY));
-        for c in chunks {
-            let v = F32x8::from(<[f32; LANES]>::try_from(c).expect("chunks of 8"));
-            finite &= v.is_finite();
-            counts &= v.cmp_ge(0.0) & v.cmp_le(65535.0) & v.is_integer();
-            top = top.max(v);
-            low = low.min(v);
+        let (mut hi, mut lo, mut other) = ([0u32; LANES], [u32::MAX; LANES], [0u32; LANES]);
+        for c in chunks.clone() {
+            for i in 0..LANES {
+                let (v, b) = (c[i], c[i].to_bits());
+                hi[i] = hi[i].max(b);
+                lo[i] = lo[i].min(b);
+                other[i] |= u32::from(b > TOP) | u32::from((v + ROUND) - ROUND != v);
+            }
         }
-        let mut st = FrameStats { finite: finite.all(), top: top.max_lane(), low: low.min_lane(), counts: counts.all() };
-        for &v in tail {
-            st.finite &= v.is_finite();
-            st.counts &= (0.0..=65535.0).contains(&v) && v.floor() == v;
-            st.top = st.top.max(v);
-            st.low = st.low.min(v);
+        for &v in chunks.remainder() {
+            let b = v.to_bits();
+            (hi[0], lo[0]) = (hi[0].max(b), lo[0].min(b));
+            other[0] |= u32::from(b > TOP) | u32::from(v.floor() != v);
         }
-        st
+        (other.iter().all(|&o| o == 0) && !frame.is_empty()).then(|| FrameStats {
+            finite: true,
+            top: f32::from_bits(hi.into_iter().fold(0, u32::max)),
+            low: f32::from_bits(lo.into_iter().fold(u32::MAX, u32::min)),
+            counts: true,
+        })
     }
+}
+
+/// The pass over any frame (scalar): finiteness, brightest and faintest pixel, and whether
+/// every pixel is an integer count in `[0, 65535]`.
+fn any_stats(frame: &[f32]) -> FrameStats {
+    let mut st = FrameStats { finite: true, top: f32::NEG_INFINITY, low: f32::INFINITY, counts: true };
+    for &v in frame {
+        st.finite &= v.is_finite();
+        st.counts &= (0.0..=65535.0).contains(&v) && v.floor() == v;
+        st.top = st.top.max(v);
+        st.low = st.low.min(v);
+    }
+    st
 }
 
 /// What one pass over a frame tells detection: whether every pixel is finite, the brightest and
@@ -200,9 +219,10 @@ struct FrameStats {
 }
 
 impl FrameStats {
-    /// One pass in eight lanes (branch-free; the tail scalar), on this CPU's best instruction set.
+    /// One pass in eight lanes on this CPU's best instruction set for a frame of counts (every
+    /// uint16 dataset), a scalar pass for any other.
     fn of(frame: &[f32]) -> FrameStats {
-        frame_stats(Isa::current(), frame)
+        counts_stats(Isa::current(), frame).unwrap_or_else(|| any_stats(frame))
     }
 
     /// Median and MAD: [`counts_background`] for a frame of counts, else copy and select.
@@ -272,19 +292,31 @@ fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Backgrou
 fn histogram_background<const LEN: usize>(frame: &[f32], lo: u32) -> Option<Background> {
     let n = frame.len();
     let bins = LEN - 1;
-    // Four interleaved histograms: runs of equal dark pixels would otherwise chain every
+    // One histogram per lane: runs of equal dark pixels would otherwise chain every
     // increment through one counter's store and load.
-    let mut parts = [[0u16; LEN]; 4];
-    let quads = frame.chunks_exact(4);
-    for (k, &v) in quads.remainder().iter().enumerate() {
-        parts[k][((v as u32 - lo) as usize).min(bins)] += 1;
+    let mut parts = [[0u16; LEN]; LANES];
+    // Bins eight at a time in vector lanes, without a float-to-int conversion: for an integer
+    // count `c` at or above `lo`, `c - lo + 2^23` is exact and its bits are `0x4B00_0000 + (c - lo)`.
+    // (Any other value lands in some bin, never out of bounds; such frames do not come here.)
+    let lo_f = lo as f32;
+    let bin = |v: f32| ((v - lo_f + 8_388_608.0).to_bits().wrapping_sub(0x4B00_0000)).min(bins as u32) as usize;
+    let octets = frame.chunks_exact(LANES);
+    for (k, &v) in octets.remainder().iter().enumerate() {
+        parts[k][bin(v)] += 1;
     }
-    for q in quads {
-        for (part, &v) in parts.iter_mut().zip(q) {
-            part[((v as u32 - lo) as usize).min(bins)] += 1;
+    for o in octets {
+        let b: [usize; LANES] = std::array::from_fn(|k| bin(o[k]));
+        for (k, &b) in b.iter().enumerate() {
+            parts[k][b] += 1;
         }
     }
-    let hist = |b: usize| parts.iter().map(|p| p[b] as usize).sum::<usize>();
+    let mut merged = [0u16; LEN];
+    for p in &parts {
+        for (m, &c) in merged.iter_mut().zip(p) {
+            *m += c; // at most n <= 65535 in all
+        }
+    }
+    let hist = |b: usize| merged[b] as usize;
     // Ranks of the two middle order statistics (equal for odd n).
     let ranks = if n % 2 == 1 { [n / 2, n / 2] } else { [n / 2 - 1, n / 2] };
     let mut at = [0usize; 2];
@@ -633,6 +665,36 @@ mod tests {
         // A non-integer frame goes through the copy; both agree on it too.
         let f = [1.5f32, 2.25, 9.0, 3.0];
         assert_eq!(background(&f, &mut Vec::new()), background_select(&f, &mut Vec::new()));
+    }
+
+    /// The integer-lane pass over a frame of counts gives what the scalar pass gives, and leaves
+    /// every other frame (negative zero, fractions, past 65535, NaN, infinities) to it.
+    #[test]
+    fn lane_stats_equal_the_scalar_pass() {
+        let mut lcg = lcg(777);
+        let mut next = move || (lcg() >> 33) as u32;
+        let odd = [-0.0f32, 0.5, 65536.0, -1.0, f32::NAN, f32::INFINITY, 1e30, 65535.0, 0.0];
+        for case in 0..400 {
+            let n = [256usize, 255, 8, 9, 3, 1][case % 6];
+            let mut frame: Vec<f32> = (0..n).map(|_| (next() % [50, 4096, 65536][case % 3]) as f32).collect();
+            if case % 4 > 0 {
+                frame[next() as usize % n] = odd[case % odd.len()];
+            }
+            let fast = counts_stats(Isa::current(), &frame);
+            let slow = any_stats(&frame);
+            if crate::cpu::simd::avx2_available() {
+                let both = [Isa::Baseline, Isa::Avx2].map(|isa| counts_stats(isa, &frame).map(|s| (s.top, s.low)));
+                assert_eq!(both[0], both[1], "case {case}: instruction sets differ");
+            }
+            let st = FrameStats::of(&frame);
+            assert_eq!((st.finite, st.counts), (slow.finite, slow.counts), "case {case}");
+            if slow.finite {
+                assert_eq!((st.top.to_bits(), st.low.to_bits()), (slow.top.to_bits(), slow.low.to_bits()), "case {case}");
+            }
+            // The lane pass takes exactly the frames of counts that are not negative zero.
+            let plain = slow.counts && frame.iter().all(|v| v.to_bits() != (-0.0f32).to_bits());
+            assert_eq!(fast.is_some(), plain, "case {case}: {:?}", &frame[..n.min(9)]);
+        }
     }
 
     /// Pruning the pair enumeration changes no match, failure or tie against the full one.
