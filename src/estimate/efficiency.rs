@@ -1,9 +1,9 @@
 //! Efficiency over the field of view: every estimator's pair-position error on a dataset's
 //! frames against the Cramér–Rao bound of the rendered peak shape
-//! ([`super::crlb::rendered_bound`]), binned by the sun's angle off the boresight. The table
+//! ([`super::crlb::rendered_bounds`]), binned by the sun's angle off the boresight. The table
 //! and figure of `suncal estimate --report`.
 
-use super::crlb::{pair_position, rendered_bound};
+use super::crlb::{pair_position, rendered_bounds};
 use super::{estimate_frames, Algorithm, EstimateOptions, FrameEstimate, NoiseModel, Status};
 use crate::detect::Layout;
 use crate::engine::Engine;
@@ -11,7 +11,6 @@ use crate::gpu::GpuError;
 use crate::render::run::Renderer;
 use crate::render::RenderOptions;
 use crate::sensor::Sensor;
-use rayon::prelude::*;
 
 /// One estimator in one band of off-boresight angle.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
@@ -49,16 +48,19 @@ fn points(sensor: &Sensor, noise: &NoiseModel, truth: &[[f64; 3]], max_frames: u
         (0..truth.len()).filter(|&i| sensor.forward(truth[i]).is_ok_and(|p| p.physical_count() == 4)).collect();
     let step = eligible.len().div_ceil(max_frames.max(1)).max(1);
     let quiet = Renderer::new(sensor, RenderOptions { noise: false, ..RenderOptions::default() }, 0);
-    eligible
-        .par_iter()
-        .step_by(step)
-        .filter_map(|&i| {
+    let chosen: Vec<usize> = eligible.into_iter().step_by(step).collect();
+    // Every study frame's bound renders in one batch.
+    let suns: Vec<[f64; 3]> = chosen.iter().map(|&i| truth[i]).collect();
+    let bounds = rendered_bounds(&quiet, noise, &suns);
+    chosen
+        .into_iter()
+        .zip(bounds)
+        .filter_map(|(i, bound)| {
             let s = truth[i];
             let m = sensor.forward(s).ok()?.positions();
             let u: [f64; 4] = std::array::from_fn(|k| layout.u_of_m(Layout::family(k), m[k]));
-            let bound = rendered_bound(&quiet, noise, s)?;
             let zeta_deg = (s[0].hypot(s[1])).atan2(s[2]).to_degrees();
-            Some(Point { index: i, zeta_deg, pair: [u[0], u[2]], bound })
+            Some(Point { index: i, zeta_deg, pair: [u[0], u[2]], bound: bound? })
         })
         .collect()
 }
