@@ -99,13 +99,14 @@ const CSV_CHUNK: usize = 1024;
 /// Append one output row (the columns of [`COLUMNS`]) to `buf`, numbers as `crate::io::num` writes them.
 fn row(buf: &mut Vec<u8>, id: usize, r: &FrameEstimate, err: Option<f64>) {
     use std::io::Write as _;
-    let mut fmt = ryu::Buffer::new();
+    let (mut fast, mut fmt) = (zmij::Buffer::new(), ryu::Buffer::new());
     let mut opt = |buf: &mut Vec<u8>, v: Option<f64>| {
         buf.push(b',');
         if let Some(v) = v {
-            // Shortest round trip, as `{v:?}`; finite by the estimators' contract, and `ryu`
-            // would print a NaN as "NaN" too.
-            buf.extend_from_slice(fmt.format(v).as_bytes());
+            // Shortest round trip, as `{v:?}`; finite by the estimators' contract, and both
+            // would print a NaN as "NaN" too. zmij writes ryu's digits, but `1e+16` for `1e16`.
+            let text = if v.abs() < 1e16 { fast.format(v) } else { fmt.format(v) };
+            buf.extend_from_slice(text.as_bytes());
         }
     };
     let _ = write!(buf, "{id},{},{}", r.status.as_str(), r.peaks);
@@ -547,4 +548,44 @@ fn thesis_figures(dir: &Path, ds: &Dataset, results: &[FrameEstimate]) -> Result
         false,
     )?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// A row's numbers are the shortest round trip of each value, as ryu writes it (so, as
+    /// `{v:?}` reads back): on values across the whole range, including those past 1e16 where
+    /// the faster formatter spells the exponent differently, and every one parses back exactly.
+    #[test]
+    fn row_numbers_are_ryus_shortest_round_trip() {
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        for case in 0..20_000 {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let v = match case % 3 {
+                0 => f64::from_bits(x >> 2), // any positive finite exponent
+                1 => ((x >> 11) as f64 / 9.007_199_254_740_992e15 - 0.5) * 300.0,
+                _ => -f64::from_bits(x >> 2) * 1e-200,
+            };
+            let r = FrameEstimate {
+                status: Status::Ok,
+                peaks: 4,
+                m: Some([v, -v, 1e16, 1.5e-7]),
+                s0: Some([v * 0.5, 0.0, -0.0]),
+                iterations: 3,
+                residual_rms: Some(v.abs()),
+            };
+            let mut buf = Vec::new();
+            row(&mut buf, case, &r, Some(v * 2.0));
+            let text = String::from_utf8(buf).unwrap();
+            let cells: Vec<&str> = text.trim_end().split(',').collect();
+            let want = [v, -v, 1e16, 1.5e-7, v * 0.5, 0.0, -0.0, v * 2.0];
+            let at = [3, 4, 5, 6, 7, 8, 9, 10];
+            for (k, &c) in at.iter().enumerate() {
+                assert_eq!(cells[c], ryu::Buffer::new().format(want[k]), "case {case}: {text}");
+                assert_eq!(cells[c].parse::<f64>().unwrap().to_bits(), want[k].to_bits(), "case {case}");
+            }
+            assert_eq!(cells[12], ryu::Buffer::new().format(v.abs()));
+        }
+    }
 }
