@@ -25,7 +25,9 @@ frames x disc samples x the pixels a strip can reach:
   the shoelace sum over the two boundaries' pieces inside the other shape (each edge clipped by
   Liang-Barsky), which is what Sutherland-Hodgman + shoelace computes, in fixed-size arrays.
   x/y crossings subtracted once (inclusion-exclusion). Only pixels whose bounds meet the union of
-  a strip's (or crossing's) boxes over the frame's rays are evaluated (suncal's culling).
+  a strip's (or crossing's) boxes over the frame's lit rays are evaluated (suncal's culling). The
+  per-pixel clipping runs in float32 by default, as suncal's renderer does (`--dtype float64`
+  gives the same frames to 3e-7 of a peak; the rays, weights and detector are float64).
 - electrons = signal_e x response x (lit / active area + stray_fraction x cos(zeta) x
   (0.75 + 0.25 cos(pi x))), then lambda = gain x electrons + dark_e x dark, ideal = lambda / g +
   bias (float32), noisy = Poisson(lambda) + read noise, / g + bias, rounded, saturated, uint16.
@@ -63,6 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
+DTYPE = np.float32  # the per-pixel clipping, as suncal's f32 renderer (--dtype float64 to check)
 DEFAULTS = Path(__file__).resolve().parent.parent / "assets" / "ss411.toml"
 
 
@@ -193,8 +196,8 @@ class Geometry:
         self.hl, self.hh = 0.5 * s["pixel"]["active_length"], 0.5 * s["pixel"]["active_height"]
         self.area = 4 * self.hl * self.hh
         psi, phi = s["psi"], s["phi"]
-        self.cpsi, self.spsi = np.cos(psi), np.sin(psi)
-        self.cphi, self.sphi = np.cos(phi), np.sin(phi)
+        self.cpsi, self.spsi = float(np.cos(psi)), float(np.sin(psi))
+        self.cphi, self.sphi = float(np.cos(phi)), float(np.sin(phi))
         self.n = s["n_glass"]
         d = s["detector"]
         self.ghost = 0.0 if optics_only else d["ghost_fraction"]
@@ -255,7 +258,7 @@ def slab_share(t0, t1, a, b):
     (R(t + a + b) - R(t + a - b) - R(t - a + b) + R(t - a - b)) / 8ab with R(x) = max(x, 0)^2;
     t is clamped to [-(a + b), a + b], where the last term is 0 (and no term is large)."""
     s, d = a + b, a - b
-    inv = 1.0 / (8.0 * np.maximum(a * b, 1e-300))
+    inv = 1.0 / (8.0 * np.maximum(a * b, np.finfo(a.dtype).tiny))
 
     def cdf(t):
         t = np.clip(t, -s, s)
@@ -314,9 +317,10 @@ def box_area(G, x0, x1, y0, y1):
     miss = (x1 < -G.ex) | (x0 > G.ex) | (y1 < -G.ey) | (y0 > G.ey)
     t0 = np.where(span_y, x0, y0)
     t1 = np.where(span_y, x1, y1)
-    ha = np.where(span_y, G.hl * G.cpsi, G.hl * G.spsi)
-    hb = np.where(span_y, G.hh * G.spsi, G.hh * G.cpsi)
-    area = G.area * slab_share(t0, t1, np.abs(ha), np.abs(hb))
+    dt = t0.dtype.type
+    ha = np.where(span_y, dt(abs(G.hl * G.cpsi)), dt(abs(G.hl * G.spsi)))
+    hb = np.where(span_y, dt(abs(G.hh * G.spsi)), dt(abs(G.hh * G.cpsi)))
+    area = dt(G.area) * slab_share(t0, t1, ha, hb)
     area = np.where(miss | ~(span_x | span_y), 0.0, area)
     clip = ~miss & ~span_x & ~span_y
     if clip.any():
@@ -352,12 +356,12 @@ def lit_windows(G, bx0, bx1, by0, by1, weight, frame_of, sign, out):
     cx, cy = G.cx[k][:, :, None], G.cy[k][:, :, None]
     area = box_area(
         G,
-        bx0[act][:, None, :] - cx,
-        bx1[act][:, None, :] - cx,
-        by0[act][:, None, :] - cy,
-        by1[act][:, None, :] - cy,
+        (bx0[act][:, None, :] - cx).astype(DTYPE),
+        (bx1[act][:, None, :] - cx).astype(DTYPE),
+        (by0[act][:, None, :] - cy).astype(DTYPE),
+        (by1[act][:, None, :] - cy).astype(DTYPE),
     )
-    lit = np.matmul(area, weight[act][:, :, None])[:, :, 0] * valid
+    lit = np.matmul(area, weight[act][:, :, None].astype(area.dtype))[:, :, 0] * valid
     flat = frame_of[act][:, None] * G.N + k
     out += sign * np.bincount(flat.ravel(), weights=lit.ravel(), minlength=out.size).reshape(out.shape)
 
@@ -412,7 +416,23 @@ def read_truth(path, limit):
     return np.loadtxt(path, delimiter=",", skiprows=1, usecols=cols, max_rows=limit, ndmin=2)
 
 
+def keep_heap():
+    """Ask glibc to keep freed memory instead of returning it to the kernel after every large
+    temporary (mmap threshold 32 MiB, no trimming): the chunks' temporaries are 1-10 MB each, and
+    unmapping and faulting them in again cost a third of the run (sys time). No-op elsewhere."""
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        libc.mallopt(-3, 32 << 20)  # M_MMAP_THRESHOLD
+        libc.mallopt(-1, 1 << 30)  # M_TRIM_THRESHOLD
+        libc.mallopt(-2, 64 << 20)  # M_TOP_PAD
+    except (OSError, AttributeError):
+        pass
+
+
 def main():
+    keep_heap()
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--sensor", required=True)
     ap.add_argument("--truth", required=True)
@@ -422,14 +442,22 @@ def main():
     ap.add_argument("--limit", type=int)
     ap.add_argument("--optics-only", action="store_true")
     ap.add_argument("--noise", choices=["on", "off"], default="on")
-    ap.add_argument("--sample-scale", type=int, default=1)
+    ap.add_argument("--sample-scale", type=int, help="disc sample multiplier (default: a manifest's, else 1)")
     ap.add_argument("--chunk", type=int, default=1024)
     ap.add_argument("--compare")
+    ap.add_argument("--dtype", choices=["float32", "float64"], default="float32",
+                    help="precision of the per-pixel clipping (suncal's renderer is float32)")
     a = ap.parse_args()
+    global DTYPE
+    DTYPE = np.dtype(a.dtype).type
     t_start = time.perf_counter()
     sensor = load_sensor(a.sensor)
     if sensor["slits"].get("diffraction", "none") != "none":
         sys.exit("numpy_render: diffraction = \"fresnel\" is not implemented")
+    if a.sample_scale is None:
+        a.sample_scale = 1
+        if a.sensor.endswith(".json"):
+            a.sample_scale = json.loads(Path(a.sensor).read_text()).get("render", {}).get("sample_scale", 1)
     G = Geometry(sensor, a.optics_only)
     d = sensor["detector"]
     disc = disc_samples(sensor["source"], sensor["n_glass"], a.sample_scale)

@@ -41,6 +41,31 @@ pub struct BenchArgs {
     /// Python interpreter of `bench numpy`.
     #[arg(long, default_value = "python3")]
     pub python: String,
+    /// What `bench numpy` compares: the estimators on --dataset, `suncal render` against
+    /// numpy_render.py (beside --numpy), `suncal calibrate` against numpy_calibrate.py.
+    #[arg(long, value_delimiter = ',', default_value = "estimate,render,calibrate")]
+    pub parts: Vec<NumpyPart>,
+    /// Frames both renderers render in `bench numpy` (the same sun directions).
+    #[arg(long = "render-frames", default_value_t = 2000)]
+    pub render_frames: usize,
+    /// Calibration set of `bench numpy` (frames.npy + truth.csv of sun vectors, e.g. the
+    /// `calibration-set` of `suncal demo`); without it the calibration is not compared.
+    #[arg(long = "calibration-set")]
+    pub calibration_set: Option<std::path::PathBuf>,
+    /// Starting sensor of the `bench numpy` calibration.
+    #[arg(long = "calibration-sensor", default_value = "assets/ss411.toml")]
+    pub calibration_sensor: std::path::PathBuf,
+}
+
+/// The comparisons of `bench numpy`.
+#[derive(clap::ValueEnum, Debug, Clone, Copy, PartialEq, Eq)]
+pub enum NumpyPart {
+    /// NLSQ (lanes and scalar), centroid and linear phase on --dataset.
+    Estimate,
+    /// Physically based frames at default quality.
+    Render,
+    /// Vector-domain calibration (NLSQ peaks, Nelder–Mead, statistics; no bias correction).
+    Calibrate,
 }
 
 /// Run `suncal bench`. Every adapter is measured, a software one included: a benchmark compares
@@ -66,8 +91,18 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         }
         BenchTarget::Sweep => bench_sweep(n)?,
         BenchTarget::Numpy => {
-            let Some(ds) = &args.dataset else { bail!("bench numpy needs --dataset DIR") };
-            bench_numpy(ds, &args.numpy, &args.python)?
+            let mut report = String::new();
+            if args.parts.contains(&NumpyPart::Estimate) {
+                let Some(ds) = &args.dataset else { bail!("bench numpy needs --dataset DIR (or --parts without estimate)") };
+                report += &bench_numpy(ds, &args.numpy, &args.python)?;
+            }
+            if args.parts.contains(&NumpyPart::Render) {
+                report += &bench_numpy_render(args)?;
+            }
+            if args.parts.contains(&NumpyPart::Calibrate) {
+                report += &bench_numpy_calibrate(args)?;
+            }
+            report
         }
     };
     say!("{report}");
@@ -212,6 +247,132 @@ fn timed(cmd: &mut std::process::Command) -> Result<f64> {
     Ok(secs)
 }
 
+/// Best of two runs, or the one run when it took over a minute.
+fn best_of_two(f: &mut dyn FnMut() -> Result<f64>) -> Result<f64> {
+    let first = f()?;
+    Ok(if first > 60.0 { first } else { first.min(f()?) })
+}
+
+/// A scratch directory of `bench numpy`, removed when dropped.
+struct Scratch(std::path::PathBuf);
+
+impl Scratch {
+    fn new(what: &str) -> Result<Scratch> {
+        let dir = std::env::temp_dir().join(format!("suncal-bench-numpy-{what}-{}", std::process::id()));
+        std::fs::create_dir_all(&dir)?;
+        Ok(Scratch(dir))
+    }
+}
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+/// The numpy script `name` beside `--numpy`.
+fn sibling_script(args: &BenchArgs, name: &str) -> std::path::PathBuf {
+    args.numpy.with_file_name(name)
+}
+
+/// `bench numpy` render: `suncal render` of `--render-frames` field points at default quality
+/// (noisy and ideal frames, truth, manifest) against numpy_render.py rendering the same sun
+/// directions (from that render's truth.csv and manifest), both whole processes, best of two.
+fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
+    use std::fmt::Write as _;
+    let n = args.render_frames;
+    if n == 0 {
+        return Ok(String::new());
+    }
+    let exe = std::env::current_exe()?;
+    let tmp = Scratch::new("render")?;
+    let set = tmp.0.join("set");
+    let ours = best_of_two(&mut || {
+        timed(
+            std::process::Command::new(&exe)
+                .args(["--force", "render", "--backend", "cpu", "--points", &n.to_string()])
+                .args(["--annuli", "40", "--fov-deg", "70", "--seed", "9", "--out"])
+                .arg(&set),
+        )
+    })?;
+    let script = sibling_script(args, "numpy_render.py");
+    let theirs = best_of_two(&mut || {
+        timed(
+            std::process::Command::new(&args.python)
+                .arg(&script)
+                .arg("--sensor")
+                .arg(set.join("manifest.json"))
+                .arg("--truth")
+                .arg(set.join("truth.csv"))
+                .arg("--out")
+                .arg(tmp.0.join("np_frames.npy"))
+                .arg("--ideal-out")
+                .arg(tmp.0.join("np_frames_ideal.npy")),
+        )
+    })?;
+    let mut report = String::new();
+    let _ = writeln!(
+        report,
+        "  {:<22} suncal {ours:>8.3} s {:>10.0} frames/s   numpy {theirs:>8.3} s {:>9.1} frames/s   {:>6.1}x   ({n} frames, default quality, noisy + ideal)",
+        "render (cpu)",
+        n as f64 / ours,
+        n as f64 / theirs,
+        theirs / ours
+    );
+    Ok(report)
+}
+
+/// `bench numpy` calibration: `suncal calibrate` of `--calibration-set` (vector domain, NLSQ
+/// peaks, Nelder–Mead on eq 2.41, rho_x, rho_y, h, phi, psi, no bias correction) against
+/// numpy_calibrate.py doing the same, both whole processes, best of two. suncal also writes its
+/// report (report.json, errors.csv, the FOV maps, the noise-model bounds), which numpy skips.
+fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
+    use std::fmt::Write as _;
+    let Some(set) = &args.calibration_set else {
+        return Ok("  calibration: not compared (no --calibration-set; `suncal demo` makes one)\n".into());
+    };
+    let params = "rho_x,rho_y,h,phi,psi";
+    let exe = std::env::current_exe()?;
+    let tmp = Scratch::new("calibrate")?;
+    let ours = best_of_two(&mut || {
+        timed(
+            std::process::Command::new(&exe)
+                .args(["--force", "calibrate", "--backend", "cpu", "--no-bias-correction", "--params", params])
+                .arg("--sensor")
+                .arg(&args.calibration_sensor)
+                .arg("--dataset")
+                .arg(set)
+                .arg("--out")
+                .arg(tmp.0.join("cal.toml"))
+                .arg("--report")
+                .arg(tmp.0.join("report")),
+        )
+    })?;
+    let script = sibling_script(args, "numpy_calibrate.py");
+    let theirs = best_of_two(&mut || {
+        timed(
+            std::process::Command::new(&args.python)
+                .arg(&script)
+                .arg(set)
+                .arg("--sensor")
+                .arg(&args.calibration_sensor)
+                .args(["--params", params, "--out"])
+                .arg(tmp.0.join("np_cal.json")),
+        )
+    })?;
+    let frames = crate::dataset::npy::open_npy(&set.join("frames.npy"), true)?.shape().0;
+    let mut report = String::new();
+    let _ = writeln!(
+        report,
+        "  {:<22} suncal {ours:>8.3} s {:>10.0} frames/s   numpy {theirs:>8.3} s {:>9.0} frames/s   {:>6.1}x   ({frames} frames, {params}, no bias correction)",
+        "calibrate (vector)",
+        frames as f64 / ours,
+        frames as f64 / theirs,
+        theirs / ours
+    );
+    Ok(report)
+}
+
 /// `bench numpy`: each estimator as a whole `suncal estimate` process of this binary and as a
 /// whole process of the numpy script on the same dataset, best of two, in one run; the ratios are
 /// numpy time over suncal time. The script is given the dataset's layout and noise model.
@@ -252,11 +413,7 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str) -> 
     );
     let _ = writeln!(report, "  numpy script arguments: {}", layout_args.join(" "));
     let result = (|| -> Result<()> {
-        // Best of two, or the one run when it took over a minute.
-        let best = |f: &mut dyn FnMut() -> Result<f64>| -> Result<f64> {
-            let first = f()?;
-            Ok(if first > 60.0 { first } else { first.min(f()?) })
-        };
+        let best = best_of_two;
         let runs: [(&str, &str, &str); 4] = [
             ("nlsq", "nlsq", "lanes"),
             ("nlsq", "nlsq", "scalar"),
