@@ -900,6 +900,12 @@ mod tests {
         let mut g = s.clone();
         (g.gap_long, g.gap_trans, g.psi) = (2e-5, 1e-5, 0.8);
         let l = Layout::new(&g);
+        // The closed forms of docs/geometry.md's chip-2 derivation (docs/estimate.md quotes them).
+        let want = [
+            (g.gap_long - g.gap_trans * g.psi.tan()) / g.pixel_pitch,
+            (g.gap_long + g.gap_trans / g.psi.tan()) / g.pixel_pitch,
+        ];
+        assert!((l.delta[0] - want[0]).abs() < 1e-9 && (l.delta[1] - want[1]).abs() < 1e-9, "{:?} vs {want:?}", l.delta);
         // Every peak of every sun direction sits at u = m (+ delta on chip 2), spacing apart.
         for zeta in [0.0f64, 0.3, 0.6] {
             for az in [0.0f64, 1.0, 2.5, 4.0] {
