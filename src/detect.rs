@@ -689,7 +689,11 @@ mod tests {
             let st = FrameStats::of(&frame);
             assert_eq!((st.finite, st.counts), (slow.finite, slow.counts), "case {case}");
             if slow.finite {
-                assert_eq!((st.top.to_bits(), st.low.to_bits()), (slow.top.to_bits(), slow.low.to_bits()), "case {case}");
+                assert_eq!(
+                    (st.top.to_bits(), st.low.to_bits()),
+                    (slow.top.to_bits(), slow.low.to_bits()),
+                    "case {case}"
+                );
             }
             // The lane pass takes exactly the frames of counts that are not negative zero.
             let plain = slow.counts && frame.iter().all(|v| v.to_bits() != (-0.0f32).to_bits());
@@ -905,7 +909,11 @@ mod tests {
             (g.gap_long - g.gap_trans * g.psi.tan()) / g.pixel_pitch,
             (g.gap_long + g.gap_trans / g.psi.tan()) / g.pixel_pitch,
         ];
-        assert!((l.delta[0] - want[0]).abs() < 1e-9 && (l.delta[1] - want[1]).abs() < 1e-9, "{:?} vs {want:?}", l.delta);
+        assert!(
+            (l.delta[0] - want[0]).abs() < 1e-9 && (l.delta[1] - want[1]).abs() < 1e-9,
+            "{:?} vs {want:?}",
+            l.delta
+        );
         // Every peak of every sun direction sits at u = m (+ delta on chip 2), spacing apart.
         for zeta in [0.0f64, 0.3, 0.6] {
             for az in [0.0f64, 1.0, 2.5, 4.0] {

@@ -93,7 +93,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         BenchTarget::Numpy => {
             let mut report = String::new();
             if args.parts.contains(&NumpyPart::Estimate) {
-                let Some(ds) = &args.dataset else { bail!("bench numpy needs --dataset DIR (or --parts without estimate)") };
+                let Some(ds) = &args.dataset else {
+                    bail!("bench numpy needs --dataset DIR (or --parts without estimate)")
+                };
                 report += &bench_numpy(ds, &args.numpy, &args.python)?;
             }
             if args.parts.contains(&NumpyPart::Render) {

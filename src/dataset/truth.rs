@@ -184,7 +184,8 @@ pub fn plain_truths(path: &Path, n: usize) -> Option<Vec<Truth>> {
             return None;
         }
         let mut from = 0;
-        let ends = memchr::memchr_iter(b'\n', text.as_bytes()).chain((whole > 0 && !text.ends_with('\n')).then_some(whole));
+        let ends =
+            memchr::memchr_iter(b'\n', text.as_bytes()).chain((whole > 0 && !text.ends_with('\n')).then_some(whole));
         for end in ends {
             let line = &text[from..end];
             from = end + 1;
