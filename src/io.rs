@@ -306,41 +306,74 @@ fn by_row<T: Send>(n: usize, f: impl Fn(usize) -> Result<T, IoError> + Sync) -> 
     }
 }
 
-/// Bytes after which [`WriteBack`] hands what it has written to the disk.
-const WRITE_BACK_BYTES: u64 = 8 << 20;
+/// Bytes after which [`WriteBack`] asks its syncer to make what it has written durable.
+const WRITE_BACK_BYTES: u64 = 4 << 20;
 
-/// A buffered file writer that starts the disk write of every [`WRITE_BACK_BYTES`] as they
-/// are written (Linux `sync_file_range`, asynchronous), so the `fsync` of
-/// [`AtomicFile::commit`] waits for the tail only, not for the whole file after the work is done.
+/// A buffered file writer that makes its file durable while it is being written: every
+/// [`WRITE_BACK_BYTES`] a background thread runs `fdatasync` on it, so the writeback and the
+/// disk's cache flush (on this VM ≈1.3 ms a MB, and `sync_file_range` hints did not shorten the final
+/// `fsync`) overlap the work that produces the bytes, and [`WriteBack::sync`] waits for the tail
+/// only. The syncer's first error is kept and returned by [`WriteBack::sync`]: an `fsync` error is
+/// reported once per open file, so it would otherwise be lost to the final sync.
 pub struct WriteBack {
     out: BufWriter<File>,
     written: u64,
     started: u64,
+    syncer: Option<Syncer>,
+}
+
+/// The background `fdatasync` of a [`WriteBack`]: a request channel and the thread's first error.
+struct Syncer {
+    ask: std::sync::mpsc::Sender<()>,
+    done: std::thread::JoinHandle<std::io::Result<()>>,
+}
+
+impl Syncer {
+    fn start(f: File) -> Syncer {
+        let (ask, asked) = std::sync::mpsc::channel::<()>();
+        let done = std::thread::spawn(move || -> std::io::Result<()> {
+            while asked.recv().is_ok() {
+                while asked.try_recv().is_ok() {} // one sync covers every request made so far
+                f.sync_data()?;
+            }
+            Ok(())
+        });
+        Syncer { ask, done }
+    }
+
+    /// Stop after the sync in progress; its first error.
+    fn finish(self) -> std::io::Result<()> {
+        drop(self.ask);
+        self.done.join().unwrap_or_else(|_| Err(std::io::Error::other("the file syncer panicked")))
+    }
 }
 
 impl WriteBack {
     /// Buffered writes to `f`.
     pub fn new(f: File) -> WriteBack {
-        WriteBack { out: BufWriter::with_capacity(1 << 16, f), written: 0, started: 0 }
+        WriteBack { out: BufWriter::with_capacity(1 << 16, f), written: 0, started: 0, syncer: None }
     }
 
-    /// Start writing bytes `started..written` to the disk (a hint: errors surface at the fsync).
+    /// Have the syncer make bytes up to `written` durable (in the background).
     fn start_write_back(&mut self) -> std::io::Result<()> {
         self.out.flush()?;
-        #[cfg(target_os = "linux")]
-        {
-            use std::os::fd::AsRawFd as _;
-            let (from, len) = (self.started as libc::off64_t, (self.written - self.started) as libc::off64_t);
-            // SAFETY: a valid open descriptor of our own file; the call reads no memory of ours.
-            unsafe { libc::sync_file_range(self.out.get_ref().as_raw_fd(), from, len, libc::SYNC_FILE_RANGE_WRITE) };
+        if self.syncer.is_none() {
+            self.syncer = Some(Syncer::start(self.out.get_ref().try_clone()?));
+        }
+        if let Some(s) = &self.syncer {
+            // A syncer that stopped on an error has it waiting for `sync`.
+            let _ = s.ask.send(());
         }
         self.started = self.written;
         Ok(())
     }
 
-    /// Flush and `fsync`.
+    /// Flush, wait for the syncer (its error, if any), and `fsync`.
     pub fn sync(&mut self) -> std::io::Result<()> {
         self.out.flush()?;
+        if let Some(s) = self.syncer.take() {
+            s.finish()?;
+        }
         self.out.get_ref().sync_all()
     }
 }
@@ -359,12 +392,30 @@ impl Write for WriteBack {
     }
 }
 
+/// A writer that can be made durable: [`WriteBack`], and stdout (where syncing is flushing).
+pub trait SyncWrite: Write + Send {
+    /// Flush and make what was written durable.
+    fn sync(&mut self) -> std::io::Result<()>;
+}
+
+impl SyncWrite for WriteBack {
+    fn sync(&mut self) -> std::io::Result<()> {
+        WriteBack::sync(self)
+    }
+}
+
+impl SyncWrite for BufWriter<std::io::Stdout> {
+    fn sync(&mut self) -> std::io::Result<()> {
+        self.flush()
+    }
+}
+
 /// An output that appears under its final name only when complete: written to a hidden
 /// temporary file in the same directory and renamed by [`AtomicFile::commit`]. Dropping it
 /// uncommitted removes the temporary file. `-` writes straight to stdout.
 pub struct AtomicFile {
     target: Option<(PathBuf, PathBuf)>,
-    out: Option<Box<dyn Write + Send>>,
+    out: Option<Box<dyn SyncWrite>>,
     name: String,
 }
 
@@ -372,14 +423,14 @@ impl AtomicFile {
     /// Open `path` (or stdout for `-`) for writing.
     pub fn create(path: &str) -> Result<AtomicFile, IoError> {
         if path == "-" {
-            let out: Box<dyn Write + Send> = Box::new(BufWriter::new(std::io::stdout()));
+            let out: Box<dyn SyncWrite> = Box::new(BufWriter::new(std::io::stdout()));
             return Ok(AtomicFile { target: None, out: Some(out), name: "<stdout>".into() });
         }
         let final_path = PathBuf::from(path);
         let tmp = temp_name(&final_path);
         let f = File::create(&tmp).map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
         temps::track(&tmp);
-        let out: Box<dyn Write + Send> = Box::new(WriteBack::new(f));
+        let out: Box<dyn SyncWrite> = Box::new(WriteBack::new(f));
         Ok(AtomicFile { target: Some((tmp, final_path)), out: Some(out), name: path.to_string() })
     }
 
@@ -392,10 +443,9 @@ impl AtomicFile {
     pub fn commit(mut self) -> Result<(), IoError> {
         let io = |source| IoError::Io { file: self.name.clone(), error: source };
         let mut out = self.out.take().expect("not yet committed");
-        out.flush().map_err(io)?;
+        out.sync().map_err(io)?;
         drop(out);
         if let Some((tmp, fin)) = self.target.take() {
-            File::open(&tmp).and_then(|f| f.sync_all()).map_err(io)?;
             std::fs::rename(&tmp, &fin).map_err(io)?;
             temps::untrack(&tmp);
         }
@@ -654,6 +704,15 @@ mod tests {
         }
         f.commit().unwrap();
         assert!(std::fs::read(&p).unwrap() == data, "bytes differ after write-back");
+        // The background syncer starts at the first threshold and is joined by `sync`.
+        let mut w = WriteBack::new(File::create(dir.path().join("w.bin")).unwrap());
+        w.write_all(&data[..WRITE_BACK_BYTES as usize - 1]).unwrap();
+        assert!(w.syncer.is_none());
+        w.write_all(&data[..2]).unwrap();
+        assert!(w.syncer.is_some(), "no syncer past the threshold");
+        w.sync().unwrap();
+        assert!(w.syncer.is_none());
+        assert_eq!(std::fs::metadata(dir.path().join("w.bin")).unwrap().len(), WRITE_BACK_BYTES + 1);
     }
 
     #[test]
