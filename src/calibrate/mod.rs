@@ -103,6 +103,29 @@ impl<'a> StateModel<'a> {
         Some(angle_between(self.true_sun(&o.truth), est))
     }
 
+    /// [`StateModel::angle_error`] of every observation of `obs` into `out`, `miss` where there is
+    /// no solution: the inverse model four observations at a time
+    /// ([`crate::sensor::geometry::InverseModel::apply_lanes`], the same bits), the others and
+    /// every uncommon case one at a time.
+    pub fn angle_errors_into(&self, obs: &[Observation], miss: f64, out: &mut [f64]) {
+        let quads = obs.chunks_exact(4);
+        let rest = quads.remainder();
+        let mut done = 0;
+        for q in quads {
+            let est = self.inverse.apply_lanes(&[q[0].m, q[1].m, q[2].m, q[3].m]);
+            for (l, o) in q.iter().enumerate() {
+                out[done + l] = match est[l] {
+                    Some(e) => angle_between(self.true_sun(&o.truth), e),
+                    None => self.angle_error(o).unwrap_or(miss),
+                };
+            }
+            done += 4;
+        }
+        for (o, e) in rest.iter().zip(&mut out[done..]) {
+            *e = self.angle_error(o).unwrap_or(miss);
+        }
+    }
+
     /// The two components of the error rotation `s_true × s_est`, scaled to radians: a smooth
     /// residual whose norm is the angular error (the least-squares form of eq 2.41).
     ///

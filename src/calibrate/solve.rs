@@ -389,13 +389,19 @@ impl CostFunction for Problem<'_> {
         }
         let miss = NO_SOLUTION_PENALTY * std::f64::consts::SQRT_2;
         let model = s.model();
-        let e: Vec<f64> = self.obs.par_iter().map(|o| model.angle_error(o).unwrap_or(miss)).collect();
+        let mut e = vec![0.0; self.obs.len()];
+        e.par_chunks_mut(COST_CHUNK)
+            .zip(self.obs.par_chunks(COST_CHUNK))
+            .for_each(|(out, obs)| model.angle_errors_into(obs, miss, out));
         Ok(match self.cost {
             Cost::Sum => e.iter().sum(),
             Cost::SumSq => e.iter().map(|v| v * v).sum(),
         })
     }
 }
+
+/// Observations per parallel task of a cost evaluation (a few tasks per thread for a typical set).
+const COST_CHUNK: usize = 200;
 
 impl Operator for Problem<'_> {
     type Param = DVector<f64>;

@@ -252,6 +252,58 @@ impl InverseModel<'_> {
         self.sun_from_slopes([-a / sensor.h, -b / sensor.h])
     }
 
+    /// [`InverseModel::apply`] of four peak sets at once, as four lanes: the same operations in
+    /// the same order per lane, in loops the compiler turns into vector divisions and square
+    /// roots. A lane is `Some` where `apply` gives `Ok` by its common path (on the array, refracted,
+    /// s_z clear of the FOV edge), with `apply`'s bits; `None` where the caller must ask `apply`
+    /// (an error, or a sun within 1e-12 of the edge's cosine).
+    pub fn apply_lanes(&self, m: &[[f64; 4]; 4]) -> [Option<[f64; 3]>; 4] {
+        let sensor = self.sensor;
+        let (s, c) = self.psi;
+        let (sp, cp) = self.phi;
+        let (hi, edge) = (sensor.pixels as f64 - 0.5, sensor.chip_pixels() as f64 - 0.5);
+        let mut plain = [true; 4];
+        let mut plane = [[0.0; 4]; 4]; // [peak][lane]
+        for (k, pk) in plane.iter_mut().enumerate() {
+            for l in 0..4 {
+                let v = m[l][k];
+                plain[l] &= v.is_finite() && v >= -0.5 && v <= hi;
+                // As `Sensor::plane_coordinate`.
+                let chip2 = v >= edge;
+                let tau = v * sensor.pixel_pitch + if chip2 { sensor.gap_long } else { 0.0 };
+                let g = if chip2 { sensor.gap_trans } else { 0.0 };
+                pk[l] = if k < 2 { sensor.rho_x + tau * c - g * s } else { sensor.rho_y + tau * s + g * c };
+            }
+        }
+        let mut out = [[0.0; 3]; 4];
+        let mut sz = [0.0; 4];
+        let (mut t0, mut t1) = ([0.0; 4], [0.0; 4]);
+        for l in 0..4 {
+            t0[l] = -(0.5 * (plane[0][l] + plane[1][l])) / sensor.h;
+            t1[l] = -(0.5 * (plane[2][l] + plane[3][l])) / sensor.h;
+            sz[l] = 1.0 / (1.0 + t0[l] * t0[l] + t1[l] * t1[l]).sqrt();
+        }
+        let mut norm = [0.0; 4];
+        for l in 0..4 {
+            // As `sun_from_slopes`, then `check_sun_within`.
+            let (sx, sy) = (t0[l] * sz[l], t1[l] * sz[l]);
+            let x = sensor.n_glass * (sx * cp - sy * sp);
+            let y = sensor.n_glass * (sx * sp + sy * cp);
+            let tan2 = x * x + y * y;
+            plain[l] &= tan2 < 1.0;
+            out[l] = [x, y, (1.0 - tan2).sqrt()];
+            let o = out[l];
+            norm[l] = (o[0] * o[0] + o[1] * o[1] + o[2] * o[2]).sqrt();
+        }
+        for l in 0..4 {
+            let o = out[l];
+            plain[l] &= o.iter().all(|v| v.is_finite()) && norm[l] != 0.0 && norm[l].is_finite();
+            out[l] = o.map(|v| v / norm[l]);
+            plain[l] &= out[l][2] > 0.0 && out[l][2] > self.surely_inside;
+        }
+        std::array::from_fn(|l| plain[l].then_some(out[l]))
+    }
+
     /// Eq 2.7–2.9 and inverse refraction: glass slopes `(s_x/s_z, s_y/s_z)` → unit `s0`.
     pub fn sun_from_slopes(&self, t: [f64; 2]) -> Result<[f64; 3], GeometryError> {
         let sz = 1.0 / (1.0 + t[0] * t[0] + t[1] * t[1]).sqrt(); // eq 2.7, s_z > 0 convention
@@ -353,6 +405,55 @@ mod unit_tests {
             }
         }
         assert!(inside > 50_000 && outside > 50_000, "{inside} inside, {outside} outside");
+    }
+
+    /// The four-lane inverse model gives `apply`'s bits wherever it answers, and declines every
+    /// peak set `apply` refuses: random positions over and beyond the array (both chips, the
+    /// gap), NaN and infinite positions, a sensor with gaps and a roll, suns near the FOV edge
+    /// and past the refraction limit.
+    #[test]
+    fn inverse_lanes_equal_the_one_at_a_time_model() {
+        let mut sensor = Sensor::ss411();
+        (sensor.gap_long, sensor.gap_trans, sensor.phi, sensor.psi) = (3e-5, 1e-5, 0.01, 0.8);
+        let model = sensor.inverse_model();
+        let mut x = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let (mut answered, mut declined) = (0, 0);
+        for case in 0..20_000 {
+            let set = |next: &mut dyn FnMut() -> f64| -> [f64; 4] {
+                match case % 5 {
+                    // Peaks of a real sun (from the forward model), inside and near the edge.
+                    0 | 1 => {
+                        let zeta =
+                            if case % 5 == 0 { 1.2 * next() } else { sensor.fov_half_angle() + 1e-6 * (next() - 0.5) };
+                        sensor
+                            .forward(sun_from_angles(zeta, 7.0 * next()))
+                            .map(|p| p.positions())
+                            .unwrap_or([f64::NAN; 4])
+                    }
+                    2 => std::array::from_fn(|_| -3.0 + 262.0 * next()),
+                    3 => std::array::from_fn(|_| 127.5 + (next() - 0.5) * 1e-9),
+                    _ => [f64::NAN, f64::INFINITY, 10.0, -0.5 - 1e-12].map(|v| if next() < 0.5 { v } else { 100.0 }),
+                }
+            };
+            let m: [[f64; 4]; 4] = std::array::from_fn(|_| set(&mut next));
+            for (l, got) in model.apply_lanes(&m).into_iter().enumerate() {
+                match got {
+                    Some(v) => {
+                        let want = model.apply(m[l]).expect("lanes answered where apply refuses");
+                        assert_eq!(v.map(f64::to_bits), want.map(f64::to_bits), "case {case} lane {l}: {:?}", m[l]);
+                        answered += 1;
+                    }
+                    None => declined += 1,
+                }
+            }
+        }
+        assert!(answered > 30_000 && declined > 10_000, "{answered} answered, {declined} declined");
     }
 
     #[test]
