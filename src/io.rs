@@ -320,6 +320,8 @@ pub struct WriteBack {
     written: u64,
     started: u64,
     syncer: Option<Syncer>,
+    /// No syncer could be started: do not try again for every chunk.
+    no_syncer: bool,
 }
 
 /// The background `fdatasync` of a [`WriteBack`]: a request channel and the thread's first error.
@@ -329,16 +331,22 @@ struct Syncer {
 }
 
 impl Syncer {
-    fn start(f: File) -> Syncer {
+    /// The syncer of a clone of `f`; `None` if no thread can be had (the final sync then does
+    /// all the work, as it would without a syncer).
+    fn start(f: &File) -> Option<Syncer> {
+        let f = f.try_clone().ok()?;
         let (ask, asked) = std::sync::mpsc::channel::<()>();
-        let done = std::thread::spawn(move || -> std::io::Result<()> {
-            while asked.recv().is_ok() {
-                while asked.try_recv().is_ok() {} // one sync covers every request made so far
-                f.sync_data()?;
-            }
-            Ok(())
-        });
-        Syncer { ask, done }
+        let done = std::thread::Builder::new()
+            .name("suncal-sync".into())
+            .spawn(move || -> std::io::Result<()> {
+                while asked.recv().is_ok() {
+                    while asked.try_recv().is_ok() {} // one sync covers every request made so far
+                    f.sync_data()?;
+                }
+                Ok(())
+            })
+            .ok()?;
+        Some(Syncer { ask, done })
     }
 
     /// Stop after the sync in progress; its first error.
@@ -351,14 +359,15 @@ impl Syncer {
 impl WriteBack {
     /// Buffered writes to `f`.
     pub fn new(f: File) -> WriteBack {
-        WriteBack { out: BufWriter::with_capacity(1 << 16, f), written: 0, started: 0, syncer: None }
+        WriteBack { out: BufWriter::with_capacity(1 << 16, f), written: 0, started: 0, syncer: None, no_syncer: false }
     }
 
     /// Have the syncer make bytes up to `written` durable (in the background).
     fn start_write_back(&mut self) -> std::io::Result<()> {
         self.out.flush()?;
-        if self.syncer.is_none() {
-            self.syncer = Some(Syncer::start(self.out.get_ref().try_clone()?));
+        if self.syncer.is_none() && !self.no_syncer {
+            self.syncer = Syncer::start(self.out.get_ref());
+            self.no_syncer = self.syncer.is_none();
         }
         if let Some(s) = &self.syncer {
             // A syncer that stopped on an error has it waiting for `sync`.

@@ -92,6 +92,12 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         BenchTarget::Sweep => bench_sweep(n)?,
         BenchTarget::Numpy => {
             let mut report = String::new();
+            if !args.parts.contains(&NumpyPart::Estimate) {
+                report = format!(
+                    "bench numpy: whole processes, best of 2 (1 past a minute), {} CPU threads\n",
+                    rayon::current_num_threads()
+                );
+            }
             if args.parts.contains(&NumpyPart::Estimate) {
                 let Some(ds) = &args.dataset else {
                     bail!("bench numpy needs --dataset DIR (or --parts without estimate)")

@@ -167,7 +167,8 @@ impl TruthColumns {
 pub fn plain_truths(path: &Path, n: usize) -> Option<Vec<Truth>> {
     use std::io::Read as _;
     let mut f = std::fs::File::open(path).ok()?;
-    let (mut buf, mut out) = (Vec::with_capacity(2 * TRUTH_CHUNK), Vec::with_capacity(n));
+    // Room for the rows grows as they are read: `n` comes from a file header, not from this file.
+    let (mut buf, mut out) = (Vec::with_capacity(2 * TRUTH_CHUNK), Vec::with_capacity(n.min(1 << 20)));
     let mut cols: Option<TruthColumns> = None;
     loop {
         let have = buf.len();
