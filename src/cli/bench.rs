@@ -292,14 +292,19 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
     if n == 0 {
         return Ok(String::new());
     }
+    if n < 2 {
+        bail!("--render-frames {n}: at least 2 (a field of one annulus), or 0 to leave the render out");
+    }
     let exe = std::env::current_exe()?;
     let tmp = Scratch::new("render")?;
     let set = tmp.0.join("set");
+    // 40 annuli over the field of view, as the estimator sets; fewer for a small --render-frames.
+    let annuli = (n / 50).clamp(1, 40).to_string();
     let ours = best_of_two(&mut || {
         timed(
             std::process::Command::new(&exe)
                 .args(["--force", "render", "--backend", "cpu", "--points", &n.to_string()])
-                .args(["--annuli", "40", "--fov-deg", "70", "--seed", "9", "--out"])
+                .args(["--annuli", &annuli, "--fov-deg", "70", "--seed", "9", "--out"])
                 .arg(&set),
         )
     })?;
