@@ -261,6 +261,16 @@ fn best_of_two(f: &mut dyn FnMut() -> Result<f64>) -> Result<f64> {
     Ok(if first > 60.0 { first } else { first.min(f()?) })
 }
 
+/// One `bench numpy` row: `n` frames in `ours` seconds against `theirs`, and the ratio.
+fn numpy_row(what: &str, n: usize, ours: f64, theirs: f64) -> String {
+    format!(
+        "  {what:<22} suncal {ours:>8.3} s {:>10.0} frames/s   numpy {theirs:>8.3} s {:>9.0} frames/s   {:>6.1}x",
+        n as f64 / ours,
+        n as f64 / theirs,
+        theirs / ours
+    )
+}
+
 /// A scratch directory of `bench numpy`, removed when dropped.
 struct Scratch(std::path::PathBuf);
 
@@ -287,7 +297,6 @@ fn sibling_script(args: &BenchArgs, name: &str) -> std::path::PathBuf {
 /// (noisy and ideal frames, truth, manifest) against numpy_render.py rendering the same sun
 /// directions (from that render's truth.csv and manifest), both whole processes, best of two.
 fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
-    use std::fmt::Write as _;
     let n = args.render_frames;
     if n == 0 {
         return Ok(String::new());
@@ -323,16 +332,7 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
                 .arg(tmp.0.join("np_frames_ideal.npy")),
         )
     })?;
-    let mut report = String::new();
-    let _ = writeln!(
-        report,
-        "  {:<22} suncal {ours:>8.3} s {:>10.0} frames/s   numpy {theirs:>8.3} s {:>9.1} frames/s   {:>6.1}x   ({n} frames, default quality, noisy + ideal)",
-        "render (cpu)",
-        n as f64 / ours,
-        n as f64 / theirs,
-        theirs / ours
-    );
-    Ok(report)
+    Ok(format!("{}   ({n} frames, default quality, noisy + ideal)\n", numpy_row("render (cpu)", n, ours, theirs)))
 }
 
 /// `bench numpy` calibration: `suncal calibrate` of `--calibration-set` (vector domain, NLSQ
@@ -340,7 +340,6 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
 /// numpy_calibrate.py doing the same, both whole processes, best of two. suncal also writes its
 /// report (report.json, errors.csv, the FOV maps, the noise-model bounds), which numpy skips.
 fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
-    use std::fmt::Write as _;
     let Some(set) = &args.calibration_set else {
         return Ok("  calibration: not compared (no --calibration-set; `suncal demo` makes one)\n".into());
     };
@@ -374,16 +373,8 @@ fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
         )
     })?;
     let frames = crate::dataset::npy::open_npy(&set.join("frames.npy"), true)?.shape().0;
-    let mut report = String::new();
-    let _ = writeln!(
-        report,
-        "  {:<22} suncal {ours:>8.3} s {:>10.0} frames/s   numpy {theirs:>8.3} s {:>9.0} frames/s   {:>6.1}x   ({frames} frames, {params}, no bias correction)",
-        "calibrate (vector)",
-        frames as f64 / ours,
-        frames as f64 / theirs,
-        theirs / ours
-    );
-    Ok(report)
+    let row = numpy_row("calibrate (vector)", frames, ours, theirs);
+    Ok(format!("{row}   ({frames} frames, {params}, no bias correction)\n"))
 }
 
 /// `bench numpy`: each estimator as a whole `suncal estimate` process of this binary and as a
@@ -414,8 +405,8 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str) -> 
     ];
     drop(data);
     let exe = std::env::current_exe()?;
-    let tmp = std::env::temp_dir().join(format!("suncal-bench-numpy-{}", std::process::id()));
-    std::fs::create_dir_all(&tmp)?;
+    let scratch = Scratch::new("estimate")?;
+    let tmp = &scratch.0;
     let (simd, cpu_avx2) = (crate::cpu::simd::Isa::current().name(), crate::cpu::simd::avx2_available());
     let mut report = String::new();
     let _ = writeln!(
@@ -457,17 +448,10 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str) -> 
                 )
             })?;
             let what = if alg == "nlsq" { format!("nlsq ({cpu})") } else { alg.to_string() };
-            let _ = writeln!(
-                report,
-                "  {what:<22} suncal {ours:>8.3} s {:>10.0} frames/s   numpy {theirs:>8.3} s {:>9.0} frames/s   {:>6.1}x",
-                n as f64 / ours,
-                n as f64 / theirs,
-                theirs / ours
-            );
+            let _ = writeln!(report, "{}", numpy_row(&what, n, ours, theirs));
         }
         Ok(())
     })();
-    let _ = std::fs::remove_dir_all(&tmp);
     result?;
     Ok(report)
 }
