@@ -94,11 +94,43 @@ fn uniform01(x: u32) -> f32 {
     return (f32(x >> 8u) + 0.5) * (1.0 / 16777216.0);
 }
 
-// The first standard normal of Box–Muller (the twin's box_muller(u0, u1).0).
+// ln x for a positive normal x (the twin's philox::ln: Cephes' logf, within 1 ulp). Not the
+// builtin log, whose precision Vulkan leaves to the device.
+fn ln_f32(x: f32) -> f32 {
+    let b = bitcast<u32>(x);
+    let m = bitcast<f32>((b & 0x007fffffu) | 0x3f800000u);
+    let big = m > 1.41421356237309504880;
+    let f = select(m, 0.5 * m, big) - 1.0;
+    let e = f32(i32(b >> 23u) - 127 + select(0, 1, big));
+    let z = f * f;
+    var p = 7.0376836e-2;
+    p = p * f - 1.1514610e-1;
+    p = p * f + 1.1676999e-1;
+    p = p * f - 1.2420141e-1;
+    p = p * f + 1.4249323e-1;
+    p = p * f - 1.6668058e-1;
+    p = p * f + 2.0000715e-1;
+    p = p * f - 2.4999994e-1;
+    p = p * f + 3.3333331e-1;
+    let y = f * z * p + e * -2.1219444e-4 - 0.5 * z;
+    return f + y + e * 0.6933594;
+}
+
+// cos 2 pi u for u in [0, 1] (the twin's philox::cos_turns): the turn folded exactly to an
+// eighth, then Cephes' sinf/cosf polynomials.
+fn cos_turns(u: f32) -> f32 {
+    let a = select(u, 1.0 - u, u > 0.5);
+    let q = select(select(0.0, 1.0, a > 0.125), 2.0, a > 0.375);
+    let x = (a - 0.25 * q) * TAU;
+    let x2 = x * x;
+    let s = x + x * x2 * ((-1.9515296e-4 * x2 + 8.3321609e-3) * x2 - 1.6666655e-1);
+    let c = 1.0 - 0.5 * x2 + x2 * x2 * ((2.4433157e-5 * x2 - 1.3887316e-3) * x2 + 4.1666646e-2);
+    return select(select(c, -s, q == 1.0), -c, q == 2.0);
+}
+
+// A standard normal (the twin's philox::box_muller, the cosine branch of Box–Muller).
 fn box_muller_cos(u0: f32, u1: f32) -> f32 {
-    let r = sqrt(-2.0 * log(u0));
-    let a = TAU * u1;
-    return r * cos(a);
+    return sqrt(-2.0 * ln_f32(u0)) * cos_turns(u1);
 }
 
 // Poisson draw of mean lambda: exact inversion below POISSON_EXACT_BELOW, else Cornish–Fisher.

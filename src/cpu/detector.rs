@@ -7,7 +7,8 @@
 //! dark together), adds read noise (Gaussian), converts, rounds and saturates at full scale.
 //! Draws are Philox4x32-10 keyed by (seed; frame id, pixel, draw): independent of batching.
 
-use crate::philox::{box_muller, philox4x32, uniform};
+use crate::cpu::simd::{array, LANES};
+use crate::philox::{box_muller, philox4x32, philox4x32_lanes, uniform};
 use crate::stages::detector::{DetectorParams, FLAG_READ, FLAG_SHOT};
 use rayon::prelude::*;
 
@@ -34,7 +35,14 @@ pub fn poisson(lambda: f32, u: f32, u2: f32) -> f32 {
         }
         return k;
     }
-    let (z, _) = box_muller(u, u2);
+    cornish_fisher(lambda, u, u2)
+}
+
+/// The Cornish–Fisher branch of [`poisson`] (any `lambda > 0`; [`poisson`] takes it from
+/// [`POISSON_EXACT_BELOW`]).
+#[inline(always)]
+fn cornish_fisher(lambda: f32, u: f32, u2: f32) -> f32 {
+    let z = box_muller(u, u2);
     let r = lambda.sqrt();
     let z2 = z * z;
     let w = r * z + (z2 - 1.0) / 6.0 + z * (z2 - 3.0) / (24.0 * r) - z * (2.0 * z2 - 5.0) / (36.0 * r);
@@ -54,8 +62,7 @@ pub fn detector_pixel(p: &DetectorParams, gain: f32, dark: f32, electrons: f32, 
     let r = philox4x32([p.first_id + f, m, 0, 0], [p.key0, p.key1]).map(uniform);
     let mut charge = if p.flags & FLAG_SHOT != 0 { poisson(lambda, r[0], r[1]) } else { lambda };
     if p.flags & FLAG_READ != 0 {
-        let (z, _) = box_muller(r[2], r[3]);
-        charge += p.read_noise_e * z;
+        charge += p.read_noise_e * box_muller(r[2], r[3]);
     }
     let adu = (charge * p.inv_e_per_adu + p.bias_adu + 0.5).floor().clamp(0.0, p.full_scale);
     (adu as u32, ideal)
@@ -74,30 +81,82 @@ pub fn detector_main(p: &DetectorParams, gain: &[f32], electrons: &[f32], counts
 }
 
 crate::cpu::simd::dispatch! {
-    /// One frame of [`detector_main`] on a chosen instruction set: the same operations either way
-    /// (no FMA contraction; `floor` is exact), so the same counts. With AVX2 the rounding is one
-    /// instruction instead of a libm call.
+    /// One frame of [`detector_main`] on a chosen instruction set: [`detector_pixel`] eight
+    /// pixels at a time in lanes (Philox rounds, uniforms, [`cornish_fisher`] and the read-noise
+    /// normal as element loops over the lanes), the exact inversion of a small mean run per
+    /// pixel where a lane needs it. The same operations as [`detector_pixel`] either way (no FMA
+    /// contraction; `floor` is exact), so the same counts.
     fn detector_frame(p: &DetectorParams, gain: &[f32], electrons: &[f32], f: u32, counts: &mut [u32], ideal: &mut [f32]) {
         let (gain, dark) = gain.split_at(electrons.len());
-        for m in 0..electrons.len() {
-            let (q, x) = detector_pixel(p, gain[m], dark[m], electrons[m], f, m as u32);
-            counts[m] = q;
-            ideal[m] = x;
+        let n = electrons.len();
+        let whole = n - n % LANES;
+        for m0 in (0..whole).step_by(LANES) {
+            let r = m0..m0 + LANES;
+            let lanes = detector_lanes(p, &gain[r.clone()], &dark[r.clone()], &electrons[r.clone()], f, m0 as u32);
+            for l in 0..LANES {
+                (counts[m0 + l], ideal[m0 + l]) = lanes[l];
+            }
+        }
+        for m in whole..n {
+            (counts[m], ideal[m]) = detector_pixel(p, gain[m], dark[m], electrons[m], f, m as u32);
         }
     }
+}
+
+/// [`detector_pixel`] for the eight pixels `m0..m0 + 8`, bit for bit.
+#[inline(always)]
+fn detector_lanes(
+    p: &DetectorParams,
+    gain: &[f32],
+    dark: &[f32],
+    electrons: &[f32],
+    f: u32,
+    m0: u32,
+) -> [(u32, f32); LANES] {
+    // `simd::array` and loops, not `from_fn` and `map`: those may stay out of line, compiled
+    // for the baseline only.
+    let lambda: [f32; LANES] = array(|l| gain[l] * electrons[l] + p.dark_e * dark[l]);
+    let ideal: [f32; LANES] = array(|l| lambda[l] * p.inv_e_per_adu + p.bias_adu);
+    let adc = |x: f32| (x + 0.5).floor().clamp(0.0, p.full_scale) as u32;
+    if p.flags == 0 {
+        return array(|l| (adc(ideal[l]), ideal[l]));
+    }
+    let counter = [[p.first_id + f; LANES], array(|l| m0 + l as u32), [0; LANES], [0; LANES]];
+    let bits = philox4x32_lanes(counter, [p.key0, p.key1]);
+    let u: [[f32; LANES]; 4] = array(|j| array(|l| uniform(bits[j][l])));
+    let mut charge = lambda;
+    if p.flags & FLAG_SHOT != 0 {
+        for l in 0..LANES {
+            charge[l] = cornish_fisher(lambda[l].max(f32::MIN_POSITIVE), u[0][l], u[1][l]);
+        }
+        for l in 0..LANES {
+            if !(lambda[l] >= POISSON_EXACT_BELOW) {
+                charge[l] = poisson(lambda[l], u[0][l], u[1][l]);
+            }
+        }
+    }
+    if p.flags & FLAG_READ != 0 {
+        for l in 0..LANES {
+            charge[l] += p.read_noise_e * box_muller(u[2][l], u[3][l]);
+        }
+    }
+    array(|l| (adc(charge[l] * p.inv_e_per_adu + p.bias_adu), ideal[l]))
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    /// Both instruction sets of the stage give the same counts and ideal values, bit for bit, over
-    /// charges from 0 to far above the Poisson switch, with each noise source on and off.
+    /// Both instruction sets of the stage give the counts and ideal values of
+    /// [`detector_pixel`] one pixel at a time, bit for bit, over charges from 0 (and negative) to
+    /// far above the Poisson switch, with each noise source on and off, on a frame whose length
+    /// leaves a tail past the last eight.
     #[test]
     fn instruction_sets_give_the_same_frames() {
         use crate::cpu::simd::Isa;
-        let px = 256;
-        let electrons: Vec<f32> = (0..px).map(|m| (m as f32 * 0.37).powi(3) * (1.0 + (m % 7) as f32)).collect();
+        let px = 253;
+        let mut electrons: Vec<f32> = (0..px).map(|m| (m as f32 * 0.37).powi(3) * (1.0 + (m % 7) as f32)).collect();
+        electrons[9] = -50.0; // a negative mean: no charge drawn
         let gain: Vec<f32> = (0..2 * px).map(|k| 0.9 + 0.2 * ((k * 37 % 101) as f32 / 101.0)).collect();
         for flags in [0, FLAG_SHOT, FLAG_READ, FLAG_SHOT | FLAG_READ] {
             let p = DetectorParams {
@@ -122,7 +181,14 @@ mod tests {
                 detector_frame(isa, &p, &gain, &electrons, 5, &mut c, &mut i);
                 (c, i.iter().map(|v| v.to_bits()).collect::<Vec<_>>())
             };
-            assert_eq!(run(Isa::Baseline), run(Isa::Avx2), "flags {flags}");
+            let one_at_a_time: (Vec<u32>, Vec<u32>) = (0..px)
+                .map(|m| {
+                    let (q, x) = detector_pixel(&p, gain[m], gain[px + m], electrons[m], 5, m as u32);
+                    (q, x.to_bits())
+                })
+                .unzip();
+            assert_eq!(run(Isa::Baseline), one_at_a_time, "flags {flags}");
+            assert_eq!(run(Isa::Avx2), one_at_a_time, "flags {flags}");
         }
         assert!(electrons.iter().any(|&e| e > 1e5) && electrons.iter().filter(|&&e| e < 30.0).count() > 5);
     }

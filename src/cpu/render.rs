@@ -13,6 +13,7 @@
 //! the frame can reach ([`frame_reach`]), so its cost follows the lit pixels (issue 14) while
 //! its frames stay bit-identical to [`render_main_unculled`]'s.
 
+use crate::cpu::simd::{F32x8, LANES};
 use crate::stages::render::{DiscSample, Frames, OpticsParams, RenderSetup, DIFFRACTION_FRESNEL};
 use rayon::prelude::*;
 
@@ -335,9 +336,56 @@ fn lit_sum(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 2], ray
 /// Expected electrons of pixel `m` from its lit sum: direct and ghost light over the active
 /// area, plus the stray background.
 fn pixel_value(p: &OpticsParams, sz: f32, m: u32, response: f32, lit: f32) -> f32 {
+    electrons(p, sz, response, stray_profile(m, p.pixels), lit)
+}
+
+/// [`pixel_value`] given the pixel's stray profile value.
+#[inline(always)]
+fn electrons(p: &OpticsParams, sz: f32, response: f32, profile: f32, lit: f32) -> f32 {
     let area = 4.0 * p.half_active_length * p.half_active_height;
-    let stray = p.stray_fraction * sz * stray_profile(m, p.pixels);
+    let stray = p.stray_fraction * sz * profile;
     p.signal_e * response * (lit / area + stray)
+}
+
+/// What every frame of a batch (one [`OpticsParams`]) shares per pixel, computed once: the
+/// centre and the bounds `c ± e` that [`Reach`] tests, the edge response, the stray profile (a
+/// cosine per pixel, once per batch instead of per frame), and the pixel rectangle. The same
+/// values [`pixel_centre`], [`pixel_rect`] and [`stray_profile`] give, so the same frames.
+#[derive(Debug, Clone)]
+pub struct PixelTable {
+    centre: Vec<[f32; 2]>,
+    response: Vec<f32>,
+    profile: Vec<f32>,
+    /// `c - e` and `c + e` per axis, for eight pixels at a time.
+    lo: [Vec<f32>; 2],
+    hi: [Vec<f32>; 2],
+    rect: [[f32; 2]; 4],
+    e: [f32; 2],
+}
+
+impl PixelTable {
+    /// The table of `p`'s array.
+    pub fn new(p: &OpticsParams) -> PixelTable {
+        let (rect, e) = pixel_rect(p);
+        let (centre, response): (Vec<_>, Vec<_>) = (0..p.pixels).map(|m| pixel_centre(p, m)).unzip();
+        let bound =
+            |i: usize, sign: f32| centre.iter().map(|c| if sign < 0.0 { c[i] - e[i] } else { c[i] + e[i] }).collect();
+        PixelTable {
+            lo: [bound(0, -1.0), bound(1, -1.0)],
+            hi: [bound(0, 1.0), bound(1, 1.0)],
+            profile: (0..p.pixels).map(|m| stray_profile(m, p.pixels)).collect(),
+            centre,
+            response,
+            rect,
+            e,
+        }
+    }
+
+    /// Pixel `m`'s electrons from its lit sum ([`pixel_value`]).
+    #[inline(always)]
+    fn value(&self, p: &OpticsParams, sz: f32, m: usize, lit: f32) -> f32 {
+        electrons(p, sz, self.response[m], self.profile[m], lit)
+    }
 }
 
 /// Rounding margin of [`Reach`] [m]: the boxes of [`lit_area`] are formed relative to each pixel
@@ -372,11 +420,37 @@ impl Reach {
         }
         bits
     }
+
+    /// [`Reach::strips_by_depth`] of the eight pixels `m0..m0 + 8` of `t`, the box tests in
+    /// lanes over the pixels (the same comparisons of the same bounds).
+    fn strips_of_eight(&self, t: &PixelTable, m0: usize) -> [[u8; 2]; LANES] {
+        let ld = |v: &[f32]| F32x8::from_fn(|l| v[m0 + l]);
+        let (lo, hi) = ([ld(&t.lo[0]), ld(&t.lo[1])], [ld(&t.hi[0]), ld(&t.hi[1])]);
+        let mut out = [[0u8; 2]; LANES];
+        for (k, b) in self.boxes[..self.n].iter().enumerate() {
+            let miss = lo[0].cmp_gt(b[1]) | hi[0].cmp_lt(b[0]) | lo[1].cmp_gt(b[3]) | hi[1].cmp_lt(b[2]);
+            let mut hit = !miss.bitmask() & 0xff;
+            while hit != 0 {
+                out[hit.trailing_zeros() as usize][k / 4] |= 1 << (k % 4);
+                hit &= hit - 1;
+            }
+        }
+        out
+    }
 }
 
 /// The frame's [`Reach`] from its rays (the rays [`lit_sum`] would integrate).
 pub fn frame_reach(p: &OpticsParams, rays: &[Ray]) -> Reach {
     let depths: &[f32] = if p.ghost_gain > 0.0 { &[1.0, 3.0] } else { &[1.0] };
+    if p.diffraction != DIFFRACTION_FRESNEL {
+        return geometric_reach(p, rays, depths);
+    }
+    ray_reach(p, rays, depths)
+}
+
+/// [`frame_reach`] ray by ray: each lit ray's strip boxes (widened by its diffraction window)
+/// added to the union.
+fn ray_reach(p: &OpticsParams, rays: &[Ray], depths: &[f32]) -> Reach {
     let empty = [f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY];
     let mut boxes = [empty; 8];
     let (w, l, g) = (p.slit_half_width, p.slit_half_length, REACH_MARGIN);
@@ -395,6 +469,36 @@ pub fn frame_reach(p: &OpticsParams, rays: &[Ray]) -> Reach {
                 *b = [b[0].min(s[0] - g), b[1].max(s[1] + g), b[2].min(s[2] - g), b[3].max(s[3] + g)];
             }
         }
+    }
+    Reach { boxes, n: 4 * depths.len() }
+}
+
+/// [`frame_reach`] without diffraction, from the extreme slopes of the lit rays. Every box
+/// edge is a chain of roundings monotone in one slope (`ox = -depth h tx`, then constants added),
+/// so its extreme over the rays is the chain at the extreme slope: the union the per-ray loop
+/// builds, bit for bit, for four products per depth instead of a box per ray.
+fn geometric_reach(p: &OpticsParams, rays: &[Ray], depths: &[f32]) -> Reach {
+    let (w, l, g) = (p.slit_half_width, p.slit_half_length, REACH_MARGIN);
+    let mut boxes = [[f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY]; 8];
+    // `min`/`max` skip NaN as the loop's box updates do; a slope with no number at all leaves
+    // its coordinates of the boxes empty, as there.
+    let (mut tx, mut ty) = ([f32::INFINITY, f32::NEG_INFINITY], [f32::INFINITY, f32::NEG_INFINITY]);
+    for r in rays.iter().filter(|r| r.irradiance != 0.0) {
+        (tx, ty) = ([tx[0].min(r.tx), tx[1].max(r.tx)], [ty[0].min(r.ty), ty[1].max(r.ty)]);
+    }
+    for (k, &depth) in depths.iter().enumerate() {
+        // Both ends of each offset range, whatever the sign of `-depth h`.
+        let span = |t: [f32; 2]| {
+            if !(t[0] <= t[1]) {
+                return [f32::INFINITY, f32::NEG_INFINITY];
+            }
+            let (a, b) = (-depth * p.h * t[0], -depth * p.h * t[1]);
+            [a.min(b), a.max(b)]
+        };
+        let (ox, oy) = (span(tx), span(ty));
+        let x_strip = |d: f32| [d + ox[0] - w - 0.0 - g, d + ox[1] + w + 0.0 + g, oy[0] - l - g, oy[1] + l + g];
+        let y_strip = |d: f32| [ox[0] - l - g, ox[1] + l + g, d + oy[0] - w - 0.0 - g, d + oy[1] + w + 0.0 + g];
+        boxes[4 * k..4 * k + 4].copy_from_slice(&[x_strip(-p.d_x), x_strip(p.d_x), y_strip(-p.d_y), y_strip(p.d_y)]);
     }
     Reach { boxes, n: 4 * depths.len() }
 }
@@ -418,13 +522,11 @@ pub fn stray_profile(m: u32, pixels: u32) -> f32 {
 /// The stage over a batch: `out[f * pixels + m]`, rayon over frames.
 pub fn render_main(p: &OpticsParams, disc: &[DiscSample], suns: &[[f32; 4]], out: &mut [f32]) {
     let px = p.pixels as usize;
+    let table = PixelTable::new(p);
     out.par_chunks_mut(px).zip(suns.par_iter()).for_each(|(frame, &sun)| match frame_rays(p, disc, sun) {
         Some((s, rays)) => {
             let reach = frame_reach(p, &rays);
-            let lanes = lanes::RayLanes::new(&rays);
-            for (m, v) in frame.iter_mut().enumerate() {
-                *v = lanes::pixel_from_lanes(p, s[2], &rays, &lanes, &reach, m as u32);
-            }
+            lanes::frame_from_lanes(p, s[2], &rays, &reach, &table, frame);
         }
         None => frame.fill(0.0),
     });
@@ -474,6 +576,65 @@ pub fn render_batch(setups: &[RenderSetup], parts: &[crate::stages::render::Batc
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Frames of random sensors over the field (ghost on and off, every sign of slope), the
+    /// optics parameters and rays of each.
+    fn frames_of_random_sensors(n: usize) -> Vec<(OpticsParams, Vec<Ray>)> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let mut out = Vec::new();
+        for case in 0..n {
+            let mut sensor = crate::sensor::Sensor::ss411();
+            sensor.h *= rng.random_range(0.5..1.5);
+            sensor.psi += rng.random_range(-0.3..0.3);
+            sensor.gap_long = rng.random_range(0.0..50e-6);
+            sensor.gap_trans = rng.random_range(-20e-6..20e-6);
+            sensor.detector.ghost_fraction = if case % 3 == 0 { 0.0 } else { 0.005 };
+            let opts = crate::render::RenderOptions { noise: false, optics_only: false, sample_scale: 1 };
+            let setup = crate::render::run::Renderer::new(&sensor, opts, 1).setup();
+            let (p, _) = setup.params(0, 1);
+            let (z, az) = (rng.random_range(0.0f32..1.2), rng.random_range(0.0f32..6.3));
+            let sun = [z.sin() * az.cos(), z.sin() * az.sin(), z.cos(), 0.0];
+            if let Some((_, rays)) = frame_rays(&p, &setup.disc, sun) {
+                out.push((p, rays));
+            }
+        }
+        out
+    }
+
+    /// The reach from the extreme slopes is the ray-by-ray union, bit for bit, with and without
+    /// a ghost, and with no lit ray at all.
+    #[test]
+    fn geometric_reach_is_the_union_of_the_rays_boxes() {
+        for (k, (p, mut rays)) in frames_of_random_sensors(300).into_iter().enumerate() {
+            if k % 50 == 0 {
+                rays.iter_mut().for_each(|r| r.irradiance = 0.0);
+            }
+            let depths: &[f32] = if p.ghost_gain > 0.0 { &[1.0, 3.0] } else { &[1.0] };
+            let (fast, slow) = (geometric_reach(&p, &rays, depths), ray_reach(&p, &rays, depths));
+            assert_eq!(fast.n, slow.n);
+            let bits = |r: &Reach| r.boxes.map(|b| b.map(f32::to_bits));
+            assert_eq!(bits(&fast), bits(&slow), "frame {k}");
+        }
+    }
+
+    /// The box tests over eight pixels at a time give each pixel's own strips.
+    #[test]
+    fn strips_of_eight_pixels_equal_each_pixels_strips() {
+        let mut reached = 0;
+        for (p, rays) in frames_of_random_sensors(100) {
+            let (t, reach) = (PixelTable::new(&p), frame_reach(&p, &rays));
+            for m0 in (0..p.pixels as usize / LANES * LANES).step_by(LANES) {
+                let eight = reach.strips_of_eight(&t, m0);
+                for l in 0..LANES {
+                    let (c, _) = pixel_centre(&p, (m0 + l) as u32);
+                    assert_eq!(eight[l], reach.strips_by_depth(c, pixel_rect(&p).1), "pixel {}", m0 + l);
+                    reached += (eight[l] != [0; 2]) as usize;
+                }
+            }
+        }
+        assert!(reached > 1000, "{reached} pixels reached");
+    }
 
     fn square(c: [f32; 2], h: f32, angle: f32) -> [[f32; 2]; 4] {
         let (s, co) = angle.sin_cos();

@@ -171,7 +171,7 @@ fn pattern(sensor: &Sensor, optics_only: bool, rms: f64, first: usize) -> Vec<f3
                 return 1.0;
             }
             let u = crate::philox::uniforms4(k, u32::MAX, m, 0);
-            let (z, _) = crate::philox::box_muller(u[first], u[first + 1]);
+            let z = crate::philox::box_muller(u[first], u[first + 1]);
             (1.0 + rms * z as f64).max(0.0) as f32
         })
         .collect()

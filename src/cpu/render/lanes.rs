@@ -7,7 +7,7 @@
 //! `tests/render_cull.rs` over whole frames). Geometric optics only: with diffraction the
 //! scalar path runs.
 
-use super::{clip_area, pixel_centre, pixel_rect, pixel_value, Ray, Reach};
+use super::{clip_area, PixelTable, Ray, Reach};
 use crate::cpu::simd::{F32x8, Isa, LANES};
 use crate::stages::render::{OpticsParams, DIFFRACTION_FRESNEL};
 
@@ -36,17 +36,36 @@ impl RayLanes {
     }
 }
 
-/// [`super::pixel_from_rays_culled`] with the lit sum in lanes (geometric optics; the scalar
-/// path with diffraction).
-pub fn pixel_from_lanes(p: &OpticsParams, sz: f32, rays: &[Ray], lanes: &RayLanes, reach: &Reach, m: u32) -> f32 {
+/// A frame's pixels ([`super::pixel_from_rays_culled`] each) with the lit sums in lanes, the
+/// reach tested eight pixels at a time, and the per-pixel constants from `t` (geometric optics;
+/// the scalar path with diffraction).
+pub fn frame_from_lanes(p: &OpticsParams, sz: f32, rays: &[Ray], reach: &Reach, t: &PixelTable, out: &mut [f32]) {
     if p.diffraction == DIFFRACTION_FRESNEL {
-        return super::pixel_from_rays_culled(p, sz, rays, reach, m);
+        for (m, v) in out.iter_mut().enumerate() {
+            *v = super::pixel_from_rays_culled(p, sz, rays, reach, m as u32);
+        }
+        return;
     }
-    let (c, response) = pixel_centre(p, m);
-    let (rect, e) = pixel_rect(p);
-    let strips = reach.strips_by_depth(c, e);
-    let lit = if strips != [0; 2] { lit_sum_lanes(Isa::current(), p, &rect, c, e, lanes, strips) } else { 0.0 };
-    pixel_value(p, sz, m, response, lit)
+    let (isa, lanes) = (Isa::current(), RayLanes::new(rays));
+    for (g, chunk) in out.chunks_mut(LANES).enumerate() {
+        let m0 = g * LANES;
+        let strips = if chunk.len() == LANES {
+            reach.strips_of_eight(t, m0)
+        } else {
+            crate::cpu::simd::array(
+                |l| if l < chunk.len() { reach.strips_by_depth(t.centre[m0 + l], t.e) } else { [0; 2] },
+            )
+        };
+        for (l, v) in chunk.iter_mut().enumerate() {
+            let m = m0 + l;
+            let lit = if strips[l] != [0; 2] {
+                lit_sum_lanes(isa, p, &t.rect, t.centre[m], t.e, &lanes, strips[l])
+            } else {
+                0.0
+            };
+            *v = t.value(p, sz, m, lit);
+        }
+    }
 }
 
 crate::cpu::simd::dispatch! {
@@ -204,7 +223,7 @@ fn lit_area_lanes(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::render::{frame_rays, frame_reach, lit_sum};
+    use crate::cpu::render::{frame_rays, frame_reach, lit_sum, pixel_centre, pixel_rect};
     use crate::sensor::Sensor;
 
     /// Lit sums of every pixel of frames over the field, lanes against the scalar twin, on both
