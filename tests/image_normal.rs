@@ -185,7 +185,9 @@ fn kernel_fit_matches_the_dense_fit_within_its_standard_errors() {
         // Both covariances come from central-difference Jacobians at the optimum (the kernel's
         // forward differences, used for the steps only, carry f32 rendering noise that adds to
         // J^T J and shrank the standard errors by up to 10%); Kaufman's dropped term is second
-        // order at a fitting model: 2%. Measured 0.2%.
+        // order at a fitting model: 2%. Measured 0.05% here, at most 0.5% over five noise seeds
+        // (with a 1e-3 central step, f32 rounding of the pixel coordinates made gap_long's
+        // ratio 0.95–1.006 across the same seeds: `image_lm::CENTRAL_FD_STEP`).
         assert!((ratio - 1.0).abs() < 0.02, "{}: se ratio {ratio}", specs[k].name);
     }
     assert!(kernel.success && [STATUS_STEP, STATUS_CONVERGED].contains(&kernel.status), "{}", kernel.message);

@@ -86,7 +86,7 @@ impl Jacobian for ImageProblem<'_> {
     type Jacobian = DMatrix<f64>;
     fn jacobian(&self, x: &Self::Param) -> Result<Self::Jacobian, Error> {
         self.counter.jev(x.len());
-        Ok(super::solve::fd_jacobian(&|v| self.residuals(v), x))
+        Ok(super::solve::fd_jacobian_step(&|v| self.residuals(v), x, super::image_lm::CENTRAL_FD_STEP))
     }
 }
 
@@ -186,7 +186,7 @@ fn dense_fit(
     let x = st.get_best_param().cloned().unwrap_or_default();
     let (status, stop_reason) = super::solve::status_of(st.get_termination_status());
     let r = problem.residuals(&x);
-    let j = super::solve::fd_jacobian(&|v| problem.residuals(v), &x);
+    let j = super::solve::fd_jacobian_step(&|v| problem.residuals(v), &x, super::image_lm::CENTRAL_FD_STEP);
     counter.extra(1 + 2 * x.len() as u64);
     let chi2 = r.norm_squared();
     Ok(ImageFit {

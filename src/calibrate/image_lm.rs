@@ -30,6 +30,14 @@ use rayon::prelude::*;
 
 /// Forward-difference step of the derivative frames, in scaled units (as the dense path's).
 pub const FD_STEP: f64 = 1e-3;
+/// Central-difference step of the last steps' and the covariance's Jacobian (the dense path's
+/// too), in scaled units. **Decision:** 1e-2, not [`FD_STEP`]. The f32 renderer places a pixel
+/// at about 2e-9 m (an ulp of the array coordinate), so a 1e-8 m step of `gap_long` (1e-3 of its
+/// 1e-5 m scale) was realised with errors of ~20% per pixel. Across five noise seeds the kernel
+/// and dense standard errors of `gap_long` then differed by up to 4.6%; at 1e-2 by at most 0.5%
+/// (`tests/image_normal.rs`). Central differences of the smooth disc-integrated frames lose
+/// O(h^2) there: 1e-7 m against micrometre features.
+pub const CENTRAL_FD_STEP: f64 = 1e-2;
 /// Stop when the Levenberg–Marquardt step is below this many standard errors
 /// (`sqrt(dx^T J^T J dx / s^2)`; scipy's `xtol`, in the metric that matters). A smaller step
 /// changes chi2 by less than the f32 renderer resolves ([`COST_TOL`]: on the demo set steps of
@@ -174,7 +182,7 @@ impl KernelProblem<'_> {
         for sign in [1.0, -1.0] {
             for k in 0..x.len() {
                 let mut v = x.clone();
-                v[k] += sign * FD_STEP;
+                v[k] += sign * CENTRAL_FD_STEP;
                 xs.push(v);
             }
         }
@@ -186,7 +194,9 @@ impl KernelProblem<'_> {
         let mut d = Vec::with_capacity(np);
         for k in 0..np {
             let (Some(a), Some(b)) = (&frames[1 + k], &frames[1 + np + k]) else { return Ok(None) };
-            d.push(a.par_iter().zip(b).map(|(a, b)| ((*a as f64 - *b as f64) / (2.0 * FD_STEP)) as f32).collect());
+            d.push(
+                a.par_iter().zip(b).map(|(a, b)| ((*a as f64 - *b as f64) / (2.0 * CENTRAL_FD_STEP)) as f32).collect(),
+            );
         }
         Ok(Some(Derivatives { pred, d }))
     }

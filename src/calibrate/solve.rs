@@ -426,10 +426,14 @@ pub type ResidualFn<'a> = dyn Fn(&DVector<f64>) -> DVector<f64> + 'a;
 
 /// Central-difference Jacobian of the residuals in scaled units (step 1e-3 of each scale).
 pub fn fd_jacobian(f: &ResidualFn, x: &DVector<f64>) -> DMatrix<f64> {
+    fd_jacobian_step(f, x, 1e-3)
+}
+
+/// [`fd_jacobian`] with step `h` in scaled units.
+pub fn fd_jacobian_step(f: &ResidualFn, x: &DVector<f64>, h: f64) -> DMatrix<f64> {
     let n = x.len();
     let cols: Vec<DVector<f64>> = (0..n)
         .map(|k| {
-            let h = 1e-3;
             let (mut a, mut b) = (x.clone(), x.clone());
             a[k] += h;
             b[k] -= h;
