@@ -41,12 +41,28 @@ pub fn fresnel_t(ci: f32, n: f32) -> f32 {
 
 /// One disc sample around the unit sun vector `s`: direction, refraction (eq 2.2), irradiance.
 pub fn disc_ray(p: &OpticsParams, s: [f32; 3], d: DiscSample) -> Ray {
+    disc_ray_turned(p, s, d, disc_turn(d))
+}
+
+/// The rotation of a disc sample off the sun's centre, `(cos r, sin r / r)` at its angular
+/// radius `r`: the same for every frame, so [`render_main`] computes it once per batch.
+#[inline(always)]
+pub fn disc_turn(d: DiscSample) -> (f32, f32) {
+    let r = (d.a * d.a + d.b * d.b).sqrt();
+    if r > 0.0 {
+        (r.cos(), r.sin() / r)
+    } else {
+        (1.0, 1.0)
+    }
+}
+
+/// [`disc_ray`] given the sample's [`disc_turn`].
+#[inline(always)]
+fn disc_ray_turned(p: &OpticsParams, s: [f32; 3], d: DiscSample, (c, k): (f32, f32)) -> Ray {
     // Tangent basis of s: e1 = z × s normalised (x when s is the boresight), e2 = s × e1.
     let l = (s[0] * s[0] + s[1] * s[1]).sqrt();
     let e1 = if l > 1e-6 { [-s[1] / l, s[0] / l, 0.0] } else { [1.0, 0.0, 0.0] };
     let e2 = [s[1] * e1[2] - s[2] * e1[1], s[2] * e1[0] - s[0] * e1[2], s[0] * e1[1] - s[1] * e1[0]];
-    let r = (d.a * d.a + d.b * d.b).sqrt();
-    let (c, k) = if r > 0.0 { (r.cos(), r.sin() / r) } else { (1.0, 1.0) };
     let dir = [0, 1, 2].map(|i| s[i] * c + (d.a * e1[i] + d.b * e2[i]) * k);
     if dir[2] <= 0.0 {
         return Ray::default();
@@ -281,12 +297,23 @@ pub fn render_pixel(p: &OpticsParams, disc: &[DiscSample], sun: [f32; 4], m: u32
 /// The shader's first phase, shared by a frame's pixels (its workgroup array): the unit sun
 /// and one ray per disc sample. `None` for a sun that is not in front of the sensor.
 pub fn frame_rays(p: &OpticsParams, disc: &[DiscSample], sun: [f32; 4]) -> Option<([f32; 3], Vec<Ray>)> {
+    let turns: Vec<_> = disc.iter().map(|&d| disc_turn(d)).collect();
+    frame_rays_turned(p, disc, &turns, sun)
+}
+
+/// [`frame_rays`] given each disc sample's [`disc_turn`].
+fn frame_rays_turned(
+    p: &OpticsParams,
+    disc: &[DiscSample],
+    turns: &[(f32, f32)],
+    sun: [f32; 4],
+) -> Option<([f32; 3], Vec<Ray>)> {
     let n = (sun[0] * sun[0] + sun[1] * sun[1] + sun[2] * sun[2]).sqrt();
     if n.is_nan() || n <= 0.0 || sun[2] <= 0.0 {
         return None;
     }
     let s = [sun[0] / n, sun[1] / n, sun[2] / n];
-    Some((s, disc.iter().map(|&d| disc_ray(p, s, d)).collect()))
+    Some((s, disc.iter().zip(turns).map(|(&d, &t)| disc_ray_turned(p, s, d, t)).collect()))
 }
 
 /// The shader's second phase: pixel `m` from the frame's rays (`sz` = the sun's cosine). Every
@@ -523,12 +550,15 @@ pub fn stray_profile(m: u32, pixels: u32) -> f32 {
 pub fn render_main(p: &OpticsParams, disc: &[DiscSample], suns: &[[f32; 4]], out: &mut [f32]) {
     let px = p.pixels as usize;
     let table = PixelTable::new(p);
-    out.par_chunks_mut(px).zip(suns.par_iter()).for_each(|(frame, &sun)| match frame_rays(p, disc, sun) {
-        Some((s, rays)) => {
-            let reach = frame_reach(p, &rays);
-            lanes::frame_from_lanes(p, s[2], &rays, &reach, &table, frame);
+    let turns: Vec<_> = disc.iter().map(|&d| disc_turn(d)).collect();
+    out.par_chunks_mut(px).zip(suns.par_iter()).for_each(|(frame, &sun)| {
+        match frame_rays_turned(p, disc, &turns, sun) {
+            Some((s, rays)) => {
+                let reach = frame_reach(p, &rays);
+                lanes::frame_from_lanes(p, s[2], &rays, &reach, &table, frame);
+            }
+            None => frame.fill(0.0),
         }
-        None => frame.fill(0.0),
     });
 }
 
