@@ -226,6 +226,66 @@ mod tests {
     use crate::cpu::render::{frame_rays, frame_reach, lit_sum, pixel_centre, pixel_rect};
     use crate::sensor::Sensor;
 
+    /// Frames of random sensors over the field (ghost on and off, every sign of slope), the
+    /// optics parameters and rays of each.
+    fn frames_of_random_sensors(n: usize) -> Vec<(OpticsParams, Vec<Ray>)> {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(21);
+        let mut out = Vec::new();
+        for case in 0..n {
+            let mut sensor = crate::sensor::Sensor::ss411();
+            sensor.h *= rng.random_range(0.5..1.5);
+            sensor.psi += rng.random_range(-0.3..0.3);
+            sensor.gap_long = rng.random_range(0.0..50e-6);
+            sensor.gap_trans = rng.random_range(-20e-6..20e-6);
+            sensor.detector.ghost_fraction = if case % 3 == 0 { 0.0 } else { 0.005 };
+            let opts = crate::render::RenderOptions { noise: false, optics_only: false, sample_scale: 1 };
+            let setup = crate::render::run::Renderer::new(&sensor, opts, 1).setup();
+            let (p, _) = setup.params(0, 1);
+            let (z, az) = (rng.random_range(0.0f32..1.2), rng.random_range(0.0f32..6.3));
+            let sun = [z.sin() * az.cos(), z.sin() * az.sin(), z.cos(), 0.0];
+            if let Some((_, rays)) = frame_rays(&p, &setup.disc, sun) {
+                out.push((p, rays));
+            }
+        }
+        out
+    }
+
+    /// The reach from the extreme slopes is the ray-by-ray union, bit for bit, with and without
+    /// a ghost, and with no lit ray at all.
+    #[test]
+    fn geometric_reach_is_the_union_of_the_rays_boxes() {
+        for (k, (p, mut rays)) in frames_of_random_sensors(300).into_iter().enumerate() {
+            if k % 50 == 0 {
+                rays.iter_mut().for_each(|r| r.irradiance = 0.0);
+            }
+            let depths: &[f32] = if p.ghost_gain > 0.0 { &[1.0, 3.0] } else { &[1.0] };
+            let (fast, slow) =
+                (super::super::geometric_reach(&p, &rays, depths), super::super::ray_reach(&p, &rays, depths));
+            assert_eq!(fast.n, slow.n);
+            let bits = |r: &Reach| r.boxes.map(|b| b.map(f32::to_bits));
+            assert_eq!(bits(&fast), bits(&slow), "frame {k}");
+        }
+    }
+
+    /// The box tests over eight pixels at a time give each pixel's own strips.
+    #[test]
+    fn strips_of_eight_pixels_equal_each_pixels_strips() {
+        let mut reached = 0;
+        for (p, rays) in frames_of_random_sensors(100) {
+            let (t, reach) = (PixelTable::new(&p), frame_reach(&p, &rays));
+            for m0 in (0..p.pixels as usize / LANES * LANES).step_by(LANES) {
+                let eight = reach.strips_of_eight(&t, m0);
+                for l in 0..LANES {
+                    let (c, _) = pixel_centre(&p, (m0 + l) as u32);
+                    assert_eq!(eight[l], reach.strips_by_depth(c, pixel_rect(&p).1), "pixel {}", m0 + l);
+                    reached += (eight[l] != [0; 2]) as usize;
+                }
+            }
+        }
+        assert!(reached > 1000, "{reached} pixels reached");
+    }
+
     /// Lit sums of every pixel of frames over the field, lanes against the scalar twin, on both
     /// instruction sets: equal bit for bit.
     #[test]
