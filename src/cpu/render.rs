@@ -39,11 +39,6 @@ pub fn fresnel_t(ci: f32, n: f32) -> f32 {
     1.0 - 0.5 * (rs * rs + rp * rp)
 }
 
-/// One disc sample around the unit sun vector `s`: direction, refraction (eq 2.2), irradiance.
-pub fn disc_ray(p: &OpticsParams, s: [f32; 3], d: DiscSample) -> Ray {
-    disc_ray_turned(p, s, d, disc_turn(d))
-}
-
 /// The rotation of a disc sample off the sun's centre, `(cos r, sin r / r)` at its angular
 /// radius `r`: the same for every frame, so [`render_main`] computes it once per batch.
 #[inline(always)]
@@ -56,9 +51,10 @@ pub fn disc_turn(d: DiscSample) -> (f32, f32) {
     }
 }
 
-/// [`disc_ray`] given the sample's [`disc_turn`].
+/// One disc sample around the unit sun vector `s`, given its [`disc_turn`]: direction,
+/// refraction (eq 2.2), irradiance.
 #[inline(always)]
-fn disc_ray_turned(p: &OpticsParams, s: [f32; 3], d: DiscSample, (c, k): (f32, f32)) -> Ray {
+pub fn disc_ray(p: &OpticsParams, s: [f32; 3], d: DiscSample, (c, k): (f32, f32)) -> Ray {
     // Tangent basis of s: e1 = z × s normalised (x when s is the boresight), e2 = s × e1.
     let l = (s[0] * s[0] + s[1] * s[1]).sqrt();
     let e1 = if l > 1e-6 { [-s[1] / l, s[0] / l, 0.0] } else { [1.0, 0.0, 0.0] };
@@ -313,7 +309,7 @@ fn frame_rays_turned(
         return None;
     }
     let s = [sun[0] / n, sun[1] / n, sun[2] / n];
-    Some((s, disc.iter().zip(turns).map(|(&d, &t)| disc_ray_turned(p, s, d, t)).collect()))
+    Some((s, disc.iter().zip(turns).map(|(&d, &t)| disc_ray(p, s, d, t)).collect()))
 }
 
 /// The shader's second phase: pixel `m` from the frame's rays (`sz` = the sun's cosine). Every
@@ -395,11 +391,9 @@ impl PixelTable {
     pub fn new(p: &OpticsParams) -> PixelTable {
         let (rect, e) = pixel_rect(p);
         let (centre, response): (Vec<_>, Vec<_>) = (0..p.pixels).map(|m| pixel_centre(p, m)).unzip();
-        let bound =
-            |i: usize, sign: f32| centre.iter().map(|c| if sign < 0.0 { c[i] - e[i] } else { c[i] + e[i] }).collect();
         PixelTable {
-            lo: [bound(0, -1.0), bound(1, -1.0)],
-            hi: [bound(0, 1.0), bound(1, 1.0)],
+            lo: [0, 1].map(|i| centre.iter().map(|c| c[i] - e[i]).collect()),
+            hi: [0, 1].map(|i| centre.iter().map(|c| c[i] + e[i]).collect()),
             profile: (0..p.pixels).map(|m| stray_profile(m, p.pixels)).collect(),
             centre,
             response,
@@ -523,6 +517,8 @@ fn geometric_reach(p: &OpticsParams, rays: &[Ray], depths: &[f32]) -> Reach {
             [a.min(b), a.max(b)]
         };
         let (ox, oy) = (span(tx), span(ty));
+        // The `∓ 0.0` are the loop's zero diffraction windows, kept so each edge is its rounding
+        // chain (`+ 0.0` turns a -0 into +0, as there).
         let x_strip = |d: f32| [d + ox[0] - w - 0.0 - g, d + ox[1] + w + 0.0 + g, oy[0] - l - g, oy[1] + l + g];
         let y_strip = |d: f32| [ox[0] - l - g, ox[1] + l + g, d + oy[0] - w - 0.0 - g, d + oy[1] + w + 0.0 + g];
         boxes[4 * k..4 * k + 4].copy_from_slice(&[x_strip(-p.d_x), x_strip(p.d_x), y_strip(-p.d_y), y_strip(p.d_y)]);
