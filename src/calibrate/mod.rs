@@ -21,9 +21,10 @@ pub use solve::{
     SolverKind,
 };
 
+use crate::cpu::simd::{array, Isa};
 pub use crate::dataset::Truth;
 use crate::engine::Engine;
-use crate::sensor::geometry::{angle_between, tangent_basis};
+use crate::sensor::geometry::{angle_between, angle_between_lanes, tangent_basis};
 use thiserror::Error;
 
 /// Why a calibration could not be set up or run (shared by [`params`], [`solve`] and [`image`]).
@@ -103,25 +104,47 @@ impl<'a> StateModel<'a> {
         Some(angle_between(self.true_sun(&o.truth), est))
     }
 
-    /// [`StateModel::angle_error`] of every observation of `obs` into `out`, `miss` where there is
-    /// no solution: the inverse model four observations at a time
-    /// ([`crate::sensor::geometry::InverseModel::apply_lanes`], the same bits), the others and
-    /// every uncommon case one at a time.
-    pub fn angle_errors_into(&self, obs: &[Observation], miss: f64, out: &mut [f64]) {
-        let quads = obs.chunks_exact(4);
-        let rest = quads.remainder();
-        let mut done = 0;
-        for q in quads {
-            let est = self.inverse.apply_lanes(&[q[0].m, q[1].m, q[2].m, q[3].m]);
-            for (l, o) in q.iter().enumerate() {
-                out[done + l] = match est[l] {
-                    Some(e) => angle_between(self.true_sun(&o.truth), e),
-                    None => self.angle_error(o).unwrap_or(miss),
-                };
+    /// [`StateModel::angle_error`] of the observations `first ..` of `lanes` into `out` (as many
+    /// as it holds; `first` a multiple of 4), `miss` where there is no solution: four
+    /// observations at a time in lanes on this CPU's best instruction set ([`angle_errors_on`]),
+    /// the last `out.len() % 4` and every uncommon case one at a time. The lanes give the scalar
+    /// path's angle to within 2 ulp (their `atan2` is a polynomial, not libm's) and the same bits
+    /// on every instruction set.
+    pub fn angle_errors_into(&self, lanes: &ObservationLanes, first: usize, miss: f64, out: &mut [f64]) {
+        angle_errors_on(Isa::current(), self, lanes, first, miss, out)
+    }
+
+    /// [`StateModel::angle_errors_into`]'s loop: the inverse model
+    /// ([`crate::sensor::geometry::InverseModel::apply_soa`], `apply`'s bits), the boresight
+    /// rotation (glam's order, its bits) and the angle
+    /// ([`crate::sensor::geometry::angle_between_lanes`]) four lanes at a time.
+    #[inline(always)]
+    fn angle_errors_lanes(&self, lanes: &ObservationLanes, first: usize, miss: f64, out: &mut [f64]) {
+        assert!(
+            first % 4 == 0 && first + out.len() <= lanes.obs.len(),
+            "observations {first}.. of {}",
+            lanes.obs.len()
+        );
+        let obs = &lanes.obs[first..first + out.len()];
+        let b = self.boresight;
+        let cols = [b.x_axis.to_array(), b.y_axis.to_array(), b.z_axis.to_array()];
+        let full = out.len() / 4;
+        for ((e, o), q) in out.chunks_exact_mut(4).zip(obs.chunks_exact(4)).zip(&lanes.quads[first / 4..]) {
+            let (est, plain) = self.inverse.apply_soa(&q.m);
+            let truth: [[f64; 4]; 3] = match &q.sun {
+                // As `glam::DMat3 * DVec3`: columns times components, summed left to right.
+                Some(s) => array(|a| array(|l| cols[0][a] * s[0][l] + cols[1][a] * s[1][l] + cols[2][a] * s[2][l])),
+                None => {
+                    let suns: [[f64; 3]; 4] = array(|l| self.true_sun(&o[l].truth));
+                    array(|a| array(|l| suns[l][a]))
+                }
+            };
+            let angle = angle_between_lanes(&truth, &est);
+            for l in 0..4 {
+                e[l] = if plain[l] { angle[l] } else { self.angle_error(&o[l]).unwrap_or(miss) };
             }
-            done += 4;
         }
-        for (o, e) in rest.iter().zip(&mut out[done..]) {
+        for (o, e) in obs[4 * full..].iter().zip(&mut out[4 * full..]) {
             *e = self.angle_error(o).unwrap_or(miss);
         }
     }
@@ -145,6 +168,47 @@ impl<'a> StateModel<'a> {
         };
         let (e1, e2) = tangent_basis(anchor);
         [k * dot(c, e1), k * dot(c, e2)]
+    }
+}
+
+crate::cpu::simd::dispatch! {
+    /// [`StateModel::angle_errors_into`] on a chosen instruction set (the parity test runs each).
+    pub fn angle_errors_on(model: &StateModel<'_>, lanes: &ObservationLanes<'_>, first: usize, miss: f64, out: &mut [f64]) {
+        model.angle_errors_lanes(lanes, first, miss, out)
+    }
+}
+
+/// A fit's observations four at a time, stored by component for the lanes of
+/// [`StateModel::angle_errors_into`]: built once per fit, since the peaks and truths stay the
+/// same through every cost evaluation.
+pub struct ObservationLanes<'a> {
+    obs: &'a [Observation],
+    quads: Vec<Quad>,
+}
+
+/// Four consecutive observations by component.
+struct Quad {
+    /// Peak positions, `m[peak][lane]`.
+    m: [[f64; 4]; 4],
+    /// Sun-vector truths before the boresight rotation, `s[axis][lane]`, when all four are.
+    sun: Option<[[f64; 4]; 3]>,
+}
+
+impl<'a> ObservationLanes<'a> {
+    pub fn new(obs: &'a [Observation]) -> ObservationLanes<'a> {
+        let quad = |q: &[Observation]| Quad {
+            m: array(|k| array(|l| q[l].m[k])),
+            sun: q
+                .iter()
+                .all(|o| matches!(o.truth, Truth::Sun(_)))
+                .then(|| array(|a| array(|l| if let Truth::Sun(s) = q[l].truth { s[a] } else { 0.0 }))),
+        };
+        ObservationLanes { obs, quads: obs.chunks_exact(4).map(quad).collect() }
+    }
+
+    /// The observations.
+    pub fn observations(&self) -> &'a [Observation] {
+        self.obs
     }
 }
 
@@ -211,6 +275,65 @@ mod tests {
     use super::*;
     use crate::sensor::geometry::sun_from_angles;
     use crate::Sensor;
+
+    /// The cost's lanes against `angle_error` one observation at a time: real suns (a tilted
+    /// boresight), misses (peaks off the array, NaN), suns at the FOV edge, a block of lab-platform
+    /// truths among them, a tail past the last four and a start inside the set; on both
+    /// instruction sets, which agree bit for bit.
+    #[test]
+    fn angle_error_lanes_equal_the_scalar_to_two_ulps() {
+        use crate::mounting::PlatformCommand;
+        let mut state = CalState::new(Sensor::ss411());
+        state.set("boresight.rx", 2e-3);
+        state.set("boresight.ry", -1.5e-3);
+        state.set("boresight.rz", 0.3);
+        let truth_sensor = {
+            let mut s = Sensor::ss411();
+            s.h = 4.05e-3;
+            s.rho_x += 3e-6;
+            s
+        };
+        let fov = truth_sensor.fov_half_angle();
+        let obs: Vec<Observation> = (0..1003u64)
+            .map(|i| {
+                let zeta = match i % 7 {
+                    5 => fov - 1e-13,
+                    _ => fov * ((i * 37 % 101) as f64 / 101.0),
+                };
+                let s0 = sun_from_angles(zeta, 0.61 * i as f64);
+                let m = match i % 11 {
+                    3 => [f64::NAN, 100.0, 110.0, 120.0],
+                    7 => [-3.0, 300.0, 110.0, 120.0],
+                    _ => truth_sensor.forward(s0).map(|p| p.positions()).unwrap_or([f64::NAN; 4]),
+                };
+                let truth = if (40..48).contains(&i) {
+                    Truth::Platform(PlatformCommand { a1: 0.01 * i as f64, a2: -0.2, a3: 0.1 })
+                } else {
+                    Truth::Sun(s0)
+                };
+                Observation { id: i, m, truth }
+            })
+            .collect();
+        let model = state.model();
+        let lanes = ObservationLanes::new(&obs);
+        let miss = 0.5;
+        let (mut worst, mut misses) = (0.0f64, 0);
+        for first in [0, 8] {
+            let n = obs.len() - first;
+            let (mut base, mut avx) = (vec![0.0; n], vec![0.0; n]);
+            angle_errors_on(Isa::Baseline, &model, &lanes, first, miss, &mut base);
+            angle_errors_on(Isa::Avx2, &model, &lanes, first, miss, &mut avx);
+            assert!(base.iter().zip(&avx).all(|(a, b)| a.to_bits() == b.to_bits()), "instruction sets differ");
+            for (o, &got) in obs[first..].iter().zip(&base) {
+                let want = model.angle_error(o).unwrap_or(miss);
+                misses += (want == miss) as usize;
+                let ulp = f64::EPSILON * want.abs().max(f64::MIN_POSITIVE);
+                worst = worst.max((got - want).abs() / ulp);
+            }
+        }
+        assert!(worst <= 2.0, "worst {worst} ulp");
+        assert!(misses > 100, "{misses} misses: the test must reach the scalar path");
+    }
 
     #[test]
     fn residual_norm_is_the_angle() {

@@ -2,7 +2,7 @@
 //! statistics at the optimum (standard errors, covariance, identifiability, model misfit).
 
 use super::params::{CalState, ParamSpec};
-use super::{error_stats, CalibrateError, ErrorStats, Observation, NO_SOLUTION_PENALTY};
+use super::{error_stats, CalibrateError, ErrorStats, Observation, ObservationLanes, NO_SOLUTION_PENALTY};
 use argmin::core::observers::{Observe, ObserverMode};
 use argmin::core::{
     CostFunction, Error, Executor, Jacobian, Operator, State, TerminationReason, TerminationStatus, KV,
@@ -361,6 +361,8 @@ struct Problem<'a> {
     base: &'a CalState,
     specs: &'a [ParamSpec],
     obs: &'a [Observation],
+    /// `obs` by component, for the cost's lanes.
+    lanes: &'a ObservationLanes<'a>,
     cost: Cost,
     counter: &'a Counter,
 }
@@ -390,9 +392,10 @@ impl CostFunction for Problem<'_> {
         let miss = NO_SOLUTION_PENALTY * std::f64::consts::SQRT_2;
         let model = s.model();
         let mut e = vec![0.0; self.obs.len()];
+        let lanes = &self.lanes;
         e.par_chunks_mut(COST_CHUNK)
-            .zip(self.obs.par_chunks(COST_CHUNK))
-            .for_each(|(out, obs)| model.angle_errors_into(obs, miss, out));
+            .enumerate()
+            .for_each(|(c, out)| model.angle_errors_into(lanes, c * COST_CHUNK, miss, out));
         Ok(match self.cost {
             Cost::Sum => e.iter().sum(),
             Cost::SumSq => e.iter().map(|v| v * v).sum(),
@@ -400,7 +403,8 @@ impl CostFunction for Problem<'_> {
     }
 }
 
-/// Observations per parallel task of a cost evaluation (a few tasks per thread for a typical set).
+/// Observations per parallel task of a cost evaluation (a few tasks per thread for a typical set;
+/// a multiple of the four lanes).
 const COST_CHUNK: usize = 200;
 
 impl Operator for Problem<'_> {
@@ -510,12 +514,15 @@ pub fn calibrate_with(
         }
     }
     let counter = Counter::default();
-    let problem = Problem { base: start, specs, obs, cost: opts.cost, counter: &counter };
+    let lanes = ObservationLanes::new(obs);
+    let problem = Problem { base: start, specs, obs, lanes: &lanes, cost: opts.cost, counter: &counter };
     let x0 = DVector::from_vec(start.to_scaled(specs));
-    let run = match opts.solver {
-        SolverKind::NelderMead => nelder_mead(problem, x0, opts.progress)?,
-        SolverKind::GaussNewton => gauss_newton(problem, x0, opts.progress)?,
-    };
+    // The solver runs on a pool thread: each cost evaluation's parallel chunks are then a
+    // work-stealing join, not a wake-up of the pool and a wait for it (~1300 evaluations).
+    let run = rayon::scope(|_| match opts.solver {
+        SolverKind::NelderMead => nelder_mead(problem, x0, opts.progress),
+        SolverKind::GaussNewton => gauss_newton(problem, x0, opts.progress),
+    })?;
     let x = run.x.clone();
     let state = start.with_scaled(specs, x.as_slice());
     let r = problem.residuals(&x);
@@ -848,7 +855,9 @@ mod tests {
         let x0 = DVector::from_vec(start.to_scaled(&specs));
         for kind in [SolverKind::GaussNewton, SolverKind::NelderMead] {
             let counter = Counter::default();
-            let p = Problem { base: &start, specs: &specs, obs: &obs, cost: Cost::SumSq, counter: &counter };
+            let lanes = ObservationLanes::new(&obs);
+            let p =
+                Problem { base: &start, specs: &specs, obs: &obs, lanes: &lanes, cost: Cost::SumSq, counter: &counter };
             let counts = match kind {
                 SolverKind::GaussNewton => {
                     let solver: GaussNewton<f64> = GaussNewton::new().with_tolerance(1e-14).unwrap();

@@ -253,55 +253,56 @@ impl InverseModel<'_> {
     }
 
     /// [`InverseModel::apply`] of four peak sets at once, as four lanes: the same operations in
-    /// the same order per lane, in loops the compiler turns into vector divisions and square
-    /// roots. A lane is `Some` where `apply` gives `Ok` by its common path (on the array, refracted,
-    /// s_z clear of the FOV edge), with `apply`'s bits; `None` where the caller must ask `apply`
-    /// (an error, or a sun within 1e-12 of the edge's cosine).
+    /// the same order per lane ([`InverseModel::apply_soa`]). A lane is `Some` where `apply` gives
+    /// `Ok` by its common path (on the array, refracted, s_z clear of the FOV edge), with
+    /// `apply`'s bits; `None` where the caller must ask `apply` (an error, or a sun within 1e-12
+    /// of the edge's cosine).
+    #[inline(always)]
     pub fn apply_lanes(&self, m: &[[f64; 4]; 4]) -> [Option<[f64; 3]>; 4] {
+        let peaks: [[f64; 4]; 4] = std::array::from_fn(|k| std::array::from_fn(|l| m[l][k]));
+        let (s, plain) = self.apply_soa(&peaks);
+        std::array::from_fn(|l| plain[l].then_some([s[0][l], s[1][l], s[2][l]]))
+    }
+
+    /// [`InverseModel::apply_lanes`] on peaks and sun vectors stored by component (`m[peak][lane]`,
+    /// `s[axis][lane]`), with the mask of the lanes that hold `apply`'s answer. Branch-free
+    /// element loops (a chip is a select): inlined into a kernel compiled for AVX2, four lanes
+    /// are one register.
+    #[inline(always)]
+    pub fn apply_soa(&self, m: &[[f64; 4]; 4]) -> ([[f64; 4]; 3], [bool; 4]) {
         let sensor = self.sensor;
         let (s, c) = self.psi;
         let (sp, cp) = self.phi;
         let (hi, edge) = (sensor.pixels as f64 - 0.5, sensor.chip_pixels() as f64 - 0.5);
-        let mut plain = [true; 4];
-        let mut plane = [[0.0; 4]; 4]; // [peak][lane]
-        for (k, pk) in plane.iter_mut().enumerate() {
-            for l in 0..4 {
-                let v = m[l][k];
-                plain[l] &= v.is_finite() && v >= -0.5 && v <= hi;
-                // As `Sensor::plane_coordinate`.
-                let chip2 = v >= edge;
-                let tau = v * sensor.pixel_pitch + if chip2 { sensor.gap_long } else { 0.0 };
-                let g = if chip2 { sensor.gap_trans } else { 0.0 };
-                pk[l] = if k < 2 { sensor.rho_x + tau * c - g * s } else { sensor.rho_y + tau * s + g * c };
-            }
+        let (pitch, gap_long, gap_trans) = (sensor.pixel_pitch, sensor.gap_long, sensor.gap_trans);
+        // On the array: `v >= -0.5 && v <= hi`, false for NaN and both infinities.
+        let on = lanes(|l| m.iter().all(|p| (p[l] >= -0.5) & (p[l] <= hi)) as u8 as f64);
+        // As `Sensor::plane_coordinate`, the chip a select (`- g s` is `+ g (-s)`, the same bits).
+        let mut plane = [[0.0; 4]; 4];
+        for (k, (p, m)) in plane.iter_mut().zip(m).enumerate() {
+            let (rho, cos, sin) = if k < 2 { (sensor.rho_x, c, -s) } else { (sensor.rho_y, s, c) };
+            let tau = lanes(|l| m[l] * pitch + if m[l] >= edge { gap_long } else { 0.0 });
+            let g = lanes(|l| if m[l] >= edge { gap_trans } else { 0.0 });
+            *p = lanes(|l| rho + tau[l] * cos + g[l] * sin);
         }
-        let mut out = [[0.0; 3]; 4];
-        let mut sz = [0.0; 4];
-        let (mut t0, mut t1) = ([0.0; 4], [0.0; 4]);
-        for l in 0..4 {
-            t0[l] = -(0.5 * (plane[0][l] + plane[1][l])) / sensor.h;
-            t1[l] = -(0.5 * (plane[2][l] + plane[3][l])) / sensor.h;
-            sz[l] = 1.0 / (1.0 + t0[l] * t0[l] + t1[l] * t1[l]).sqrt();
-        }
-        let mut norm = [0.0; 4];
-        for l in 0..4 {
-            // As `sun_from_slopes`, then `check_sun_within`.
-            let (sx, sy) = (t0[l] * sz[l], t1[l] * sz[l]);
-            let x = sensor.n_glass * (sx * cp - sy * sp);
-            let y = sensor.n_glass * (sx * sp + sy * cp);
-            let tan2 = x * x + y * y;
-            plain[l] &= tan2 < 1.0;
-            out[l] = [x, y, (1.0 - tan2).sqrt()];
-            let o = out[l];
-            norm[l] = (o[0] * o[0] + o[1] * o[1] + o[2] * o[2]).sqrt();
-        }
-        for l in 0..4 {
-            let o = out[l];
-            plain[l] &= o.iter().all(|v| v.is_finite()) && norm[l] != 0.0 && norm[l].is_finite();
-            out[l] = o.map(|v| v / norm[l]);
-            plain[l] &= out[l][2] > 0.0 && out[l][2] > self.surely_inside;
-        }
-        std::array::from_fn(|l| plain[l].then_some(out[l]))
+        let [p0, p1, p2, p3] = plane;
+        let t0 = lanes(|l| -(0.5 * (p0[l] + p1[l])) / sensor.h);
+        let t1 = lanes(|l| -(0.5 * (p2[l] + p3[l])) / sensor.h);
+        // As `sun_from_slopes`, then `check_sun_within`.
+        let sz = lanes(|l| 1.0 / (1.0 + t0[l] * t0[l] + t1[l] * t1[l]).sqrt());
+        let (sx, sy) = (lanes(|l| t0[l] * sz[l]), lanes(|l| t1[l] * sz[l]));
+        let x = lanes(|l| sensor.n_glass * (sx[l] * cp - sy[l] * sp));
+        let y = lanes(|l| sensor.n_glass * (sx[l] * sp + sy[l] * cp));
+        let tan2 = lanes(|l| x[l] * x[l] + y[l] * y[l]);
+        let z = lanes(|l| (1.0 - tan2[l]).sqrt());
+        let norm = lanes(|l| (x[l] * x[l] + y[l] * y[l] + z[l] * z[l]).sqrt());
+        let unit = [lanes(|l| x[l] / norm[l]), lanes(|l| y[l] / norm[l]), lanes(|l| z[l] / norm[l])];
+        // A finite, non-zero norm (`0 < norm < inf`, false for NaN) means finite components; a
+        // unit z above `surely_inside` (> 0) a lit sun clear of the field's edge.
+        let inside = |l: usize| {
+            (tan2[l] < 1.0) & (norm[l] > 0.0) & (norm[l] < f64::INFINITY) & (unit[2][l] > self.surely_inside)
+        };
+        (unit, std::array::from_fn(|l| inside(l) & (on[l] == 1.0)))
     }
 
     /// Eq 2.7–2.9 and inverse refraction: glass slopes `(s_x/s_z, s_y/s_z)` → unit `s0`.
@@ -327,6 +328,73 @@ pub fn angle_between(a: [f64; 3], b: [f64; 3]) -> f64 {
     let cross = (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt();
     let dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
     cross.atan2(dot)
+}
+
+/// [`angle_between`] of four pairs of vectors stored by component (`a[axis][lane]`): the same
+/// cross and dot products, the angle by [`atan2_lanes`] (within 2 ulp of the scalar's, not its
+/// bits). Branch-free element loops, for kernels compiled for AVX2.
+#[inline(always)]
+pub fn angle_between_lanes(a: &[[f64; 4]; 3], b: &[[f64; 4]; 3]) -> [f64; 4] {
+    let c0 = lanes(|l| a[1][l] * b[2][l] - a[2][l] * b[1][l]);
+    let c1 = lanes(|l| a[2][l] * b[0][l] - a[0][l] * b[2][l]);
+    let c2 = lanes(|l| a[0][l] * b[1][l] - a[1][l] * b[0][l]);
+    let cross = lanes(|l| (c0[l] * c0[l] + c1[l] * c1[l] + c2[l] * c2[l]).sqrt());
+    let dot = lanes(|l| a[0][l] * b[0][l] + a[1][l] * b[1][l] + a[2][l] * b[2][l]);
+    atan2_lanes(cross, dot)
+}
+
+/// `atan2(|y|, x)` per lane: the angle in `[0, pi]` whose tangent is `|y| / x` (what an angle
+/// between vectors needs), within 2 ulp of libm's `atan2`. Cephes' `atan`: the ratio of the
+/// smaller to the larger magnitude, in `[0, 1]`, reduced by `pi/4` above 0.66 and evaluated by
+/// its degree 4/5 rational function; the octant and the sign of `x` restored with the low bits
+/// of `pi/2` and `pi`. NaN stays NaN; two infinities give NaN (libm: `pi/4` or `3 pi/4`).
+#[inline(always)]
+#[allow(clippy::excessive_precision)] // the coefficients as published
+pub fn atan2_lanes(y: [f64; 4], x: [f64; 4]) -> [f64; 4] {
+    const P: [f64; 5] = [
+        -8.750608600031904122785e-1,
+        -1.615753718733365076637e1,
+        -7.500855792314704667340e1,
+        -1.228866684490136173410e2,
+        -6.485021904942025371773e1,
+    ];
+    // Monic: the leading 1 is implied.
+    const Q: [f64; 5] = [
+        2.485846490142306297962e1,
+        1.650270098316988542046e2,
+        4.328810604912902668951e2,
+        4.853903996359136964868e2,
+        1.945506571482613964425e2,
+    ];
+    // pi/2 less its f64 rounding.
+    const MOREBITS: f64 = 6.123233995736765886130e-17;
+    use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
+    let (ay, ax) = (lanes(|l| y[l].abs()), lanes(|l| x[l].abs()));
+    let num = lanes(|l| if ay[l] > ax[l] { ax[l] } else { ay[l] });
+    let den = lanes(|l| if ay[l] > ax[l] { ay[l] } else { ax[l] });
+    // Both zero: the angle 0, as libm's (`num * 0` keeps a NaN).
+    let t = lanes(|l| if den[l] == 0.0 { num[l] * 0.0 } else { num[l] / den[l] });
+    let z = lanes(|l| if t[l] > 0.66 { (t[l] - 1.0) / (t[l] + 1.0) } else { t[l] });
+    let zz = lanes(|l| z[l] * z[l]);
+    let p = lanes(|l| (((P[0] * zz[l] + P[1]) * zz[l] + P[2]) * zz[l] + P[3]) * zz[l] + P[4]);
+    let q = lanes(|l| ((((zz[l] + Q[0]) * zz[l] + Q[1]) * zz[l] + Q[2]) * zz[l] + Q[3]) * zz[l] + Q[4]);
+    let r = lanes(|l| z[l] * (zz[l] * p[l] / q[l]) + z[l]);
+    let r = lanes(|l| if t[l] > 0.66 { FRAC_PI_4 + (r[l] + 0.5 * MOREBITS) } else { r[l] });
+    let r = lanes(|l| if ay[l] > ax[l] { FRAC_PI_2 + (MOREBITS - r[l]) } else { r[l] });
+    // Reflect for negative x; at x = -0 only the zero angle (pi), as libm (y != 0 there is pi/2).
+    let reflect = |l: usize| x[l].is_sign_negative() & ((x[l] != 0.0) | (ay[l] == 0.0));
+    lanes(|l| if reflect(l) { PI + (2.0 * MOREBITS - r[l]) } else { r[l] })
+}
+
+/// `[f(0), f(1), f(2), f(3)]` as a loop that inlines: one vector operation of a kernel compiled
+/// for AVX2 (four f64 lanes).
+#[inline(always)]
+fn lanes(f: impl Fn(usize) -> f64) -> [f64; 4] {
+    let mut o = [0.0; 4];
+    for (l, v) in o.iter_mut().enumerate() {
+        *v = f(l);
+    }
+    o
 }
 
 /// Unit vector at `zeta` off boresight and `azimuth` from +x toward +y [rad].
@@ -369,6 +437,76 @@ fn cross3(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {
 #[cfg(test)]
 mod unit_tests {
     use super::*;
+
+    /// Uniform draws in [0, 1) from a xorshift seeded with `x`.
+    fn uniform(mut x: u64) -> impl FnMut() -> f64 {
+        move || {
+            x ^= x << 13;
+            x ^= x >> 7;
+            x ^= x << 17;
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        }
+    }
+
+    /// `atan2_lanes` against libm's `atan2` (in ulps of libm's result) at a million points spread
+    /// over magnitudes from 1e-300 to 1e300 and every octant, and exactly at the signed zeros,
+    /// the axes and NaN.
+    #[test]
+    fn atan2_lanes_is_within_two_ulps_of_libm() {
+        let mut next = uniform(0x9e37_79b9_7f4a_7c15u64);
+        let mut worst = 0.0f64;
+        for i in 0..250_000 {
+            // Ratios near 1 (the octant edges) and the 0.66 reduction edge, and any magnitudes.
+            let quad: [(f64, f64); 4] = std::array::from_fn(|k| {
+                let mag = |u: f64| 10f64.powf(-300.0 + 600.0 * u);
+                let (y, x) = match (i + k) % 3 {
+                    0 => (mag(next()), mag(next())),
+                    1 => {
+                        let x = mag(next());
+                        (x * (0.6 + 0.8 * next()), x)
+                    }
+                    _ => (next(), 1.0 + 1e-3 * (next() - 0.5)),
+                };
+                (if next() < 0.5 { y } else { -y }, if next() < 0.5 { x } else { -x })
+            });
+            let got = atan2_lanes(quad.map(|q| q.0), quad.map(|q| q.1));
+            for (l, &(y, x)) in quad.iter().enumerate() {
+                let want = y.abs().atan2(x);
+                worst = worst.max((got[l] - want).abs() / (f64::EPSILON * want.abs().max(f64::MIN_POSITIVE)));
+            }
+        }
+        assert!(worst <= 2.0, "worst {worst} ulp");
+        use std::f64::consts::{FRAC_PI_2, PI};
+        let y = [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, -1.0, f64::NAN];
+        let x = [1.0, -1.0, 0.0, -0.0, 0.0, -0.0, f64::INFINITY, 1.0];
+        let got = [
+            atan2_lanes(y[..4].try_into().unwrap(), x[..4].try_into().unwrap()),
+            atan2_lanes(y[4..].try_into().unwrap(), x[4..].try_into().unwrap()),
+        ]
+        .concat();
+        assert_eq!(got[..7], [0.0, PI, 0.0, PI, FRAC_PI_2, FRAC_PI_2, 0.0]);
+        assert!(got[7].is_nan() && atan2_lanes([0.0; 4], [f64::NAN; 4])[0].is_nan());
+    }
+
+    /// `angle_between_lanes` against `angle_between` on unit vectors from 1e-9 rad to pi apart.
+    #[test]
+    fn angle_between_lanes_is_the_scalar_to_two_ulps() {
+        let mut worst = 0.0f64;
+        for i in 0..4000 {
+            let a: [[f64; 3]; 4] = std::array::from_fn(|l| sun_from_angles(0.001 * (i + l) as f64, 0.7 * i as f64));
+            let b: [[f64; 3]; 4] = std::array::from_fn(|l| {
+                sun_from_angles(0.001 * (i + l) as f64 + 10f64.powf(-9.0 + 9.5 * l as f64 / 4.0), 0.7 * i as f64 + 0.1)
+            });
+            let soa =
+                |v: &[[f64; 3]; 4]| -> [[f64; 4]; 3] { std::array::from_fn(|k| std::array::from_fn(|l| v[l][k])) };
+            let got = angle_between_lanes(&soa(&a), &soa(&b));
+            for l in 0..4 {
+                let want = angle_between(a[l], b[l]);
+                worst = worst.max((got[l] - want).abs() / (f64::EPSILON * want));
+            }
+        }
+        assert!(worst <= 2.0, "worst {worst} ulp");
+    }
 
     /// The inverse model's shortcut inside the FOV gives the exact `atan2` test's answer, on
     /// vectors within 1e-9 rad of the edge and a few ulp inside it (a shortcut that reaches even
@@ -416,13 +554,7 @@ mod unit_tests {
         let mut sensor = Sensor::ss411();
         (sensor.gap_long, sensor.gap_trans, sensor.phi, sensor.psi) = (3e-5, 1e-5, 0.01, 0.8);
         let model = sensor.inverse_model();
-        let mut x = 0x9e37_79b9_7f4a_7c15u64;
-        let mut next = move || {
-            x ^= x << 13;
-            x ^= x >> 7;
-            x ^= x << 17;
-            (x >> 11) as f64 / (1u64 << 53) as f64
-        };
+        let mut next = uniform(0x9e37_79b9_7f4a_7c15u64);
         let (mut answered, mut declined) = (0, 0);
         for case in 0..20_000 {
             let set = |next: &mut dyn FnMut() -> f64| -> [f64; 4] {
