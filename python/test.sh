@@ -4,7 +4,7 @@
 # example script. Exits non-zero on any failure; a skipped test counts as a failure.
 #
 # Environment: PYTHON (default python3), SUNCAL_BIN (the CLI to compare with; default
-# target/debug/suncal, built with `cargo build --bin suncal`), SUNCAL_PY_PROFILE (cargo profile of
+# target/debug/suncal, built with `cargo test --no-run --test cli`), SUNCAL_PY_PROFILE (cargo profile of
 # the wheel: dev by default, which shares the build of `cargo test`; release for a fast wheel).
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
@@ -19,7 +19,10 @@ trap 'rm -rf "$work"' EXIT
 t0=$(date +%s)
 
 if [ -z "${SUNCAL_BIN:-}" ]; then
-  cargo build --bin suncal
+  # The CLI as `cargo test` builds it (dev-dependencies in the feature set): after the README's
+  # `cargo test` this rebuilds nothing, where `cargo build --bin suncal` would build the
+  # dependencies again under the plain feature set.
+  cargo test --no-run --test cli
   export SUNCAL_BIN="$root/target/debug/suncal"
 fi
 [ -x "$SUNCAL_BIN" ] || { echo "python/test.sh: SUNCAL_BIN=$SUNCAL_BIN is not an executable" >&2; exit 1; }

@@ -11,9 +11,11 @@
 //! start of the iteration, Levenberg–Marquardt on the Jacobi-scaled normal equations, the trial
 //! accepted on its cost change (summed as a change) or without the test below
 //! [`TRUST_STEP`]. What the scalar twin recomputes is kept instead: the model and weight of
-//! every pixel at the current parameters are stored by the normal-equation pass, so the trial
-//! pass evaluates only the trial's model; after convergence one value-only pass gives the
-//! residuals (no further normal equations).
+//! every pixel at the current parameters are stored, so a trial's pass evaluates only the
+//! trial's model, and the same pass builds the trial's normal equations, which the lanes that
+//! accept it keep for their next step (one pass over the pixels an iteration, not two; the same
+//! bits as a separate pass); after convergence one value-only pass gives the residuals (no
+//! further normal equations).
 //!
 //! SIMD through [`crate::cpu::simd`]: the block fit is compiled for the baseline (two SSE2
 //! halves per vector) and for AVX2 + FMA (one register), and the CPU picks at run time; both give
@@ -50,8 +52,11 @@ struct Slot {
     w: V,
     /// The four Gaussians at the current parameters (stored by [`Block::accumulate`]).
     g: [V; 4],
-    /// The four Gaussians at the last trial (stored by [`Block::cost_change`]).
+    /// The four Gaussians at the last trial (stored by [`Block::trial_pass`]).
     g_trial: [V; 4],
+    /// Model and weight at the last trial (stored by [`Block::trial_pass`]).
+    m_trial: V,
+    w_trial: V,
 }
 
 /// Per-thread scratch of the lanes path: the block's pixel slots, reused.
@@ -122,17 +127,6 @@ impl Block<'_> {
         crate::cpu::simd::array(|j| self.own[j].blend_f(theta[j], theta[j ^ 1]))
     }
 
-    /// Inverse-variance weight of a model value (1 unweighted), 0 on padding.
-    #[inline(always)]
-    fn weight(&self, m: V, valid: V) -> V {
-        if self.p.counts[3] & FLAG_WEIGHTED == 0 {
-            return valid;
-        }
-        let var = (m + self.bg - V::splat(self.p.noise[2])).max(V::splat(0.0)) * V::splat(self.p.noise[0])
-            + V::splat(self.p.noise[1]);
-        valid / var
-    }
-
     /// Model value at one slot (eq 2.18) and its four Gaussians.
     #[inline(always)]
     fn model(&self, fam: &[Family; 2], a: &[V; 4], s: &Slot) -> (V, [V; 4]) {
@@ -148,109 +142,170 @@ impl Block<'_> {
         (m, g)
     }
 
-    /// Normal equations at `theta` (weights from `theta`), storing every slot's model, weight and
-    /// Gaussians. With `reuse`, the lanes of that mask take the Gaussians the last
-    /// [`Block::cost_change`] stored (theta is its trial there) and the others those stored by
-    /// the last pass (theta unchanged there; a lane that is no longer fitted may keep stale
-    /// ones, which nothing reads): the values the exponentials would give again, bit for bit.
+    /// What every slot pass of the normal equations reads, at `theta`.
     #[inline(always)]
-    fn accumulate(&mut self, theta: &[V; NP], reuse: Option<V>) -> System {
-        let fam = self.families(theta);
-        let a = self.amps(theta);
-        let own = self.own;
-        let weighted = self.p.counts[3] & FLAG_WEIGHTED != 0;
-        let (bg, bias, inv_gain, floor) =
-            (self.bg, V::splat(self.p.noise[2]), V::splat(self.p.noise[0]), V::splat(self.p.noise[1]));
-        let spacing = [V::splat(self.p.geom[0]), V::splat(self.p.geom[1])];
-        let mut sys = System { a: [V::splat(0.0); NT], g: [V::splat(0.0); NP], cost: V::splat(0.0) };
+    fn rows_at(&self, theta: &[V; NP]) -> Rows {
+        Rows {
+            fam: self.families(theta),
+            a: self.amps(theta),
+            own: self.own,
+            spacing: [V::splat(self.p.geom[0]), V::splat(self.p.geom[1])],
+            weighted: self.p.counts[3] & FLAG_WEIGHTED != 0,
+            noise: (self.bg, V::splat(self.p.noise[2]), V::splat(self.p.noise[0]), V::splat(self.p.noise[1])),
+        }
+    }
+
+    /// Normal equations at `theta` (weights from `theta`), storing every slot's model, weight and
+    /// Gaussians.
+    #[inline(always)]
+    fn accumulate(&mut self, theta: &[V; NP]) -> System {
+        let rows = self.rows_at(theta);
+        let mut sys = System::ZERO;
         for s in self.slots.iter_mut() {
-            let (t, y, valid) = ([V::from(s.t[0]), V::from(s.t[1])], V::from(s.y), V::from(s.valid));
-            let mut model = V::splat(0.0);
-            let mut g = [V::splat(0.0); 4];
-            let mut row = [V::splat(0.0); NP];
-            for i in 0..2 {
-                let e1 = t[i] - fam[i].d;
-                let e2 = e1 - spacing[i];
-                let (g1, g2) = match reuse {
-                    Some(take) => {
-                        (take.blend(s.g_trial[2 * i], s.g[2 * i]), take.blend(s.g_trial[2 * i + 1], s.g[2 * i + 1]))
-                    }
-                    None => {
-                        let h = V::splat(0.5) * fam[i].inv_s2;
-                        (gauss(h * e1 * e1), gauss(h * e2 * e2))
-                    }
-                };
-                let one = V::splat(1.0);
-                let dg1 = g1 * e1 * fam[i].inv_s2 * (one + e1 * fam[i].rel_slope);
-                let dg2 = g2 * e2 * fam[i].inv_s2 * (one + e2 * fam[i].rel_slope);
-                model += a[2 * i] * g1 + a[2 * i + 1] * g2;
-                row[4 + i] = a[2 * i] * dg1 + a[2 * i + 1] * dg2;
-                g[2 * i] = g1;
-                g[2 * i + 1] = g2;
-            }
-            // Amplitude columns: a peak's Gaussian goes to its own amplitude or, tied, to its
-            // partner's (eq 2.23 with the blended peaks' amplitudes tied).
-            for j in 0..4 {
-                row[j] = own[j] * g[j] + (V::splat(1.0) - own[j ^ 1]) * g[j ^ 1];
-            }
-            let w = if weighted { valid / ((model + bg - bias).max(V::splat(0.0)) * inv_gain + floor) } else { valid };
-            s.m = model;
-            s.w = w;
-            s.g = g;
-            let r = y - model;
-            sys.cost += w * r * r;
-            // A slot sees one or two of the four peaks: the columns that are 0 in every lane add
-            // exactly 0 (weights are finite), so only the others are accumulated.
-            let nz = row.iter().enumerate().fold(0u32, |m, (i, v)| m | (v.any_nonzero() as u32) << i);
-            for i in 0..NP {
-                if nz & (1 << i) == 0 {
-                    continue;
-                }
-                let wi = w * row[i];
-                sys.g[i] += wi * r;
-                for j in i..NP {
-                    if nz & (1 << j) != 0 {
-                        sys.a[tri(i, j)] += wi * row[j];
-                    }
-                }
-            }
+            let (model, g, row) = rows.row(s);
+            let w = rows.weight(model, V::from(s.valid));
+            (s.m, s.w, s.g) = (model, w, g);
+            sys.add(w, V::from(s.y) - model, &row);
         }
         sys
     }
 
-    /// Cost change from the stored parameters to `trial`, with the stored weights:
+    /// One pass at `trial`: the cost change from the stored parameters, with the stored weights,
     /// `sum w dm (dm - 2 r)` (as [`crate::cpu::nlsq::cost_change`], without re-evaluating the
-    /// model at the current parameters).
-    /// The trial's Gaussians are stored for the next [`Block::accumulate`].
+    /// model at the current parameters), and the trial's normal equations (as
+    /// [`Block::accumulate`] at `trial` gives them, bit for bit). The trial's model, weight and
+    /// Gaussians are stored beside the current ones, for [`Block::commit`] where it is accepted.
     #[inline(always)]
-    fn cost_change(&mut self, trial: &[V; NP]) -> V {
-        let fam = self.families(trial);
-        let a = self.amps(trial);
+    fn trial_pass(&mut self, trial: &[V; NP]) -> (V, System) {
+        let rows = self.rows_at(trial);
         let mut change = V::splat(0.0);
-        for j in 0..self.slots.len() {
-            let (m, g) = self.model(&fam, &a, &self.slots[j]);
-            let s = &mut self.slots[j];
-            s.g_trial = g;
-            let dm = m - s.m;
-            change += s.w * dm * (dm - V::splat(2.0) * (V::from(s.y) - s.m));
+        let mut sys = System::ZERO;
+        for s in self.slots.iter_mut() {
+            let (model, g, row) = rows.row(s);
+            let y = V::from(s.y);
+            let dm = model - s.m;
+            change += s.w * dm * (dm - V::splat(2.0) * (y - s.m));
+            let w = rows.weight(model, V::from(s.valid));
+            (s.m_trial, s.w_trial, s.g_trial) = (model, w, g);
+            sys.add(w, y - model, &row);
         }
-        change
+        (change, sys)
+    }
+
+    /// The lanes of `take` move to the last trial: its stored model, weight and Gaussians become
+    /// the current ones.
+    #[inline(always)]
+    fn commit(&mut self, take: V) {
+        for s in self.slots.iter_mut() {
+            s.m = take.blend(s.m_trial, s.m);
+            s.w = take.blend(s.w_trial, s.w);
+            for k in 0..4 {
+                s.g[k] = take.blend(s.g_trial[k], s.g[k]);
+            }
+        }
     }
 
     /// Residual sum of squares, weighted cost and pixel count at `theta` (value-only pass).
     #[inline(always)]
     fn residuals(&self, theta: &[V; NP]) -> (V, V, V) {
-        let fam = self.families(theta);
-        let a = self.amps(theta);
+        let rows = self.rows_at(theta);
         let (mut rss, mut cost, mut n) = (V::splat(0.0), V::splat(0.0), V::splat(0.0));
         for s in self.slots.iter() {
-            let (m, valid) = (self.model(&fam, &a, s).0, V::from(s.valid));
+            let (m, valid) = (self.model(&rows.fam, &rows.a, s).0, V::from(s.valid));
             let r = V::from(s.y) - m;
             rss += valid * r * r;
-            cost += self.weight(m, valid) * r * r;
+            cost += rows.weight(m, valid) * r * r;
             n += valid;
         }
         (rss, cost, n)
+    }
+}
+
+impl System {
+    const ZERO: System = System { a: [F32x8::ZERO; NT], g: [F32x8::ZERO; NP], cost: F32x8::ZERO };
+
+    /// One slot's weighted row and residual added. A slot sees one or two of the four peaks: the
+    /// columns that are 0 in every lane add exactly 0 (weights are finite), so only the others
+    /// are accumulated.
+    #[inline(always)]
+    fn add(&mut self, w: V, r: V, row: &[V; NP]) {
+        self.cost += w * r * r;
+        let nz = row.iter().enumerate().fold(0u32, |m, (i, v)| m | (v.any_nonzero() as u32) << i);
+        for i in 0..NP {
+            if nz & (1 << i) == 0 {
+                continue;
+            }
+            let wi = w * row[i];
+            self.g[i] += wi * r;
+            for j in i..NP {
+                if nz & (1 << j) != 0 {
+                    self.a[tri(i, j)] += wi * row[j];
+                }
+            }
+        }
+    }
+
+    /// The lanes of `take` from `other`, the rest from `self`.
+    #[inline(always)]
+    fn blend(&self, take: V, other: &System) -> System {
+        System {
+            a: crate::cpu::simd::array(|k| take.blend(other.a[k], self.a[k])),
+            g: crate::cpu::simd::array(|k| take.blend(other.g[k], self.g[k])),
+            cost: take.blend(other.cost, self.cost),
+        }
+    }
+}
+
+/// The per-lane values a slot's row of the normal equations needs at one set of parameters.
+struct Rows {
+    fam: [Family; 2],
+    a: [V; 4],
+    own: [V; 4],
+    spacing: [V; 2],
+    weighted: bool,
+    /// Background, bias, inverse gain and variance floor.
+    noise: (V, V, V, V),
+}
+
+impl Rows {
+    /// Model value, the four Gaussians and the Jacobian row of one slot (eq 2.18–2.26).
+    #[inline(always)]
+    fn row(&self, s: &Slot) -> (V, [V; 4], [V; NP]) {
+        let t = [V::from(s.t[0]), V::from(s.t[1])];
+        let (fam, a, own) = (&self.fam, &self.a, &self.own);
+        let mut model = V::splat(0.0);
+        let mut g = [V::splat(0.0); 4];
+        let mut row = [V::splat(0.0); NP];
+        for i in 0..2 {
+            let e1 = t[i] - fam[i].d;
+            let e2 = e1 - self.spacing[i];
+            let h = V::splat(0.5) * fam[i].inv_s2;
+            let (g1, g2) = (gauss(h * e1 * e1), gauss(h * e2 * e2));
+            let one = V::splat(1.0);
+            let dg1 = g1 * e1 * fam[i].inv_s2 * (one + e1 * fam[i].rel_slope);
+            let dg2 = g2 * e2 * fam[i].inv_s2 * (one + e2 * fam[i].rel_slope);
+            model += a[2 * i] * g1 + a[2 * i + 1] * g2;
+            row[4 + i] = a[2 * i] * dg1 + a[2 * i + 1] * dg2;
+            g[2 * i] = g1;
+            g[2 * i + 1] = g2;
+        }
+        // Amplitude columns: a peak's Gaussian goes to its own amplitude or, tied, to its
+        // partner's (eq 2.23 with the blended peaks' amplitudes tied).
+        for j in 0..4 {
+            row[j] = own[j] * g[j] + (V::splat(1.0) - own[j ^ 1]) * g[j ^ 1];
+        }
+        (model, g, row)
+    }
+
+    /// Inverse-variance weight of a model value (1 unweighted), 0 on padding.
+    #[inline(always)]
+    fn weight(&self, model: V, valid: V) -> V {
+        let (bg, bias, inv_gain, floor) = self.noise;
+        if self.weighted {
+            valid / ((model + bg - bias).max(V::splat(0.0)) * inv_gain + floor)
+        } else {
+            valid
+        }
     }
 }
 
@@ -336,6 +391,8 @@ fn load_slots(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], slots: &m
         w: zero,
         g: [zero; 4],
         g_trial: [zero; 4],
+        m_trial: zero,
+        w_trial: zero,
     };
     let mut count = [0; LANES];
     slots.clear();
@@ -399,7 +456,7 @@ fn block_fit(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], out: &mut 
     };
     let start: [V; NP] = crate::cpu::simd::array(|i| get(&|f| if i < 4 { f.amp[i] } else { f.pos[i - 4] }));
     let mut theta = start;
-    let mut sys = blk.accumulate(&theta, None);
+    let mut sys = blk.accumulate(&theta);
     let mut lambda = V::splat(p.solver[3]);
     let max_iter = p.counts[2];
     let mut iterations = [0u32; LANES];
@@ -426,20 +483,28 @@ fn block_fit(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], out: &mut 
         let small = below(&theta, &step, tol_px, tol_rel);
         let trusted = below(&theta, &step, TRUST_STEP as f32, TRUST_STEP as f32);
         let tested = stepping & !trusted;
-        let passes = if tested.any() {
-            blk.cost_change(&trial).cmp_le(V::splat(ACCEPT_REL as f32) * sys.cost)
-        } else {
-            V::splat(0.0).cmp_gt(V::splat(1.0))
+        // A tested trial's one pass gives its cost change and, for the lanes that take it, the
+        // normal equations of the next step; trusted steps alone need the normal equations only.
+        let tried = tested.any().then(|| blk.trial_pass(&trial));
+        let passes = match &tried {
+            Some((change, _)) => change.cmp_le(V::splat(ACCEPT_REL as f32) * sys.cost),
+            None => V::splat(0.0).cmp_gt(V::splat(1.0)),
         };
-        let trial_gaussians = tested.any();
         let accept = stepping & (trusted | passes);
         lambda = accept.blend((lambda * V::splat(0.1)).max(V::splat(1e-9)), act.blend(lambda * ten, lambda));
         for i in 0..NP {
             theta[i] = accept.blend(trial[i], theta[i]);
         }
-        // Lanes that did not move recompute what they had: the pass is shared, the values equal.
         if (accept & !small).any() {
-            sys = blk.accumulate(&theta, trial_gaussians.then_some(accept));
+            sys = match &tried {
+                Some((_, at_trial)) => {
+                    blk.commit(accept);
+                    sys.blend(accept, at_trial)
+                }
+                // Lanes that did not move recompute what they had: the pass is shared, the
+                // values equal.
+                None => blk.accumulate(&theta),
+            };
         }
         let (stepping, small) = (stepping.lanes(), small.lanes());
         let finite = theta.iter().fold(V::splat(0.0).cmp_le(V::splat(0.0)), |m, v| m & v.is_finite()).lanes();
