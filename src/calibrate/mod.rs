@@ -205,11 +205,6 @@ impl<'a> ObservationLanes<'a> {
         };
         ObservationLanes { obs, quads: obs.chunks_exact(4).map(quad).collect() }
     }
-
-    /// The observations.
-    pub fn observations(&self) -> &'a [Observation] {
-        self.obs
-    }
 }
 
 fn cross(a: [f64; 3], b: [f64; 3]) -> [f64; 3] {

@@ -252,22 +252,13 @@ impl InverseModel<'_> {
         self.sun_from_slopes([-a / sensor.h, -b / sensor.h])
     }
 
-    /// [`InverseModel::apply`] of four peak sets at once, as four lanes: the same operations in
-    /// the same order per lane ([`InverseModel::apply_soa`]). A lane is `Some` where `apply` gives
-    /// `Ok` by its common path (on the array, refracted, s_z clear of the FOV edge), with
-    /// `apply`'s bits; `None` where the caller must ask `apply` (an error, or a sun within 1e-12
-    /// of the edge's cosine).
-    #[inline(always)]
-    pub fn apply_lanes(&self, m: &[[f64; 4]; 4]) -> [Option<[f64; 3]>; 4] {
-        let peaks: [[f64; 4]; 4] = std::array::from_fn(|k| std::array::from_fn(|l| m[l][k]));
-        let (s, plain) = self.apply_soa(&peaks);
-        std::array::from_fn(|l| plain[l].then_some([s[0][l], s[1][l], s[2][l]]))
-    }
-
-    /// [`InverseModel::apply_lanes`] on peaks and sun vectors stored by component (`m[peak][lane]`,
-    /// `s[axis][lane]`), with the mask of the lanes that hold `apply`'s answer. Branch-free
-    /// element loops (a chip is a select): inlined into a kernel compiled for AVX2, four lanes
-    /// are one register.
+    /// [`InverseModel::apply`] of four peak sets at once, as four lanes, stored by component
+    /// (`m[peak][lane]` in, `s[axis][lane]` out): the same operations in the same order per lane,
+    /// as branch-free element loops (a chip is a select) that a kernel compiled for AVX2 runs as
+    /// one register. Lane `l` of the mask is set where `apply` gives `Ok` by its common path (on
+    /// the array, refracted, s_z clear of the FOV edge), and the lane then holds `apply`'s bits;
+    /// where it is clear the caller must ask `apply` (an error, or a sun within 1e-12 of the
+    /// edge's cosine).
     #[inline(always)]
     pub fn apply_soa(&self, m: &[[f64; 4]; 4]) -> ([[f64; 4]; 3], [bool; 4]) {
         let sensor = self.sensor;
@@ -574,7 +565,8 @@ mod unit_tests {
                 }
             };
             let m: [[f64; 4]; 4] = std::array::from_fn(|_| set(&mut next));
-            for (l, got) in model.apply_lanes(&m).into_iter().enumerate() {
+            let (s, plain) = model.apply_soa(&std::array::from_fn(|k| std::array::from_fn(|l| m[l][k])));
+            for (l, got) in (0..4).map(|l| plain[l].then_some([s[0][l], s[1][l], s[2][l]])).enumerate() {
                 match got {
                     Some(v) => {
                         let want = model.apply(m[l]).expect("lanes answered where apply refuses");
