@@ -166,34 +166,40 @@ pub fn background(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
 }
 
 crate::cpu::simd::dispatch! {
-    /// The pass over a frame of counts, in integer lanes: the bits of non-negative floats order
-    /// as the floats do, so the brightest and faintest pixel are a `max` and `min` of bits, and a
-    /// count is a bit pattern at most 65535.0's that is an integer. `None` for any other frame.
+    /// [`lane_stats`] compiled for `isa` (the same bits on both).
     fn counts_stats(frame: &[f32]) -> Option<FrameStats> {
-        const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: `(v + ROUND) - ROUND == v` for integers below 2^22
-        const TOP: u32 = 0x477f_ff00; // 65535.0
-        let chunks = frame.chunks_exact(LANES);
-        let (mut hi, mut lo, mut other) = ([0u32; LANES], [u32::MAX; LANES], [0u32; LANES]);
-        for c in chunks.clone() {
-            for i in 0..LANES {
-                let (v, b) = (c[i], c[i].to_bits());
-                hi[i] = hi[i].max(b);
-                lo[i] = lo[i].min(b);
-                other[i] |= u32::from(b > TOP) | u32::from((v + ROUND) - ROUND != v);
-            }
-        }
-        for &v in chunks.remainder() {
-            let b = v.to_bits();
-            (hi[0], lo[0]) = (hi[0].max(b), lo[0].min(b));
-            other[0] |= u32::from(b > TOP) | u32::from(v.floor() != v);
-        }
-        (other.iter().all(|&o| o == 0) && !frame.is_empty()).then(|| FrameStats {
-            finite: true,
-            top: f32::from_bits(hi.into_iter().fold(0, u32::max)),
-            low: f32::from_bits(lo.into_iter().fold(u32::MAX, u32::min)),
-            counts: true,
-        })
+        lane_stats(frame)
     }
+}
+
+/// The pass over a frame of counts, in integer lanes: the bits of non-negative floats order
+/// as the floats do, so the brightest and faintest pixel are a `max` and `min` of bits, and a
+/// count is a bit pattern at most 65535.0's that is an integer. `None` for any other frame.
+#[inline(always)]
+fn lane_stats(frame: &[f32]) -> Option<FrameStats> {
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: `(v + ROUND) - ROUND == v` for integers below 2^22
+    const TOP: u32 = 0x477f_ff00; // 65535.0
+    let chunks = frame.chunks_exact(LANES);
+    let (mut hi, mut lo, mut other) = ([0u32; LANES], [u32::MAX; LANES], [0u32; LANES]);
+    for c in chunks.clone() {
+        for i in 0..LANES {
+            let (v, b) = (c[i], c[i].to_bits());
+            hi[i] = hi[i].max(b);
+            lo[i] = lo[i].min(b);
+            other[i] |= u32::from(b > TOP) | u32::from((v + ROUND) - ROUND != v);
+        }
+    }
+    for &v in chunks.remainder() {
+        let b = v.to_bits();
+        (hi[0], lo[0]) = (hi[0].max(b), lo[0].min(b));
+        other[0] |= u32::from(b > TOP) | u32::from(v.floor() != v);
+    }
+    (other.iter().all(|&o| o == 0) && !frame.is_empty()).then(|| FrameStats {
+        finite: true,
+        top: f32::from_bits(hi.into_iter().fold(0, u32::max)),
+        low: f32::from_bits(lo.into_iter().fold(u32::MAX, u32::min)),
+        counts: true,
+    })
 }
 
 /// The pass over any frame (scalar): finiteness, brightest and faintest pixel, and whether
@@ -225,7 +231,14 @@ impl FrameStats {
         counts_stats(Isa::current(), frame).unwrap_or_else(|| any_stats(frame))
     }
 
+    /// [`FrameStats::of`] inlined into the caller's instruction set.
+    #[inline(always)]
+    fn of_inline(frame: &[f32]) -> FrameStats {
+        lane_stats(frame).unwrap_or_else(|| any_stats(frame))
+    }
+
     /// Median and MAD: [`counts_background`] for a frame of counts, else copy and select.
+    #[inline(always)]
     fn background(&self, frame: &[f32], scratch: &mut Vec<f32>) -> Background {
         if self.counts {
             return counts_background(frame, self.low as u32, scratch);
@@ -277,6 +290,7 @@ pub fn background_counts(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
 /// [`background_counts`] given the frame's minimum `lo`: a narrow histogram first (the dark
 /// background of a sun-sensor frame spans a few tens of counts; 64 bins are cheap to clear),
 /// the full [`COUNT_BINS`] when the median or MAD lies beyond it, copy and select past that.
+#[inline(always)]
 fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Background {
     let n = frame.len();
     if n == 0 || n > u16::MAX as usize {
@@ -289,6 +303,7 @@ fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Backgrou
 
 /// The histogram rule of [`background_counts`] over `LEN - 1` bins above `lo` and one overflow
 /// bin; `None` where the median or the MAD reaches the overflow bin.
+#[inline(always)]
 fn histogram_background<const LEN: usize>(frame: &[f32], lo: u32) -> Option<Background> {
     let n = frame.len();
     let bins = LEN - 1;
@@ -395,6 +410,7 @@ impl Detection {
 /// than the (up to) two pixels on its left and *at least* as great as the two on its right.
 /// A plateau of equal values (two equal pixels of a uint16 frame with the peak half-way between
 /// them) thus yields exactly one maximum, its leftmost pixel, instead of none.
+#[inline(always)]
 pub fn is_maximum(frame: &[f32], n: usize) -> bool {
     let v = frame[n];
     let left = n.saturating_sub(2)..n;
@@ -404,6 +420,7 @@ pub fn is_maximum(frame: &[f32], n: usize) -> bool {
 
 /// Refined position of the maximum at `n`: the parabola vertex through `n - 1, n, n + 1`, which
 /// for a two-pixel plateau is its middle. Clamped to ±0.5 px; the pixel itself at the array ends.
+#[inline(always)]
 fn vertex(frame: &[f32], n: usize) -> f64 {
     if n == 0 || n + 1 >= frame.len() {
         return n as f64;
@@ -419,46 +436,49 @@ fn vertex(frame: &[f32], n: usize) -> f64 {
 /// Find the physical peaks of `frame`: the robust background, the threshold
 /// `level + max(k_sigma noise, rel_height (max - level))`, then eq 2.10 above it. Fails only for
 /// a non-finite pixel or more than [`MAX_PEAKS`] maxima; see [`detect`] for the count check.
+/// Runs on this CPU's best instruction set ([`find_peaks_on`]).
 pub fn find_peaks(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> Result<Detection, Failure> {
-    let stats = FrameStats::of(frame);
-    if !stats.finite {
-        return Err(Failure::BadFrame);
-    }
-    let background = stats.background(frame, scratch);
-    let top = stats.top as f64;
-    let rise = (cfg.k_sigma * background.noise).max(cfg.rel_height * (top - background.level));
-    let threshold = background.level + rise;
-    let mut det = Detection { background, threshold, peaks: [PhysicalPeak::default(); MAX_PEAKS], count: 0 };
-    // `v as f64 > threshold` is `v > t` for the largest f32 `t` not above the threshold, so
-    // eight pixels at a time give a mask of the candidates, exactly.
-    let t = threshold as f32;
-    let t = if t as f64 > threshold { t.next_down() } else { t };
-    let candidates = frame.chunks(LANES).enumerate().flat_map(|(c, chunk)| {
-        let mut bits = if let Ok(full) = <[f32; LANES]>::try_from(chunk) {
-            F32x8::from(full).cmp_gt(t).bitmask()
-        } else {
-            chunk.iter().enumerate().fold(0u32, |m, (k, &v)| m | ((v > t) as u32) << k)
-        };
-        std::iter::from_fn(move || {
-            (bits != 0).then(|| {
-                let k = bits.trailing_zeros() as usize;
+    find_peaks_on(Isa::current(), frame, cfg, scratch)
+}
+
+crate::cpu::simd::dispatch! {
+    /// [`find_peaks`] compiled for `isa`, the frame pass, histogram and candidate mask inlined
+    /// into it: integer and comparison lanes and the same f64 operations, so the same
+    /// detection on both instruction sets (`detection_is_the_same_on_both_instruction_sets`).
+    pub fn find_peaks_on(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> Result<Detection, Failure> {
+        let stats = FrameStats::of_inline(frame);
+        if !stats.finite {
+            return Err(Failure::BadFrame);
+        }
+        let background = stats.background(frame, scratch);
+        let top = stats.top as f64;
+        let rise = (cfg.k_sigma * background.noise).max(cfg.rel_height * (top - background.level));
+        let threshold = background.level + rise;
+        let mut det = Detection { background, threshold, peaks: [PhysicalPeak::default(); MAX_PEAKS], count: 0 };
+        // `v as f64 > threshold` is `v > t` for the largest f32 `t` not above the threshold, so
+        // eight pixels at a time give a mask of the candidates, exactly.
+        let t = threshold as f32;
+        let t = if t as f64 > threshold { t.next_down() } else { t };
+        let octets = frame.chunks_exact(LANES);
+        let tail = octets.remainder().iter().enumerate().fold(0u32, |m, (k, &v)| m | ((v > t) as u32) << k);
+        let masks = octets.map(|o| F32x8::from(<[f32; LANES]>::try_from(o).unwrap_or_default()).cmp_gt(t).bitmask());
+        for (c, mut bits) in masks.chain(std::iter::once(tail)).enumerate() {
+            while bits != 0 {
+                let n = LANES * c + bits.trailing_zeros() as usize;
                 bits &= bits - 1;
-                LANES * c + k
-            })
-        })
-    });
-    for n in candidates {
-        if !is_maximum(frame, n) {
-            continue;
+                if !is_maximum(frame, n) {
+                    continue;
+                }
+                if det.count == MAX_PEAKS {
+                    return Err(Failure::NoMatch);
+                }
+                let height = frame[n] as f64 - background.level;
+                det.peaks[det.count] = PhysicalPeak { index: n, position: vertex(frame, n), height };
+                det.count += 1;
+            }
         }
-        if det.count == MAX_PEAKS {
-            return Err(Failure::NoMatch);
-        }
-        let height = frame[n] as f64 - background.level;
-        det.peaks[det.count] = PhysicalPeak { index: n, position: vertex(frame, n), height };
-        det.count += 1;
+        Ok(det)
     }
-    Ok(det)
 }
 
 /// [`find_peaks`], then at least three physical peaks (eq 2.11: P has 4, or 3 with an overlap).
@@ -765,6 +785,32 @@ mod tests {
             exact_hits += frame.iter().any(|&v| v as f64 == det.threshold) as usize;
         }
         assert!(exact_hits > 50, "thresholds equal to a pixel value: {exact_hits}");
+    }
+
+    /// The AVX2 clone of detection gives the baseline's detections and failures, on frames of
+    /// counts (both histograms and the copy), fractional frames and frames with a NaN.
+    #[test]
+    fn detection_is_the_same_on_both_instruction_sets() {
+        // (Without AVX2 both calls run the baseline; CI's machines have it.)
+        let mut lcg = lcg(31);
+        let mut next = move || (lcg() >> 33) as u32;
+        let cfg = DetectConfig { k_sigma: 3.0, rel_height: 0.02, ..DetectConfig::default() };
+        let (mut found, mut failed) = (0, 0);
+        for case in 0..2000 {
+            let n = [256usize, 255, 17, 8, 3][case % 5];
+            let spread = [3u32, 40, 130, 1500][case % 4];
+            let mut frame: Vec<f32> =
+                (0..n).map(|_| (100 + next() % spread + (next() % 15 == 0) as u32 * (next() % 3000)) as f32).collect();
+            match case % 7 {
+                0 => frame.iter_mut().for_each(|v| *v += 0.25),
+                1 => frame[next() as usize % n] = f32::NAN,
+                _ => {}
+            }
+            let [a, b] = [Isa::Baseline, Isa::Avx2].map(|isa| find_peaks_on(isa, &frame, &cfg, &mut Vec::new()));
+            assert_eq!(a, b, "case {case}: {frame:?}");
+            (found, failed) = (found + a.is_ok() as usize, failed + a.is_err() as usize);
+        }
+        assert!(found > 500 && failed > 100, "detections {found}, failures {failed}");
     }
 
     fn gauss_frame(centres: &[(f64, f64)], n: usize, bg: f32) -> Vec<f32> {
