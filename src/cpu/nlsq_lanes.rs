@@ -50,10 +50,6 @@ struct Slot {
     m: V,
     /// Weight at the current parameters (0 on padding).
     w: V,
-    /// The four Gaussians at the current parameters (stored by [`Block::accumulate`]).
-    g: [V; 4],
-    /// The four Gaussians at the last trial (stored by [`Block::trial_pass`]).
-    g_trial: [V; 4],
     /// Model and weight at the last trial (stored by [`Block::trial_pass`]).
     m_trial: V,
     w_trial: V,
@@ -155,16 +151,15 @@ impl Block<'_> {
         }
     }
 
-    /// Normal equations at `theta` (weights from `theta`), storing every slot's model, weight and
-    /// Gaussians.
+    /// Normal equations at `theta` (weights from `theta`), storing every slot's model and weight.
     #[inline(always)]
     fn accumulate(&mut self, theta: &[V; NP]) -> System {
         let rows = self.rows_at(theta);
         let mut sys = System::ZERO;
         for s in self.slots.iter_mut() {
-            let (model, g, row) = rows.row(s);
+            let (model, row) = rows.row(s);
             let w = rows.weight(model, V::from(s.valid));
-            (s.m, s.w, s.g) = (model, w, g);
+            (s.m, s.w) = (model, w);
             sys.add(w, V::from(s.y) - model, &row);
         }
         sys
@@ -173,35 +168,32 @@ impl Block<'_> {
     /// One pass at `trial`: the cost change from the stored parameters, with the stored weights,
     /// `sum w dm (dm - 2 r)` (as [`crate::cpu::nlsq::cost_change`], without re-evaluating the
     /// model at the current parameters), and the trial's normal equations (as
-    /// [`Block::accumulate`] at `trial` gives them, bit for bit). The trial's model, weight and
-    /// Gaussians are stored beside the current ones, for [`Block::commit`] where it is accepted.
+    /// [`Block::accumulate`] at `trial` gives them, bit for bit). The trial's model and weight are
+    /// stored beside the current ones, for [`Block::commit`] where it is accepted.
     #[inline(always)]
     fn trial_pass(&mut self, trial: &[V; NP]) -> (V, System) {
         let rows = self.rows_at(trial);
         let mut change = V::splat(0.0);
         let mut sys = System::ZERO;
         for s in self.slots.iter_mut() {
-            let (model, g, row) = rows.row(s);
+            let (model, row) = rows.row(s);
             let y = V::from(s.y);
             let dm = model - s.m;
             change += s.w * dm * (dm - V::splat(2.0) * (y - s.m));
             let w = rows.weight(model, V::from(s.valid));
-            (s.m_trial, s.w_trial, s.g_trial) = (model, w, g);
+            (s.m_trial, s.w_trial) = (model, w);
             sys.add(w, y - model, &row);
         }
         (change, sys)
     }
 
-    /// The lanes of `take` move to the last trial: its stored model, weight and Gaussians become
-    /// the current ones.
+    /// The lanes of `take` move to the last trial: its stored model and weight become the
+    /// current ones.
     #[inline(always)]
     fn commit(&mut self, take: V) {
         for s in self.slots.iter_mut() {
             s.m = take.blend(s.m_trial, s.m);
             s.w = take.blend(s.w_trial, s.w);
-            for k in 0..4 {
-                s.g[k] = take.blend(s.g_trial[k], s.g[k]);
-            }
         }
     }
 
@@ -268,9 +260,9 @@ struct Rows {
 }
 
 impl Rows {
-    /// Model value, the four Gaussians and the Jacobian row of one slot (eq 2.18–2.26).
+    /// Model value and Jacobian row of one slot (eq 2.18–2.26).
     #[inline(always)]
-    fn row(&self, s: &Slot) -> (V, [V; 4], [V; NP]) {
+    fn row(&self, s: &Slot) -> (V, [V; NP]) {
         let t = [V::from(s.t[0]), V::from(s.t[1])];
         let (fam, a, own) = (&self.fam, &self.a, &self.own);
         let mut model = V::splat(0.0);
@@ -294,7 +286,7 @@ impl Rows {
         for j in 0..4 {
             row[j] = own[j] * g[j] + (V::splat(1.0) - own[j ^ 1]) * g[j ^ 1];
         }
-        (model, g, row)
+        (model, row)
     }
 
     /// Inverse-variance weight of a model value (1 unweighted), 0 on padding.
@@ -389,8 +381,6 @@ fn load_slots(p: &NlsqParams, setups: &[NlsqFrame], frames: &[&[f32]], slots: &m
         valid: [0.0; LANES],
         m: zero,
         w: zero,
-        g: [zero; 4],
-        g_trial: [zero; 4],
         m_trial: zero,
         w_trial: zero,
     };
