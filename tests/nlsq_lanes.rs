@@ -178,3 +178,35 @@ fn instruction_sets_agree_bit_for_bit() {
         eprintln!("this CPU has no AVX2+FMA: both runs took the baseline");
     }
 }
+
+/// A frame's lanes fit does not depend on which frames share its block: the lanes path reorders a
+/// chunk's frames to put alike ones together, so the same frames in a shuffled order must give
+/// each frame the same bits, for NLSQ and for the profile fit.
+#[test]
+fn a_frames_fit_does_not_depend_on_its_block_neighbours() {
+    let s = gapped();
+    let px = s.pixels as usize;
+    let frames = rendered(&s, 500, 17);
+    let n = frames.len() / px;
+    // A fixed shuffle (multiplicative step coprime to n).
+    let step = (1..n).rev().find(|k| gcd(*k, n) == 1 && *k < n / 2).unwrap();
+    let perm: Vec<usize> = (0..n).map(|i| (i * step + 3) % n).collect();
+    let shuffled: Vec<f32> = perm.iter().flat_map(|&i| frames[i * px..(i + 1) * px].iter().copied()).collect();
+    for alg in [Algorithm::Nlsq, Algorithm::Profile] {
+        let o = EstimateOptions::new(&s, alg);
+        let a = estimate_frames(&s, &frames, &o, &Engine::Cpu).unwrap();
+        let b = estimate_frames(&s, &shuffled, &o, &Engine::Cpu).unwrap();
+        for (j, &i) in perm.iter().enumerate() {
+            assert_eq!(format!("{:?}", a[i]), format!("{:?}", b[j]), "{alg:?}: frame {i} (shuffled to {j})");
+        }
+        assert!(a.iter().filter(|e| e.status == Status::Ok).count() > n * 8 / 10, "{alg:?}");
+    }
+}
+
+fn gcd(a: usize, b: usize) -> usize {
+    if b == 0 {
+        a
+    } else {
+        gcd(b, a % b)
+    }
+}

@@ -38,11 +38,13 @@ struct Work<S, C> {
     lanes: C,
     /// The chunk's frames to fit: row in the chunk, detection and matching, setup.
     fits: Vec<(usize, Prepared, S)>,
+    /// `fits` in the order they are fitted ([`lockstep_key`]).
+    order: Vec<(u64, u32)>,
 }
 
 impl<S, C: Default> Default for Work<S, C> {
     fn default() -> Self {
-        Work { median: Vec::new(), lanes: C::default(), fits: Vec::new() }
+        Work { median: Vec::new(), lanes: C::default(), fits: Vec::new(), order: Vec::new() }
     }
 }
 
@@ -82,18 +84,37 @@ fn estimate_chunk<F: LaneFit>(
             }
         }
     }
-    for block in w.fits.chunks(LANES) {
-        let setups: [F::Setup; LANES] =
-            std::array::from_fn(|l| block.get(l).map(|b| b.2).unwrap_or_else(F::Setup::zeroed));
+    // A lane's fit does not depend on the other lanes of its block, so the chunk's frames are
+    // fitted in an order that puts alike frames (same peak order, nearby peaks) in one block.
+    w.order.clear();
+    w.order.extend(w.fits.iter().enumerate().map(|(j, f)| (lockstep_key(&f.1), j as u32)));
+    w.order.sort_unstable();
+    for block in w.order.chunks(LANES) {
+        let block: [Option<&(usize, Prepared, F::Setup)>; LANES] =
+            std::array::from_fn(|l| block.get(l).map(|&(_, j)| &w.fits[j as usize]));
+        let n = block.iter().flatten().count();
+        let setups: [F::Setup; LANES] = std::array::from_fn(|l| block[l].map(|b| b.2).unwrap_or_else(F::Setup::zeroed));
         let rows: [&[f32]; LANES] =
-            std::array::from_fn(|l| block.get(l).map(|b| &chunk[b.0 * px..(b.0 + 1) * px]).unwrap_or(&[]));
+            std::array::from_fn(|l| block[l].map(|b| &chunk[b.0 * px..(b.0 + 1) * px]).unwrap_or(&[]));
         let mut fits = [F::Out::zeroed(); LANES];
-        fit.fit_lanes(&setups[..block.len()], &rows[..block.len()], &mut fits, &mut w.lanes);
-        for ((i, prep, setup), r) in block.iter().zip(&fits) {
+        fit.fit_lanes(&setups[..n], &rows[..n], &mut fits, &mut w.lanes);
+        for ((i, prep, setup), r) in block.iter().flatten().zip(&fits) {
             out[*i] = match fit.lane_finish(setup, r) {
                 Ok(refined) => finalize(sensor, layout, prep, refined),
                 Err(s) => FrameEstimate::failed(s, prep.det.count),
             };
         }
     }
+}
+
+/// Frames whose logical peaks lie in the same order along the array, with the same blend, and
+/// near the same place sort together: their lanes then take the same branches (the same pixel
+/// slots see the same peaks) and converge in about the same number of steps.
+fn lockstep_key(prep: &Prepared) -> u64 {
+    let u = prep.matched.u;
+    let rank = |k: usize| u.iter().filter(|&&v| v < u[k]).count() as u64;
+    let order = (0..4).fold(0, |acc, k| acc * 4 + rank(k));
+    let blended = prep.matched.blended.is_some() as u64;
+    let place = u[0].clamp(-1e6, 1e6).round() as i64 as u64 & 0xFFFF_FFFF;
+    (blended << 40) | (order << 32) | place
 }
