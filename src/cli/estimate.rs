@@ -98,8 +98,7 @@ const CSV_CHUNK: usize = 1024;
 
 /// Append one output row (the columns of [`COLUMNS`]) to `buf`, numbers as `crate::io::num` writes them.
 fn row(buf: &mut Vec<u8>, id: usize, r: &FrameEstimate, err: Option<f64>) {
-    use std::io::Write as _;
-    let (mut fast, mut fmt) = (zmij::Buffer::new(), ryu::Buffer::new());
+    let (mut fast, mut fmt, mut int) = (zmij::Buffer::new(), ryu::Buffer::new(), itoa::Buffer::new());
     let mut opt = |buf: &mut Vec<u8>, v: Option<f64>| {
         buf.push(b',');
         if let Some(v) = v {
@@ -109,7 +108,12 @@ fn row(buf: &mut Vec<u8>, id: usize, r: &FrameEstimate, err: Option<f64>) {
             buf.extend_from_slice(text.as_bytes());
         }
     };
-    let _ = write!(buf, "{id},{},{}", r.status.as_str(), r.peaks);
+    // The integers as `{}` writes them, without the formatting machinery.
+    buf.extend_from_slice(int.format(id).as_bytes());
+    buf.push(b',');
+    buf.extend_from_slice(r.status.as_str().as_bytes());
+    buf.push(b',');
+    buf.extend_from_slice(int.format(r.peaks).as_bytes());
     for k in 0..4 {
         opt(buf, r.m.map(|m| m[k]));
     }
@@ -117,7 +121,8 @@ fn row(buf: &mut Vec<u8>, id: usize, r: &FrameEstimate, err: Option<f64>) {
         opt(buf, r.s0.map(|s| s[k]));
     }
     opt(buf, err);
-    let _ = write!(buf, ",{}", r.iterations);
+    buf.push(b',');
+    buf.extend_from_slice(int.format(r.iterations).as_bytes());
     opt(buf, r.residual_rms);
     buf.push(b'\n');
 }
