@@ -11,13 +11,14 @@
 //! 6. [`stages`]: one contract per shader (Pod blocks, status codes, workgroup sizes).
 //! 7. [`dataset`] (directories, manifest, npy, truth) and the sensor: [`sensor`], [`mounting`],
 //!    [`fieldpoints`].
-//! 8. Base: [`io`], [`plot`], [`philox`], [`progress`].
+//! 8. Base: [`io`], [`lanes`], [`plot`], [`philox`], [`progress`].
 //!
 //! Studies ([`sweep`]) sit between the command line and the workflows: a sweep point renders,
 //! estimates and calibrates.
 #![warn(clippy::print_stdout, clippy::print_stderr)]
 
 pub mod io;
+pub mod lanes;
 pub mod philox;
 pub mod plot;
 pub mod progress;

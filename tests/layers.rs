@@ -9,6 +9,7 @@ use std::path::Path;
 /// each other unless listed in [`SIDEWAYS`].
 const LAYERS: &[(&str, u8)] = &[
     ("io", 0),
+    ("lanes", 0),
     ("philox", 0),
     ("plot", 0),
     ("progress", 0),

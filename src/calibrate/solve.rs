@@ -360,8 +360,7 @@ impl SolveOptions {
 struct Problem<'a> {
     base: &'a CalState,
     specs: &'a [ParamSpec],
-    obs: &'a [Observation],
-    /// `obs` by component, for the cost's lanes.
+    /// The observations, also stored by component for the cost's lanes.
     lanes: &'a ObservationLanes<'a>,
     cost: Cost,
     counter: &'a Counter,
@@ -375,7 +374,7 @@ impl Problem<'_> {
     fn residuals(&self, x: &DVector<f64>) -> DVector<f64> {
         let s = self.state(x);
         let model = s.model();
-        let r: Vec<[f64; 2]> = self.obs.par_iter().map(|o| model.residual(o)).collect();
+        let r: Vec<[f64; 2]> = self.lanes.obs.par_iter().map(|o| model.residual(o)).collect();
         DVector::from_iterator(2 * r.len(), r.into_iter().flatten())
     }
 }
@@ -387,11 +386,11 @@ impl CostFunction for Problem<'_> {
         self.counter.fev();
         let s = self.state(x);
         if !s.is_valid() {
-            return Ok(1e3 * self.obs.len() as f64);
+            return Ok(1e3 * self.lanes.obs.len() as f64);
         }
         let miss = NO_SOLUTION_PENALTY * std::f64::consts::SQRT_2;
         let model = s.model();
-        let mut e = vec![0.0; self.obs.len()];
+        let mut e = vec![0.0; self.lanes.obs.len()];
         let lanes = &self.lanes;
         e.par_chunks_mut(COST_CHUNK)
             .enumerate()
@@ -515,7 +514,7 @@ pub fn calibrate_with(
     }
     let counter = Counter::default();
     let lanes = ObservationLanes::new(obs);
-    let problem = Problem { base: start, specs, obs, lanes: &lanes, cost: opts.cost, counter: &counter };
+    let problem = Problem { base: start, specs, lanes: &lanes, cost: opts.cost, counter: &counter };
     let x0 = DVector::from_vec(start.to_scaled(specs));
     // The solver runs on a pool thread: each cost evaluation's parallel chunks are then a
     // work-stealing join, not a wake-up of the pool and a wait for it (~1300 evaluations).
@@ -856,8 +855,7 @@ mod tests {
         for kind in [SolverKind::GaussNewton, SolverKind::NelderMead] {
             let counter = Counter::default();
             let lanes = ObservationLanes::new(&obs);
-            let p =
-                Problem { base: &start, specs: &specs, obs: &obs, lanes: &lanes, cost: Cost::SumSq, counter: &counter };
+            let p = Problem { base: &start, specs: &specs, lanes: &lanes, cost: Cost::SumSq, counter: &counter };
             let counts = match kind {
                 SolverKind::GaussNewton => {
                     let solver: GaussNewton<f64> = GaussNewton::new().with_tolerance(1e-14).unwrap();

@@ -123,21 +123,6 @@ impl Block<'_> {
         crate::cpu::simd::array(|j| self.own[j].blend_f(theta[j], theta[j ^ 1]))
     }
 
-    /// Model value at one slot (eq 2.18) and its four Gaussians.
-    #[inline(always)]
-    fn model(&self, fam: &[Family; 2], a: &[V; 4], s: &Slot) -> (V, [V; 4]) {
-        let mut m = V::splat(0.0);
-        let mut g = [V::splat(0.0); 4];
-        for i in 0..2 {
-            let e1 = V::from(s.t[i]) - fam[i].d;
-            let e2 = e1 - V::splat(self.p.geom[i]);
-            let h = V::splat(0.5) * fam[i].inv_s2;
-            (g[2 * i], g[2 * i + 1]) = (gauss(h * e1 * e1), gauss(h * e2 * e2));
-            m += a[2 * i] * g[2 * i] + a[2 * i + 1] * g[2 * i + 1];
-        }
-        (m, g)
-    }
-
     /// What every slot pass of the normal equations reads, at `theta`.
     #[inline(always)]
     fn rows_at(&self, theta: &[V; NP]) -> Rows {
@@ -203,7 +188,7 @@ impl Block<'_> {
         let rows = self.rows_at(theta);
         let (mut rss, mut cost, mut n) = (V::splat(0.0), V::splat(0.0), V::splat(0.0));
         for s in self.slots.iter() {
-            let (m, valid) = (self.model(&rows.fam, &rows.a, s).0, V::from(s.valid));
+            let (m, valid) = (rows.value(s), V::from(s.valid));
             let r = V::from(s.y) - m;
             rss += valid * r * r;
             cost += rows.weight(m, valid) * r * r;
@@ -260,6 +245,19 @@ struct Rows {
 }
 
 impl Rows {
+    /// Model value at one slot (eq 2.18), without the Jacobian row.
+    #[inline(always)]
+    fn value(&self, s: &Slot) -> V {
+        let mut m = V::splat(0.0);
+        for i in 0..2 {
+            let e1 = V::from(s.t[i]) - self.fam[i].d;
+            let e2 = e1 - self.spacing[i];
+            let h = V::splat(0.5) * self.fam[i].inv_s2;
+            m += self.a[2 * i] * gauss(h * e1 * e1) + self.a[2 * i + 1] * gauss(h * e2 * e2);
+        }
+        m
+    }
+
     /// Model value and Jacobian row of one slot (eq 2.18–2.26).
     #[inline(always)]
     fn row(&self, s: &Slot) -> (V, [V; NP]) {

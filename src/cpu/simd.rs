@@ -311,17 +311,7 @@ impl Not for F32x8 {
     }
 }
 
-/// `[f(0), f(1), ..]`: `std::array::from_fn` for kernels, as a loop that inlines into the
-/// instruction set's clone (`from_fn` itself is a generic the compiler may keep out of line,
-/// compiled for the baseline only).
-#[inline(always)]
-pub fn array<T: Copy, const N: usize>(f: impl Fn(usize) -> T) -> [T; N] {
-    let mut a = [f(0); N];
-    for (i, v) in a.iter_mut().enumerate().skip(1) {
-        *v = f(i);
-    }
-    a
-}
+pub use crate::lanes::array;
 
 /// The instruction sets a [`dispatch!`]ed kernel is compiled for.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

@@ -115,6 +115,6 @@ fn lockstep_key(prep: &Prepared) -> u64 {
     let rank = |k: usize| u.iter().filter(|&&v| v < u[k]).count() as u64;
     let order = (0..4).fold(0, |acc, k| acc * 4 + rank(k));
     let blended = prep.matched.blended.is_some() as u64;
-    let place = u[0].clamp(-1e6, 1e6).round() as i64 as u64 & 0xFFFF_FFFF;
+    let place = u[0] as u32 as u64; // saturating: below 0 (or NaN) is 0
     (blended << 40) | (order << 32) | place
 }

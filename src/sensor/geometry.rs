@@ -1,6 +1,7 @@
 //! Forward and inverse sensor models in f64 (thesis §2.1, §3.3). Derivations in `docs/geometry.md`.
 
 use super::Sensor;
+use crate::lanes::array;
 use thiserror::Error;
 
 /// Logical peak order used everywhere: x1, x2 (slits at x = -d_x, +d_x), y1, y2 (y = -d_y, +d_y).
@@ -377,15 +378,10 @@ pub fn atan2_lanes(y: [f64; 4], x: [f64; 4]) -> [f64; 4] {
     lanes(|l| if reflect(l) { PI + (2.0 * MOREBITS - r[l]) } else { r[l] })
 }
 
-/// `[f(0), f(1), f(2), f(3)]` as a loop that inlines: one vector operation of a kernel compiled
-/// for AVX2 (four f64 lanes).
+/// Four f64 lanes (one AVX2 register): [`array`] at that width.
 #[inline(always)]
 fn lanes(f: impl Fn(usize) -> f64) -> [f64; 4] {
-    let mut o = [0.0; 4];
-    for (l, v) in o.iter_mut().enumerate() {
-        *v = f(l);
-    }
-    o
+    array(f)
 }
 
 /// Unit vector at `zeta` off boresight and `azimuth` from +x toward +y [rad].
