@@ -504,3 +504,29 @@ fn the_runtime_directory_is_one_per_user_and_private() {
     assert_eq!(std::fs::metadata(&dir).unwrap().permissions().mode() & 0o777, 0o755);
     assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 1);
 }
+
+/// `bench image` on two frames: the CPU twins' three lines, and on an adapter the GPU's, whose
+/// Jacobian step (renders and stage together) must give the twins' normal equations.
+#[test]
+fn bench_image_gives_the_jacobian_step_of_every_backend() {
+    let out = suncal(&["bench", "image", "--n", "2"], None);
+    let text = stdout(&out);
+    for part in ["derivative renders", "stage image_normal", "the whole step"] {
+        assert!(text.contains("cpu twins (rayon, ") && text.contains(part), "{part} missing:\n{text}");
+    }
+    fails_cleanly(&["bench", "image", "--n", "1000000"], None, "--n");
+    if text.contains("gpu: unavailable") {
+        let required = std::env::var("SUNCAL_REQUIRE_GPU").is_ok_and(|v| v == "1");
+        assert!(!required, "SUNCAL_REQUIRE_GPU=1 but bench image found no GPU:\n{text}");
+        eprintln!("no GPU adapter, skipping the GPU half of bench_image_gives_the_jacobian_step_of_every_backend");
+        return;
+    }
+    let number_after = |key: &str| -> f64 {
+        let at = text.find(key).unwrap_or_else(|| panic!("'{key}' missing:\n{text}")) + key.len();
+        text[at..].split_whitespace().next().unwrap().trim_end_matches(',').parse().unwrap()
+    };
+    // f32 renders of two implementations: the frames agree to about 1e-8 of full scale, the
+    // derivative frames (differences over a 1e-2 step) to about 1e-6 of themselves.
+    assert!(number_after("max |d JtJ|") < 1e-4, "{text}");
+    assert!(number_after("|d Jtr|") < 1e-3, "{text}");
+}

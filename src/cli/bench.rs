@@ -18,6 +18,9 @@ pub enum BenchTarget {
     /// Sweeps: points and frames per second of `suncal sweep` on every backend, against the
     /// same work as separate `render` + `estimate` processes (--n points of 400 frames).
     Sweep,
+    /// The image-domain calibration's Jacobian step (derivative renders and stage image_normal)
+    /// on the CPU twins and the GPU, --n frames (default 200).
+    Image,
     /// Whole processes on one dataset (--dataset): `suncal estimate` (NLSQ lanes and scalar
     /// twin, centroid, linear phase) against the independent numpy implementation (--numpy).
     Numpy,
@@ -73,10 +76,14 @@ pub enum NumpyPart {
 pub fn run(args: &BenchArgs) -> Result<()> {
     let n = args.n.unwrap_or(match args.what {
         BenchTarget::Sweep => 100,
+        BenchTarget::Image => 200,
         _ => 1_000_000,
     });
     if n == 0 || n > 100_000_000 {
         bail!("--n must be in 1..=100000000 (got {n})");
+    }
+    if matches!(args.what, BenchTarget::Image) && n > 20_000 {
+        bail!("bench image --n is a count of frames, each rendered 15 times: at most 20000 (got {n})");
     }
     if matches!(args.what, BenchTarget::Sweep) && n > 10_000 {
         bail!("bench sweep --n is a count of points: at most 10000 (got {n})");
@@ -90,6 +97,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
             crate::bench::estimate::bench_estimate(n, &engine)
         }
         BenchTarget::Sweep => bench_sweep(n)?,
+        BenchTarget::Image => super::bench_image::bench_image(n)?,
         BenchTarget::Numpy => {
             let mut report = String::new();
             if !args.parts.contains(&NumpyPart::Estimate) {

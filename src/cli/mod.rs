@@ -11,6 +11,7 @@
 
 pub mod args;
 pub mod bench;
+pub mod bench_image;
 pub mod calibrate;
 pub mod demo;
 pub mod ekf;
