@@ -538,6 +538,49 @@ where
     file.commit()
 }
 
+/// Rows formatted per parallel task of [`write_plain_csv`].
+const PLAIN_CHUNK: usize = 1024;
+
+/// A CSV of `n` rows whose fields need no quoting (numbers, status words, empty cells), as
+/// [`write_csv`] writes it byte for byte, with the rows formatted in parallel: `row(buf, i)`
+/// appends row `i` and its newline (numbers by [`push_num`]); blocks of rows are formatted by
+/// the pool and written in order, so only a block is ever held. Atomic, as [`write_csv`].
+pub fn write_plain_csv<F>(path: &str, header: &[&str], n: usize, row: F) -> Result<(), IoError>
+where
+    F: Fn(&mut Vec<u8>, usize) + Sync,
+{
+    use rayon::prelude::*;
+    let mut file = AtomicFile::create(path)?;
+    let name = file.name().to_string();
+    let io = |error| IoError::Io { file: name.clone(), error };
+    file.write_all(format!("{}\n", header.join(",")).as_bytes()).map_err(io)?;
+    let step = PLAIN_CHUNK * rayon::current_num_threads().max(1);
+    for start in (0..n).step_by(step) {
+        let end = (start + step).min(n);
+        let bufs: Vec<Vec<u8>> = (start..end)
+            .into_par_iter()
+            .step_by(PLAIN_CHUNK)
+            .map(|first| {
+                let mut buf = Vec::with_capacity(PLAIN_CHUNK * 160);
+                for i in first..(first + PLAIN_CHUNK).min(end) {
+                    row(&mut buf, i);
+                }
+                buf
+            })
+            .collect();
+        for b in &bufs {
+            file.write_all(b).map_err(io)?;
+        }
+    }
+    file.commit()
+}
+
+/// [`num`] appended to `buf`, without a `String`.
+pub fn push_num(buf: &mut Vec<u8>, v: f64) {
+    // Writing to a Vec cannot fail.
+    let _ = write!(buf, "{v:?}");
+}
+
 /// Memory the system can still give this process without swapping [bytes] (Linux
 /// `MemAvailable`), `None` where unknown: a guard that turns an allocation the machine cannot
 /// hold into an error before it is attempted (the kernel would kill the process instead).
@@ -561,6 +604,41 @@ pub fn num(v: f64) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The parallel writer against the csv crate's, byte for byte: rows across several blocks,
+    /// numbers of every magnitude and sign, empty cells and words.
+    #[test]
+    fn plain_csv_is_the_csv_writers_bytes() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b) = (dir.path().join("a.csv"), dir.path().join("b.csv"));
+        let n = 3 * PLAIN_CHUNK * rayon::current_num_threads().max(1) + 17;
+        let value = |i: usize| {
+            let x = ((i as f64) * 0.618_033_988_7).fract();
+            [-0.0, 1e-7 * x, 1e16, 1.5e17 * x, -x, 1e-300, 123456.0, x * 1e4][i % 8]
+        };
+        let cells = |i: usize| -> Vec<String> {
+            let empty = i % 5 == 0;
+            vec![
+                i.to_string(),
+                num(value(i)),
+                if empty { String::new() } else { num(value(i + 3)) },
+                if empty { "out_of_fov".into() } else { "ok".into() },
+            ]
+        };
+        write_csv(a.to_str().unwrap(), &["id", "x", "y", "status"], (0..n).map(cells)).unwrap();
+        write_plain_csv(b.to_str().unwrap(), &["id", "x", "y", "status"], n, |buf, i| {
+            buf.extend_from_slice(cells(i).join(",").as_bytes());
+            buf.push(b'\n');
+        })
+        .unwrap();
+        assert_eq!(std::fs::read(&a).unwrap(), std::fs::read(&b).unwrap());
+        let mut buf = Vec::new();
+        for i in 0..64 {
+            buf.clear();
+            push_num(&mut buf, value(i));
+            assert_eq!(buf, num(value(i)).into_bytes());
+        }
+    }
 
     fn table(text: &str) -> CsvTable {
         let dir = tempfile::tempdir().unwrap();

@@ -7,7 +7,7 @@ use crate::dataset::manifest::{Counts, Files, Manifest, RenderInfo};
 use crate::dataset::{DatasetDir, Truth};
 use crate::engine::{Backend, Engine};
 use crate::fieldpoints::annulus_points;
-use crate::io::{num, read_csv, write_csv};
+use crate::io::{push_num, read_csv, write_plain_csv};
 use crate::mounting::PlatformCommand;
 use crate::render::run::{render_dataset, FrameSpec, Renderer};
 use crate::render::RenderOptions;
@@ -254,35 +254,45 @@ fn write_truth(dir: &DatasetDir, sensor: &Sensor, points: &[Point], repeats: usi
     if lab {
         header.extend(["a1_deg", "a2_deg", "a3_deg"]);
     }
-    // Rows are produced lazily: a million-frame dataset never holds its truth table in memory.
-    let rows = points.iter().enumerate().flat_map(|(k, p)| {
+    // Formatted in parallel blocks (a million-frame dataset never holds its truth table in
+    // memory); each frame's row from its point alone, so the bytes do not depend on the blocks.
+    let row = |buf: &mut Vec<u8>, i: usize| {
+        let p = &points[i / repeats];
+        let mut int = itoa::Buffer::new();
+        let sep = |buf: &mut Vec<u8>| buf.push(b',');
+        buf.extend_from_slice(int.format(i).as_bytes());
         let zeta = angle_between(p.s0, [0.0, 0.0, 1.0]).to_degrees();
         let az = p.s0[1].atan2(p.s0[0]).to_degrees();
-        let seen = p.truth().sensor_sun(sensor);
-        let mut tail = Vec::with_capacity(8);
-        match sensor.forward(seen) {
+        for v in p.s0.into_iter().chain([zeta, az]) {
+            sep(buf);
+            push_num(buf, v);
+        }
+        match sensor.forward(p.truth().sensor_sun(sensor)) {
             Ok(ps) => {
-                tail.extend(ps.positions().map(num));
-                tail.extend([ps.physical_count().to_string(), "ok".into()]);
+                for m in ps.positions() {
+                    sep(buf);
+                    push_num(buf, m);
+                }
+                sep(buf);
+                buf.extend_from_slice(int.format(ps.physical_count()).as_bytes());
+                buf.extend_from_slice(b",ok");
             }
             Err(e) => {
-                tail.extend(std::iter::repeat_n(String::new(), 4));
-                tail.extend(["0".into(), e.status().into()]);
+                buf.extend_from_slice(b",,,,,0,");
+                buf.extend_from_slice(e.status().as_bytes());
             }
         }
-        tail.push(p.source_id.to_string());
+        sep(buf);
+        buf.extend_from_slice(int.format(p.source_id).as_bytes());
         if let Some(c) = p.command {
-            tail.extend([c.a1, c.a2, c.a3].map(|a| num(a.to_degrees())));
+            for a in [c.a1, c.a2, c.a3] {
+                sep(buf);
+                push_num(buf, a.to_degrees());
+            }
         }
-        let head: Vec<String> = p.s0.map(num).into_iter().chain([num(zeta), num(az)]).collect();
-        (0..repeats).map(move |r| {
-            let mut row = vec![(k * repeats + r).to_string()];
-            row.extend(head.iter().cloned());
-            row.extend(tail.iter().cloned());
-            row
-        })
-    });
-    let path = dir.file("truth.csv");
-    write_csv(&path.display().to_string(), &header, rows)?;
+        buf.push(b'\n');
+    };
+    let n = points.len().saturating_mul(repeats);
+    write_plain_csv(&dir.file("truth.csv").display().to_string(), &header, n, row)?;
     Ok(())
 }

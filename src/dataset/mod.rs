@@ -84,7 +84,7 @@ impl Dataset {
     #[allow(clippy::type_complexity)]
     pub fn read_truth(&self) -> Result<(Option<Vec<Truth>>, Option<Vec<[f64; 3]>>), DatasetError> {
         let truths = truth::read_truths(&self.dir, self.n_frames)?;
-        let truth = truths.as_ref().map(|t| t.iter().map(|t| t.sensor_sun(&self.sensor)).collect());
+        let truth = truths.as_ref().map(|t| truth::sensor_suns(t, &self.sensor));
         Ok((truths, truth))
     }
 
@@ -138,7 +138,7 @@ impl Dataset {
 
     /// The same frames and truths seen with another sensor (the truth rule applied again).
     pub fn with_sensor(mut self, sensor: Sensor, from: &str) -> Dataset {
-        self.truth = self.truths.as_ref().map(|t| t.iter().map(|t| t.sensor_sun(&sensor)).collect());
+        self.truth = self.truths.as_ref().map(|t| truth::sensor_suns(t, &sensor));
         self.sensor = sensor;
         self.sensor_from = from.to_string();
         self.sensor_is_manifest = false;

@@ -37,6 +37,19 @@ impl Truth {
     }
 }
 
+/// [`Truth::sensor_sun`] of every truth, the boresight rotation built once (its three `sin_cos`
+/// per row were a tenth of a dataset's truth work): the same bits.
+pub fn sensor_suns(truths: &[Truth], sensor: &Sensor) -> Vec<[f64; 3]> {
+    let rotation = sensor.boresight.rotation();
+    truths
+        .iter()
+        .map(|t| match t {
+            Truth::Sun(s) => (rotation * glam::DVec3::from_array(*s)).to_array(),
+            Truth::Platform(c) => sensor.mounting.sun_vector(*c),
+        })
+        .collect()
+}
+
 /// The truths of `truth.csv` in frame order: ids must be exactly `0..n` (the frame rows).
 /// `Ok(None)` when the file does not exist. The common file (what `render` writes: plain cells,
 /// ids in row order) is read by [`plain_truths`] in one streamed pass; anything else, and every
@@ -214,6 +227,27 @@ mod tests {
 
     /// The streamed reader against the general one on the files it must read and those it must
     /// leave to it (where the general reader's answer, value or error, stands).
+    /// The batch rule against the one-at-a-time rule, bit for bit, on a tilted boresight.
+    #[test]
+    fn sensor_suns_are_each_truths_sensor_sun() {
+        let mut sensor = Sensor::ss411();
+        sensor.boresight = BoresightMounting { rx: 0.01, ry: -0.02, rz: 0.3 };
+        let truths: Vec<Truth> = (0..50)
+            .map(|i| {
+                let a = i as f64 * 0.37;
+                if i % 7 == 3 {
+                    Truth::Platform(PlatformCommand { a1: 0.1 * a, a2: -0.05 * a, a3: 0.2 * a })
+                } else {
+                    Truth::Sun([0.1 * a.sin(), -0.2 * a.cos(), 1.0])
+                }
+            })
+            .collect();
+        let batch = sensor_suns(&truths, &sensor);
+        for (t, b) in truths.iter().zip(&batch) {
+            assert_eq!(t.sensor_sun(&sensor).map(f64::to_bits), b.map(f64::to_bits), "{t:?}");
+        }
+    }
+
     #[test]
     fn plain_truths_equal_the_general_reader_or_defer_to_it() {
         let dir = tempfile::tempdir().unwrap();
