@@ -4,6 +4,7 @@
 
 use super::FrameEstimate;
 use crate::sensor::geometry::angle_between;
+use rayon::prelude::*;
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
@@ -50,8 +51,10 @@ pub fn error_stats(errs: &[f64]) -> Option<ErrorStats> {
     if errs.is_empty() {
         return None;
     }
-    let mut v: Vec<f64> = errs.iter().map(|e| e * 1e3).collect();
-    v.sort_by(f64::total_cmp);
+    let mut v: Vec<f64> = errs.par_iter().map(|e| e * 1e3).collect();
+    // Values that compare equal under `total_cmp` are the same bits, so any sort gives this
+    // order, and the sums below (in it) the same bits: the pool's unstable sort.
+    v.par_sort_unstable_by(f64::total_cmp);
     let n = v.len();
     let rank = ((0.95 * n as f64).ceil() as usize).clamp(1, n);
     Some(ErrorStats {
@@ -135,8 +138,9 @@ pub fn accuracy_of(
     }
     let statuses = counts.into_iter().map(|(k, v)| (k.to_string(), v)).collect();
     let ok: Vec<f64> = errs.iter().flatten().copied().collect();
-    // Each truth's ring once (not one pass over the set per ring).
-    let zetas: Vec<f64> = truth.iter().map(zeta_deg).collect();
+    // Each truth's ring once (not one pass over the set per ring), on the pool: this summary
+    // is the serial tail of a whole `estimate` run.
+    let zetas: Vec<f64> = truth.par_iter().map(zeta_deg).collect();
     let top = zetas.iter().copied().fold(0.0, f64::max);
     let bins = ((top / BIN_DEG).floor() as usize + 1).max(1);
     let mut rings: Vec<Vec<f64>> = vec![Vec::new(); bins];
@@ -145,16 +149,21 @@ pub fn accuracy_of(
             rings[b].push(*e);
         }
     }
-    let by_angle = rings
-        .iter()
-        .enumerate()
-        .map(|(b, e)| AngleBin {
-            zeta_lo_deg: b as f64 * BIN_DEG,
-            zeta_hi_deg: (b + 1) as f64 * BIN_DEG,
-            stats: error_stats(e),
-        })
-        .collect();
-    AccuracyReport { algorithm: algorithm.to_string(), frames, statuses, overall: error_stats(&ok), by_angle }
+    let (overall, by_angle) = rayon::join(
+        || error_stats(&ok),
+        || {
+            rings
+                .par_iter()
+                .enumerate()
+                .map(|(b, e)| AngleBin {
+                    zeta_lo_deg: b as f64 * BIN_DEG,
+                    zeta_hi_deg: (b + 1) as f64 * BIN_DEG,
+                    stats: error_stats(e),
+                })
+                .collect()
+        },
+    );
+    AccuracyReport { algorithm: algorithm.to_string(), frames, statuses, overall, by_angle }
 }
 
 impl AccuracyReport {
