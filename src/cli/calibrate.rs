@@ -245,8 +245,9 @@ fn write_outputs(
         [("fov_error_before.png", "before", start), ("fov_error_after.png", "after", &r.state)]
             .into_iter()
             .map(|(file, when, state)| {
+                use rayon::prelude::*;
                 let model = state.model();
-                (file, when, obs.iter().filter_map(|o| fov_point(&model, o)).collect())
+                (file, when, obs.par_iter().filter_map(|o| fov_point(&model, o)).collect())
             })
             .collect();
     let all: Vec<(f64, f64, f64)> = maps.iter().flat_map(|m| m.2.iter().copied()).collect();
@@ -296,33 +297,41 @@ fn write_outputs(
 /// The points of one FOV map: `(x_deg, y_deg, error_mrad)`.
 type MapPoints = Vec<(f64, f64, f64)>;
 
-/// One FOV-map point: where the true sun is (zeta cos az, zeta sin az in degrees) and the error [mrad].
 /// `errors.csv`: every frame's error vector `e = s_est - s_true` after calibration (sensor
 /// frame), beside its true direction, so that `suncal ekf --sensor errors.csv` flies the
 /// calibrated sensor's residual bias map; the angles before and after [rad]. Frames whose
 /// calibrated inverse has no solution are left out.
 fn write_error_vectors(path: &str, start: &CalState, after: &CalState, obs: &[Observation]) -> Result<()> {
-    let num = crate::io::num;
+    use crate::io::push_num;
     let (start, after) = (start.model(), after.model());
-    let rows = obs.iter().filter_map(|o| {
-        let t = after.true_sun(&o.truth);
-        let est = after.inverse().apply(o.m).ok()?;
-        let zeta = t[0].hypot(t[1]).atan2(t[2]).to_degrees();
-        let az = t[1].atan2(t[0]).to_degrees();
-        let before = start.angle_error(o).map(num).unwrap_or_default();
-        let mut r = vec![o.id.to_string()];
-        r.extend(t.map(num));
-        r.extend([num(zeta), num(az)]);
-        r.extend([0, 1, 2].map(|k| num(est[k] - t[k])));
-        r.extend([before, num(crate::sensor::geometry::angle_between(t, est))]);
-        Some(r)
-    });
     let header =
         ["id", "s0x", "s0y", "s0z", "zeta_deg", "azimuth_deg", "ex", "ey", "ez", "angle_before_rad", "angle_after_rad"];
-    crate::io::write_csv(path, &header, rows)?;
+    // Rows formatted on the pool (the report's serial tail otherwise); a frame without a
+    // solution writes nothing.
+    crate::io::write_plain_csv(path, &header, obs.len(), |buf, i| {
+        let o = &obs[i];
+        let t = after.true_sun(&o.truth);
+        let Ok(est) = after.inverse().apply(o.m) else { return };
+        let zeta = t[0].hypot(t[1]).atan2(t[2]).to_degrees();
+        let az = t[1].atan2(t[0]).to_degrees();
+        buf.extend_from_slice(itoa::Buffer::new().format(o.id).as_bytes());
+        let e = [0, 1, 2].map(|k| est[k] - t[k]);
+        for v in t.into_iter().chain([zeta, az]).chain(e) {
+            buf.push(b',');
+            push_num(buf, v);
+        }
+        buf.push(b',');
+        if let Some(b) = start.angle_error(o) {
+            push_num(buf, b);
+        }
+        buf.push(b',');
+        push_num(buf, crate::sensor::geometry::angle_between(t, est));
+        buf.push(b'\n');
+    })?;
     Ok(())
 }
 
+/// One FOV-map point: where the true sun is (zeta cos az, zeta sin az in degrees) and the error [mrad].
 fn fov_point(state: &crate::calibrate::StateModel, o: &Observation) -> Option<(f64, f64, f64)> {
     let t = state.true_sun(&o.truth);
     let e = state.angle_error(o)?;
