@@ -609,3 +609,53 @@ fn streamed_blocks_write_the_same_csv_as_one_block() {
     let e = run(&EstimateArgs { block_frames: 0, ..args(&dir, &one) }).unwrap_err().to_string();
     assert!(e.contains("--block-frames"), "{e}");
 }
+
+/// Detections made once and matched with another sensor give what detecting afresh gives, bit
+/// for bit, on every CPU path (NLSQ lanes and scalar twin, profile lanes and twin, centroid,
+/// linear phase), with 3-peak frames and failures among the frames. The reuse is real (the
+/// detections of other frames change the results) and guarded (detections under another
+/// threshold rule are not used).
+#[test]
+fn detections_made_once_match_with_any_sensor() {
+    use suncal::estimate::nlsq::CpuFit;
+    use suncal::estimate::{estimate_frames_detected, Detections};
+    let truth = gapped();
+    let mut suns = field(240);
+    suns.extend([sun_from_angles(80f64.to_radians(), 0.3), sun_from_angles(1.0, 0.7)]);
+    let frames = rendered(&truth, &suns, true, 5);
+    let px = truth.pixels as usize;
+    // The sensor the frames are estimated with is not the one they were rendered with, nor the
+    // one the detections were made with.
+    let mut fitted = truth.clone();
+    fitted.psi += 4e-3;
+    fitted.gap_long = 20e-6;
+    let rule = EstimateOptions::new(&Sensor::ss411(), Algorithm::Nlsq).detect;
+    let dets = Detections::of(&frames, px, &rule);
+    let n = suns.len();
+    let reversed: Vec<f32> = (0..n).rev().flat_map(|i| frames[i * px..(i + 1) * px].to_vec()).collect();
+    let others = Detections::of(&reversed, px, &rule);
+    let mut strict = rule;
+    strict.k_sigma = 3.0;
+    let other_rule = Detections::of(&reversed, px, &strict);
+    let runs = [
+        (Algorithm::Nlsq, CpuFit::Lanes),
+        (Algorithm::Nlsq, CpuFit::Scalar),
+        (Algorithm::Profile, CpuFit::Lanes),
+        (Algorithm::Profile, CpuFit::Scalar),
+        (Algorithm::Centroid, CpuFit::Lanes),
+        (Algorithm::LinearPhase, CpuFit::Lanes),
+    ];
+    for (alg, cpu) in runs {
+        let mut o = opts(&fitted, alg, WidthModel::default(), true);
+        (o.nlsq.cpu, o.profile.cpu) = (cpu, cpu);
+        let fresh = estimate_frames(&fitted, &frames, &o, &Engine::Cpu).unwrap();
+        let reused = estimate_frames_detected(&fitted, &frames, Some(&dets), &o, &Engine::Cpu).unwrap();
+        assert_eq!(fresh, reused, "{alg:?} {cpu:?}");
+        let ok = fresh.iter().filter(|e| e.status == Status::Ok).count();
+        assert!(ok > n / 2 && ok < n, "{alg:?}: {ok} of {n} ok: the set needs fits and failures");
+        let wrong = estimate_frames_detected(&fitted, &frames, Some(&others), &o, &Engine::Cpu).unwrap();
+        assert_ne!(fresh, wrong, "{alg:?} {cpu:?}: the detections were not used");
+        let guarded = estimate_frames_detected(&fitted, &frames, Some(&other_rule), &o, &Engine::Cpu).unwrap();
+        assert_eq!(fresh, guarded, "{alg:?} {cpu:?}: detections under another rule were used");
+    }
+}

@@ -145,7 +145,13 @@ fn gpu_estimates_match_cpu_estimates() {
     // Against the f64 twin, the reference (the lanes path is held to it in tests/nlsq_lanes.rs).
     o.nlsq.cpu = suncal::estimate::nlsq::CpuFit::Scalar;
     let cpu = estimate_frames(&s, &frames, &o, &Engine::Cpu).unwrap();
-    let gpu = estimate_frames(&s, &frames, &o, &Engine::Gpu(gpu)).unwrap();
+    let engine = Engine::Gpu(gpu);
+    let gpu = estimate_frames(&s, &frames, &o, &engine).unwrap();
+    // The batched GPU path from detections made once (as a calibration's re-fit takes them):
+    // the same results as detecting in it.
+    let dets = suncal::estimate::Detections::of(&frames, s.pixels as usize, &o.detect);
+    let reused = suncal::estimate::estimate_frames_detected(&s, &frames, Some(&dets), &o, &engine).unwrap();
+    assert_eq!(reused, gpu, "the batched path from detections made once");
     let mut worst: f64 = 0.0;
     let mut same = 0;
     for (c, g) in cpu.iter().zip(&gpu) {

@@ -241,18 +241,22 @@ pub fn error_stats(state: &CalState, obs: &[Observation]) -> ErrorStats {
     ErrorStats { count: e.len(), failed, mean, rms, p95, max: e.last().copied().unwrap_or(0.0) }
 }
 
-/// Peak positions of every frame under `sensor` (frames whose estimate failed are left out).
+/// Peak positions of every frame under `sensor` (frames whose estimate failed are left out),
+/// matched from `dets` (the set's [`detections`]) where given: detection does not depend on
+/// the sensor, so a re-fit with a fitted sensor matches the same physical peaks again.
+#[allow(clippy::too_many_arguments)]
 pub fn observations(
     ds: &crate::dataset::Dataset,
     truths: &[Truth],
     sensor: &crate::sensor::Sensor,
     algorithm: crate::estimate::Algorithm,
     width: &crate::estimate::width_model::WidthModel,
+    dets: Option<&crate::estimate::Detections>,
     engine: &Engine,
 ) -> Result<(Vec<Observation>, Vec<crate::estimate::FrameEstimate>), crate::gpu::GpuError> {
     let mut opts = crate::estimate::EstimateOptions::new(sensor, algorithm);
     opts.width = *width;
-    let est = crate::estimate::estimate_frames(sensor, &ds.frames, &opts, engine)?;
+    let est = crate::estimate::estimate_frames_detected(sensor, &ds.frames, dets, &opts, engine)?;
     let obs = est
         .iter()
         .zip(truths)
@@ -263,6 +267,13 @@ pub fn observations(
         })
         .collect();
     Ok((obs, est))
+}
+
+/// The detections of a dataset's frames under `algorithm`'s threshold rule, for
+/// [`observations`] with any sensor.
+pub fn detections(ds: &crate::dataset::Dataset, algorithm: crate::estimate::Algorithm) -> crate::estimate::Detections {
+    let opts = crate::estimate::EstimateOptions::new(&ds.sensor, algorithm);
+    crate::estimate::Detections::of(&ds.frames, ds.sensor.pixels as usize, &opts.detect)
 }
 
 #[cfg(test)]

@@ -5,10 +5,11 @@
 
 use super::params::{CalState, ParamSpec};
 use super::solve::{calibrate_with, CalibrationResult, Cost, Domain, PeakNoise, SolveOptions, SolverKind};
-use super::{error_stats, image, observations, CalibrateError, Observation, Truth};
+use super::{detections, error_stats, image, observations, CalibrateError, Observation, Truth};
 use crate::dataset::Dataset;
 use crate::engine::Engine;
 use crate::estimate::width_model::WidthModel;
+use crate::estimate::Detections;
 use crate::estimate::{Algorithm, NoiseModel};
 use crate::render::run::Renderer;
 use crate::render::RenderOptions;
@@ -98,7 +99,25 @@ pub fn calibration_pass(
     opts: &PassOptions,
     engine: &Engine,
 ) -> Result<(CalibrationResult, Vec<Observation>), CalibrateError> {
-    let (obs, _) = observations(ds, truths, &start.sensor, opts.algorithm, &opts.width, engine)?;
+    calibration_pass_detected(ds, truths, start, specs, opts, &detections(ds, opts.algorithm), engine)
+}
+
+/// [`calibration_pass`] on the set's detections (made once; every estimate of the pass matches
+/// them with its own sensor).
+#[allow(clippy::too_many_arguments)]
+fn calibration_pass_detected(
+    ds: &Dataset,
+    truths: &[Truth],
+    start: &CalState,
+    specs: &[ParamSpec],
+    opts: &PassOptions,
+    dets: &Detections,
+    engine: &Engine,
+) -> Result<(CalibrationResult, Vec<Observation>), CalibrateError> {
+    let observe = |sensor: &crate::sensor::Sensor| -> Result<Vec<Observation>, CalibrateError> {
+        Ok(observations(ds, truths, sensor, opts.algorithm, &opts.width, Some(dets), engine)?.0)
+    };
+    let obs = observe(&start.sensor)?;
     if opts.domain == Domain::Image {
         let px = ds.sensor.pixels as usize;
         let frames: Vec<image::ImageObservation> = truths
@@ -111,7 +130,7 @@ pub fn calibration_pass(
             })
             .collect();
         let mut r = image::calibrate_image_with(start, specs, &frames, &obs, engine, opts.image_method, opts.progress)?;
-        let (after, _) = observations(ds, truths, &r.state.sensor, opts.algorithm, &opts.width, engine)?;
+        let after = observe(&r.state.sensor)?;
         r.after = error_stats(&r.state, &after);
         r.finish(r.status, r.stop_reason.clone());
         return Ok((r, after));
@@ -135,15 +154,15 @@ pub fn calibration_pass(
     };
     let r = solve(start, &obs, !refits)?;
     if !refits {
-        return correct_bias(ds, truths, start, specs, opts, engine, r, obs);
+        return correct_bias(ds, truths, start, specs, opts, &observe, engine, r, obs);
     }
     log::info!("calibrate: re-fitting peaks with the updated geometry");
-    let (again, _) = observations(ds, truths, &r.state.sensor, opts.algorithm, &opts.width, engine)?;
+    let again = observe(&r.state.sensor)?;
     let mut r2 = solve(&r.state, &again, true)?;
     // Before/after on the same frames: the start's errors on the final set.
     r2.set_before(start, &again);
     r2.absorb_earlier_pass(&r);
-    correct_bias(ds, truths, start, specs, opts, engine, r2, again)
+    correct_bias(ds, truths, start, specs, opts, &observe, engine, r2, again)
 }
 
 /// Apply the estimator-bias correction to a vector-domain fit (when asked): the corrected state,
@@ -155,6 +174,7 @@ fn correct_bias(
     start: &CalState,
     specs: &[ParamSpec],
     opts: &PassOptions,
+    observe: &dyn Fn(&crate::sensor::Sensor) -> Result<Vec<Observation>, CalibrateError>,
     engine: &Engine,
     mut r: CalibrationResult,
     obs: Vec<Observation>,
@@ -195,7 +215,7 @@ fn correct_bias(
     // the Jacobian barely moves with the correction.
     r.covariance = c.covariance.clone();
     r.correlations = c.correlations.clone();
-    let (after, _) = observations(ds, truths, &r.state.sensor, opts.algorithm, &opts.width, engine)?;
+    let after = observe(&r.state.sensor)?;
     r.before = error_stats(start, &after);
     r.after = error_stats(&r.state, &after);
     r.bias = Some(c);
@@ -256,6 +276,8 @@ pub fn run_stages(
     }
     let mut state = start.clone();
     let mut out = Vec::new();
+    // One detection of the set for every stage (each stage matches it with its own sensor).
+    let dets = detections(ds, opts.algorithm);
     for (name, specs) in stage_lists(base) {
         let mut o = opts.clone();
         let width = if name == "width_fit" {
@@ -267,7 +289,7 @@ pub fn run_stages(
             "constant 1.15 px".to_string()
         };
         log::info!("calibrate: stage {name}: {}", specs.iter().map(|p| p.name).collect::<Vec<_>>().join(","));
-        let (r, obs) = calibration_pass(ds, truths, &state, &specs, &o, engine)?;
+        let (r, obs) = calibration_pass_detected(ds, truths, &state, &specs, &o, &dets, engine)?;
         state = r.state.clone();
         out.push(StageResult { name, specs, width, result: r, obs });
     }

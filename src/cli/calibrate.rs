@@ -116,7 +116,7 @@ pub fn run(args: &CalibrateArgs, force: bool) -> Result<()> {
     opts.progress = true;
     if args.stages {
         let fit_width = |state: &CalState| -> Result<WidthModel, CalibrateError> {
-            let (_, est) = observations(&ds, &truths, &state.sensor, Algorithm::Centroid, &width, &engine)?;
+            let (_, est) = observations(&ds, &truths, &state.sensor, Algorithm::Centroid, &width, None, &engine)?;
             let samples = crate::widthfit::width_samples(&state.sensor, &ds.frames, &est);
             crate::widthfit::fit_width_model(&samples).map_err(|e| CalibrateError::Invalid(format!("width fit: {e}")))
         };

@@ -113,7 +113,7 @@ fn demo_estimate_and_calibrate(
     say!("  estimates with the nominal sensor (mean / rms angular error):");
     for alg in Algorithm::ALL {
         let est = estimate_frames(&nominal, &ds.frames, &EstimateOptions::new(&nominal, alg), engine)?;
-        let (obs, _) = observations(&ds, &truths, &nominal, alg, &Default::default(), engine)?;
+        let (obs, _) = observations(&ds, &truths, &nominal, alg, &Default::default(), None, engine)?;
         let st = crate::calibrate::error_stats(&CalState::new(nominal.clone()), &obs);
         let ok = est.iter().filter(|e| e.status == Status::Ok).count();
         say!(

@@ -2,7 +2,7 @@
 //! stage's setup on the CPU over rayon, the fits of a whole block in one engine call (a WGSL
 //! dispatch on a GPU, the CPU twin otherwise), then the inverse model over rayon.
 
-use super::{finalize, prepare, EstimateOptions, FrameContext, FrameEstimate, Prepared, Refined, Status};
+use super::{finalize, prepare_with, EstimateOptions, FrameContext, FrameEstimate, Prepared, Refined, Status};
 use crate::detect::Layout;
 use crate::gpu::GpuError;
 use crate::sensor::Sensor;
@@ -30,19 +30,25 @@ pub fn estimate_batched<F: FitStage>(
     stage: &F,
     sensor: &Sensor,
     frames: &[f32],
+    dets: Option<&[super::Detected]>,
     opts: &EstimateOptions,
 ) -> Result<Vec<FrameEstimate>, GpuError> {
     let px = sensor.pixels as usize;
     let layout = Layout::new(sensor);
     let mut out = Vec::with_capacity(frames.len() / px.max(1));
-    for block in frames.chunks(BLOCK * px.max(1)) {
+    for (b, block) in frames.chunks(BLOCK * px.max(1)).enumerate() {
+        let first = b * BLOCK;
+        let block_dets = dets.map(|d| &d[first..first + block.len() / px.max(1)]);
         let prepared: Vec<Result<(Prepared, F::Setup), FrameEstimate>> = block
             .par_chunks(px)
-            .map_init(Vec::new, |scratch, frame| match prepare(frame, &layout, opts, scratch) {
-                Err((f, n)) => Err(FrameEstimate::failed(f.into(), n)),
-                Ok(prep) => {
-                    let setup = stage.setup(&FrameContext { frame, prep: &prep });
-                    Ok((prep, setup))
+            .enumerate()
+            .map_init(Vec::new, |scratch, (i, frame)| {
+                match prepare_with(frame, block_dets.map(|d| &d[i]), &layout, opts, scratch) {
+                    Err((f, n)) => Err(FrameEstimate::failed(f.into(), n)),
+                    Ok(prep) => {
+                        let setup = stage.setup(&FrameContext { frame, prep: &prep });
+                        Ok((prep, setup))
+                    }
                 }
             })
             .collect();

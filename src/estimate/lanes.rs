@@ -4,7 +4,9 @@
 //! runs its invocations, then finished frame by frame; no allocation per frame or chunk once the
 //! per-thread scratch has grown.
 
-use super::{finalize, prepare, EstimateOptions, FrameContext, FrameEstimate, Prepared, Refined, Status};
+use super::{
+    finalize, prepare_with, Detected, EstimateOptions, FrameContext, FrameEstimate, Prepared, Refined, Status,
+};
 use crate::cpu::nlsq_lanes::LANES;
 use crate::detect::Layout;
 use crate::sensor::Sensor;
@@ -53,13 +55,18 @@ pub fn estimate_lanes<F: LaneFit>(
     fit: &F,
     sensor: &Sensor,
     frames: &[f32],
+    dets: Option<&[Detected]>,
     opts: &EstimateOptions,
 ) -> Vec<FrameEstimate> {
     let px = sensor.pixels as usize;
     let mut out = vec![FrameEstimate::failed(Status::NoPeaks, 0); frames.len() / px.max(1)];
-    out.par_chunks_mut(LANE_CHUNK)
-        .zip(frames.par_chunks(LANE_CHUNK * px))
-        .for_each_init(Work::default, |w, (o, chunk)| estimate_chunk(fit, sensor, opts, chunk, o, w));
+    out.par_chunks_mut(LANE_CHUNK).zip(frames.par_chunks(LANE_CHUNK * px)).enumerate().for_each_init(
+        Work::default,
+        |w, (c, (o, chunk))| {
+            let dets = dets.map(|d| &d[c * LANE_CHUNK..c * LANE_CHUNK + o.len()]);
+            estimate_chunk(fit, sensor, opts, chunk, dets, o, w)
+        },
+    );
     out
 }
 
@@ -69,6 +76,7 @@ fn estimate_chunk<F: LaneFit>(
     sensor: &Sensor,
     opts: &EstimateOptions,
     chunk: &[f32],
+    dets: Option<&[Detected]>,
     out: &mut [FrameEstimate],
     w: &mut Work<F::Setup, F::Scratch>,
 ) {
@@ -76,7 +84,7 @@ fn estimate_chunk<F: LaneFit>(
     let px = layout.pixels;
     w.fits.clear();
     for (i, frame) in chunk.chunks(px).enumerate() {
-        match prepare(frame, layout, opts, &mut w.median) {
+        match prepare_with(frame, dets.map(|d| &d[i]), layout, opts, &mut w.median) {
             Err((f, n)) => out[i] = FrameEstimate::failed(f.into(), n),
             Ok(prep) => {
                 let setup = fit.lane_setup(&FrameContext { frame, prep: &prep });

@@ -296,6 +296,41 @@ impl FrameEstimate {
     }
 }
 
+/// A frame's detection as the estimators take it: its physical peaks, or why detection or the
+/// count check failed and how many maxima it saw.
+pub type Detected = Result<Detection, (Failure, usize)>;
+
+/// Detection and the count check of one frame: what depends on the frame and the threshold rule
+/// alone, not on the sensor's geometry.
+fn detected(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> Detected {
+    let det = find_peaks(frame, cfg, scratch).map_err(|f| (f, 0))?;
+    count_check(&det).map_err(|f| (f, det.count))?;
+    Ok(det)
+}
+
+/// Every frame's [`Detected`], kept so that a calibration that estimates the same frames again
+/// with a fitted sensor (its re-fit, its stages, `after`) matches them without detecting again:
+/// detection reads the frame and the threshold rule (`k_sigma`, `rel_height`) only.
+#[derive(Debug, Clone)]
+pub struct Detections {
+    rule: (f64, f64),
+    frames: Vec<Detected>,
+}
+
+impl Detections {
+    /// The detections of `frames` (`px` pixels a row) under `cfg`'s threshold rule, on the pool.
+    pub fn of(frames: &[f32], px: usize, cfg: &DetectConfig) -> Detections {
+        let frames = frames.par_chunks(px.max(1)).map_init(Vec::new, |scratch, f| detected(f, cfg, scratch)).collect();
+        Detections { rule: (cfg.k_sigma, cfg.rel_height), frames }
+    }
+
+    /// The detections, if they are those `opts` would make of `n` frames.
+    fn for_run(&self, opts: &EstimateOptions, n: usize) -> Option<&[Detected]> {
+        let same = self.rule == (opts.detect.k_sigma, opts.detect.rel_height) && self.frames.len() == n;
+        same.then_some(&self.frames[..])
+    }
+}
+
 /// Detection, matching and the saturation check of one frame; a failure carries the number of
 /// physical peaks found.
 pub fn prepare(
@@ -304,8 +339,31 @@ pub fn prepare(
     opts: &EstimateOptions,
     scratch: &mut Vec<f32>,
 ) -> Result<Prepared, (Failure, usize)> {
-    let det = find_peaks(frame, &opts.detect, scratch).map_err(|f| (f, 0))?;
-    count_check(&det).map_err(|f| (f, det.count))?;
+    prepare_detected(frame, detected(frame, &opts.detect, scratch), layout, opts)
+}
+
+/// [`prepare`], from the frame's detection when there is one.
+pub(crate) fn prepare_with(
+    frame: &[f32],
+    det: Option<&Detected>,
+    layout: &Layout,
+    opts: &EstimateOptions,
+    scratch: &mut Vec<f32>,
+) -> Result<Prepared, (Failure, usize)> {
+    match det {
+        Some(d) => prepare_detected(frame, *d, layout, opts),
+        None => prepare(frame, layout, opts, scratch),
+    }
+}
+
+/// [`prepare`] after detection: matching, blends, saturation and cut peaks.
+fn prepare_detected(
+    frame: &[f32],
+    det: Detected,
+    layout: &Layout,
+    opts: &EstimateOptions,
+) -> Result<Prepared, (Failure, usize)> {
+    let det = det?;
     let mut matched = match_peaks(layout, &det, &opts.detect).map_err(|f| (f, det.count))?;
     if matched.blended.is_none() && opts.blend_sigmas > 0.0 {
         let sigma = |k: usize| opts.width.family(Layout::family(k)).sigma(matched.u[2 * Layout::family(k)]);
@@ -404,7 +462,20 @@ pub fn estimate_frame(
     frame: &[f32],
     ws: &mut Workspace,
 ) -> FrameEstimate {
-    let prep = match prepare(frame, layout, opts, &mut ws.scratch) {
+    estimate_frame_with(sensor, layout, est, opts, frame, None, ws)
+}
+
+/// [`estimate_frame`] from the frame's detection when there is one.
+fn estimate_frame_with(
+    sensor: &Sensor,
+    layout: &Layout,
+    est: &dyn Estimator,
+    opts: &EstimateOptions,
+    frame: &[f32],
+    det: Option<&Detected>,
+    ws: &mut Workspace,
+) -> FrameEstimate {
+    let prep = match prepare_with(frame, det, layout, opts, &mut ws.scratch) {
         Ok(p) => p,
         Err((f, n)) => return FrameEstimate::failed(f.into(), n),
     };
@@ -423,26 +494,39 @@ pub fn estimate_frames(
     opts: &EstimateOptions,
     engine: &Engine,
 ) -> Result<Vec<FrameEstimate>, GpuError> {
+    estimate_frames_detected(sensor, frames, None, opts, engine)
+}
+
+/// [`estimate_frames`] from the frames' [`Detections`] where they are those `opts` would make
+/// (the same results, without detecting again); detected afresh otherwise.
+pub fn estimate_frames_detected(
+    sensor: &Sensor,
+    frames: &[f32],
+    detections: Option<&Detections>,
+    opts: &EstimateOptions,
+    engine: &Engine,
+) -> Result<Vec<FrameEstimate>, GpuError> {
     let px = sensor.pixels as usize;
     assert_eq!(frames.len() % px.max(1), 0, "frames must hold whole rows of sensor.pixels");
+    let dets = detections.and_then(|d| d.for_run(opts, frames.len() / px.max(1)));
     if opts.algorithm == Algorithm::Nlsq && engine.gpu().is_some() {
-        return nlsq::estimate_batched(engine, sensor, frames, opts);
+        return nlsq::estimate_batched(engine, sensor, frames, dets, opts);
     }
     if opts.algorithm == Algorithm::Profile && engine.gpu().is_some() {
-        return profile::estimate_batched(engine, sensor, frames, opts);
+        return profile::estimate_batched(engine, sensor, frames, dets, opts);
     }
     if opts.algorithm == Algorithm::Nlsq && opts.nlsq.cpu.is_lanes() {
-        return Ok(nlsq::estimate_lanes(sensor, frames, opts));
+        return Ok(nlsq::estimate_lanes(sensor, frames, dets, opts));
     }
     if opts.algorithm == Algorithm::Profile && opts.profile.cpu.is_lanes() {
-        return Ok(profile::estimate_lanes(sensor, frames, opts));
+        return Ok(profile::estimate_lanes(sensor, frames, dets, opts));
     }
     let layout = Layout::new(sensor);
     let est = estimator(sensor, opts);
-    Ok(frames
-        .par_chunks(px)
-        .map_init(Workspace::default, |ws, f| estimate_frame(sensor, &layout, est.as_ref(), opts, f, ws))
-        .collect())
+    let frame = |ws: &mut Workspace, (i, f): (usize, &[f32])| {
+        estimate_frame_with(sensor, &layout, est.as_ref(), opts, f, dets.map(|d| &d[i]), ws)
+    };
+    Ok(frames.par_chunks(px).enumerate().map_init(Workspace::default, frame).collect())
 }
 
 /// Estimate every frame of a loaded dataset with `algorithm` and `width` (integer frames get

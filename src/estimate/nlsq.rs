@@ -7,7 +7,9 @@
 //! (GPU, f32, [`crate::gpu::nlsq`]); this module builds each frame's starting point and pixel
 //! windows ([`Nlsq::setup`]), reads the result back ([`Nlsq::finish`]) and runs batches.
 
-use super::{finalize, prepare, EstimateOptions, Estimator, FrameContext, FrameEstimate, Refined, Status, Workspace};
+use super::{
+    finalize, prepare_with, EstimateOptions, Estimator, FrameContext, FrameEstimate, Refined, Status, Workspace,
+};
 use crate::cpu::nlsq_lanes::{fit_block_on, LaneScratch};
 use crate::detect::Layout;
 use crate::engine::Engine;
@@ -230,8 +232,13 @@ impl Estimator for Nlsq {
 
 /// NLSQ of every frame on the CPU through the lanes path ([`super::lanes`]; [`fit_block_on`] fits
 /// eight frames in lockstep).
-pub fn estimate_lanes(sensor: &Sensor, frames: &[f32], opts: &EstimateOptions) -> Vec<FrameEstimate> {
-    super::lanes::estimate_lanes(&Nlsq::new(Layout::new(sensor), opts), sensor, frames, opts)
+pub fn estimate_lanes(
+    sensor: &Sensor,
+    frames: &[f32],
+    dets: Option<&[super::Detected]>,
+    opts: &EstimateOptions,
+) -> Vec<FrameEstimate> {
+    super::lanes::estimate_lanes(&Nlsq::new(Layout::new(sensor), opts), sensor, frames, dets, opts)
 }
 
 impl super::lanes::LaneFit for Nlsq {
@@ -268,20 +275,26 @@ pub fn estimate_batched(
     engine: &Engine,
     sensor: &Sensor,
     frames: &[f32],
+    dets: Option<&[super::Detected]>,
     opts: &EstimateOptions,
 ) -> Result<Vec<FrameEstimate>, GpuError> {
     let px = sensor.pixels as usize;
     let layout = Layout::new(sensor);
     let nlsq = Nlsq::new(layout, opts);
     let mut out = Vec::with_capacity(frames.len() / px.max(1));
-    for block in frames.chunks(GPU_BLOCK * px) {
+    for (b, block) in frames.chunks(GPU_BLOCK * px).enumerate() {
+        let first = b * GPU_BLOCK;
+        let block_dets = dets.map(|d| &d[first..first + block.len() / px.max(1)]);
         let stages: Vec<Stage> = block
             .par_chunks(px)
-            .map_init(Vec::new, |scratch, frame| match prepare(frame, &layout, opts, scratch) {
-                Err((f, n)) => Stage::Failed(FrameEstimate::failed(f.into(), n)),
-                Ok(prep) => {
-                    let setup = nlsq.setup(&FrameContext { frame, prep: &prep });
-                    Stage::Fit(Box::new(prep), setup)
+            .enumerate()
+            .map_init(Vec::new, |scratch, (i, frame)| {
+                match prepare_with(frame, block_dets.map(|d| &d[i]), &layout, opts, scratch) {
+                    Err((f, n)) => Stage::Failed(FrameEstimate::failed(f.into(), n)),
+                    Ok(prep) => {
+                        let setup = nlsq.setup(&FrameContext { frame, prep: &prep });
+                        Stage::Fit(Box::new(prep), setup)
+                    }
                 }
             })
             .collect();

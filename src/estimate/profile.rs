@@ -234,8 +234,13 @@ impl Estimator for Profile {
 
 /// Profile fits of every frame on the CPU through the lanes path ([`super::lanes`];
 /// [`fit_block_on`] fits eight frames in lockstep).
-pub fn estimate_lanes(sensor: &Sensor, frames: &[f32], opts: &EstimateOptions) -> Vec<FrameEstimate> {
-    super::lanes::estimate_lanes(&Profile::new(sensor, opts), sensor, frames, opts)
+pub fn estimate_lanes(
+    sensor: &Sensor,
+    frames: &[f32],
+    dets: Option<&[super::Detected]>,
+    opts: &EstimateOptions,
+) -> Vec<FrameEstimate> {
+    super::lanes::estimate_lanes(&Profile::new(sensor, opts), sensor, frames, dets, opts)
 }
 
 impl super::lanes::LaneFit for Profile {
@@ -284,10 +289,11 @@ pub fn estimate_batched(
     engine: &Engine,
     sensor: &Sensor,
     frames: &[f32],
+    dets: Option<&[super::Detected]>,
     opts: &EstimateOptions,
 ) -> Result<Vec<FrameEstimate>, GpuError> {
     let profile = Profile::new(sensor, opts);
-    batch::estimate_batched(&OnEngine { profile: &profile, engine }, sensor, frames, opts)
+    batch::estimate_batched(&OnEngine { profile: &profile, engine }, sensor, frames, dets, opts)
 }
 
 #[cfg(test)]
