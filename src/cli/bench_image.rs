@@ -49,7 +49,7 @@ pub fn bench_image(n: usize) -> Result<String> {
     let renders = (2 * specs.len() + 1) * n;
     let mut report = format!(
         "image-domain Jacobian step, {n} frames of {} pixels (default SS-411, noise on), {} parameters ({PARAMS}): \
-         {renders} full-quality derivative renders + stage image_normal, best of up to {REPEATS} after a warm-up (no repeat after {} s)\n",
+         {renders} full-quality derivative renders + stage image_normal (with the host's row packing and f64 chi2, as the fit calls it), best of up to {REPEATS} after a warm-up (no repeat after {} s)\n",
         sensor.pixels,
         specs.len(),
         ENOUGH.as_secs()
@@ -66,8 +66,8 @@ pub fn bench_image(n: usize) -> Result<String> {
             counter: &counter,
         };
         let mut best: Option<Timing> = None;
-        let (mut timed, mut spent) = (0, Duration::ZERO);
-        while timed <= REPEATS && (timed < 2 || spent < ENOUGH) {
+        let (mut runs, mut spent) = (0, Duration::ZERO);
+        while runs <= REPEATS && (runs < 2 || spent < ENOUGH) {
             let t = Instant::now();
             let d = p.central_derivatives(&x)?.ok_or_else(|| anyhow!("the default sensor is not a valid state"))?;
             let render = t.elapsed();
@@ -75,8 +75,8 @@ pub fn bench_image(n: usize) -> Result<String> {
             let sys = p.system(&d.pred, &d.d)?;
             let stage = t.elapsed();
             // The first run builds the pipelines and grows the pools: a warm-up, not timed.
-            timed += 1;
-            if timed == 1 {
+            runs += 1;
+            if runs == 1 {
                 continue;
             }
             spent += render + stage;
