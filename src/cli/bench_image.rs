@@ -129,32 +129,22 @@ fn frames(sensor: &Sensor, n: usize) -> Vec<ImageObservation> {
 
 /// The three lines of one backend: renders, stage, the step.
 fn lines(report: &mut String, what: &str, renders: usize, n: usize, t: &Timing, base: &Timing) {
-    let ratio = |a: Duration, b: Duration| b.as_secs_f64() / a.as_secs_f64().max(1e-9);
-    let ms = |d: Duration| d.as_secs_f64() * 1e3;
-    let _ = writeln!(
-        report,
-        "  {:<46} {:>10.3} ms {:>12.0} frames/s {:>8.2}x",
-        format!("{what}: derivative renders"),
-        ms(t.render),
-        renders as f64 / t.render.as_secs_f64().max(1e-9),
-        ratio(t.render, base.render)
-    );
-    let _ = writeln!(
-        report,
-        "  {:<46} {:>10.3} ms {:>12.0} frames/s {:>8.2}x",
-        format!("{what}: stage image_normal"),
-        ms(t.stage),
-        n as f64 / t.stage.as_secs_f64().max(1e-9),
-        ratio(t.stage, base.stage)
-    );
-    let _ = writeln!(
-        report,
-        "  {:<46} {:>10.3} ms {:>12.0} frames/s {:>8.2}x",
-        format!("{what}: the whole step"),
-        ms(t.render + t.stage),
-        n as f64 / (t.render + t.stage).as_secs_f64().max(1e-9),
-        ratio(t.render + t.stage, base.render + base.stage)
-    );
+    let parts = [
+        ("derivative renders", t.render, base.render, renders),
+        ("stage image_normal", t.stage, base.stage, n),
+        ("the whole step", t.render + t.stage, base.render + base.stage, n),
+    ];
+    for (part, d, b, frames) in parts {
+        let secs = d.as_secs_f64().max(1e-9);
+        let _ = writeln!(
+            report,
+            "  {:<46} {:>10.3} ms {:>12.0} frames/s {:>8.2}x",
+            format!("{what}: {part}"),
+            secs * 1e3,
+            frames as f64 / secs,
+            b.as_secs_f64() / secs
+        );
+    }
 }
 
 /// How far one backend's normal equations lie from the other's: the largest difference of

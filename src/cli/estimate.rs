@@ -93,9 +93,6 @@ fn engine_for(algorithm: Algorithm, backend: Backend) -> Result<Engine> {
     Ok(Engine::Cpu)
 }
 
-/// Rows formatted per parallel task of [`CsvOut::block`]: each task fills one byte buffer, written in order.
-const CSV_CHUNK: usize = 1024;
-
 /// Append one output row (the columns of [`COLUMNS`]) to `buf`, numbers as `crate::io::num` writes them.
 fn row(buf: &mut Vec<u8>, id: usize, r: &FrameEstimate, err: Option<f64>) {
     let (mut fast, mut fmt, mut int) = (zmij::Buffer::new(), ryu::Buffer::new(), itoa::Buffer::new());
@@ -155,38 +152,19 @@ impl CsvOut {
         Ok(())
     }
 
-    /// Rows of frames `first ..` formatted in parallel chunks of [`CSV_CHUNK`], written in order.
-    fn block(&mut self, first: usize, results: &[FrameEstimate], errs: Option<&[Option<f64>]>) -> Result<()> {
-        use rayon::prelude::*;
-        let step = CSV_CHUNK * rayon::current_num_threads().max(1);
-        for (c, block) in results.chunks(step).enumerate() {
-            let bufs: Vec<Vec<u8>> = block
-                .par_chunks(CSV_CHUNK)
-                .enumerate()
-                .map(|(j, rs)| {
-                    let at = c * step + j * CSV_CHUNK;
-                    let mut buf = Vec::with_capacity(rs.len() * 160);
-                    rows(&mut buf, first + at, rs, errs.map(|e| &e[at..at + rs.len()]));
-                    buf
-                })
-                .collect();
-            for b in &bufs {
-                self.write(b)?;
-            }
-        }
-        Ok(())
-    }
-
     fn commit(self) -> Result<()> {
         self.file.commit()?;
         Ok(())
     }
 }
 
+/// The whole estimate CSV of a run that holds every result (with `--report`), its rows
+/// formatted on the pool.
 fn write_rows(path: &str, results: &[FrameEstimate], errs: Option<&[Option<f64>]>) -> Result<()> {
-    let mut out = CsvOut::create(path)?;
-    out.block(0, results, errs)?;
-    out.commit()
+    crate::io::write_plain_csv(path, &COLUMNS, results.len(), |buf, i| {
+        row(buf, i, &results[i], errs.and_then(|e| e[i]))
+    })?;
+    Ok(())
 }
 
 /// Default frames per block of a streamed run: 4 MiB of f32 frames at 256 pixels (a block is
