@@ -437,8 +437,8 @@ impl AtomicFile {
         }
         let final_path = PathBuf::from(path);
         let tmp = temp_name(&final_path);
-        let f = File::create(&tmp).map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
-        temps::track(&tmp);
+        let f = temps::create_tracked(&tmp, || File::create(&tmp))
+            .map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
         let out: Box<dyn SyncWrite> = Box::new(WriteBack::new(f));
         Ok(AtomicFile { target: Some((tmp, final_path)), out: Some(out), name: path.to_string() })
     }
@@ -487,22 +487,63 @@ pub mod temps {
     use std::path::{Path, PathBuf};
     use std::sync::Mutex;
 
-    static TEMPS: Mutex<Vec<PathBuf>> = Mutex::new(Vec::new());
+    /// The temporaries of this process, `None` once [`remove_all`] has run (the process is
+    /// exiting: nothing more may be created).
+    static TEMPS: Mutex<Option<Vec<PathBuf>>> = Mutex::new(Some(Vec::new()));
+
+    fn temps() -> std::sync::MutexGuard<'static, Option<Vec<PathBuf>>> {
+        TEMPS.lock().unwrap_or_else(|e| e.into_inner())
+    }
 
     /// Remember `p` (a file or a directory) as a temporary of this process.
     pub fn track(p: &Path) {
-        TEMPS.lock().unwrap_or_else(|e| e.into_inner()).push(p.to_path_buf());
+        if let Some(list) = temps().as_mut() {
+            list.push(p.to_path_buf());
+        }
+    }
+
+    /// Create the temporary `p` by `create` and remember it, as one step against [`remove_all`]:
+    /// a signal's clean-up either finds `p` tracked or stops it being made (an `Interrupted`
+    /// error), never runs between the two.
+    pub fn create_tracked<T>(p: &Path, create: impl FnOnce() -> std::io::Result<T>) -> std::io::Result<T> {
+        let mut guard = temps();
+        let Some(list) = guard.as_mut() else {
+            return Err(std::io::Error::new(std::io::ErrorKind::Interrupted, "the run is being interrupted"));
+        };
+        let made = create()?;
+        list.push(p.to_path_buf());
+        Ok(made)
     }
 
     /// Forget `p` (renamed into place or removed).
     pub fn untrack(p: &Path) {
-        TEMPS.lock().unwrap_or_else(|e| e.into_inner()).retain(|q| q != p);
+        if let Some(list) = temps().as_mut() {
+            list.retain(|q| q != p);
+        }
     }
 
-    /// Remove every tracked temporary (best effort); returns how many were removed.
+    /// Remove every tracked temporary (best effort) and refuse new ones; returns how many were
+    /// removed.
     pub fn remove_all() -> usize {
-        let list = std::mem::take(&mut *TEMPS.lock().unwrap_or_else(|e| e.into_inner()));
-        list.iter().filter(|p| std::fs::remove_dir_all(p).or_else(|_| std::fs::remove_file(p)).is_ok()).count()
+        let mut guard = temps();
+        let list = guard.take().unwrap_or_default();
+        list.iter().filter(|p| remove(p)).count()
+    }
+
+    /// Remove `p`, trying again while it is still there: the run's other threads go on until
+    /// the process exits, and a file one of them creates or renames inside a temporary
+    /// directory while it is being removed makes the last `rmdir` fail (not empty).
+    fn remove(p: &Path) -> bool {
+        for _ in 0..200 {
+            if std::fs::remove_dir_all(p).or_else(|_| std::fs::remove_file(p)).is_ok() {
+                return true;
+            }
+            if std::fs::symlink_metadata(p).is_err() {
+                return false;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+        false
     }
 }
 

@@ -327,12 +327,11 @@ impl DatasetDir {
         let stale = Self::stale_temporaries(&parent, &name);
         let tmp = crate::io::temp_name(target);
         let _ = std::fs::remove_dir_all(&tmp);
-        if let Err(e) = std::fs::create_dir_all(&tmp) {
+        if let Err(e) = crate::io::temps::create_tracked(&tmp, || std::fs::create_dir_all(&tmp)) {
             let _ = std::fs::remove_file(&lock);
+            crate::io::temps::untrack(&lock);
             return Err(io_err(target, e));
         }
-        crate::io::temps::track(&tmp);
-        crate::io::temps::track(&lock);
         Ok(DatasetDir { tmp, target: target.to_path_buf(), lock, done: false, stale })
     }
 
@@ -358,7 +357,11 @@ impl DatasetDir {
     pub fn take_lock(target: &Path, lock: &Path) -> Result<(), IoError> {
         use std::io::Write as _;
         for _ in 0..2 {
-            match std::fs::OpenOptions::new().write(true).create_new(true).open(lock) {
+            // Tracked as it is made: a signal's clean-up never finds it made and unknown.
+            let made = crate::io::temps::create_tracked(lock, || {
+                std::fs::OpenOptions::new().write(true).create_new(true).open(lock)
+            });
+            match made {
                 Ok(mut f) => {
                     let _ = write!(f, "{}", std::process::id());
                     return Ok(());

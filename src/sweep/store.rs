@@ -200,7 +200,6 @@ impl SweepDir {
         std::fs::create_dir_all(dir.join("points")).map_err(|e| io(dir, e))?;
         let lock = dir.join(".sweep.lock");
         DatasetDir::take_lock(dir, &lock).map_err(|e| SweepError::Input(e.to_string()))?;
-        crate::io::temps::track(&lock);
         let me = SweepDir { dir: dir.to_path_buf(), lock };
         me.remove_stale_temporaries();
         Ok(me)
