@@ -186,8 +186,14 @@ pub fn render(args: &RenderArgs, force: bool, engine: Option<&Engine>) -> Result
     let dir = DatasetDir::create(&args.out, force)?;
     let mut png_rows = args.png.then(Vec::new);
     let progress = Reporter::new();
-    let saturated = render_dataset(&renderer, engine, n, &frame, &dir, !opts.noise, png_rows.as_mut(), &progress)?;
-    write_truth(&dir, &sensor, &points, args.repeats)?;
+    // truth.csv is formatted beside the frames: its work fills the pool between their chunks.
+    let (saturated, truth) = std::thread::scope(|s| {
+        let truth = s.spawn(|| write_truth(&dir, &sensor, &points, args.repeats));
+        let saturated = render_dataset(&renderer, engine, n, &frame, &dir, !opts.noise, png_rows.as_mut(), &progress);
+        (saturated, truth.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)))
+    });
+    let saturated = saturated?;
+    truth?;
     if let Some(rows) = png_rows {
         let img = image::ImageBuffer::<image::Luma<u16>, _>::from_raw(sensor.pixels, n as u32, rows)
             .context("frames.png: image buffer size mismatch")?;

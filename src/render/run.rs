@@ -71,12 +71,18 @@ pub struct FrameSpec {
     pub s0: [f64; 3],
 }
 
-/// Frames per chunk: bounds memory at about `CHUNK * pixels * 14` bytes whatever the dataset size.
+/// Frames per chunk. A chunk is written while the next renders, so memory stays at about
+/// `2 * CHUNK * pixels * 14` bytes whatever the dataset size.
 pub const CHUNK: usize = 8192;
 
 /// Render `n` frames, frame `i` given by `frame(i)` (made a chunk at a time, so that no list of
 /// all frames is ever held), into `frames.npy` (unless `ideal_only`) and `frames_ideal.npy`
 /// inside `dir`, reporting progress; returns the frames' count of saturated pixels.
+///
+/// A writer thread takes each rendered chunk (the counts clamped to uint16, the saturated pixels
+/// counted, both files and the PNG rows appended) while the engine renders the next, so the
+/// pool (or the GPU) is not idle through the writes; the files' bytes are those of writing each
+/// chunk in turn.
 #[allow(clippy::too_many_arguments)]
 pub fn render_dataset(
     renderer: &Renderer,
@@ -85,40 +91,80 @@ pub fn render_dataset(
     frame: &dyn Fn(usize) -> FrameSpec,
     dir: &DatasetDir,
     ideal_only: bool,
-    mut png_rows: Option<&mut Vec<u16>>,
+    png_rows: Option<&mut Vec<u16>>,
     progress: &dyn Progress,
 ) -> Result<u64, RenderError> {
     let px = renderer.sensor.pixels as usize;
+    let counts = if ideal_only { None } else { Some(NpyWriter::create(&dir.file("frames.npy"), Dtype::U16, n, px)?) };
+    let ideal = NpyWriter::create(&dir.file("frames_ideal.npy"), Dtype::F32, n, px)?;
     let full = (1u32 << renderer.sensor.detector.adc_bits) - 1;
-    let mut counts_w =
-        if ideal_only { None } else { Some(NpyWriter::create(&dir.file("frames.npy"), Dtype::U16, n, px)?) };
-    let mut ideal_w = NpyWriter::create(&dir.file("frames_ideal.npy"), Dtype::F32, n, px)?;
+    let mut sink = ChunkSink { counts, ideal, png_rows, full, saturated: 0 };
     progress.start(n as u64, "rendering");
     let setup = renderer.setup();
-    let mut saturated = 0u64;
-    for start in (0..n).step_by(CHUNK) {
-        let chunk: Vec<FrameSpec> = (start..(start + CHUNK).min(n)).map(frame).collect();
-        // Frame ids run consecutively from the first (`render --first-id`), so a chunk's do too.
-        let first = chunk[0].id;
-        let suns: Vec<[f64; 3]> = chunk.iter().map(|f| f.s0).collect();
-        let out = engine.render(&setup, first, &suns)?;
-        if let Some(w) = counts_w.as_mut() {
+    let result = std::thread::scope(|s| {
+        // A rendezvous: the next chunk is handed over when the last one is written (two chunks
+        // held at most).
+        let (give, take) = std::sync::mpsc::sync_channel::<Frames>(0);
+        let writer = s.spawn(move || -> Result<ChunkSink, RenderError> {
+            for out in take {
+                sink.write(&out)?;
+            }
+            Ok(sink)
+        });
+        let rendered = (|| -> Result<(), RenderError> {
+            for start in (0..n).step_by(CHUNK) {
+                let chunk: Vec<FrameSpec> = (start..(start + CHUNK).min(n)).map(frame).collect();
+                // Frame ids run consecutively from the first (`render --first-id`), so a chunk's do too.
+                let suns: Vec<[f64; 3]> = chunk.iter().map(|f| f.s0).collect();
+                let out = engine.render(&setup, chunk[0].id, &suns)?;
+                if give.send(out).is_err() {
+                    break; // the writer stopped on an error, which it returns
+                }
+                progress.advance(chunk.len() as u64);
+            }
+            Ok(())
+        })();
+        drop(give);
+        let written = writer.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic));
+        rendered.and(written)
+    });
+    progress.finish();
+    result?.finish()
+}
+
+/// Where [`render_dataset`]'s chunks go: the two files, the PNG rows, the saturation count.
+struct ChunkSink<'a> {
+    counts: Option<NpyWriter>,
+    ideal: NpyWriter,
+    png_rows: Option<&'a mut Vec<u16>>,
+    /// The ADC's full scale [ADU].
+    full: u32,
+    saturated: u64,
+}
+
+impl ChunkSink<'_> {
+    fn write(&mut self, out: &Frames) -> Result<(), RenderError> {
+        let full = self.full;
+        if let Some(w) = self.counts.as_mut() {
             let c16: Vec<u16> = out.counts.iter().map(|&c| c.min(u16::MAX as u32) as u16).collect();
-            saturated += out.counts.iter().filter(|&&c| c >= full).count() as u64;
+            self.saturated += out.counts.iter().filter(|&&c| c >= full).count() as u64;
             w.write_u16(&c16)?;
-            if let Some(rows) = png_rows.as_deref_mut() {
+            if let Some(rows) = self.png_rows.as_deref_mut() {
                 rows.extend(c16.iter().map(|&c| ((c as u32 * 65535) / full.max(1)) as u16));
             }
-        } else if let Some(rows) = png_rows.as_deref_mut() {
+        } else if let Some(rows) = self.png_rows.as_deref_mut() {
             rows.extend(out.ideal.iter().map(|&v| ((v / full as f32).clamp(0.0, 1.0) * 65535.0) as u16));
         }
-        ideal_w.write_f32(&out.ideal)?;
-        progress.advance(chunk.len() as u64);
+        self.ideal.write_f32(&out.ideal)?;
+        Ok(())
     }
-    progress.finish();
-    if let Some(w) = counts_w {
-        w.finish()?;
+
+    /// Flush both files; the saturation count.
+    fn finish(self) -> Result<u64, RenderError> {
+        if let Some(w) = self.counts {
+            w.finish()?;
+        }
+        self.ideal.finish()?;
+        Ok(self.saturated)
     }
-    ideal_w.finish()?;
-    Ok(saturated)
 }
