@@ -436,6 +436,11 @@ impl AtomicFile {
             return Ok(AtomicFile { target: None, out: Some(out), name: "<stdout>".into() });
         }
         let final_path = PathBuf::from(path);
+        // As a dataset's or a report's directory: the folders an output names are made, so that
+        // a long run does not fail only at its end, when it writes this file.
+        if let Some(parent) = final_path.parent().filter(|p| !p.as_os_str().is_empty()) {
+            std::fs::create_dir_all(parent).map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
+        }
         let tmp = temp_name(&final_path);
         let f = temps::create_tracked(&tmp, || File::create(&tmp))
             .map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
@@ -856,5 +861,18 @@ mod tests {
         assert_eq!(std::fs::read_dir(dir.path()).unwrap().count(), 0, "temporary file left behind");
         write_csv(ps, &["a"], vec![vec!["1".to_string()]]).unwrap();
         assert_eq!(std::fs::read_to_string(&p).unwrap(), "a\n1\n");
+    }
+
+    #[test]
+    fn atomic_file_makes_the_folders_it_names_and_names_a_blocked_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let p = dir.path().join("runs/a/out.csv");
+        write_csv(p.to_str().unwrap(), &["a"], vec![vec!["1".to_string()]]).unwrap();
+        assert_eq!(std::fs::read_to_string(&p).unwrap(), "a\n1\n");
+        // A file where a folder must be: an error naming the output, nothing made.
+        std::fs::write(dir.path().join("plain"), b"x").unwrap();
+        let q = dir.path().join("plain/out.csv");
+        let err = AtomicFile::create(q.to_str().unwrap()).err().expect("a file is not a folder");
+        assert!(err.to_string().contains("plain/out.csv"), "{err}");
     }
 }

@@ -294,6 +294,20 @@ fn existing_outputs_need_force_and_two_outputs_need_two_paths() {
 }
 
 #[test]
+fn an_outputs_folders_are_made_and_a_file_in_their_way_is_refused_first() {
+    let dir = tempfile::tempdir().unwrap();
+    let nested = dir.path().join("runs/a/pts.csv");
+    let args = ["fieldpoints", "--points", "20", "--annuli", "2", "--fov-deg", "60", "--out"];
+    assert!(suncal(&[&args[..], &[nested.to_str().unwrap()]].concat(), None).status.success());
+    assert!(std::fs::read_to_string(&nested).unwrap().starts_with("id,"));
+    // A file where a folder must be: refused before any work, naming the output and the file.
+    std::fs::write(dir.path().join("plain"), "mine").unwrap();
+    let blocked = dir.path().join("plain/sub/pts.csv");
+    fails_cleanly(&[&args[..], &[blocked.to_str().unwrap()]].concat(), None, "plain is not a directory");
+    assert_eq!(std::fs::read_to_string(dir.path().join("plain")).unwrap(), "mine");
+}
+
+#[test]
 fn a_closed_pipe_ends_quietly() {
     // `suncal fieldpoints ... --out - | head -1`: the reader goes away after one line.
     let mut child = Command::new(env!("CARGO_BIN_EXE_suncal"))

@@ -178,6 +178,13 @@ pub fn check_outputs(outputs: &[(&str, &Path)], force: bool) -> Result<()> {
             continue;
         }
         stale_beside(p)?;
+        // The folders an output names are made when it is written; a file in their place
+        // would fail only then, after the work.
+        if let Some(blocked) = p.ancestors().skip(1).find(|a| !a.as_os_str().is_empty() && a.exists()) {
+            if !blocked.is_dir() {
+                bail!("{}: {name}'s folder {} is not a directory", p.display(), blocked.display());
+            }
+        }
         for (other, q) in &outputs[k + 1..] {
             if same_path(p, q) {
                 bail!("{name} and {other} are the same path ({}): each output needs its own", p.display());
