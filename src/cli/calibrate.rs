@@ -212,11 +212,6 @@ fn write_outputs(
         obs.len(),
         r.specs.iter().map(|p| p.name).collect::<Vec<_>>().join(",")
     );
-    let mut f = AtomicFile::create(&args.out.display().to_string())?;
-    f.write_all(header.as_bytes())
-        .and_then(|_| f.write_all(text.as_bytes()))
-        .context("cannot write the sensor file")?;
-    f.commit()?;
     let mut report = serde_json::json!({
         "dataset": args.dataset.display().to_string(),
         "sensor_from": ds.sensor_from,
@@ -236,38 +231,24 @@ fn write_outputs(
     }
     let dir = &args.report;
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    let mut f = AtomicFile::create(&dir.join("report.json").display().to_string())?;
-    f.write_all(serde_json::to_string_pretty(&report)?.as_bytes()).context("cannot write the report")?;
-    f.commit()?;
-    write_error_vectors(&dir.join("errors.csv").display().to_string(), start, &r.state, obs)?;
-    // Before and after on one colour scale (mrad, as every error figure), so they compare at a glance.
-    let maps: Vec<(&str, &str, MapPoints)> =
-        [("fov_error_before.png", "before", start), ("fov_error_after.png", "after", &r.state)]
-            .into_iter()
-            .map(|(file, when, state)| {
-                use rayon::prelude::*;
-                let model = state.model();
-                (file, when, obs.par_iter().filter_map(|o| fov_point(&model, o)).collect())
-            })
-            .collect();
-    let all: Vec<(f64, f64, f64)> = maps.iter().flat_map(|m| m.2.iter().copied()).collect();
-    let range = crate::plot::value_range(&all);
-    // The two maps drawn and encoded side by side (each is a few milliseconds of PNG work).
-    {
-        use rayon::prelude::*;
-        maps.par_iter().try_for_each(|(file, when, pts)| {
-            let title = format!("Angular error over the FOV {when} calibration ({} frames)", pts.len());
-            crate::plot::scatter_map_on(
-                dir.join(file),
-                &title,
-                "zeta cos(azimuth) [deg]",
-                "zeta sin(azimuth) [deg]",
-                "error [mrad]",
-                pts,
-                range,
-            )
-        })?;
-    }
+    // The text outputs, each made durable in turn, are written beside the maps' drawing.
+    let (texts, maps) = std::thread::scope(|s| {
+        let texts = s.spawn(|| -> Result<()> {
+            let mut f = AtomicFile::create(&args.out.display().to_string())?;
+            f.write_all(header.as_bytes())
+                .and_then(|_| f.write_all(text.as_bytes()))
+                .context("cannot write the sensor file")?;
+            f.commit()?;
+            let mut f = AtomicFile::create(&dir.join("report.json").display().to_string())?;
+            f.write_all(serde_json::to_string_pretty(&report)?.as_bytes()).context("cannot write the report")?;
+            f.commit()?;
+            write_error_vectors(&dir.join("errors.csv").display().to_string(), start, &r.state, obs)
+        });
+        let maps = fov_maps(dir, start, &r.state, obs);
+        (texts.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)), maps)
+    });
+    texts?;
+    maps?;
     say!(
         "calibrate: mean error {:.4e} -> {:.4e} rad over {} frames ({} iterations)",
         r.before.mean,
@@ -291,6 +272,36 @@ fn write_outputs(
         let noise = r.std_errors_noise.as_ref().map_or(String::from("-"), |s| format!("{:.3e}", s[k]));
         say!("  {:<12} {:>14.6e}   {:>12.3e}   {:>12}", p.name, r.state.get(p.name), r.std_errors[k], noise);
     }
+    Ok(())
+}
+
+/// The FOV error maps before and after, on one colour scale (mrad, as every error figure), so
+/// they compare at a glance; drawn and encoded side by side (each is a few milliseconds of PNG
+/// work).
+fn fov_maps(dir: &std::path::Path, start: &CalState, after: &CalState, obs: &[Observation]) -> Result<()> {
+    use rayon::prelude::*;
+    let maps: Vec<(&str, &str, MapPoints)> =
+        [("fov_error_before.png", "before", start), ("fov_error_after.png", "after", after)]
+            .into_iter()
+            .map(|(file, when, state)| {
+                let model = state.model();
+                (file, when, obs.par_iter().filter_map(|o| fov_point(&model, o)).collect())
+            })
+            .collect();
+    let all: Vec<(f64, f64, f64)> = maps.iter().flat_map(|m| m.2.iter().copied()).collect();
+    let range = crate::plot::value_range(&all);
+    maps.par_iter().try_for_each(|(file, when, pts)| {
+        let title = format!("Angular error over the FOV {when} calibration ({} frames)", pts.len());
+        crate::plot::scatter_map_on(
+            dir.join(file),
+            &title,
+            "zeta cos(azimuth) [deg]",
+            "zeta sin(azimuth) [deg]",
+            "error [mrad]",
+            pts,
+            range,
+        )
+    })?;
     Ok(())
 }
 
