@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The prepared GPU benchmark of issue 14, for a machine with a hardware GPU: render and NLSQ
 # frames/s and the image-domain Jacobian step, GPU against the CPU twins, each in one run.
-# Short by design (a lent device has minutes): every part has its own time limit and writes its
-# report as it finishes, so a part that runs out leaves the others' numbers.
+# Short by design (a lent device has minutes): every part has its own time limit, and a bench
+# prints each line as it is measured, so a part that runs out leaves the lines it finished and
+# the others' numbers.
 #
 #   bench/device.sh [SUNCAL]        SUNCAL: a release binary (default target/release/suncal)
 #

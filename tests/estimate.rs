@@ -588,7 +588,7 @@ fn bench_throughput() {
         Ok("1") => suncal::gpu::Gpu::new().map(Engine::Gpu).unwrap_or(Engine::Cpu),
         _ => Engine::Cpu,
     };
-    eprintln!("{}", suncal::bench::estimate::bench_estimate(n, &engine));
+    suncal::bench::estimate::bench_estimate(n, &engine, &mut suncal::bench::Report::new(|l| eprintln!("{l}")));
 }
 
 #[test]

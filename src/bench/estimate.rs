@@ -4,6 +4,7 @@
 //! NLSQ on the CPU twin and, when an adapter exists, on the GPU both end to end (detection,
 //! matching, fit, inverse) and kernel only (upload, fits, readback of prepared setups).
 
+use super::Report;
 use crate::cpu::simd::Isa;
 use crate::detect::Layout;
 use crate::engine::Engine;
@@ -58,7 +59,7 @@ fn pixels_used(sensor: &Sensor, alg: Algorithm, frames: &[f32]) -> f64 {
     }
 }
 
-fn line(report: &mut String, what: &str, n: usize, secs: f64, pixels: f64) {
+fn line(report: &mut Report<'_>, what: &str, n: usize, secs: f64, pixels: f64) {
     let fps = n as f64 / secs.max(1e-9);
     let _ = writeln!(
         report,
@@ -133,14 +134,13 @@ fn label(alg: Algorithm, cpu: CpuFit, secs: f64, t: &mut Secs) -> String {
 }
 
 /// The throughput report for batches of 10^4, 10^5, 10^6 frames (those up to `n`); the GPU
-/// lines when `engine` is a GPU.
-pub fn bench_estimate(n: usize, engine: &Engine) -> String {
+/// lines when `engine` is a GPU, written into `report`.
+pub fn bench_estimate(n: usize, engine: &Engine, report: &mut Report<'_>) {
     let sensor = Sensor::ss411();
     let sizes: Vec<usize> = [10_000usize, 100_000, 1_000_000].into_iter().filter(|&s| s <= n.max(10_000)).collect();
     let top = *sizes.last().unwrap_or(&10_000);
     let frames = bench_frames(&sensor, top);
     let px = sensor.pixels as usize;
-    let mut report = String::new();
     let threads = rayon::current_num_threads();
     let _ = writeln!(
         report,
@@ -162,17 +162,16 @@ pub fn bench_estimate(n: usize, engine: &Engine) -> String {
             let secs = t.elapsed().as_secs_f64();
             std::hint::black_box(r.ok());
             let what = label(alg, cpu, secs, &mut secs_of);
-            line(&mut report, &what, size, secs, pixels);
+            line(report, &what, size, secs, pixels);
         }
         if let Engine::Gpu(gpu) = engine {
-            gpu_lines(&mut report, &sensor, gpu, engine, batch, size);
+            gpu_lines(report, &sensor, gpu, engine, batch, size);
         }
     }
-    report
 }
 
 /// NLSQ on the GPU: end to end, and the kernel alone on prepared setups.
-fn gpu_lines(report: &mut String, sensor: &Sensor, gpu: &Gpu, engine: &Engine, batch: &[f32], size: usize) {
+fn gpu_lines(report: &mut Report<'_>, sensor: &Sensor, gpu: &Gpu, engine: &Engine, batch: &[f32], size: usize) {
     let px = sensor.pixels as usize;
     let o = EstimateOptions::new(sensor, Algorithm::Nlsq);
     let pixels = pixels_used(sensor, Algorithm::Nlsq, batch);

@@ -19,6 +19,53 @@ use std::fmt::Write;
 use std::hint::black_box;
 use std::time::{Duration, Instant};
 
+/// A bench's report as it is written: the text, and each finished line handed at once to `echo`
+/// (the CLI prints it), so a long bench shows its lines as they come and one cut short by a time
+/// limit (`bench/device.sh`) leaves those it finished.
+pub struct Report<'a> {
+    text: String,
+    /// Bytes of `text` already handed to `echo`.
+    echoed: usize,
+    echo: Box<dyn FnMut(&str) + 'a>,
+}
+
+impl<'a> Report<'a> {
+    /// A report whose lines also go to `echo`, one call per line (without its newline).
+    pub fn new(echo: impl FnMut(&str) + 'a) -> Report<'a> {
+        Report { text: String::new(), echoed: 0, echo: Box::new(echo) }
+    }
+
+    /// A report that only collects its text.
+    pub fn quiet() -> Report<'static> {
+        Report::new(|_| {})
+    }
+
+    /// The text so far.
+    pub fn text(&self) -> &str {
+        &self.text
+    }
+
+    /// Hand a last line that has no newline to `echo`; the whole text.
+    pub fn finish(mut self) -> String {
+        if self.echoed < self.text.len() {
+            (self.echo)(&self.text[self.echoed..]);
+        }
+        self.text
+    }
+}
+
+impl Write for Report<'_> {
+    fn write_str(&mut self, s: &str) -> std::fmt::Result {
+        self.text.push_str(s);
+        while let Some(k) = self.text[self.echoed..].find('\n') {
+            let end = self.echoed + k;
+            (self.echo)(&self.text[self.echoed..end]);
+            self.echoed = end + 1;
+        }
+        Ok(())
+    }
+}
+
 /// Timed repetitions per case; the best one is reported.
 const REPEATS: usize = 3;
 
@@ -47,7 +94,7 @@ fn spiral(sensor: &Sensor, n: usize) -> Vec<[f64; 3]> {
         .collect()
 }
 
-fn line(report: &mut String, what: &str, n: usize, t: Duration, base: Duration) {
+fn line(report: &mut Report<'_>, what: &str, n: usize, t: Duration, base: Duration) {
     let secs = t.as_secs_f64().max(1e-9);
     let ratio = base.as_secs_f64() / secs;
     let _ = writeln!(
@@ -60,12 +107,11 @@ fn line(report: &mut String, what: &str, n: usize, t: Duration, base: Duration) 
 
 /// Time the forward model on `n` sun vectors: the scalar f64 loop over [`Sensor::forward`], the
 /// CPU twin (rayon), and the GPU kernel when an adapter exists (with upload and readback, and
-/// dispatch only). Ratios are against the scalar loop. Returns the report text.
-pub fn bench_forward(n: usize) -> String {
+/// dispatch only). Ratios are against the scalar loop, written into `report`.
+pub fn bench_forward(n: usize, report: &mut Report<'_>) {
     let n = n.max(1);
     let sensor = Sensor::ss411();
     let suns = spiral(&sensor, n);
-    let mut report = String::new();
     let _ = writeln!(
         report,
         "forward model, {n} sun vectors (default SS-411, spiral over the {} deg field), best of {REPEATS}",
@@ -74,22 +120,21 @@ pub fn bench_forward(n: usize) -> String {
 
     let scalar =
         best_of(|| suns.iter().filter_map(|&s| sensor.forward(s).ok()).map(|p| p.physical_count()).sum::<usize>());
-    line(&mut report, "cpu f64 scalar loop (1 thread)", n, scalar, scalar);
+    line(report, "cpu f64 scalar loop (1 thread)", n, scalar, scalar);
 
     let packed = pack_suns(&suns);
     let mut cpu_out = vec![ForwardOut::from_result(&Err(crate::sensor::GeometryError::ZeroVector)); n];
     let threads = rayon::current_num_threads();
     let t = best_of(|| twin(&sensor, &packed, &mut cpu_out));
-    line(&mut report, &format!("cpu twin f64 (rayon, {threads} threads)"), n, t, scalar);
+    line(report, &format!("cpu twin f64 (rayon, {threads} threads)"), n, t, scalar);
 
-    if let Err(e) = bench_gpu(&mut report, &sensor, &packed, &cpu_out, scalar) {
+    if let Err(e) = bench_gpu(report, &sensor, &packed, &cpu_out, scalar) {
         let _ = writeln!(report, "  gpu: unavailable ({e})");
     }
-    report
 }
 
 fn bench_gpu(
-    report: &mut String,
+    report: &mut Report<'_>,
     sensor: &Sensor,
     packed: &[[f32; 4]],
     cpu_out: &[ForwardOut],
@@ -160,7 +205,7 @@ pub fn peak_rss_note() -> String {
 }
 
 /// One timing line, with its speed-up over or cost relative to a reference time.
-fn frame_line(report: &mut String, what: &str, n: usize, t: Duration, ratio: Ratio) {
+fn frame_line(report: &mut Report<'_>, what: &str, n: usize, t: Duration, ratio: Ratio) {
     let secs = t.as_secs_f64().max(1e-9);
     let ratio = match ratio {
         Ratio::Speed(b) => format!("{:>8.2}x", b.as_secs_f64() / secs),
@@ -207,14 +252,13 @@ fn render_scalar(r: &Renderer, suns: &[[f32; 4]]) -> u64 {
 /// per frame, then per pixel optics and detector), the CPU twin (rayon), and the GPU end to end
 /// (upload, both stages, readback) when an adapter exists; ratios are against the scalar loop.
 /// Then the cost per frame as `sample_scale` grows (1, 2, 3: 1x, 4x, 9x disc samples), on the
-/// first quarter of the frames. Ends with the process's peak RSS. Returns the report text.
-pub fn bench_render(n: usize) -> String {
+/// first quarter of the frames. Ends with the process's peak RSS. Written into `report`.
+pub fn bench_render(n: usize, report: &mut Report<'_>) {
     let n = n.max(1);
     let sensor = Sensor::ss411();
     let suns = spiral(&sensor, n);
     let packed = pack_render_suns(&suns);
     let r = Renderer::new(&sensor, RenderOptions::default(), 1);
-    let mut report = String::new();
     let _ = writeln!(
         report,
         "frame renderer, {n} frames of {} pixels (default SS-411, noise on, {} disc samples, spiral over the {} deg \
@@ -224,15 +268,15 @@ pub fn bench_render(n: usize) -> String {
         sensor.field.fov_half_angle_deg
     );
     let scalar = best_of(|| render_scalar(&r, &packed));
-    frame_line(&mut report, "cpu f32 scalar loop (1 thread)", n, scalar, Ratio::Speed(scalar));
+    frame_line(report, "cpu f32 scalar loop (1 thread)", n, scalar, Ratio::Speed(scalar));
     let threads = rayon::current_num_threads();
     let mut cpu = None;
     let t = best_of(|| cpu = Some(r.render_cpu(0, &suns)));
-    frame_line(&mut report, &format!("cpu twin f32 (rayon, {threads} threads)"), n, t, Ratio::Speed(scalar));
+    frame_line(report, &format!("cpu twin f32 (rayon, {threads} threads)"), n, t, Ratio::Speed(scalar));
     let cpu = cpu.unwrap_or_else(|| r.render_cpu(0, &suns));
 
     let gpu = match Gpu::new() {
-        Ok(gpu) => match bench_render_gpu(&mut report, &gpu, &r, &suns, &cpu, scalar) {
+        Ok(gpu) => match bench_render_gpu(report, &gpu, &r, &suns, &cpu, scalar) {
             Ok(()) => Some(gpu),
             Err(e) => {
                 let _ = writeln!(report, "  gpu: failed ({e})");
@@ -253,7 +297,7 @@ pub fn bench_render(n: usize) -> String {
         let what = format!("x{scale}: {} disc samples", rs.disc.len());
         let t = best_of(|| rs.render_cpu(0, &suns[..m]));
         let b = *base_cpu.get_or_insert(t);
-        frame_line(&mut report, &format!("{what}, cpu twin"), m, t, Ratio::Cost(b));
+        frame_line(report, &format!("{what}, cpu twin"), m, t, Ratio::Cost(b));
         if let Some(gpu) = &gpu {
             let mut failure = None;
             let t = best_of(|| {
@@ -266,11 +310,10 @@ pub fn bench_render(n: usize) -> String {
                 continue;
             }
             let b = *base_gpu.get_or_insert(t);
-            frame_line(&mut report, &format!("{what}, gpu"), m, t, Ratio::Cost(b));
+            frame_line(report, &format!("{what}, gpu"), m, t, Ratio::Cost(b));
         }
     }
     let _ = writeln!(report, "  {}", peak_rss_note());
-    report
 }
 
 /// Both render stages on `gpu` for `suns` (frames `0..`).
@@ -279,7 +322,7 @@ fn gpu_render(gpu: &Gpu, r: &Renderer, suns: &[[f64; 3]]) -> Result<Frames, GpuE
 }
 
 fn bench_render_gpu(
-    report: &mut String,
+    report: &mut Report<'_>,
     gpu: &Gpu,
     r: &Renderer,
     suns: &[[f64; 3]],
@@ -318,13 +361,16 @@ fn bench_render_gpu(
 
 #[cfg(test)]
 mod tests {
+    use super::Report;
+    use std::fmt::Write as _;
+
     /// `SUNCAL_BENCH_N=1000000 cargo test --release --lib print_bench -- --ignored --nocapture`
     #[test]
     #[ignore = "benchmark; run by hand in release"]
     #[allow(clippy::print_stderr)]
     fn print_bench() {
         let n = std::env::var("SUNCAL_BENCH_N").ok().and_then(|v| v.parse().ok()).unwrap_or(1_000_000);
-        eprintln!("{}", super::bench_forward(n));
+        super::bench_forward(n, &mut Report::new(|l| eprintln!("{l}")));
     }
 
     /// `SUNCAL_BENCH_FRAMES=2000 cargo test --release --lib print_render_bench -- --ignored --nocapture`
@@ -333,12 +379,14 @@ mod tests {
     #[allow(clippy::print_stderr)]
     fn print_render_bench() {
         let n = std::env::var("SUNCAL_BENCH_FRAMES").ok().and_then(|v| v.parse().ok()).unwrap_or(2000);
-        eprintln!("{}", super::bench_render(n));
+        super::bench_render(n, &mut Report::new(|l| eprintln!("{l}")));
     }
 
     #[test]
     fn render_report_has_every_line() {
-        let r = super::bench_render(4);
+        let mut r = Report::quiet();
+        super::bench_render(4, &mut r);
+        let r = r.finish();
         for what in ["scalar loop", "cpu twin", "x1:", "x3:", "peak RSS"] {
             assert!(r.contains(what), "{what} missing from\n{r}");
         }
@@ -346,7 +394,25 @@ mod tests {
 
     #[test]
     fn report_has_the_cpu_lines() {
-        let r = super::bench_forward(500);
+        let mut r = Report::quiet();
+        super::bench_forward(500, &mut r);
+        let r = r.finish();
         assert!(r.contains("cpu f64 scalar loop") && r.contains("cpu twin"), "{r}");
+    }
+
+    /// Each line reaches the echo once, whole and in order, however the writes split it, and a
+    /// last line without a newline on `finish`; the text is what was written.
+    #[test]
+    fn a_report_echoes_every_line_once_as_it_ends() {
+        let mut got = Vec::new();
+        let mut r = Report::new(|l| got.push(l.to_string()));
+        let _ = write!(r, "first li");
+        let _ = writeln!(r, "ne");
+        let _ = write!(r, "second\nthird\n\nfif");
+        assert_eq!(r.text(), "first line\nsecond\nthird\n\nfif");
+        let _ = write!(r, "th");
+        let text = r.finish();
+        assert_eq!(text, "first line\nsecond\nthird\n\nfifth");
+        assert_eq!(got, ["first line", "second", "third", "", "fifth"]);
     }
 }

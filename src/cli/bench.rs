@@ -1,8 +1,9 @@
 //! `suncal bench`: throughput of every backend, measured in one run (the report goes to stdout).
 
+use crate::bench::Report;
 use crate::engine::Engine;
 use crate::gpu::Gpu;
-use crate::say;
+
 use anyhow::{bail, Result};
 
 /// Benchmarks available to `suncal bench`.
@@ -89,39 +90,55 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         bail!("bench sweep --n is a count of points: at most 10000 (got {n})");
     }
     super::quiet_mesa();
-    let report = match args.what {
-        BenchTarget::Forward => crate::bench::bench_forward(n),
-        BenchTarget::Render => crate::bench::bench_render(n),
+    // Each line is printed as it is written (a long bench shows its progress; one cut short by a
+    // time limit leaves the lines it finished); a closed pipe ends the run after the part.
+    let mut closed = None;
+    let mut report = Report::new(|line| {
+        if closed.is_none() {
+            closed = super::emit(format_args!("{line}")).err();
+        }
+    });
+    let ran = bench(args, n, &mut report);
+    report.finish();
+    if let Some(e) = closed {
+        return Err(e.into());
+    }
+    ran
+}
+
+/// The bench `args.what` of size `n`, written into `report`.
+fn bench(args: &BenchArgs, n: usize, report: &mut Report<'_>) -> Result<()> {
+    use std::fmt::Write as _;
+    match args.what {
+        BenchTarget::Forward => crate::bench::bench_forward(n, report),
+        BenchTarget::Render => crate::bench::bench_render(n, report),
         BenchTarget::Estimate => {
             let engine = Gpu::new().map(Engine::Gpu).unwrap_or(Engine::Cpu);
-            crate::bench::estimate::bench_estimate(n, &engine)
+            crate::bench::estimate::bench_estimate(n, &engine, report)
         }
-        BenchTarget::Sweep => bench_sweep(n)?,
-        BenchTarget::Image => super::bench_image::bench_image(n)?,
+        BenchTarget::Sweep => bench_sweep(n, report)?,
+        BenchTarget::Image => super::bench_image::bench_image(n, report)?,
         BenchTarget::Numpy => {
-            let mut report = String::new();
-            if !args.parts.contains(&NumpyPart::Estimate) {
-                report = format!(
-                    "bench numpy: whole processes, best of 2 (1 past a minute), {} CPU threads\n",
-                    rayon::current_num_threads()
-                );
-            }
             if args.parts.contains(&NumpyPart::Estimate) {
                 let Some(ds) = &args.dataset else {
                     bail!("bench numpy needs --dataset DIR (or --parts without estimate)")
                 };
-                report += &bench_numpy(ds, &args.numpy, &args.python)?;
+                bench_numpy(ds, &args.numpy, &args.python, report)?;
+            } else {
+                let _ = writeln!(
+                    report,
+                    "bench numpy: whole processes, best of 2 (1 past a minute), {} CPU threads",
+                    rayon::current_num_threads()
+                );
             }
             if args.parts.contains(&NumpyPart::Render) {
-                report += &bench_numpy_render(args)?;
+                let _ = write!(report, "{}", bench_numpy_render(args)?);
             }
             if args.parts.contains(&NumpyPart::Calibrate) {
-                report += &bench_numpy_calibrate(args)?;
+                let _ = write!(report, "{}", bench_numpy_calibrate(args)?);
             }
-            report
         }
-    };
-    say!("{report}");
+    }
     Ok(())
 }
 
@@ -140,14 +157,13 @@ fn sweep_spec(n: usize) -> String {
 /// of the points), then the same points as separate `render` + `estimate` processes of this
 /// binary, and check that both give the same NLSQ rms per point (the frames are the same through
 /// `--first-id`).
-fn bench_sweep(n: usize) -> Result<String> {
+fn bench_sweep(n: usize, report: &mut Report<'_>) -> Result<()> {
     use crate::sweep::{run_sweep, spec, store::Shard, Options};
     use std::fmt::Write as _;
     use std::time::Instant;
     let tmp = std::env::temp_dir().join(format!("suncal-bench-sweep-{}", std::process::id()));
     std::fs::create_dir_all(&tmp)?;
-    let result = (|| -> Result<String> {
-        let mut report = String::new();
+    let result = (|| -> Result<()> {
         let _ = writeln!(
             report,
             "sweep: {n} points x {SWEEP_FRAMES} frames (grid over detector.signal_e, nlsq, default SS-411), end to end"
@@ -246,7 +262,7 @@ fn bench_sweep(n: usize) -> Result<String> {
             report,
             "  same answers: largest relative difference of a point's NLSQ rms, sweep vs separate runs: {worst:.1e}"
         );
-        Ok(report)
+        Ok(())
     })();
     let _ = std::fs::remove_dir_all(&tmp);
     result
@@ -388,7 +404,7 @@ fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
 /// `bench numpy`: each estimator as a whole `suncal estimate` process of this binary and as a
 /// whole process of the numpy script on the same dataset, best of two, in one run; the ratios are
 /// numpy time over suncal time. The script is given the dataset's layout and noise model.
-fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str) -> Result<String> {
+fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, report: &mut Report<'_>) -> Result<()> {
     use crate::detect::Layout;
     use crate::estimate::{dataset_options, width_model::WidthModel, Algorithm};
     use std::fmt::Write as _;
@@ -416,7 +432,6 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str) -> 
     let scratch = Scratch::new("estimate")?;
     let tmp = &scratch.0;
     let (simd, cpu_avx2) = (crate::cpu::simd::Isa::current().name(), crate::cpu::simd::avx2_available());
-    let mut report = String::new();
     let _ = writeln!(
         report,
         "bench numpy: {n} frames of {}, whole processes, best of 2 (1 past a minute), {} CPU threads; lanes on {simd} (CPU has AVX2+FMA: {cpu_avx2})",
@@ -460,6 +475,5 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str) -> 
         }
         Ok(())
     })();
-    result?;
-    Ok(report)
+    result
 }

@@ -4,6 +4,7 @@
 //! with its gain and offset eliminated), exactly as `calibrate --domain image` takes them for its
 //! last steps and its covariance ([`KernelProblem`]). Ratios are against the CPU twins.
 
+use crate::bench::Report;
 use crate::calibrate::image::noise_weights;
 use crate::calibrate::image_lm::{ImageObservation, KernelProblem, NormalSystem};
 use crate::calibrate::params::{parse_params, CalState};
@@ -38,7 +39,7 @@ struct Timing {
 }
 
 /// The report of `bench image` on `n` noisy frames of the default SS-411 over its field.
-pub fn bench_image(n: usize) -> Result<String> {
+pub fn bench_image(n: usize, report: &mut Report<'_>) -> Result<()> {
     let sensor = Sensor::ss411();
     let start = CalState::new(sensor.clone());
     let specs = parse_params(PARAMS)?;
@@ -47,9 +48,10 @@ pub fn bench_image(n: usize) -> Result<String> {
     let counter = Counter::default();
     let x = DVector::from_vec(start.to_scaled(&specs));
     let renders = (2 * specs.len() + 1) * n;
-    let mut report = format!(
+    let _ = writeln!(
+        report,
         "image-domain Jacobian step, {n} frames of {} pixels (default SS-411, noise on), {} parameters ({PARAMS}): \
-         {renders} full-quality derivative renders + stage image_normal (with the host's row packing and f64 chi2, as the fit calls it), best of up to {REPEATS} after a warm-up (no repeat after {} s)\n",
+         {renders} full-quality derivative renders + stage image_normal (with the host's row packing and f64 chi2, as the fit calls it), best of up to {REPEATS} after a warm-up (no repeat after {} s)",
         sensor.pixels,
         specs.len(),
         ENOUGH.as_secs()
@@ -88,13 +90,13 @@ pub fn bench_image(n: usize) -> Result<String> {
     };
     let threads = rayon::current_num_threads();
     let cpu = run(&Engine::Cpu)?;
-    lines(&mut report, &format!("cpu twins (rayon, {threads} threads)"), renders, n, &cpu, &cpu);
+    lines(report, &format!("cpu twins (rayon, {threads} threads)"), renders, n, &cpu, &cpu);
     match Gpu::new() {
         Ok(gpu) => {
             let name = gpu.describe();
             match run(&Engine::Gpu(gpu)) {
                 Ok(g) => {
-                    lines(&mut report, "gpu", renders, n, &g, &cpu);
+                    lines(report, "gpu", renders, n, &g, &cpu);
                     let _ = writeln!(report, "  gpu: {name}; vs the twins: {}", parity(&g.sys, &cpu.sys));
                 }
                 Err(e) => {
@@ -106,7 +108,7 @@ pub fn bench_image(n: usize) -> Result<String> {
             let _ = writeln!(report, "  gpu: unavailable ({e})");
         }
     }
-    Ok(report)
+    Ok(())
 }
 
 /// `n` noisy frames on a golden-angle spiral over 90 % of the field (every frame lit).
@@ -128,7 +130,7 @@ fn frames(sensor: &Sensor, n: usize) -> Vec<ImageObservation> {
 }
 
 /// The three lines of one backend: renders, stage, the step.
-fn lines(report: &mut String, what: &str, renders: usize, n: usize, t: &Timing, base: &Timing) {
+fn lines(report: &mut Report<'_>, what: &str, renders: usize, n: usize, t: &Timing, base: &Timing) {
     let parts = [
         ("derivative renders", t.render, base.render, renders),
         ("stage image_normal", t.stage, base.stage, n),
