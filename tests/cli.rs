@@ -96,10 +96,11 @@ fn bad_input_is_one_clean_line() {
         None,
         "--fov-deg",
     );
+    // The folders an output names are made; under /proc they cannot be, even by root (CI).
     fails_cleanly(
-        &["forward", "--sun", "-", "--out", "/nonexistent/dir/out.csv"],
+        &["forward", "--sun", "-", "--out", "/proc/nonexistent/dir/out.csv"],
         Some("id,s0x,s0y,s0z\n0,0,0,1\n"),
-        "/nonexistent/dir/out.csv",
+        "/proc/nonexistent/dir/out.csv",
     );
 }
 
