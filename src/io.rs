@@ -500,13 +500,6 @@ pub mod temps {
         TEMPS.lock().unwrap_or_else(|e| e.into_inner())
     }
 
-    /// Remember `p` (a file or a directory) as a temporary of this process.
-    pub fn track(p: &Path) {
-        if let Some(list) = temps().as_mut() {
-            list.push(p.to_path_buf());
-        }
-    }
-
     /// Create the temporary `p` by `create` and remember it, as one step against [`remove_all`]:
     /// a signal's clean-up either finds `p` tracked or stops it being made (an `Interrupted`
     /// error), never runs between the two.

@@ -352,8 +352,8 @@ impl DatasetDir {
         Ok(())
     }
 
-    /// Create the lock exclusively; take over a lock whose writer is gone. `target` names the
-    /// locked output in the refusal.
+    /// Create the lock exclusively, tracked as a temporary of this run (`io::temps`); take over
+    /// a lock whose writer is gone. `target` names the locked output in the refusal.
     pub fn take_lock(target: &Path, lock: &Path) -> Result<(), IoError> {
         use std::io::Write as _;
         for _ in 0..2 {
