@@ -580,13 +580,21 @@ fn match_pruned(layout: &Layout, det: &Detection, cfg: &DetectConfig, widest: f6
             uf[p] = layout.u_of_m(f, det.peaks[i].position);
         }
     }
-    let near = |f: usize| {
+    // Each family's near pairs once, in enumeration order (at most 28 of 8 candidates).
+    let mut near = [([(0u8, 0u8); PAIRS], 0usize); 2];
+    for (f, (list, count)) in near.iter_mut().enumerate() {
         let (u, spacing) = (u[f], layout.spacing[f]);
-        pairs(n).filter(move |&(i, j)| (u[j] - u[i] - spacing).abs() <= widest)
-    };
+        for (i, j) in pairs(n).filter(|&(i, j)| (u[j] - u[i] - spacing).abs() <= widest) {
+            list[*count] = (i as u8, j as u8);
+            *count += 1;
+        }
+    }
     let candidates = || {
-        near(0).flat_map(move |(x1, x2)| {
-            near(1).filter_map(move |(y1, y2)| candidate(layout, &u, order, [x1, x2, y1, y2], cfg))
+        let ([xs, ys], [nx, ny]) = ([near[0].0, near[1].0], [near[0].1, near[1].1]);
+        xs.into_iter().take(nx).flat_map(move |(x1, x2)| {
+            ys.into_iter()
+                .take(ny)
+                .filter_map(move |(y1, y2)| candidate(layout, &u, order, [x1, x2, y1, y2].map(usize::from), cfg))
         })
     };
     let best = candidates().fold(None, |best: Option<Candidate>, c| match best {
@@ -605,6 +613,9 @@ fn match_pruned(layout: &Layout, det: &Detection, cfg: &DetectConfig, widest: f6
     });
     Ok(Match { u: b.u, physical: b.idx, shared: b.shared, blended, phi: b.phi, used: b.used })
 }
+
+/// Ordered pairs of [`MATCH_CANDIDATES`] peaks.
+const PAIRS: usize = MATCH_CANDIDATES * (MATCH_CANDIDATES - 1) / 2;
 
 /// Ordered index pairs `(i, j)`, `i < j < n`.
 fn pairs(n: usize) -> impl Iterator<Item = (usize, usize)> {
