@@ -4,7 +4,7 @@
 //! residuals are compared with. And the Table 3.2 stages (`--stages`).
 
 use super::params::{CalState, ParamSpec};
-use super::solve::{calibrate_with, CalibrationResult, Cost, Domain, PeakNoise, SolveOptions, SolverKind};
+use super::solve::{calibrate_beside, CalibrationResult, Cost, Domain, PeakNoise, SolveOptions, SolverKind};
 use super::{detections, error_stats, image, observations, CalibrateError, Observation, Truth};
 use crate::dataset::Dataset;
 use crate::engine::Engine;
@@ -144,13 +144,18 @@ fn calibration_pass_detected(
     let refits = opts.refit && specs.iter().any(|p| p.refits_peaks);
     // The noise model only judges the fit that is reported: a first pass that a re-fit replaces
     // (it passes on its counts alone) does not need one.
+    // The bound is rendered beside the solver.
     let solve = |state: &CalState, obs: &[Observation], reported: bool| {
         let mut so = SolveOptions::new(opts.cost, opts.solver);
         so.progress = opts.progress;
-        if opts.noise_check && reported {
-            so.peak_noise = peak_noise_bound(state, obs);
-        }
-        calibrate_with(state, specs, obs, &so)
+        let judged = opts.noise_check && reported;
+        calibrate_beside(
+            state,
+            specs,
+            obs,
+            &so,
+            || if judged { peak_noise_bound(state, obs) } else { PeakNoise::Unknown },
+        )
     };
     let r = solve(start, &obs, !refits)?;
     if !refits {

@@ -496,6 +496,20 @@ pub fn calibrate_with(
     obs: &[Observation],
     opts: &SolveOptions,
 ) -> Result<CalibrationResult, CalibrateError> {
+    calibrate_beside(start, specs, obs, opts, || opts.peak_noise.clone())
+}
+
+/// [`calibrate_with`] with the peak-noise model made by `peak_noise` (in place of
+/// `opts.peak_noise`) while the solver runs: the model only judges the fit's residuals, and a
+/// rendered bound ([`super::pass::peak_noise_bound`]) is several milliseconds of work that the
+/// solver's serial steps leave a core for.
+pub fn calibrate_beside(
+    start: &CalState,
+    specs: &[ParamSpec],
+    obs: &[Observation],
+    opts: &SolveOptions,
+    peak_noise: impl FnOnce() -> PeakNoise + Send,
+) -> Result<CalibrationResult, CalibrateError> {
     if obs.len() * 2 <= specs.len() {
         return Err(CalibrateError::Invalid(format!(
             "{} observations cannot determine {} parameters",
@@ -503,7 +517,22 @@ pub fn calibrate_with(
             specs.len()
         )));
     }
-    if let PeakNoise::PairMeans { sigma, .. } = &opts.peak_noise {
+    let counter = Counter::default();
+    let lanes = ObservationLanes::new(obs);
+    let problem = Problem { base: start, specs, lanes: &lanes, cost: opts.cost, counter: &counter };
+    let x0 = DVector::from_vec(start.to_scaled(specs));
+    // The solver runs on a pool thread: each cost evaluation's parallel chunks are then a
+    // work-stealing join, not a wake-up of the pool and a wait for it (~1300 evaluations).
+    let (run, peak_noise) = rayon::scope(|_| {
+        rayon::join(
+            || match opts.solver {
+                SolverKind::NelderMead => nelder_mead(problem, x0, opts.progress),
+                SolverKind::GaussNewton => gauss_newton(problem, x0, opts.progress),
+            },
+            peak_noise,
+        )
+    });
+    if let PeakNoise::PairMeans { sigma, .. } = &peak_noise {
         if sigma.len() != obs.len() {
             return Err(CalibrateError::Invalid(format!(
                 "peak noise for {} observations but there are {}",
@@ -512,16 +541,7 @@ pub fn calibrate_with(
             )));
         }
     }
-    let counter = Counter::default();
-    let lanes = ObservationLanes::new(obs);
-    let problem = Problem { base: start, specs, lanes: &lanes, cost: opts.cost, counter: &counter };
-    let x0 = DVector::from_vec(start.to_scaled(specs));
-    // The solver runs on a pool thread: each cost evaluation's parallel chunks are then a
-    // work-stealing join, not a wake-up of the pool and a wait for it (~1300 evaluations).
-    let run = rayon::scope(|_| match opts.solver {
-        SolverKind::NelderMead => nelder_mead(problem, x0, opts.progress),
-        SolverKind::GaussNewton => gauss_newton(problem, x0, opts.progress),
-    })?;
+    let run = run?;
     let x = run.x.clone();
     let state = start.with_scaled(specs, x.as_slice());
     let r = problem.residuals(&x);
@@ -548,7 +568,7 @@ pub fn calibrate_with(
     let mut warnings = st.warnings;
     let mut residuals = ResidualSummary::unassessed(vec!["e1", "e2"], "rad", &r, dof);
     let mut std_errors_noise = None;
-    if let Some(v) = vector_misfit(&state, obs, &r, &j, specs, dof, &opts.peak_noise) {
+    if let Some(v) = vector_misfit(&state, obs, &r, &j, specs, dof, &peak_noise) {
         residuals.predicted_rms = Some(v.predicted_rms);
         residuals.noise_model = Some(v.source);
         residuals.chi2 = Some(v.chi2);
