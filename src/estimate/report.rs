@@ -48,13 +48,23 @@ pub struct ErrorStats {
 
 /// Statistics of `errs` [rad]; `None` when empty.
 pub fn error_stats(errs: &[f64]) -> Option<ErrorStats> {
-    if errs.is_empty() {
+    stats_of_sorted(&sorted_mrad(errs))
+}
+
+/// The errors in mrad, in increasing order. Values that compare equal under `total_cmp` are
+/// the same bits, so any sort (or merge of sorted parts) gives this sequence, and the sums of
+/// [`stats_of_sorted`] (in it) the same bits: the pool's unstable sort.
+fn sorted_mrad(errs: &[f64]) -> Vec<f64> {
+    let mut v: Vec<f64> = errs.par_iter().map(|e| e * 1e3).collect();
+    v.par_sort_unstable_by(f64::total_cmp);
+    v
+}
+
+/// [`error_stats`] of errors already in mrad and in increasing order.
+fn stats_of_sorted(v: &[f64]) -> Option<ErrorStats> {
+    if v.is_empty() {
         return None;
     }
-    let mut v: Vec<f64> = errs.par_iter().map(|e| e * 1e3).collect();
-    // Values that compare equal under `total_cmp` are the same bits, so any sort gives this
-    // order, and the sums below (in it) the same bits: the pool's unstable sort.
-    v.par_sort_unstable_by(f64::total_cmp);
     let n = v.len();
     let rank = ((0.95 * n as f64).ceil() as usize).clamp(1, n);
     Some(ErrorStats {
@@ -64,6 +74,38 @@ pub fn error_stats(errs: &[f64]) -> Option<ErrorStats> {
         p95_mrad: v[rank - 1],
         max_mrad: v[n - 1],
     })
+}
+
+/// Sorted sequences (under `total_cmp`) merged into one, pairwise.
+fn merge_sorted(mut parts: Vec<Vec<f64>>) -> Vec<f64> {
+    while parts.len() > 1 {
+        parts = parts
+            .chunks(2)
+            .map(|pair| match pair {
+                [a, b] => merge_two(a, b),
+                [a] => a.clone(),
+                _ => Vec::new(),
+            })
+            .collect();
+    }
+    parts.pop().unwrap_or_default()
+}
+
+fn merge_two(a: &[f64], b: &[f64]) -> Vec<f64> {
+    let mut out = Vec::with_capacity(a.len() + b.len());
+    let (mut i, mut j) = (0, 0);
+    while i < a.len() && j < b.len() {
+        if b[j].total_cmp(&a[i]).is_lt() {
+            out.push(b[j]);
+            j += 1;
+        } else {
+            out.push(a[i]);
+            i += 1;
+        }
+    }
+    out.extend_from_slice(&a[i..]);
+    out.extend_from_slice(&b[j..]);
+    out
 }
 
 /// One ring of off-boresight angle.
@@ -149,20 +191,23 @@ pub fn accuracy_of(
             rings[b].push(*e);
         }
     }
-    let (overall, by_angle) = rayon::join(
-        || error_stats(&ok),
-        || {
-            rings
-                .par_iter()
-                .enumerate()
-                .map(|(b, e)| AngleBin {
-                    zeta_lo_deg: b as f64 * BIN_DEG,
-                    zeta_hi_deg: (b + 1) as f64 * BIN_DEG,
-                    stats: error_stats(e),
-                })
-                .collect()
-        },
-    );
+    let sorted: Vec<Vec<f64>> = rings.par_iter().map(|e| sorted_mrad(e)).collect();
+    let by_angle = sorted
+        .iter()
+        .enumerate()
+        .map(|(b, v)| AngleBin {
+            zeta_lo_deg: b as f64 * BIN_DEG,
+            zeta_hi_deg: (b + 1) as f64 * BIN_DEG,
+            stats: stats_of_sorted(v),
+        })
+        .collect();
+    // Every error lies in a ring unless its truth's zeta is not a number: the overall order is
+    // then the rings' sorted parts merged, not a second sort of the whole set.
+    let overall = if sorted.iter().map(Vec::len).sum::<usize>() == ok.len() {
+        stats_of_sorted(&merge_sorted(sorted))
+    } else {
+        error_stats(&ok)
+    };
     AccuracyReport { algorithm: algorithm.to_string(), frames, statuses, overall, by_angle }
 }
 
@@ -313,6 +358,57 @@ mod tests {
                 assert_eq!(ring_of(z, bins), by_range(z, bins), "zeta {z:e}, {bins} rings");
             }
         }
+    }
+
+    /// The overall summary from the merged rings equals the sort of every error, bit for bit:
+    /// with ties, frames without an error, and a truth whose zeta is not a number (which takes
+    /// the sort); and the merge of sorted parts (empty ones too) equals one sort.
+    #[test]
+    fn the_overall_summary_from_the_rings_equals_one_sort() {
+        let mut x = 7u64;
+        let mut next = move || {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (x >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for case in 0..4 {
+            let n = 5000 + 997 * case;
+            let truth: Vec<[f64; 3]> = (0..n)
+                .map(|i| {
+                    if case == 3 && i == 17 {
+                        return [f64::NAN, 0.0, 1.0];
+                    }
+                    let (z, a) = (1.2 * next(), 6.3 * next());
+                    [z.sin() * a.cos(), z.sin() * a.sin(), z.cos()]
+                })
+                .collect();
+            // Every third error repeats an earlier one; every eleventh frame has none.
+            let mut errs: Vec<Option<f64>> = Vec::with_capacity(n);
+            for i in 0..n {
+                let e = if i % 3 == 2 { errs[i / 2].unwrap_or(1e-4) } else { 1e-3 * next() };
+                errs.push((i % 11 != 5).then_some(e));
+            }
+            let rep = accuracy_of("t", (0..n).map(|_| super::super::Status::Ok), &errs, &truth);
+            let ok: Vec<f64> = errs.iter().flatten().copied().collect();
+            let (a, b) = (rep.overall.unwrap(), error_stats(&ok).unwrap());
+            let bits = |s: &ErrorStats| [s.mean_mrad, s.rms_mrad, s.p95_mrad, s.max_mrad].map(f64::to_bits);
+            assert_eq!((a.n, bits(&a)), (b.n, bits(&b)), "case {case}");
+            assert!(rep.by_angle.len() > 10, "case {case}: {} rings", rep.by_angle.len());
+        }
+        let all: Vec<f64> = (0..3000).map(|i| if i % 4 == 0 { 0.5 } else { next() }).collect();
+        let mut parts: Vec<Vec<f64>> = vec![Vec::new(); 7];
+        for (i, &v) in all.iter().enumerate() {
+            parts[(i * 31 + i / 5) % 6].push(v);
+        }
+        for p in &mut parts {
+            p.sort_by(f64::total_cmp);
+        }
+        let mut want = all.clone();
+        want.sort_by(f64::total_cmp);
+        assert_eq!(
+            merge_sorted(parts).iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+            want.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+        );
+        assert!(merge_sorted(Vec::new()).is_empty());
     }
 
     #[test]
