@@ -143,8 +143,7 @@ fn calibration_pass_detected(
     }
     let refits = opts.refit && specs.iter().any(|p| p.refits_peaks);
     // The noise model only judges the fit that is reported: a first pass that a re-fit replaces
-    // (it passes on its counts alone) does not need one.
-    // The bound is rendered beside the solver.
+    // (it passes on its counts alone) does not need one. The bound is rendered beside the solver.
     let solve = |state: &CalState, obs: &[Observation], reported: bool| {
         let mut so = SolveOptions::new(opts.cost, opts.solver);
         so.progress = opts.progress;
