@@ -496,7 +496,20 @@ pub fn calibrate_with(
     obs: &[Observation],
     opts: &SolveOptions,
 ) -> Result<CalibrationResult, CalibrateError> {
+    // A given model is checked before the fit, not after it.
+    check_peak_noise(&opts.peak_noise, obs.len())?;
     calibrate_beside(start, specs, obs, opts, || opts.peak_noise.clone())
+}
+
+/// A pair-means noise model must hold one entry per observation.
+fn check_peak_noise(noise: &PeakNoise, observations: usize) -> Result<(), CalibrateError> {
+    match noise {
+        PeakNoise::PairMeans { sigma, .. } if sigma.len() != observations => Err(CalibrateError::Invalid(format!(
+            "peak noise for {} observations but there are {observations}",
+            sigma.len()
+        ))),
+        _ => Ok(()),
+    }
 }
 
 /// [`calibrate_with`] with the peak-noise model made by `peak_noise` (in place of
@@ -532,15 +545,7 @@ pub fn calibrate_beside(
             peak_noise,
         )
     });
-    if let PeakNoise::PairMeans { sigma, .. } = &peak_noise {
-        if sigma.len() != obs.len() {
-            return Err(CalibrateError::Invalid(format!(
-                "peak noise for {} observations but there are {}",
-                sigma.len(),
-                obs.len()
-            )));
-        }
-    }
+    check_peak_noise(&peak_noise, obs.len())?;
     let run = run?;
     let x = run.x.clone();
     let state = start.with_scaled(specs, x.as_slice());

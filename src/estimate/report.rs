@@ -79,14 +79,15 @@ fn stats_of_sorted(v: &[f64]) -> Option<ErrorStats> {
 /// Sorted sequences (under `total_cmp`) merged into one, pairwise.
 fn merge_sorted(mut parts: Vec<Vec<f64>>) -> Vec<f64> {
     while parts.len() > 1 {
-        parts = parts
-            .chunks(2)
-            .map(|pair| match pair {
-                [a, b] => merge_two(a, b),
-                [a] => a.clone(),
-                _ => Vec::new(),
-            })
-            .collect();
+        let mut next = Vec::with_capacity(parts.len().div_ceil(2));
+        let mut it = parts.into_iter();
+        while let Some(a) = it.next() {
+            next.push(match it.next() {
+                Some(b) => merge_two(&a, &b),
+                None => a,
+            });
+        }
+        parts = next;
     }
     parts.pop().unwrap_or_default()
 }
