@@ -180,10 +180,11 @@ crate::cpu::simd::dispatch! {
 
 /// A fit's observations four at a time, stored by component for the lanes of
 /// [`StateModel::angle_errors_into`]: built once per fit, since the peaks and truths stay the
-/// same through every cost evaluation.
+/// same through every cost evaluation; with the buffer every evaluation writes its errors into.
 pub struct ObservationLanes<'a> {
     obs: &'a [Observation],
     quads: Vec<Quad>,
+    errors: std::sync::Mutex<Vec<f64>>,
 }
 
 /// Four consecutive observations by component.
@@ -203,7 +204,13 @@ impl<'a> ObservationLanes<'a> {
                 .all(|o| matches!(o.truth, Truth::Sun(_)))
                 .then(|| array(|a| array(|l| if let Truth::Sun(s) = q[l].truth { s[a] } else { 0.0 }))),
         };
-        ObservationLanes { obs, quads: obs.chunks_exact(4).map(quad).collect() }
+        let errors = std::sync::Mutex::new(vec![0.0; obs.len()]);
+        ObservationLanes { obs, quads: obs.chunks_exact(4).map(quad).collect(), errors }
+    }
+
+    /// The per-observation error buffer of a cost evaluation (one per fit, not per evaluation).
+    pub(crate) fn errors(&self) -> std::sync::MutexGuard<'_, Vec<f64>> {
+        self.errors.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
     }
 }
 

@@ -390,8 +390,8 @@ impl CostFunction for Problem<'_> {
         }
         let miss = NO_SOLUTION_PENALTY * std::f64::consts::SQRT_2;
         let model = s.model();
-        let mut e = vec![0.0; self.lanes.obs.len()];
         let lanes = &self.lanes;
+        let mut e = lanes.errors();
         e.par_chunks_mut(COST_CHUNK)
             .enumerate()
             .for_each(|(c, out)| model.angle_errors_into(lanes, c * COST_CHUNK, miss, out));
