@@ -46,67 +46,21 @@ pub struct ErrorStats {
     pub max_mrad: f64,
 }
 
-/// Statistics of `errs` [rad]; `None` when empty.
+/// Statistics of `errs` [rad]; `None` when empty. The mean and RMS sum in the given order (a
+/// run's frame order); the nearest-rank 95th percentile and the maximum are order statistics
+/// under `total_cmp` found by selection, the elements a sort would put there, without a sort.
 pub fn error_stats(errs: &[f64]) -> Option<ErrorStats> {
-    stats_of_sorted(&sorted_mrad(errs))
-}
-
-/// The errors in mrad, in increasing order. Values that compare equal under `total_cmp` are
-/// the same bits, so any sort (or merge of sorted parts) gives this sequence, and the sums of
-/// [`stats_of_sorted`] (in it) the same bits: the pool's unstable sort.
-fn sorted_mrad(errs: &[f64]) -> Vec<f64> {
-    let mut v: Vec<f64> = errs.par_iter().map(|e| e * 1e3).collect();
-    v.par_sort_unstable_by(f64::total_cmp);
-    v
-}
-
-/// [`error_stats`] of errors already in mrad and in increasing order.
-fn stats_of_sorted(v: &[f64]) -> Option<ErrorStats> {
-    if v.is_empty() {
+    if errs.is_empty() {
         return None;
     }
+    let mut v: Vec<f64> = errs.iter().map(|e| e * 1e3).collect();
     let n = v.len();
+    let mean_mrad = v.iter().sum::<f64>() / n as f64;
+    let rms_mrad = (v.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
+    let max_mrad = v.iter().copied().fold(f64::NEG_INFINITY, |m, e| if e.total_cmp(&m).is_gt() { e } else { m });
     let rank = ((0.95 * n as f64).ceil() as usize).clamp(1, n);
-    Some(ErrorStats {
-        n,
-        mean_mrad: v.iter().sum::<f64>() / n as f64,
-        rms_mrad: (v.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt(),
-        p95_mrad: v[rank - 1],
-        max_mrad: v[n - 1],
-    })
-}
-
-/// Sorted sequences (under `total_cmp`) merged into one, pairwise.
-fn merge_sorted(mut parts: Vec<Vec<f64>>) -> Vec<f64> {
-    while parts.len() > 1 {
-        let mut next = Vec::with_capacity(parts.len().div_ceil(2));
-        let mut it = parts.into_iter();
-        while let Some(a) = it.next() {
-            next.push(match it.next() {
-                Some(b) => merge_two(&a, &b),
-                None => a,
-            });
-        }
-        parts = next;
-    }
-    parts.pop().unwrap_or_default()
-}
-
-fn merge_two(a: &[f64], b: &[f64]) -> Vec<f64> {
-    let mut out = Vec::with_capacity(a.len() + b.len());
-    let (mut i, mut j) = (0, 0);
-    while i < a.len() && j < b.len() {
-        if b[j].total_cmp(&a[i]).is_lt() {
-            out.push(b[j]);
-            j += 1;
-        } else {
-            out.push(a[i]);
-            i += 1;
-        }
-    }
-    out.extend_from_slice(&a[i..]);
-    out.extend_from_slice(&b[j..]);
-    out
+    let (_, &mut p95_mrad, _) = v.select_nth_unstable_by(rank - 1, f64::total_cmp);
+    Some(ErrorStats { n, mean_mrad, rms_mrad, p95_mrad, max_mrad })
 }
 
 /// One ring of off-boresight angle.
@@ -173,16 +127,20 @@ pub fn accuracy_of(
     errs: &[Option<f64>],
     truth: &[[f64; 3]],
 ) -> AccuracyReport {
-    let mut frames = 0;
-    let mut counts: BTreeMap<&'static str, usize> = BTreeMap::new();
+    // Counted by status in an array, named once at the end (not a map entry per frame).
+    let mut counts = [0usize; super::Status::ALL.len()];
     for s in statuses {
-        *counts.entry(s.as_str()).or_insert(0) += 1;
-        frames += 1;
+        counts[s as usize] += 1;
     }
-    let statuses = counts.into_iter().map(|(k, v)| (k.to_string(), v)).collect();
+    let frames = counts.iter().sum();
+    let statuses = super::Status::ALL
+        .iter()
+        .filter(|&&s| counts[s as usize] > 0)
+        .map(|&s| (s.as_str().to_string(), counts[s as usize]))
+        .collect();
     let ok: Vec<f64> = errs.iter().flatten().copied().collect();
     // Each truth's ring once (not one pass over the set per ring), on the pool: this summary
-    // is the serial tail of a whole `estimate` run.
+    // is the serial tail of a whole `estimate` run. The rings keep the frame order.
     let zetas: Vec<f64> = truth.par_iter().map(zeta_deg).collect();
     let top = zetas.iter().copied().fold(0.0, f64::max);
     let bins = ((top / BIN_DEG).floor() as usize + 1).max(1);
@@ -192,23 +150,17 @@ pub fn accuracy_of(
             rings[b].push(*e);
         }
     }
-    let sorted: Vec<Vec<f64>> = rings.par_iter().map(|e| sorted_mrad(e)).collect();
-    let by_angle = sorted
-        .iter()
-        .enumerate()
-        .map(|(b, v)| AngleBin {
-            zeta_lo_deg: b as f64 * BIN_DEG,
-            zeta_hi_deg: (b + 1) as f64 * BIN_DEG,
-            stats: stats_of_sorted(v),
-        })
-        .collect();
-    // Every error lies in a ring unless its truth's zeta is not a number: the overall order is
-    // then the rings' sorted parts merged, not a second sort of the whole set.
-    let overall = if sorted.iter().map(Vec::len).sum::<usize>() == ok.len() {
-        stats_of_sorted(&merge_sorted(sorted))
-    } else {
-        error_stats(&ok)
-    };
+    let (overall, by_angle) = rayon::join(
+        || error_stats(&ok),
+        || {
+            let ring = |(b, e): (usize, &Vec<f64>)| AngleBin {
+                zeta_lo_deg: b as f64 * BIN_DEG,
+                zeta_hi_deg: (b + 1) as f64 * BIN_DEG,
+                stats: error_stats(e),
+            };
+            rings.par_iter().enumerate().map(ring).collect()
+        },
+    );
     AccuracyReport { algorithm: algorithm.to_string(), frames, statuses, overall, by_angle }
 }
 
@@ -364,52 +316,80 @@ mod tests {
     /// The overall summary from the merged rings equals the sort of every error, bit for bit:
     /// with ties, frames without an error, and a truth whose zeta is not a number (which takes
     /// the sort); and the merge of sorted parts (empty ones too) equals one sort.
-    #[test]
-    fn the_overall_summary_from_the_rings_equals_one_sort() {
-        let mut x = 7u64;
-        let mut next = move || {
+    fn lcg(seed: u64) -> impl FnMut() -> f64 {
+        let mut x = seed;
+        move || {
             x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
             (x >> 11) as f64 / (1u64 << 53) as f64
-        };
-        for case in 0..4 {
+        }
+    }
+
+    /// Selection against a sort: the percentile and maximum the same elements, the sums (in
+    /// another order) within rounding.
+    #[test]
+    fn error_stats_agree_with_a_sort() {
+        let mut next = lcg(3);
+        for n in [1, 2, 19, 20, 21, 40, 1000, 4099] {
+            // Ties: every fourth error repeats one value.
+            let errs: Vec<f64> = (0..n).map(|i| if i % 4 == 1 { 2e-4 } else { 1e-3 * next() }).collect();
+            let st = error_stats(&errs).unwrap();
+            let mut sorted: Vec<f64> = errs.iter().map(|e| e * 1e3).collect();
+            sorted.sort_by(f64::total_cmp);
+            let rank = ((0.95 * n as f64).ceil() as usize).clamp(1, n);
+            assert_eq!(st.n, n);
+            assert_eq!(st.p95_mrad.to_bits(), sorted[rank - 1].to_bits(), "n {n}");
+            assert_eq!(st.max_mrad.to_bits(), sorted[n - 1].to_bits(), "n {n}");
+            let mean = sorted.iter().sum::<f64>() / n as f64;
+            let rms = (sorted.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
+            assert!((st.mean_mrad - mean).abs() <= 1e-13 * mean, "n {n}: {} vs {mean}", st.mean_mrad);
+            assert!((st.rms_mrad - rms).abs() <= 1e-13 * rms, "n {n}: {} vs {rms}", st.rms_mrad);
+        }
+        assert!(error_stats(&[]).is_none());
+        // A NaN error sorts last under total_cmp: the maximum, as a sort would have it.
+        assert!(error_stats(&[1e-3, f64::NAN, 2e-3]).unwrap().max_mrad.is_nan());
+    }
+
+    /// The summary against a direct count: statuses by word, the overall line equal to the
+    /// statistics of every ok error in frame order, each ring holding the errors whose truth
+    /// lies in it (a truth whose zeta is not a number in none).
+    #[test]
+    fn the_summary_counts_statuses_and_rings() {
+        use super::super::Status;
+        let mut next = lcg(7);
+        for case in 0..3 {
             let n = 5000 + 997 * case;
             let truth: Vec<[f64; 3]> = (0..n)
                 .map(|i| {
-                    if case == 3 && i == 17 {
+                    if case == 2 && i == 17 {
                         return [f64::NAN, 0.0, 1.0];
                     }
                     let (z, a) = (1.2 * next(), 6.3 * next());
                     [z.sin() * a.cos(), z.sin() * a.sin(), z.cos()]
                 })
                 .collect();
-            // Every third error repeats an earlier one; every eleventh frame has none.
-            let mut errs: Vec<Option<f64>> = Vec::with_capacity(n);
-            for i in 0..n {
-                let e = if i % 3 == 2 { errs[i / 2].unwrap_or(1e-4) } else { 1e-3 * next() };
-                errs.push((i % 11 != 5).then_some(e));
+            let statuses: Vec<Status> = (0..n).map(|i| Status::ALL[(i * 7 + i / 13) % Status::ALL.len()]).collect();
+            let errs: Vec<Option<f64>> = (0..n).map(|i| (statuses[i] == Status::Ok).then(|| 1e-3 * next())).collect();
+            let rep = accuracy_of("t", statuses.iter().copied(), &errs, &truth);
+            let mut want: BTreeMap<String, usize> = BTreeMap::new();
+            for s in &statuses {
+                *want.entry(s.as_str().to_string()).or_insert(0) += 1;
             }
-            let rep = accuracy_of("t", (0..n).map(|_| super::super::Status::Ok), &errs, &truth);
+            assert_eq!(rep.statuses, want, "case {case}");
+            assert_eq!(rep.frames, n);
             let ok: Vec<f64> = errs.iter().flatten().copied().collect();
-            let (a, b) = (rep.overall.unwrap(), error_stats(&ok).unwrap());
-            let bits = |s: &ErrorStats| [s.mean_mrad, s.rms_mrad, s.p95_mrad, s.max_mrad].map(f64::to_bits);
-            assert_eq!((a.n, bits(&a)), (b.n, bits(&b)), "case {case}");
+            assert_eq!(rep.overall, error_stats(&ok), "case {case}");
             assert!(rep.by_angle.len() > 10, "case {case}: {} rings", rep.by_angle.len());
+            for b in &rep.by_angle {
+                let inside: Vec<f64> = errs
+                    .iter()
+                    .zip(&truth)
+                    .filter_map(|(e, t)| e.filter(|_| (b.zeta_lo_deg..b.zeta_hi_deg).contains(&zeta_deg(t))))
+                    .collect();
+                assert_eq!(b.stats, error_stats(&inside), "case {case}: ring {}", b.zeta_lo_deg);
+            }
+            let in_rings: usize = rep.by_angle.iter().filter_map(|b| b.stats.map(|s| s.n)).sum();
+            assert_eq!(in_rings, ok.len() - usize::from(case == 2 && errs[17].is_some()), "case {case}");
         }
-        let all: Vec<f64> = (0..3000).map(|i| if i % 4 == 0 { 0.5 } else { next() }).collect();
-        let mut parts: Vec<Vec<f64>> = vec![Vec::new(); 7];
-        for (i, &v) in all.iter().enumerate() {
-            parts[(i * 31 + i / 5) % 6].push(v);
-        }
-        for p in &mut parts {
-            p.sort_by(f64::total_cmp);
-        }
-        let mut want = all.clone();
-        want.sort_by(f64::total_cmp);
-        assert_eq!(
-            merge_sorted(parts).iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
-            want.iter().map(|v| v.to_bits()).collect::<Vec<_>>()
-        );
-        assert!(merge_sorted(Vec::new()).is_empty());
     }
 
     #[test]
