@@ -589,22 +589,35 @@ fn match_pruned(layout: &Layout, det: &Detection, cfg: &DetectConfig, widest: f6
             *count += 1;
         }
     }
-    let candidates = || {
-        let ([xs, ys], [nx, ny]) = ([near[0].0, near[1].0], [near[0].1, near[1].1]);
-        xs.into_iter().take(nx).flat_map(move |(x1, x2)| {
-            ys.into_iter()
-                .take(ny)
-                .filter_map(move |(y1, y2)| candidate(layout, &u, order, [x1, x2, y1, y2].map(usize::from), cfg))
-        })
+    let (xs, ys) = (&near[0].0[..near[0].1], &near[1].0[..near[1].1]);
+    // Every consistent assignment in enumeration order, until `visit` asks to stop.
+    let scan = |visit: &mut dyn FnMut(&Candidate) -> bool| {
+        for &(x1, x2) in xs {
+            for &(y1, y2) in ys {
+                let pos = [x1, x2, y1, y2].map(usize::from);
+                if let Some(c) = candidate(layout, &u, order, pos, cfg) {
+                    if visit(&c) {
+                        return;
+                    }
+                }
+            }
+        }
     };
-    let best = candidates().fold(None, |best: Option<Candidate>, c| match best {
-        Some(b) if (b.used, -b.phi) >= (c.used, -c.phi) => Some(b),
-        _ => Some(c),
+    let mut best: Option<Candidate> = None;
+    scan(&mut |c| {
+        if !best.is_some_and(|b| (b.used, -b.phi) >= (c.used, -c.phi)) {
+            best = Some(*c);
+        }
+        false
     });
     let Some(b) = best else {
         return Err(if det.count == 3 { Failure::TooFewPeaks } else { Failure::NoMatch });
     };
-    let rival = candidates().any(|c| c.used == b.used && (0..4).any(|k| (c.u[k] - b.u[k]).abs() > cfg.ambiguity_px));
+    let mut rival = false;
+    scan(&mut |c| {
+        rival = c.used == b.used && (0..4).any(|k| (c.u[k] - b.u[k]).abs() > cfg.ambiguity_px);
+        rival
+    });
     if rival {
         return Err(Failure::AmbiguousMatch);
     }
