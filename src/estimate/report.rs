@@ -57,7 +57,7 @@ pub fn error_stats(errs: &[f64]) -> Option<ErrorStats> {
     let n = v.len();
     let mean_mrad = v.iter().sum::<f64>() / n as f64;
     let rms_mrad = (v.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
-    let max_mrad = v.iter().copied().fold(f64::NEG_INFINITY, |m, e| if e.total_cmp(&m).is_gt() { e } else { m });
+    let max_mrad = v.iter().copied().max_by(f64::total_cmp)?;
     let rank = ((0.95 * n as f64).ceil() as usize).clamp(1, n);
     let (_, &mut p95_mrad, _) = v.select_nth_unstable_by(rank - 1, f64::total_cmp);
     Some(ErrorStats { n, mean_mrad, rms_mrad, p95_mrad, max_mrad })
@@ -313,9 +313,7 @@ mod tests {
         }
     }
 
-    /// The overall summary from the merged rings equals the sort of every error, bit for bit:
-    /// with ties, frames without an error, and a truth whose zeta is not a number (which takes
-    /// the sort); and the merge of sorted parts (empty ones too) equals one sort.
+    /// Uniform numbers in `[0, 1)` from a fixed seed.
     fn lcg(seed: u64) -> impl FnMut() -> f64 {
         let mut x = seed;
         move || {
