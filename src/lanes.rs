@@ -1,7 +1,8 @@
 //! `[f(0), f(1), ..]` for kernels written as element loops: [`array`] is `std::array::from_fn`
 //! as a loop that inlines into the caller, so a kernel compiled for AVX2 (`cpu::simd::dispatch!`)
 //! runs it as vector operations (`from_fn` itself is a generic the compiler may keep out of line,
-//! compiled for the baseline only). In the base layer, so the sensor's f64 lanes use it too.
+//! compiled for the baseline only). In the base layer, so the sensor's f64 lanes use it too,
+//! and [`F64x4`], the four f64 lanes of the inverse model and the angle.
 
 /// `[f(0), f(1), ..]` as a loop that inlines into the caller's instruction set.
 #[inline(always)]
@@ -11,4 +12,243 @@ pub fn array<T: Copy, const N: usize>(f: impl Fn(usize) -> T) -> [T; N] {
         *v = f(i);
     }
     a
+}
+
+/// Four f64 lanes (one AVX2 register) for the f64 kernels (the inverse model and the angle in a
+/// calibration's cost): a plain array whose every operation is a loop of its own, which a
+/// function compiled for AVX2 (`cpu::simd::dispatch!`) runs as one vector instruction; a
+/// compound per-lane closure is left to the SLP vectoriser, which kept most of it scalar. Each
+/// operation is the IEEE one of `f64` (no contraction to a fused multiply-add), so a lane holds
+/// the bits of the same expression evaluated on one `f64`. Masks are lanes of all-ones or
+/// all-zeros bits.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+#[repr(C, align(32))]
+pub struct F64x4(pub [f64; 4]);
+
+macro_rules! f64x4_binary {
+    ($trait:ident, $method:ident) => {
+        impl std::ops::$trait for F64x4 {
+            type Output = F64x4;
+            #[inline(always)]
+            fn $method(self, o: F64x4) -> F64x4 {
+                let mut r = [0.0; 4];
+                for (i, v) in r.iter_mut().enumerate() {
+                    *v = std::ops::$trait::$method(self.0[i], o.0[i]);
+                }
+                F64x4(r)
+            }
+        }
+        impl std::ops::$trait<f64> for F64x4 {
+            type Output = F64x4;
+            #[inline(always)]
+            fn $method(self, o: f64) -> F64x4 {
+                std::ops::$trait::$method(self, F64x4::splat(o))
+            }
+        }
+        impl std::ops::$trait<F64x4> for f64 {
+            type Output = F64x4;
+            #[inline(always)]
+            fn $method(self, o: F64x4) -> F64x4 {
+                std::ops::$trait::$method(F64x4::splat(self), o)
+            }
+        }
+    };
+}
+f64x4_binary!(Add, add);
+f64x4_binary!(Sub, sub);
+f64x4_binary!(Mul, mul);
+f64x4_binary!(Div, div);
+
+impl std::ops::Neg for F64x4 {
+    type Output = F64x4;
+    #[inline(always)]
+    fn neg(self) -> F64x4 {
+        self.map(|v| -v)
+    }
+}
+
+impl F64x4 {
+    /// Every lane `v`.
+    #[inline(always)]
+    pub fn splat(v: f64) -> F64x4 {
+        F64x4([v; 4])
+    }
+
+    #[inline(always)]
+    fn map(self, f: impl Fn(f64) -> f64) -> F64x4 {
+        let mut r = [0.0; 4];
+        for (i, v) in r.iter_mut().enumerate() {
+            *v = f(self.0[i]);
+        }
+        F64x4(r)
+    }
+
+    #[inline(always)]
+    fn compare(self, o: F64x4, f: impl Fn(f64, f64) -> bool) -> F64x4 {
+        let mut r = [0.0; 4];
+        for (i, v) in r.iter_mut().enumerate() {
+            *v = f64::from_bits(if f(self.0[i], o.0[i]) { !0 } else { 0 });
+        }
+        F64x4(r)
+    }
+
+    #[inline(always)]
+    fn bits(self, o: F64x4, f: impl Fn(u64, u64) -> u64) -> F64x4 {
+        let mut r = [0.0; 4];
+        for (i, v) in r.iter_mut().enumerate() {
+            *v = f64::from_bits(f(self.0[i].to_bits(), o.0[i].to_bits()));
+        }
+        F64x4(r)
+    }
+
+    #[inline(always)]
+    pub fn sqrt(self) -> F64x4 {
+        self.map(f64::sqrt)
+    }
+    #[inline(always)]
+    pub fn abs(self) -> F64x4 {
+        self.map(f64::abs)
+    }
+
+    /// Mask of the lanes where `self > o` (and so on below; false where either is NaN).
+    #[inline(always)]
+    pub fn gt(self, o: impl Into<F64x4>) -> F64x4 {
+        self.compare(o.into(), |a, b| a > b)
+    }
+    #[inline(always)]
+    pub fn ge(self, o: impl Into<F64x4>) -> F64x4 {
+        self.compare(o.into(), |a, b| a >= b)
+    }
+    #[inline(always)]
+    pub fn lt(self, o: impl Into<F64x4>) -> F64x4 {
+        self.compare(o.into(), |a, b| a < b)
+    }
+    #[inline(always)]
+    pub fn le(self, o: impl Into<F64x4>) -> F64x4 {
+        self.compare(o.into(), |a, b| a <= b)
+    }
+    #[inline(always)]
+    pub fn eq(self, o: impl Into<F64x4>) -> F64x4 {
+        self.compare(o.into(), |a, b| a == b)
+    }
+    #[inline(always)]
+    pub fn ne(self, o: impl Into<F64x4>) -> F64x4 {
+        self.compare(o.into(), |a, b| a != b)
+    }
+    /// Mask of the lanes whose sign bit is set (`-0.0` and negative NaNs included).
+    #[inline(always)]
+    pub fn sign_negative(self) -> F64x4 {
+        self.bits(self, |a, _| if a >> 63 == 1 { !0 } else { 0 })
+    }
+
+    /// Both masks (lane by lane).
+    #[inline(always)]
+    pub fn and(self, o: F64x4) -> F64x4 {
+        self.bits(o, |a, b| a & b)
+    }
+    /// Either mask.
+    #[inline(always)]
+    pub fn or(self, o: F64x4) -> F64x4 {
+        self.bits(o, |a, b| a | b)
+    }
+
+    /// `if mask { a } else { b }` per lane (`self` a mask).
+    #[inline(always)]
+    pub fn select(self, a: impl Into<F64x4>, b: impl Into<F64x4>) -> F64x4 {
+        let (a, b) = (a.into(), b.into());
+        self.bits(a, |m, x| m & x).or(b.bits(self, |y, m| y & !m))
+    }
+
+    /// Whether any lane of a mask is set.
+    #[inline(always)]
+    pub fn any(self) -> bool {
+        self.0.iter().any(|v| v.to_bits() != 0)
+    }
+
+    /// A mask's lanes as booleans.
+    #[inline(always)]
+    pub fn mask_lanes(self) -> [bool; 4] {
+        self.0.map(|v| v.to_bits() != 0)
+    }
+}
+
+impl From<f64> for F64x4 {
+    #[inline(always)]
+    fn from(v: f64) -> F64x4 {
+        F64x4::splat(v)
+    }
+}
+
+impl From<[f64; 4]> for F64x4 {
+    #[inline(always)]
+    fn from(v: [f64; 4]) -> F64x4 {
+        F64x4(v)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Values where f64 arithmetic and comparisons have edges: signed zeros, infinities, NaN,
+    /// subnormals, the largest finite value, and ordinary numbers of both signs.
+    const EDGES: [f64; 12] =
+        [0.0, -0.0, 1.0, -2.5, f64::INFINITY, f64::NEG_INFINITY, f64::NAN, 5e-324, -1e-310, f64::MAX, 0.66, 3.0];
+
+    fn quads() -> impl Iterator<Item = ([f64; 4], [f64; 4])> {
+        let n = EDGES.len();
+        (0..n * n).map(move |i| {
+            let a = std::array::from_fn(|l| EDGES[(i + l) % n]);
+            let b = std::array::from_fn(|l| EDGES[(i / n + 3 * l) % n]);
+            (a, b)
+        })
+    }
+
+    type Compare = fn(f64, f64) -> bool;
+
+    fn same_bits(got: F64x4, want: [f64; 4]) -> bool {
+        got.0.iter().zip(want).all(|(g, w)| g.to_bits() == w.to_bits() || (g.is_nan() && w.is_nan()))
+    }
+
+    /// Every operation lane by lane against the same operation on one f64: arithmetic to the
+    /// bit (any NaN for NaN), comparisons as Rust's (false with a NaN, `!=` true), the select, the
+    /// masks' `and`/`or`/`any`, and the sign bit of zeros and NaNs.
+    #[test]
+    fn operations_are_the_f64_ones_lane_by_lane() {
+        for (a, b) in quads() {
+            let (x, y) = (F64x4(a), F64x4(b));
+            let each = |f: fn(f64, f64) -> f64| std::array::from_fn(|l| f(a[l], b[l]));
+            assert!(same_bits(x + y, each(|p, q| p + q)), "{a:?} + {b:?}");
+            assert!(same_bits(x - y, each(|p, q| p - q)), "{a:?} - {b:?}");
+            assert!(same_bits(x * y, each(|p, q| p * q)), "{a:?} * {b:?}");
+            assert!(same_bits(x / y, each(|p, q| p / q)), "{a:?} / {b:?}");
+            assert!(same_bits(2.0 - x, a.map(|p| 2.0 - p)) && same_bits(x / 3.0, a.map(|p| p / 3.0)));
+            assert!(same_bits(-x, a.map(|p| -p)) && same_bits(x.sqrt(), a.map(f64::sqrt)));
+            assert!(same_bits(x.abs(), a.map(f64::abs)));
+            let cmp: [(F64x4, Compare); 6] = [
+                (x.gt(y), |p, q| p > q),
+                (x.ge(y), |p, q| p >= q),
+                (x.lt(y), |p, q| p < q),
+                (x.le(y), |p, q| p <= q),
+                (x.eq(y), |p, q| p == q),
+                (x.ne(y), |p, q| p != q),
+            ];
+            for (mask, f) in cmp {
+                let want: [bool; 4] = std::array::from_fn(|l| f(a[l], b[l]));
+                assert_eq!(mask.mask_lanes(), want, "{a:?} {b:?}");
+                assert!(mask.0.iter().all(|v| v.to_bits() == 0 || v.to_bits() == !0));
+                assert_eq!(mask.any(), want.iter().any(|&w| w));
+                let picked = mask.select(x, y);
+                assert!(same_bits(picked, std::array::from_fn(|l| if want[l] { a[l] } else { b[l] })));
+            }
+            let (p, q) = (x.gt(y), x.lt(y));
+            let both: [bool; 4] = std::array::from_fn(|l| p.mask_lanes()[l] & q.mask_lanes()[l]);
+            let either: [bool; 4] = std::array::from_fn(|l| p.mask_lanes()[l] | q.mask_lanes()[l]);
+            assert_eq!(p.and(q).mask_lanes(), both);
+            assert_eq!(p.or(q).mask_lanes(), either);
+            assert_eq!(x.sign_negative().mask_lanes(), a.map(f64::is_sign_negative));
+        }
+        assert!(!F64x4::splat(0.0).any() && F64x4::splat(1.0).ge(F64x4::splat(1.0)).any());
+        assert_eq!(F64x4::splat(-f64::NAN).sign_negative().mask_lanes(), [true; 4]);
+    }
 }

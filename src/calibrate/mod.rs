@@ -24,6 +24,7 @@ pub use solve::{
 use crate::cpu::simd::{array, Isa};
 pub use crate::dataset::Truth;
 use crate::engine::Engine;
+use crate::lanes::F64x4;
 use crate::sensor::geometry::{angle_between, angle_between_lanes, tangent_basis};
 use thiserror::Error;
 
@@ -129,23 +130,49 @@ impl<'a> StateModel<'a> {
         let b = self.boresight;
         let cols = [b.x_axis.to_array(), b.y_axis.to_array(), b.z_axis.to_array()];
         let full = out.len() / 4;
-        for ((e, o), q) in out.chunks_exact_mut(4).zip(obs.chunks_exact(4)).zip(&lanes.quads[first / 4..]) {
-            let (est, plain) = self.inverse.apply_soa(&q.m);
-            let truth: [[f64; 4]; 3] = match &q.sun {
-                // As `glam::DMat3 * DVec3`: columns times components, summed left to right.
-                Some(s) => array(|a| array(|l| cols[0][a] * s[0][l] + cols[1][a] * s[1][l] + cols[2][a] * s[2][l])),
-                None => {
-                    let suns: [[f64; 3]; 4] = array(|l| self.true_sun(&o[l].truth));
-                    array(|a| array(|l| suns[l][a]))
+        let quads = &lanes.quads[first / 4..first / 4 + full];
+        // A block's inverse model first, then its angles: two short loops whose iterations
+        // overlap, where one loop of both was bound by its chain of divisions and roots.
+        for ((e, o), q) in out.chunks_mut(4 * BLOCK).zip(obs.chunks(4 * BLOCK)).zip(quads.chunks(BLOCK)) {
+            let mut est = [([[0.0; 4]; 3], [false; 4]); BLOCK];
+            for (est, q) in est.iter_mut().zip(q) {
+                *est = self.inverse.apply_soa(&q.m);
+            }
+            for (((e, o), q), (est, plain)) in e.chunks_exact_mut(4).zip(o.chunks_exact(4)).zip(q).zip(&est) {
+                let truth: [[f64; 4]; 3] = match &q.sun {
+                    // As `glam::DMat3 * DVec3`: columns times components, summed left to right.
+                    Some(s) => {
+                        let s = s.map(F64x4);
+                        let axis = |a: usize| (cols[0][a] * s[0] + cols[1][a] * s[1] + cols[2][a] * s[2]).0;
+                        [axis(0), axis(1), axis(2)]
+                    }
+                    None => self.platform_suns(o),
+                };
+                e.copy_from_slice(&angle_between_lanes(&truth, est));
+                if *plain != [true; 4] {
+                    self.uncommon_lanes(o, *plain, miss, e);
                 }
-            };
-            let angle = angle_between_lanes(&truth, &est);
-            for l in 0..4 {
-                e[l] = if plain[l] { angle[l] } else { self.angle_error(&o[l]).unwrap_or(miss) };
             }
         }
         for (o, e) in obs[4 * full..].iter().zip(&mut out[4 * full..]) {
             *e = self.angle_error(o).unwrap_or(miss);
+        }
+    }
+
+    /// Lab-platform truths of four observations by component (out of the lanes' hot loop).
+    #[cold]
+    #[inline(never)]
+    fn platform_suns(&self, o: &[Observation]) -> [[f64; 4]; 3] {
+        let suns: [[f64; 3]; 4] = array(|l| self.true_sun(&o[l].truth));
+        array(|a| array(|l| suns[l][a]))
+    }
+
+    /// The lanes the inverse model's common path left out, one at a time (out of the hot loop).
+    #[cold]
+    #[inline(never)]
+    fn uncommon_lanes(&self, o: &[Observation], plain: [bool; 4], miss: f64, e: &mut [f64]) {
+        for l in (0..4).filter(|&l| !plain[l]) {
+            e[l] = self.angle_error(&o[l]).unwrap_or(miss);
         }
     }
 
@@ -177,6 +204,9 @@ crate::cpu::simd::dispatch! {
         model.angle_errors_lanes(lanes, first, miss, out)
     }
 }
+
+/// Quads of observations per block of [`StateModel::angle_errors_into`]'s loop.
+const BLOCK: usize = 8;
 
 /// A fit's observations four at a time, stored by component for the lanes of
 /// [`StateModel::angle_errors_into`]: built once per fit, since the peaks and truths stay the

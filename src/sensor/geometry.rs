@@ -1,7 +1,7 @@
 //! Forward and inverse sensor models in f64 (thesis §2.1, §3.3). Derivations in `docs/geometry.md`.
 
 use super::Sensor;
-use crate::lanes::array;
+use crate::lanes::F64x4;
 use thiserror::Error;
 
 /// Logical peak order used everywhere: x1, x2 (slits at x = -d_x, +d_x), y1, y2 (y = -d_y, +d_y).
@@ -255,8 +255,8 @@ impl InverseModel<'_> {
 
     /// [`InverseModel::apply`] of four peak sets at once, as four lanes, stored by component
     /// (`m[peak][lane]` in, `s[axis][lane]` out): the same operations in the same order per lane,
-    /// as branch-free element loops (a chip is a select) that a kernel compiled for AVX2 runs as
-    /// one register. Lane `l` of the mask is set where `apply` gives `Ok` by its common path (on
+    /// as [`F64x4`] operations (a chip is a select) that a kernel compiled for AVX2 runs in one
+    /// register. Lane `l` of the mask is set where `apply` gives `Ok` by its common path (on
     /// the array, refracted, s_z clear of the FOV edge), and the lane then holds `apply`'s bits;
     /// where it is clear the caller must ask `apply` (an error, or a sun within 1e-12 of the
     /// edge's cosine).
@@ -267,34 +267,34 @@ impl InverseModel<'_> {
         let (sp, cp) = self.phi;
         let (hi, edge) = (sensor.pixels as f64 - 0.5, sensor.chip_pixels() as f64 - 0.5);
         let (pitch, gap_long, gap_trans) = (sensor.pixel_pitch, sensor.gap_long, sensor.gap_trans);
+        let m = m.map(F64x4);
         // On the array: `v >= -0.5 && v <= hi`, false for NaN and both infinities.
-        let on = lanes(|l| m.iter().all(|p| (p[l] >= -0.5) & (p[l] <= hi)) as u8 as f64);
+        let on = m.iter().fold(F64x4::splat(f64::from_bits(!0)), |on, p| on.and(p.ge(-0.5).and(p.le(hi))));
         // As `Sensor::plane_coordinate`, the chip a select (`- g s` is `+ g (-s)`, the same bits).
-        let mut plane = [[0.0; 4]; 4];
+        let mut plane = [F64x4::default(); 4];
         for (k, (p, m)) in plane.iter_mut().zip(m).enumerate() {
             let (rho, cos, sin) = if k < 2 { (sensor.rho_x, c, -s) } else { (sensor.rho_y, s, c) };
-            let tau = lanes(|l| m[l] * pitch + if m[l] >= edge { gap_long } else { 0.0 });
-            let g = lanes(|l| if m[l] >= edge { gap_trans } else { 0.0 });
-            *p = lanes(|l| rho + tau[l] * cos + g[l] * sin);
+            let chip2 = m.ge(edge);
+            let tau = m * pitch + chip2.select(gap_long, 0.0);
+            let g = chip2.select(gap_trans, 0.0);
+            *p = rho + tau * cos + g * sin;
         }
         let [p0, p1, p2, p3] = plane;
-        let t0 = lanes(|l| -(0.5 * (p0[l] + p1[l])) / sensor.h);
-        let t1 = lanes(|l| -(0.5 * (p2[l] + p3[l])) / sensor.h);
+        let t0 = -(0.5 * (p0 + p1)) / sensor.h;
+        let t1 = -(0.5 * (p2 + p3)) / sensor.h;
         // As `sun_from_slopes`, then `check_sun_within`.
-        let sz = lanes(|l| 1.0 / (1.0 + t0[l] * t0[l] + t1[l] * t1[l]).sqrt());
-        let (sx, sy) = (lanes(|l| t0[l] * sz[l]), lanes(|l| t1[l] * sz[l]));
-        let x = lanes(|l| sensor.n_glass * (sx[l] * cp - sy[l] * sp));
-        let y = lanes(|l| sensor.n_glass * (sx[l] * sp + sy[l] * cp));
-        let tan2 = lanes(|l| x[l] * x[l] + y[l] * y[l]);
-        let z = lanes(|l| (1.0 - tan2[l]).sqrt());
-        let norm = lanes(|l| (x[l] * x[l] + y[l] * y[l] + z[l] * z[l]).sqrt());
-        let unit = [lanes(|l| x[l] / norm[l]), lanes(|l| y[l] / norm[l]), lanes(|l| z[l] / norm[l])];
+        let sz = 1.0 / (1.0 + t0 * t0 + t1 * t1).sqrt();
+        let (sx, sy) = (t0 * sz, t1 * sz);
+        let x = sensor.n_glass * (sx * cp - sy * sp);
+        let y = sensor.n_glass * (sx * sp + sy * cp);
+        let tan2 = x * x + y * y;
+        let z = (1.0 - tan2).sqrt();
+        let norm = (x * x + y * y + z * z).sqrt();
+        let unit = [x / norm, y / norm, z / norm];
         // A finite, non-zero norm (`0 < norm < inf`, false for NaN) means finite components; a
         // unit z above `surely_inside` (> 0) a lit sun clear of the field's edge.
-        let inside = |l: usize| {
-            (tan2[l] < 1.0) & (norm[l] > 0.0) & (norm[l] < f64::INFINITY) & (unit[2][l] > self.surely_inside)
-        };
-        (unit, std::array::from_fn(|l| inside(l) & (on[l] == 1.0)))
+        let inside = tan2.lt(1.0).and(norm.gt(0.0)).and(norm.lt(f64::INFINITY)).and(unit[2].gt(self.surely_inside));
+        (unit.map(|u| u.0), inside.and(on).mask_lanes())
     }
 
     /// Eq 2.7–2.9 and inverse refraction: glass slopes `(s_x/s_z, s_y/s_z)` → unit `s0`.
@@ -324,15 +324,16 @@ pub fn angle_between(a: [f64; 3], b: [f64; 3]) -> f64 {
 
 /// [`angle_between`] of four pairs of vectors stored by component (`a[axis][lane]`): the same
 /// cross and dot products, the angle by [`atan2_lanes`] (within 2 ulp of the scalar's, not its
-/// bits). Branch-free element loops, for kernels compiled for AVX2.
+/// bits). [`F64x4`] operations, for kernels compiled for AVX2.
 #[inline(always)]
 pub fn angle_between_lanes(a: &[[f64; 4]; 3], b: &[[f64; 4]; 3]) -> [f64; 4] {
-    let c0 = lanes(|l| a[1][l] * b[2][l] - a[2][l] * b[1][l]);
-    let c1 = lanes(|l| a[2][l] * b[0][l] - a[0][l] * b[2][l]);
-    let c2 = lanes(|l| a[0][l] * b[1][l] - a[1][l] * b[0][l]);
-    let cross = lanes(|l| (c0[l] * c0[l] + c1[l] * c1[l] + c2[l] * c2[l]).sqrt());
-    let dot = lanes(|l| a[0][l] * b[0][l] + a[1][l] * b[1][l] + a[2][l] * b[2][l]);
-    atan2_lanes(cross, dot)
+    let (a, b) = (a.map(F64x4), b.map(F64x4));
+    let c0 = a[1] * b[2] - a[2] * b[1];
+    let c1 = a[2] * b[0] - a[0] * b[2];
+    let c2 = a[0] * b[1] - a[1] * b[0];
+    let cross = (c0 * c0 + c1 * c1 + c2 * c2).sqrt();
+    let dot = a[0] * b[0] + a[1] * b[1] + a[2] * b[2];
+    atan2_lanes(cross.0, dot.0)
 }
 
 /// `atan2(|y|, x)` per lane: the angle in `[0, pi]` whose tangent is `|y| / x` (what an angle
@@ -361,27 +362,24 @@ pub fn atan2_lanes(y: [f64; 4], x: [f64; 4]) -> [f64; 4] {
     // pi/2 less its f64 rounding.
     const MOREBITS: f64 = 6.123233995736765886130e-17;
     use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
-    let (ay, ax) = (lanes(|l| y[l].abs()), lanes(|l| x[l].abs()));
-    let num = lanes(|l| if ay[l] > ax[l] { ax[l] } else { ay[l] });
-    let den = lanes(|l| if ay[l] > ax[l] { ay[l] } else { ax[l] });
+    let (y, x) = (F64x4(y), F64x4(x));
+    let (ay, ax) = (y.abs(), x.abs());
+    let swap = ay.gt(ax);
+    let (num, den) = (swap.select(ax, ay), swap.select(ay, ax));
     // Both zero: the angle 0, as libm's (`num * 0` keeps a NaN).
-    let t = lanes(|l| if den[l] == 0.0 { num[l] * 0.0 } else { num[l] / den[l] });
-    let z = lanes(|l| if t[l] > 0.66 { (t[l] - 1.0) / (t[l] + 1.0) } else { t[l] });
-    let zz = lanes(|l| z[l] * z[l]);
-    let p = lanes(|l| (((P[0] * zz[l] + P[1]) * zz[l] + P[2]) * zz[l] + P[3]) * zz[l] + P[4]);
-    let q = lanes(|l| ((((zz[l] + Q[0]) * zz[l] + Q[1]) * zz[l] + Q[2]) * zz[l] + Q[3]) * zz[l] + Q[4]);
-    let r = lanes(|l| z[l] * (zz[l] * p[l] / q[l]) + z[l]);
-    let r = lanes(|l| if t[l] > 0.66 { FRAC_PI_4 + (r[l] + 0.5 * MOREBITS) } else { r[l] });
-    let r = lanes(|l| if ay[l] > ax[l] { FRAC_PI_2 + (MOREBITS - r[l]) } else { r[l] });
+    let t = den.eq(0.0).select(num * 0.0, num / den);
+    let reduce = t.gt(0.66);
+    // Angles below ~33 degrees (a cost's errors) need no reduction: skip its division.
+    let z = if reduce.any() { reduce.select((t - 1.0) / (t + 1.0), t) } else { t };
+    let zz = z * z;
+    let p = (((P[0] * zz + P[1]) * zz + P[2]) * zz + P[3]) * zz + P[4];
+    let q = ((((zz + Q[0]) * zz + Q[1]) * zz + Q[2]) * zz + Q[3]) * zz + Q[4];
+    let r = z * (zz * p / q) + z;
+    let r = reduce.select(FRAC_PI_4 + (r + 0.5 * MOREBITS), r);
+    let r = swap.select(FRAC_PI_2 + (MOREBITS - r), r);
     // Reflect for negative x; at x = -0 only the zero angle (pi), as libm (y != 0 there is pi/2).
-    let reflect = |l: usize| x[l].is_sign_negative() & ((x[l] != 0.0) | (ay[l] == 0.0));
-    lanes(|l| if reflect(l) { PI + (2.0 * MOREBITS - r[l]) } else { r[l] })
-}
-
-/// Four f64 lanes (one AVX2 register): [`array`] at that width.
-#[inline(always)]
-fn lanes(f: impl Fn(usize) -> f64) -> [f64; 4] {
-    array(f)
+    let reflect = x.sign_negative().and(x.ne(0.0).or(ay.eq(0.0)));
+    reflect.select(PI + (2.0 * MOREBITS - r), r).0
 }
 
 /// Unit vector at `zeta` off boresight and `azimuth` from +x toward +y [rad].
