@@ -35,6 +35,7 @@ pub fn estimate_batched<F: FitStage>(
 ) -> Result<Vec<FrameEstimate>, GpuError> {
     let px = sensor.pixels as usize;
     let layout = Layout::new(sensor);
+    let inverse = sensor.inverse_model();
     let mut out = Vec::with_capacity(frames.len() / px.max(1));
     for (b, block) in frames.chunks(BLOCK * px.max(1)).enumerate() {
         let first = b * BLOCK;
@@ -70,7 +71,7 @@ pub fn estimate_batched<F: FitStage>(
                 Ok((prep, setup)) => {
                     let r = next.next().expect("one result per fitted frame, checked above");
                     match stage.finish(&setup, r) {
-                        Ok(refined) => finalize(sensor, &layout, &prep, refined),
+                        Ok(refined) => finalize(&inverse, &layout, &prep, refined),
                         Err(s) => FrameEstimate::failed(s, prep.det.count),
                     }
                 }

@@ -81,6 +81,7 @@ fn estimate_chunk<F: LaneFit>(
     w: &mut Work<F::Setup, F::Scratch>,
 ) {
     let layout = fit.layout();
+    let inverse = sensor.inverse_model();
     let px = layout.pixels;
     w.fits.clear();
     for (i, frame) in chunk.chunks(px).enumerate() {
@@ -108,7 +109,7 @@ fn estimate_chunk<F: LaneFit>(
         fit.fit_lanes(&setups[..n], &rows[..n], &mut fits, &mut w.lanes);
         for ((i, prep, setup), r) in block.iter().flatten().zip(&fits) {
             out[*i] = match fit.lane_finish(setup, r) {
-                Ok(refined) => finalize(sensor, layout, prep, refined),
+                Ok(refined) => finalize(&inverse, layout, prep, refined),
                 Err(s) => FrameEstimate::failed(s, prep.det.count),
             };
         }

@@ -21,6 +21,7 @@ pub mod width_model;
 use crate::detect::{count_check, find_peaks, match_peaks, DetectConfig, Detection, Failure, Layout, Match};
 use crate::engine::Engine;
 use crate::gpu::GpuError;
+use crate::sensor::geometry::InverseModel;
 use crate::sensor::{GeometryError, Sensor};
 use rayon::prelude::*;
 use width_model::WidthModel;
@@ -396,7 +397,9 @@ fn prepare_detected(
 }
 
 /// Refined chip-1 coordinates → pixel coordinates → sun vector, with the frame's status.
-pub fn finalize(sensor: &Sensor, layout: &Layout, prep: &Prepared, r: Refined) -> FrameEstimate {
+/// `inverse` is the sensor's [`Sensor::inverse_model`], made once for many frames (its
+/// trigonometry was a per-frame cost).
+pub fn finalize(inverse: &InverseModel, layout: &Layout, prep: &Prepared, r: Refined) -> FrameEstimate {
     let peaks = prep.det.count;
     let mut est = FrameEstimate {
         status: Status::Ok,
@@ -417,7 +420,7 @@ pub fn finalize(sensor: &Sensor, layout: &Layout, prep: &Prepared, r: Refined) -
         }
     }
     est.m = Some(m);
-    match sensor.inverse(m) {
+    match inverse.apply(m) {
         // `ok` never carries a NaN: a non-finite answer is a failed fit.
         Ok(s) if s.iter().any(|c| !c.is_finite()) => {
             est.status = Status::Diverged;
@@ -462,12 +465,12 @@ pub fn estimate_frame(
     frame: &[f32],
     ws: &mut Workspace,
 ) -> FrameEstimate {
-    estimate_frame_with(sensor, layout, est, opts, frame, None, ws)
+    estimate_frame_with(&sensor.inverse_model(), layout, est, opts, frame, None, ws)
 }
 
 /// [`estimate_frame`] from the frame's detection when there is one.
 fn estimate_frame_with(
-    sensor: &Sensor,
+    inverse: &InverseModel,
     layout: &Layout,
     est: &dyn Estimator,
     opts: &EstimateOptions,
@@ -480,7 +483,7 @@ fn estimate_frame_with(
         Err((f, n)) => return FrameEstimate::failed(f.into(), n),
     };
     match est.refine(&FrameContext { frame, prep: &prep }, ws) {
-        Ok(r) => finalize(sensor, layout, &prep, r),
+        Ok(r) => finalize(inverse, layout, &prep, r),
         Err(s) => FrameEstimate::failed(s, prep.det.count),
     }
 }
@@ -522,9 +525,10 @@ pub fn estimate_frames_detected(
         return Ok(profile::estimate_lanes(sensor, frames, dets, opts));
     }
     let layout = Layout::new(sensor);
+    let inverse = sensor.inverse_model();
     let est = estimator(sensor, opts);
     let frame = |ws: &mut Workspace, (i, f): (usize, &[f32])| {
-        estimate_frame_with(sensor, &layout, est.as_ref(), opts, f, dets.map(|d| &d[i]), ws)
+        estimate_frame_with(&inverse, &layout, est.as_ref(), opts, f, dets.map(|d| &d[i]), ws)
     };
     Ok(frames.par_chunks(px).enumerate().map_init(Workspace::default, frame).collect())
 }

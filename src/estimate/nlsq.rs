@@ -280,6 +280,7 @@ pub fn estimate_batched(
 ) -> Result<Vec<FrameEstimate>, GpuError> {
     let px = sensor.pixels as usize;
     let layout = Layout::new(sensor);
+    let inverse = sensor.inverse_model();
     let nlsq = Nlsq::new(layout, opts);
     let mut out = Vec::with_capacity(frames.len() / px.max(1));
     for (b, block) in frames.chunks(GPU_BLOCK * px).enumerate() {
@@ -313,7 +314,7 @@ pub fn estimate_batched(
                 Stage::Fit(prep, setup) => {
                     let r = results.next().ok_or_else(|| GpuError::Map("fewer NLSQ results than frames".into()))?;
                     match nlsq.finish(&setup, &r) {
-                        Ok(refined) => finalize(sensor, &layout, &prep, refined),
+                        Ok(refined) => finalize(&inverse, &layout, &prep, refined),
                         Err(s) => FrameEstimate::failed(s, prep.det.count),
                     }
                 }
