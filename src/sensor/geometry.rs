@@ -369,7 +369,8 @@ pub fn atan2_lanes(y: [f64; 4], x: [f64; 4]) -> [f64; 4] {
     // Both zero: the angle 0, as libm's (`num * 0` keeps a NaN).
     let t = den.eq(0.0).select(num * 0.0, num / den);
     let reduce = t.gt(0.66);
-    // Angles below ~33 degrees (a cost's errors) need no reduction: skip its division.
+    // Only ratios above 0.66 (angles within about 12 degrees of 45 or 135) are reduced: skip
+    // the reduction's division when no lane has one (a cost's milliradian errors never do).
     let z = if reduce.any() { reduce.select((t - 1.0) / (t + 1.0), t) } else { t };
     let zz = z * z;
     let p = (((P[0] * zz + P[1]) * zz + P[2]) * zz + P[3]) * zz + P[4];
