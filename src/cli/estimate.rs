@@ -6,7 +6,7 @@
 use super::check_outputs;
 use crate::dataset::Dataset;
 use crate::engine::{Backend, Engine};
-use crate::estimate::report::{accuracy, accuracy_of, frame_errors, write_report};
+use crate::estimate::report::{accuracy, accuracy_of, frame_errors, truth_zetas, write_report};
 use crate::estimate::width_model::{WidthModel, DEFAULT_SIGMA_PX, MAX_SIGMA_PX, MIN_SIGMA_PX};
 use crate::estimate::{dataset_options, estimate_frames, Algorithm, FrameEstimate, Status};
 use crate::io::{num, write_csv};
@@ -175,12 +175,13 @@ pub const STREAM_FRAMES: usize = 4096;
 /// read, not a whole block.
 const FIRST_BLOCK_FRAMES: usize = 1024;
 
-/// What a streamed run keeps of every frame: its status and, with truth, its error; the truth
-/// (read beside the first blocks' fit); and the written, not yet committed, CSV.
+/// What a streamed run keeps of every frame: its status and, with truth, its error and its
+/// truth's off-boresight angle; and the written, not yet committed, CSV.
 struct Streamed {
     statuses: Vec<Status>,
     errs: Vec<Option<f64>>,
-    truth: Option<Vec<[f64; 3]>>,
+    /// The summary's rings: worked out by the writer once truth.csv is read.
+    zetas: Option<Vec<f64>>,
     out: CsvOut,
 }
 
@@ -235,6 +236,8 @@ fn estimate_streamed(
         let writer = scope.spawn(move || -> Result<Streamed> {
             let (mut out, mut buf) = (out, Vec::new());
             let truth = ds.read_truth()?.1;
+            // The rings' angles now, while the first blocks are fitted (the summary needs them).
+            let zetas = truth.as_deref().map(truth_zetas);
             let mut errs = Vec::new();
             for (first, results) in fitted {
                 let e = truth.as_ref().map(|t| frame_errors(&results, &t[first..first + results.len()]));
@@ -243,7 +246,7 @@ fn estimate_streamed(
                 out.write(&buf)?;
                 errs.extend(e.into_iter().flatten());
             }
-            Ok(Streamed { statuses: Vec::new(), errs, truth, out })
+            Ok(Streamed { statuses: Vec::new(), errs, zetas, out })
         });
         let fit = || -> Result<()> {
             let mut first = 0;
@@ -310,12 +313,12 @@ pub fn run(args: &EstimateArgs, force: bool) -> Result<()> {
     opts.profile.cpu = args.profile_cpu;
     if stream {
         let t0 = Instant::now();
-        let Streamed { statuses, errs, truth, out } = estimate_streamed(args, &ds, source, &opts, &engine)?;
+        let Streamed { statuses, errs, zetas, out } = estimate_streamed(args, &ds, source, &opts, &engine)?;
         // The summary is worked out while the CSV goes to disk, and printed once it is in place.
         let summary = std::thread::scope(|scope| -> Result<String> {
             let commit = scope.spawn(move || out.commit());
-            let summary = match &truth {
-                Some(truth) => accuracy_of(args.algorithm.name(), statuses.iter().copied(), &errs, truth).text(),
+            let summary = match &zetas {
+                Some(zetas) => accuracy_of(args.algorithm.name(), statuses.iter().copied(), &errs, zetas).text(),
                 None => no_truth_summary(statuses.iter().copied()),
             };
             commit.join().map_err(|_| anyhow::anyhow!("the CSV commit panicked"))??;

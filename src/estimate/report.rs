@@ -100,6 +100,12 @@ fn zeta_deg(t: &[f64; 3]) -> f64 {
     angle_between(*t, [0.0, 0.0, 1.0]).to_degrees()
 }
 
+/// Every truth's off-boresight angle [deg], the rings' key of [`accuracy_of`]: a streamed run
+/// finds them beside the fit, as soon as truth.csv is read, not in the summary's serial tail.
+pub fn truth_zetas(truth: &[[f64; 3]]) -> Vec<f64> {
+    truth.par_iter().map(zeta_deg).collect()
+}
+
 /// The ring `b < bins` with `b BIN_DEG <= zeta < (b + 1) BIN_DEG`, exactly (the quotient's
 /// rounding corrected against the ring's edges), if any.
 fn ring_of(zeta: f64, bins: usize) -> Option<usize> {
@@ -117,15 +123,16 @@ fn ring_of(zeta: f64, bins: usize) -> Option<usize> {
 
 /// Build the report of `results` against `truth` (one truth vector per frame).
 pub fn accuracy(algorithm: &str, results: &[FrameEstimate], truth: &[[f64; 3]]) -> AccuracyReport {
-    accuracy_of(algorithm, results.iter().map(|r| r.status), &frame_errors(results, truth), truth)
+    accuracy_of(algorithm, results.iter().map(|r| r.status), &frame_errors(results, truth), &truth_zetas(truth))
 }
 
-/// [`accuracy`] from each frame's status and error alone (what a streamed run keeps).
+/// [`accuracy`] from each frame's status and error alone (what a streamed run keeps), and its
+/// truth's off-boresight angle ([`truth_zetas`]).
 pub fn accuracy_of(
     algorithm: &str,
     statuses: impl IntoIterator<Item = super::Status>,
     errs: &[Option<f64>],
-    truth: &[[f64; 3]],
+    zetas: &[f64],
 ) -> AccuracyReport {
     // Counted by status in an array, named once at the end (not a map entry per frame).
     let mut counts = [0usize; super::Status::ALL.len()];
@@ -139,13 +146,11 @@ pub fn accuracy_of(
         .map(|&s| (s.as_str().to_string(), counts[s as usize]))
         .collect();
     let ok: Vec<f64> = errs.iter().flatten().copied().collect();
-    // Each truth's ring once (not one pass over the set per ring), on the pool: this summary
-    // is the serial tail of a whole `estimate` run. The rings keep the frame order.
-    let zetas: Vec<f64> = truth.par_iter().map(zeta_deg).collect();
+    // Each truth's ring once (not one pass over the set per ring); the rings keep the frame order.
     let top = zetas.iter().copied().fold(0.0, f64::max);
     let bins = ((top / BIN_DEG).floor() as usize + 1).max(1);
     let mut rings: Vec<Vec<f64>> = vec![Vec::new(); bins];
-    for (e, &z) in errs.iter().zip(&zetas) {
+    for (e, &z) in errs.iter().zip(zetas) {
         if let (Some(e), Some(b)) = (e, ring_of(z, bins)) {
             rings[b].push(*e);
         }
@@ -367,7 +372,7 @@ mod tests {
                 .collect();
             let statuses: Vec<Status> = (0..n).map(|i| Status::ALL[(i * 7 + i / 13) % Status::ALL.len()]).collect();
             let errs: Vec<Option<f64>> = (0..n).map(|i| (statuses[i] == Status::Ok).then(|| 1e-3 * next())).collect();
-            let rep = accuracy_of("t", statuses.iter().copied(), &errs, &truth);
+            let rep = accuracy_of("t", statuses.iter().copied(), &errs, &truth_zetas(&truth));
             let mut want: BTreeMap<String, usize> = BTreeMap::new();
             for s in &statuses {
                 *want.entry(s.as_str().to_string()).or_insert(0) += 1;
