@@ -112,27 +112,27 @@ impl F64x4 {
 
     /// Mask of the lanes where `self > o` (and so on below; false where either is NaN).
     #[inline(always)]
-    pub fn gt(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_gt(self, o: impl Into<F64x4>) -> F64x4 {
         self.compare(o.into(), |a, b| a > b)
     }
     #[inline(always)]
-    pub fn ge(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_ge(self, o: impl Into<F64x4>) -> F64x4 {
         self.compare(o.into(), |a, b| a >= b)
     }
     #[inline(always)]
-    pub fn lt(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_lt(self, o: impl Into<F64x4>) -> F64x4 {
         self.compare(o.into(), |a, b| a < b)
     }
     #[inline(always)]
-    pub fn le(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_le(self, o: impl Into<F64x4>) -> F64x4 {
         self.compare(o.into(), |a, b| a <= b)
     }
     #[inline(always)]
-    pub fn eq(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_eq(self, o: impl Into<F64x4>) -> F64x4 {
         self.compare(o.into(), |a, b| a == b)
     }
     #[inline(always)]
-    pub fn ne(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_ne(self, o: impl Into<F64x4>) -> F64x4 {
         self.compare(o.into(), |a, b| a != b)
     }
     /// Mask of the lanes whose sign bit is set (`-0.0` and negative NaNs included).
@@ -226,12 +226,12 @@ mod tests {
             assert!(same_bits(-x, a.map(|p| -p)) && same_bits(x.sqrt(), a.map(f64::sqrt)));
             assert!(same_bits(x.abs(), a.map(f64::abs)));
             let cmp: [(F64x4, Compare); 6] = [
-                (x.gt(y), |p, q| p > q),
-                (x.ge(y), |p, q| p >= q),
-                (x.lt(y), |p, q| p < q),
-                (x.le(y), |p, q| p <= q),
-                (x.eq(y), |p, q| p == q),
-                (x.ne(y), |p, q| p != q),
+                (x.cmp_gt(y), |p, q| p > q),
+                (x.cmp_ge(y), |p, q| p >= q),
+                (x.cmp_lt(y), |p, q| p < q),
+                (x.cmp_le(y), |p, q| p <= q),
+                (x.cmp_eq(y), |p, q| p == q),
+                (x.cmp_ne(y), |p, q| p != q),
             ];
             for (mask, f) in cmp {
                 let want: [bool; 4] = std::array::from_fn(|l| f(a[l], b[l]));
@@ -241,14 +241,14 @@ mod tests {
                 let picked = mask.select(x, y);
                 assert!(same_bits(picked, std::array::from_fn(|l| if want[l] { a[l] } else { b[l] })));
             }
-            let (p, q) = (x.gt(y), x.lt(y));
+            let (p, q) = (x.cmp_gt(y), x.cmp_lt(y));
             let both: [bool; 4] = std::array::from_fn(|l| p.mask_lanes()[l] & q.mask_lanes()[l]);
             let either: [bool; 4] = std::array::from_fn(|l| p.mask_lanes()[l] | q.mask_lanes()[l]);
             assert_eq!(p.and(q).mask_lanes(), both);
             assert_eq!(p.or(q).mask_lanes(), either);
             assert_eq!(x.sign_negative().mask_lanes(), a.map(f64::is_sign_negative));
         }
-        assert!(!F64x4::splat(0.0).any() && F64x4::splat(1.0).ge(F64x4::splat(1.0)).any());
+        assert!(!F64x4::splat(0.0).any() && F64x4::splat(1.0).cmp_ge(F64x4::splat(1.0)).any());
         assert_eq!(F64x4::splat(-f64::NAN).sign_negative().mask_lanes(), [true; 4]);
     }
 }
