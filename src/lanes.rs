@@ -59,6 +59,24 @@ f64x4_binary!(Sub, sub);
 f64x4_binary!(Mul, mul);
 f64x4_binary!(Div, div);
 
+/// Both masks (lane by lane, on the bits).
+impl std::ops::BitAnd for F64x4 {
+    type Output = F64x4;
+    #[inline(always)]
+    fn bitand(self, o: F64x4) -> F64x4 {
+        self.bits(o, |a, b| a & b)
+    }
+}
+
+/// Either mask.
+impl std::ops::BitOr for F64x4 {
+    type Output = F64x4;
+    #[inline(always)]
+    fn bitor(self, o: F64x4) -> F64x4 {
+        self.bits(o, |a, b| a | b)
+    }
+}
+
 impl std::ops::Neg for F64x4 {
     type Output = F64x4;
     #[inline(always)]
@@ -141,22 +159,11 @@ impl F64x4 {
         self.bits(self, |a, _| if a >> 63 == 1 { !0 } else { 0 })
     }
 
-    /// Both masks (lane by lane).
+    /// `self` is a mask: `t` where set, `f` elsewhere (as `F32x8::blend`).
     #[inline(always)]
-    pub fn and(self, o: F64x4) -> F64x4 {
-        self.bits(o, |a, b| a & b)
-    }
-    /// Either mask.
-    #[inline(always)]
-    pub fn or(self, o: F64x4) -> F64x4 {
-        self.bits(o, |a, b| a | b)
-    }
-
-    /// `if mask { a } else { b }` per lane (`self` a mask).
-    #[inline(always)]
-    pub fn select(self, a: impl Into<F64x4>, b: impl Into<F64x4>) -> F64x4 {
-        let (a, b) = (a.into(), b.into());
-        self.bits(a, |m, x| m & x).or(b.bits(self, |y, m| y & !m))
+    pub fn blend(self, t: impl Into<F64x4>, f: impl Into<F64x4>) -> F64x4 {
+        let (t, f) = (t.into(), f.into());
+        (self & t) | f.bits(self, |y, m| y & !m)
     }
 
     /// Whether any lane of a mask is set.
@@ -167,7 +174,7 @@ impl F64x4 {
 
     /// A mask's lanes as booleans.
     #[inline(always)]
-    pub fn mask_lanes(self) -> [bool; 4] {
+    pub fn lanes(self) -> [bool; 4] {
         self.0.map(|v| v.to_bits() != 0)
     }
 }
@@ -211,7 +218,7 @@ mod tests {
     }
 
     /// Every operation lane by lane against the same operation on one f64: arithmetic to the
-    /// bit (any NaN for NaN), comparisons as Rust's (false with a NaN, `!=` true), the select, the
+    /// bit (any NaN for NaN), comparisons as Rust's (false with a NaN, `!=` true), the blend, the
     /// masks' `and`/`or`/`any`, and the sign bit of zeros and NaNs.
     #[test]
     fn operations_are_the_f64_ones_lane_by_lane() {
@@ -235,20 +242,20 @@ mod tests {
             ];
             for (mask, f) in cmp {
                 let want: [bool; 4] = std::array::from_fn(|l| f(a[l], b[l]));
-                assert_eq!(mask.mask_lanes(), want, "{a:?} {b:?}");
+                assert_eq!(mask.lanes(), want, "{a:?} {b:?}");
                 assert!(mask.0.iter().all(|v| v.to_bits() == 0 || v.to_bits() == !0));
                 assert_eq!(mask.any(), want.iter().any(|&w| w));
-                let picked = mask.select(x, y);
+                let picked = mask.blend(x, y);
                 assert!(same_bits(picked, std::array::from_fn(|l| if want[l] { a[l] } else { b[l] })));
             }
             let (p, q) = (x.cmp_gt(y), x.cmp_lt(y));
-            let both: [bool; 4] = std::array::from_fn(|l| p.mask_lanes()[l] & q.mask_lanes()[l]);
-            let either: [bool; 4] = std::array::from_fn(|l| p.mask_lanes()[l] | q.mask_lanes()[l]);
-            assert_eq!(p.and(q).mask_lanes(), both);
-            assert_eq!(p.or(q).mask_lanes(), either);
-            assert_eq!(x.sign_negative().mask_lanes(), a.map(f64::is_sign_negative));
+            let both: [bool; 4] = std::array::from_fn(|l| p.lanes()[l] & q.lanes()[l]);
+            let either: [bool; 4] = std::array::from_fn(|l| p.lanes()[l] | q.lanes()[l]);
+            assert_eq!((p & q).lanes(), both);
+            assert_eq!((p | q).lanes(), either);
+            assert_eq!(x.sign_negative().lanes(), a.map(f64::is_sign_negative));
         }
         assert!(!F64x4::splat(0.0).any() && F64x4::splat(1.0).cmp_ge(F64x4::splat(1.0)).any());
-        assert_eq!(F64x4::splat(-f64::NAN).sign_negative().mask_lanes(), [true; 4]);
+        assert_eq!(F64x4::splat(-f64::NAN).sign_negative().lanes(), [true; 4]);
     }
 }

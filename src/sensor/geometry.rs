@@ -269,14 +269,14 @@ impl InverseModel<'_> {
         let (pitch, gap_long, gap_trans) = (sensor.pixel_pitch, sensor.gap_long, sensor.gap_trans);
         let m = m.map(F64x4);
         // On the array: `v >= -0.5 && v <= hi`, false for NaN and both infinities.
-        let on = m.iter().fold(F64x4::splat(f64::from_bits(!0)), |on, p| on.and(p.cmp_ge(-0.5).and(p.cmp_le(hi))));
+        let on = m.iter().fold(F64x4::splat(f64::from_bits(!0)), |on, p| on & p.cmp_ge(-0.5) & p.cmp_le(hi));
         // As `Sensor::plane_coordinate`, the chip a select (`- g s` is `+ g (-s)`, the same bits).
         let mut plane = [F64x4::default(); 4];
         for (k, (p, m)) in plane.iter_mut().zip(m).enumerate() {
             let (rho, cos, sin) = if k < 2 { (sensor.rho_x, c, -s) } else { (sensor.rho_y, s, c) };
             let chip2 = m.cmp_ge(edge);
-            let tau = m * pitch + chip2.select(gap_long, 0.0);
-            let g = chip2.select(gap_trans, 0.0);
+            let tau = m * pitch + chip2.blend(gap_long, 0.0);
+            let g = chip2.blend(gap_trans, 0.0);
             *p = rho + tau * cos + g * sin;
         }
         let [p0, p1, p2, p3] = plane;
@@ -293,12 +293,9 @@ impl InverseModel<'_> {
         let unit = [x / norm, y / norm, z / norm];
         // A finite, non-zero norm (`0 < norm < inf`, false for NaN) means finite components; a
         // unit z above `surely_inside` (> 0) a lit sun clear of the field's edge.
-        let inside = tan2
-            .cmp_lt(1.0)
-            .and(norm.cmp_gt(0.0))
-            .and(norm.cmp_lt(f64::INFINITY))
-            .and(unit[2].cmp_gt(self.surely_inside));
-        (unit.map(|u| u.0), inside.and(on).mask_lanes())
+        let inside =
+            tan2.cmp_lt(1.0) & norm.cmp_gt(0.0) & norm.cmp_lt(f64::INFINITY) & unit[2].cmp_gt(self.surely_inside);
+        (unit.map(|u| u.0), (inside & on).lanes())
     }
 
     /// Eq 2.7–2.9 and inverse refraction: glass slopes `(s_x/s_z, s_y/s_z)` → unit `s0`.
@@ -369,22 +366,22 @@ pub fn atan2_lanes(y: [f64; 4], x: [f64; 4]) -> [f64; 4] {
     let (y, x) = (F64x4(y), F64x4(x));
     let (ay, ax) = (y.abs(), x.abs());
     let swap = ay.cmp_gt(ax);
-    let (num, den) = (swap.select(ax, ay), swap.select(ay, ax));
+    let (num, den) = (swap.blend(ax, ay), swap.blend(ay, ax));
     // Both zero: the angle 0, as libm's (`num * 0` keeps a NaN).
-    let t = den.cmp_eq(0.0).select(num * 0.0, num / den);
+    let t = den.cmp_eq(0.0).blend(num * 0.0, num / den);
     let reduce = t.cmp_gt(0.66);
     // Only ratios above 0.66 (angles within about 12 degrees of 45 or 135) are reduced: skip
     // the reduction's division when no lane has one (a cost's milliradian errors never do).
-    let z = if reduce.any() { reduce.select((t - 1.0) / (t + 1.0), t) } else { t };
+    let z = if reduce.any() { reduce.blend((t - 1.0) / (t + 1.0), t) } else { t };
     let zz = z * z;
     let p = (((P[0] * zz + P[1]) * zz + P[2]) * zz + P[3]) * zz + P[4];
     let q = ((((zz + Q[0]) * zz + Q[1]) * zz + Q[2]) * zz + Q[3]) * zz + Q[4];
     let r = z * (zz * p / q) + z;
-    let r = reduce.select(FRAC_PI_4 + (r + 0.5 * MOREBITS), r);
-    let r = swap.select(FRAC_PI_2 + (MOREBITS - r), r);
+    let r = reduce.blend(FRAC_PI_4 + (r + 0.5 * MOREBITS), r);
+    let r = swap.blend(FRAC_PI_2 + (MOREBITS - r), r);
     // Reflect for negative x; at x = -0 only the zero angle (pi), as libm (y != 0 there is pi/2).
-    let reflect = x.sign_negative().and(x.cmp_ne(0.0).or(ay.cmp_eq(0.0)));
-    reflect.select(PI + (2.0 * MOREBITS - r), r).0
+    let reflect = x.sign_negative() & (x.cmp_ne(0.0) | ay.cmp_eq(0.0));
+    reflect.blend(PI + (2.0 * MOREBITS - r), r).0
 }
 
 /// Unit vector at `zeta` off boresight and `azimuth` from +x toward +y [rad].
