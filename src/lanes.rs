@@ -1,8 +1,8 @@
 //! `[f(0), f(1), ..]` for kernels written as element loops: [`array`] is `std::array::from_fn`
 //! as a loop that inlines into the caller, so a kernel compiled for AVX2 (`cpu::simd::dispatch!`)
 //! runs it as vector operations (`from_fn` itself is a generic the compiler may keep out of line,
-//! compiled for the baseline only). In the base layer, so the sensor's f64 lanes use it too,
-//! and [`F64x4`], the four f64 lanes of the inverse model and the angle.
+//! compiled for the baseline only). And [`F64x4`], the four f64 lanes of the inverse model and
+//! the angle: in the base layer, so the sensor's geometry can use them.
 
 /// `[f(0), f(1), ..]` as a loop that inlines into the caller's instruction set.
 #[inline(always)]
