@@ -174,29 +174,32 @@ crate::cpu::simd::dispatch! {
 
 /// The pass over a frame of counts, in integer lanes: the bits of non-negative floats order
 /// as the floats do, so the brightest and faintest pixel are a `max` and `min` of bits, and a
-/// count is a bit pattern at most 65535.0's that is an integer. `None` for any other frame.
+/// count is a bit pattern at most 65535.0's that is an integer. The largest pattern bounds them
+/// all, so the loop tests only integrality; a negative value (sign bit), a NaN or an infinity
+/// has a pattern above 65535.0's. `None` for any other frame.
 #[inline(always)]
 fn lane_stats(frame: &[f32]) -> Option<FrameStats> {
-    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: `(v + ROUND) - ROUND == v` for integers below 2^22
+    const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: `(v + ROUND) - ROUND == v` for |v| below 2^22
     const TOP: u32 = 0x477f_ff00; // 65535.0
     let chunks = frame.chunks_exact(LANES);
-    let (mut hi, mut lo, mut other) = ([0u32; LANES], [u32::MAX; LANES], [0u32; LANES]);
+    let (mut hi, mut lo, mut fraction) = ([0u32; LANES], [u32::MAX; LANES], [false; LANES]);
     for c in chunks.clone() {
         for i in 0..LANES {
             let (v, b) = (c[i], c[i].to_bits());
             hi[i] = hi[i].max(b);
             lo[i] = lo[i].min(b);
-            other[i] |= u32::from(b > TOP) | u32::from((v + ROUND) - ROUND != v);
+            fraction[i] |= (v + ROUND) - ROUND != v;
         }
     }
     for &v in chunks.remainder() {
         let b = v.to_bits();
         (hi[0], lo[0]) = (hi[0].max(b), lo[0].min(b));
-        other[0] |= u32::from(b > TOP) | u32::from(v.floor() != v);
+        fraction[0] |= v.floor() != v;
     }
-    (other.iter().all(|&o| o == 0) && !frame.is_empty()).then(|| FrameStats {
+    let top = hi.into_iter().fold(0, u32::max);
+    (top <= TOP && !fraction.contains(&true) && !frame.is_empty()).then(|| FrameStats {
         finite: true,
-        top: f32::from_bits(hi.into_iter().fold(0, u32::max)),
+        top: f32::from_bits(top),
         low: f32::from_bits(lo.into_iter().fold(u32::MAX, u32::min)),
         counts: true,
     })
@@ -418,6 +421,29 @@ pub fn is_maximum(frame: &[f32], n: usize) -> bool {
     left.into_iter().all(|j| v > frame[j]) && right.into_iter().all(|j| v >= frame[j])
 }
 
+/// Of the candidates `bits` among the eight pixels from `LANES * c`, those that are maxima
+/// ([`is_maximum`]): one comparison of each neighbour a lane where all four neighbours lie in the
+/// frame (no branch a candidate: a frame has tens of them, and their outcomes are a coin toss),
+/// pixel by pixel at the frame's ends.
+#[inline(always)]
+fn maxima_bits(frame: &[f32], c: usize, bits: u32) -> u32 {
+    let at = LANES * c;
+    if at >= 2 && at + LANES + 2 <= frame.len() {
+        let load = |from: usize| F32x8::from(<[f32; LANES]>::try_from(&frame[from..from + LANES]).unwrap_or_default());
+        let v = load(at);
+        let rule = v.cmp_gt(load(at - 2)) & v.cmp_gt(load(at - 1)) & v.cmp_ge(load(at + 1)) & v.cmp_ge(load(at + 2));
+        return bits & rule.bitmask();
+    }
+    let mut kept = 0;
+    let mut rest = bits;
+    while rest != 0 {
+        let k = rest.trailing_zeros();
+        rest &= rest - 1;
+        kept |= u32::from(is_maximum(frame, at + k as usize)) << k;
+    }
+    kept
+}
+
 /// Refined position of the maximum at `n`: the parabola vertex through `n - 1, n, n + 1`, which
 /// for a two-pixel plateau is its middle. Clamped to ±0.5 px; the pixel itself at the array ends.
 #[inline(always)]
@@ -462,13 +488,11 @@ crate::cpu::simd::dispatch! {
         let octets = frame.chunks_exact(LANES);
         let tail = octets.remainder().iter().enumerate().fold(0u32, |m, (k, &v)| m | ((v > t) as u32) << k);
         let masks = octets.map(|o| F32x8::from(<[f32; LANES]>::try_from(o).unwrap_or_default()).cmp_gt(t).bitmask());
-        for (c, mut bits) in masks.chain(std::iter::once(tail)).enumerate() {
+        for (c, bits) in masks.chain(std::iter::once(tail)).enumerate() {
+            let mut bits = if bits == 0 { 0 } else { maxima_bits(frame, c, bits) };
             while bits != 0 {
                 let n = LANES * c + bits.trailing_zeros() as usize;
                 bits &= bits - 1;
-                if !is_maximum(frame, n) {
-                    continue;
-                }
                 if det.count == MAX_PEAKS {
                     return Err(Failure::NoMatch);
                 }
