@@ -444,6 +444,27 @@ fn maxima_bits(frame: &[f32], c: usize, bits: u32) -> u32 {
     kept
 }
 
+/// Octets of a frame [`find_peaks`] tests against the threshold together.
+const SCAN_OCTETS: usize = 4;
+
+/// The maxima among the candidates `bits` of octet `c` into `det`, in increasing position; more
+/// than [`MAX_PEAKS`] is no sun image.
+#[inline(always)]
+fn add_maxima(det: &mut Detection, frame: &[f32], c: usize, bits: u32) -> Result<(), Failure> {
+    let mut bits = if bits == 0 { 0 } else { maxima_bits(frame, c, bits) };
+    while bits != 0 {
+        let n = LANES * c + bits.trailing_zeros() as usize;
+        bits &= bits - 1;
+        if det.count == MAX_PEAKS {
+            return Err(Failure::NoMatch);
+        }
+        let height = frame[n] as f64 - det.background.level;
+        det.peaks[det.count] = PhysicalPeak { index: n, position: vertex(frame, n), height };
+        det.count += 1;
+    }
+    Ok(())
+}
+
 /// Refined position of the maximum at `n`: the parabola vertex through `n - 1, n, n + 1`, which
 /// for a two-pixel plateau is its middle. Clamped to ±0.5 px; the pixel itself at the array ends.
 #[inline(always)]
@@ -485,22 +506,20 @@ crate::cpu::simd::dispatch! {
         // eight pixels at a time give a mask of the candidates, exactly.
         let t = threshold as f32;
         let t = if t as f64 > threshold { t.next_down() } else { t };
-        let octets = frame.chunks_exact(LANES);
-        let tail = octets.remainder().iter().enumerate().fold(0u32, |m, (k, &v)| m | ((v > t) as u32) << k);
-        let masks = octets.map(|o| F32x8::from(<[f32; LANES]>::try_from(o).unwrap_or_default()).cmp_gt(t).bitmask());
-        for (c, bits) in masks.chain(std::iter::once(tail)).enumerate() {
-            let mut bits = if bits == 0 { 0 } else { maxima_bits(frame, c, bits) };
-            while bits != 0 {
-                let n = LANES * c + bits.trailing_zeros() as usize;
-                bits &= bits - 1;
-                if det.count == MAX_PEAKS {
-                    return Err(Failure::NoMatch);
-                }
-                let height = frame[n] as f64 - background.level;
-                det.peaks[det.count] = PhysicalPeak { index: n, position: vertex(frame, n), height };
-                det.count += 1;
+        let (octets, rest) = frame.as_chunks::<LANES>();
+        // Four octets at a time: their brightest pixel a lane first, and the octets' masks only
+        // where that rises above the threshold (most of a frame is dark background).
+        for (g, group) in octets.chunks(SCAN_OCTETS).enumerate() {
+            let brightest = group.iter().fold(F32x8::splat(f32::NEG_INFINITY), |m, o| m.max(F32x8::from(*o)));
+            if !brightest.cmp_gt(t).any() {
+                continue;
+            }
+            for (k, o) in group.iter().enumerate() {
+                add_maxima(&mut det, frame, SCAN_OCTETS * g + k, F32x8::from(*o).cmp_gt(t).bitmask())?;
             }
         }
+        let tail = rest.iter().enumerate().fold(0u32, |m, (k, &v)| m | ((v > t) as u32) << k);
+        add_maxima(&mut det, frame, octets.len(), tail)?;
         Ok(det)
     }
 }
