@@ -506,20 +506,21 @@ crate::cpu::simd::dispatch! {
         // eight pixels at a time give a mask of the candidates, exactly.
         let t = threshold as f32;
         let t = if t as f64 > threshold { t.next_down() } else { t };
-        let (octets, rest) = frame.as_chunks::<LANES>();
+        let octets = frame.chunks_exact(LANES);
+        let (whole, rest) = (octets.len(), octets.remainder());
         // Four octets at a time: their brightest pixel a lane first, and the octets' masks only
         // where that rises above the threshold (most of a frame is dark background).
-        for (g, group) in octets.chunks(SCAN_OCTETS).enumerate() {
-            let brightest = group.iter().fold(F32x8::splat(f32::NEG_INFINITY), |m, o| m.max(F32x8::from(*o)));
-            if !brightest.cmp_gt(t).any() {
+        for (g, group) in frame[..LANES * whole].chunks(LANES * SCAN_OCTETS).enumerate() {
+            let lanes = group.chunks_exact(LANES).map(|o| F32x8::from(<[f32; LANES]>::try_from(o).unwrap_or_default()));
+            if !lanes.clone().fold(F32x8::splat(f32::NEG_INFINITY), F32x8::max).cmp_gt(t).any() {
                 continue;
             }
-            for (k, o) in group.iter().enumerate() {
-                add_maxima(&mut det, frame, SCAN_OCTETS * g + k, F32x8::from(*o).cmp_gt(t).bitmask())?;
+            for (k, v) in lanes.enumerate() {
+                add_maxima(&mut det, frame, SCAN_OCTETS * g + k, v.cmp_gt(t).bitmask())?;
             }
         }
         let tail = rest.iter().enumerate().fold(0u32, |m, (k, &v)| m | ((v > t) as u32) << k);
-        add_maxima(&mut det, frame, octets.len(), tail)?;
+        add_maxima(&mut det, frame, whole, tail)?;
         Ok(det)
     }
 }

@@ -18,6 +18,7 @@
 //! 0.17 px at worst): the centroid does not model the peak shape.
 
 use super::{Estimator, FrameContext, Refined, Status, Workspace};
+use crate::cpu::simd::Isa;
 use crate::detect::Layout;
 use crate::estimate::width_model::WidthModel;
 
@@ -49,6 +50,7 @@ impl Centroid {
 
     /// Eq 2.15 over pixels `lo..=hi`: `sum u(k) (I_k - b) / sum (I_k - b)` in chip-1
     /// coordinates of family `f`; `None` when the window holds no signal.
+    #[inline(always)]
     pub fn window_centroid(&self, frame: &[f32], bg: f64, f: usize, lo: usize, hi: usize) -> Option<f64> {
         let (mut s, mut sk) = (0.0, 0.0);
         for (k, &v) in frame.iter().enumerate().take(hi + 1).skip(lo) {
@@ -62,6 +64,7 @@ impl Centroid {
     /// The window `[lo, hi]` around pixel `c` for logical peak `k`, cut half-way to the other
     /// family's peaks (`m` holds the current pixel coordinates of all four; `skip` marks the
     /// same family's, a spacing apart).
+    #[inline(always)]
     fn window(&self, k: usize, c: usize, half: usize, m: &[f64; 4], skip: &[bool; 4], len: usize) -> (usize, usize) {
         let (mut lo, mut hi) = (c.saturating_sub(half) as f64, (c + half).min(len - 1) as f64);
         for (j, &mj) in m.iter().enumerate() {
@@ -81,6 +84,22 @@ impl Centroid {
 
 impl Estimator for Centroid {
     fn refine(&self, ctx: &FrameContext<'_>, _ws: &mut Workspace) -> Result<Refined, Status> {
+        refine_on(Isa::current(), self, ctx)
+    }
+}
+
+crate::cpu::simd::dispatch! {
+    /// [`Centroid`]'s refinement compiled for `isa`. On AVX2 its roundings (`round`, `floor`,
+    /// `ceil`, a few tens a frame) are single instructions instead of libm calls; nothing is
+    /// fused, so the positions are the same on both (`refinement_is_the_same_on_both_instruction_sets`).
+    fn refine_on(c: &Centroid, ctx: &FrameContext<'_>) -> Result<Refined, Status> {
+        c.refine_frame(ctx)
+    }
+}
+
+impl Centroid {
+    #[inline(always)]
+    fn refine_frame(&self, ctx: &FrameContext<'_>) -> Result<Refined, Status> {
         let mt = &ctx.prep.matched;
         let (frame, bg) = (ctx.frame, ctx.background());
         let mut u = mt.u;
@@ -117,5 +136,45 @@ impl Estimator for Centroid {
             u[k] = if k % 2 == 0 { u[k + 1] - s } else { u[k - 1] + s };
         }
         Ok(Refined { u, iterations: 0, residual_rms: None })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::estimate::synth::{draw, expected_frame, truth, SynthSpec};
+    use crate::estimate::{prepare, EstimateOptions, NoiseModel};
+    use crate::sensor::Sensor;
+    use rand::SeedableRng;
+
+    /// The AVX2 clone of the refinement gives the baseline's positions to the bit (and the same
+    /// failures), on noisy frames over the field of view.
+    #[test]
+    fn refinement_is_the_same_on_both_instruction_sets() {
+        // (Without AVX2 both calls run the baseline; CI's machines have it.)
+        let sensor = Sensor::ss411();
+        let opts = EstimateOptions::new(&sensor, crate::estimate::Algorithm::Centroid);
+        let layout = Layout::new(&sensor);
+        let c = Centroid::new(layout, opts.width, opts.centroid);
+        let spec = SynthSpec::default();
+        let noise = NoiseModel::from_sensor(&sensor);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(17);
+        let (mut refined, mut failed) = (0, 0);
+        for i in 0..400 {
+            let (a, b) = (i as f64 * 0.61, 0.9 * (i as f64 / 400.0));
+            let s0 = [b * a.cos(), b * a.sin(), 1.0];
+            let Ok(t) = truth(&sensor, &spec, s0) else { continue };
+            let expected = expected_frame(&layout, &spec.width, t.u, t.amp, spec.background_adu);
+            let frame = draw(&expected, &noise, &mut rng);
+            let Ok(prep) = prepare(&frame, &layout, &opts, &mut Vec::new()) else { continue };
+            let ctx = FrameContext { frame: &frame, prep: &prep };
+            let [x, y] = [Isa::Baseline, Isa::Avx2].map(|isa| refine_on(isa, &c, &ctx));
+            match (&x, &y) {
+                (Ok(x), Ok(y)) => assert_eq!(x.u.map(f64::to_bits), y.u.map(f64::to_bits), "frame {i}"),
+                _ => assert_eq!(x.as_ref().err(), y.as_ref().err(), "frame {i}"),
+            }
+            (refined, failed) = (refined + x.is_ok() as usize, failed + x.is_err() as usize);
+        }
+        assert!(refined > 300, "refined {refined}, failed {failed}");
     }
 }
