@@ -113,6 +113,15 @@ fn general_truths(path: &Path, n: usize) -> Result<Vec<Truth>, DatasetError> {
     Ok(out)
 }
 
+/// `cell.trim()`, without the scan for Unicode white space where the cell starts and ends with
+/// a visible ASCII character (every number a writer of truth.csv prints).
+fn trimmed(cell: &str) -> &str {
+    match (cell.as_bytes().first(), cell.as_bytes().last()) {
+        (Some(a), Some(b)) if a.is_ascii_graphic() && b.is_ascii_graphic() => cell,
+        _ => cell.trim(),
+    }
+}
+
 /// Bytes of truth.csv read per step of [`plain_truths`] (a reused buffer: no whole-file copy).
 const TRUTH_CHUNK: usize = 1 << 18;
 
@@ -148,7 +157,7 @@ impl TruthColumns {
         let mut from = 0;
         for c in 0..=last {
             let to = commas.next().unwrap_or(line.len());
-            let cell = line.get(from..to)?.trim();
+            let cell = trimmed(line.get(from..to)?);
             from = to + 1;
             if c == self.id {
                 id = cell.parse::<u64>().ok();
@@ -264,6 +273,8 @@ mod tests {
             (big, true),
             ("id,a3_deg,a1_deg,a2_deg\n0,1.5,-2,3\n1,0,0,0\n".into(), true),
             (" id , s0x ,s0y,s0z\n\n0, 0.1 ,0,1\n1,0,0.2,1\n".into(), true),
+            // Unicode white space (an em space, a no-break space) is trimmed as the general reader trims it.
+            ("id,s0x,s0y,s0z\n0,\u{2003}0.1\u{a0},0,1\n1,0,0.2 ,\u{2003}1\n".into(), true),
             // Ids in another order: the general reader's job.
             ("id,s0x,s0y,s0z\n1,0,0,1\n0,0.1,0,1\n".into(), false),
             ("id,s0x,s0y,s0z\n0,\"0.1\",0,1\n1,0,0,1\n".into(), false),
