@@ -98,6 +98,8 @@ crate::cpu::simd::dispatch! {
 }
 
 impl Centroid {
+    /// Eq 2.15–2.16 for the four logical peaks, with the module's window, re-centring and
+    /// partner rules; inlined into each instruction set's [`refine_on`].
     #[inline(always)]
     fn refine_frame(&self, ctx: &FrameContext<'_>) -> Result<Refined, Status> {
         let mt = &ctx.prep.matched;
