@@ -443,7 +443,9 @@ impl Reach {
     }
 
     /// [`Reach::strips_by_depth`] of the eight pixels `m0..m0 + 8` of `t`, the box tests in
-    /// lanes over the pixels (the same comparisons of the same bounds).
+    /// lanes over the pixels (the same comparisons of the same bounds); inlined into the lanes'
+    /// frame clone.
+    #[inline(always)]
     fn strips_of_eight(&self, t: &PixelTable, m0: usize) -> [[u8; 2]; LANES] {
         let ld = |v: &[f32]| F32x8::from_fn(|l| v[m0 + l]);
         let (lo, hi) = ([ld(&t.lo[0]), ld(&t.lo[1])], [ld(&t.hi[0]), ld(&t.hi[1])]);

@@ -46,33 +46,34 @@ pub fn frame_from_lanes(p: &OpticsParams, sz: f32, rays: &[Ray], reach: &Reach, 
         }
         return;
     }
-    let (isa, lanes) = (Isa::current(), RayLanes::new(rays));
-    for (g, chunk) in out.chunks_mut(LANES).enumerate() {
-        let m0 = g * LANES;
-        let strips = if chunk.len() == LANES {
-            reach.strips_of_eight(t, m0)
-        } else {
-            crate::cpu::simd::array(
-                |l| if l < chunk.len() { reach.strips_by_depth(t.centre[m0 + l], t.e) } else { [0; 2] },
-            )
-        };
-        for (l, v) in chunk.iter_mut().enumerate() {
-            let m = m0 + l;
-            let lit = if strips[l] != [0; 2] {
-                lit_sum_lanes(isa, p, &t.rect, t.centre[m], t.e, &lanes, strips[l])
+    frame_on(Isa::current(), p, sz, &RayLanes::new(rays), reach, t, out);
+}
+
+crate::cpu::simd::dispatch! {
+    /// [`frame_from_lanes`]'s geometric frame on a chosen instruction set: the reach tests and
+    /// the lit sums in one clone, so the box tests run in AVX2 too (out of it they were the
+    /// baseline's lane-by-lane loops).
+    fn frame_on(p: &OpticsParams, sz: f32, lanes: &RayLanes, reach: &Reach, t: &PixelTable, out: &mut [f32]) {
+        for (g, chunk) in out.chunks_mut(LANES).enumerate() {
+            let m0 = g * LANES;
+            let strips = if chunk.len() == LANES {
+                reach.strips_of_eight(t, m0)
             } else {
-                0.0
+                crate::cpu::simd::array(
+                    |l| if l < chunk.len() { reach.strips_by_depth(t.centre[m0 + l], t.e) } else { [0; 2] },
+                )
             };
-            *v = t.value(p, sz, m, lit);
+            for (l, v) in chunk.iter_mut().enumerate() {
+                let m = m0 + l;
+                let lit = if strips[l] != [0; 2] { lit_sum(p, &t.rect, t.centre[m], t.e, lanes, strips[l]) } else { 0.0 };
+                *v = t.value(p, sz, m, lit);
+            }
         }
     }
 }
 
 crate::cpu::simd::dispatch! {
-    /// Every ray's lit area of one pixel, direct then ghost, weighted by irradiance (as
-    /// [`super::lit_sum`], bit for bit), on a chosen instruction set. `strips` are the pixel's
-    /// [`Reach::strips_by_depth`]: a strip or depth left out is not clipped, its areas being the
-    /// exact zeros the full sum would add (the sum is never -0, so adding +0 leaves its bits).
+    /// [`lit_sum`] on a chosen instruction set (the tests hold both to the scalar twin).
     pub fn lit_sum_lanes(
         p: &OpticsParams,
         rect: &[[f32; 2]; 4],
@@ -81,34 +82,43 @@ crate::cpu::simd::dispatch! {
         rays: &RayLanes,
         strips: [u8; 2],
     ) -> f32 {
-        // The products in lanes (each the scalar's own product, so the same bits), then added
-        // to the sum one ray at a time in the scalar's order: the one serial part, kept short.
-        // Unlit rays (padding) give +0 terms, which leave the sum as the scalar's skip does.
-        let ghosts = p.ghost_gain > 0.0 && strips[1] != 0;
-        let mut lit = 0.0f32;
-        for (k, &irr) in rays.irradiance.iter().enumerate() {
-            let dark = irr.cmp_eq(0.0);
-            let direct = if strips[0] != 0 {
-                dark.blend(V::ZERO, irr * lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 1.0, strips[0]))
-            } else {
-                V::ZERO
-            };
-            let d = direct.to_array();
-            if ghosts {
-                let area = lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 3.0, strips[1]);
-                let g = dark.blend(V::ZERO, V::splat(p.ghost_gain) * irr * area).to_array();
-                for l in 0..LANES {
-                    lit += d[l];
-                    lit += g[l];
-                }
-            } else {
-                for v in d {
-                    lit += v;
-                }
+        lit_sum(p, rect, c, e, rays, strips)
+    }
+}
+
+/// Every ray's lit area of one pixel, direct then ghost, weighted by irradiance (as
+/// [`super::lit_sum`], bit for bit). `strips` are the pixel's [`Reach::strips_by_depth`]: a
+/// strip or depth left out is not clipped, its areas being the exact zeros the full sum would
+/// add (the sum is never -0, so adding +0 leaves its bits).
+#[inline(always)]
+fn lit_sum(p: &OpticsParams, rect: &[[f32; 2]; 4], c: [f32; 2], e: [f32; 2], rays: &RayLanes, strips: [u8; 2]) -> f32 {
+    // The products in lanes (each the scalar's own product, so the same bits), then added
+    // to the sum one ray at a time in the scalar's order: the one serial part, kept short.
+    // Unlit rays (padding) give +0 terms, which leave the sum as the scalar's skip does.
+    let ghosts = p.ghost_gain > 0.0 && strips[1] != 0;
+    let mut lit = 0.0f32;
+    for (k, &irr) in rays.irradiance.iter().enumerate() {
+        let dark = irr.cmp_eq(0.0);
+        let direct = if strips[0] != 0 {
+            dark.blend(V::ZERO, irr * lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 1.0, strips[0]))
+        } else {
+            V::ZERO
+        };
+        let d = direct.to_array();
+        if ghosts {
+            let area = lit_area_lanes(p, rect, c, e, rays.tx[k], rays.ty[k], 3.0, strips[1]);
+            let g = dark.blend(V::ZERO, V::splat(p.ghost_gain) * irr * area).to_array();
+            for l in 0..LANES {
+                lit += d[l];
+                lit += g[l];
+            }
+        } else {
+            for v in d {
+                lit += v;
             }
         }
-        lit
     }
+    lit
 }
 
 /// Mask of the lanes where box `b` meets the pixel bounds `±e` (the scalar `!misses`).
@@ -117,7 +127,10 @@ fn meets(b: &[V; 4], e: [f32; 2]) -> V {
     !(b[1].cmp_lt(-e[0]) | b[0].cmp_gt(e[0]) | b[3].cmp_lt(-e[1]) | b[2].cmp_gt(e[1]))
 }
 
-/// [`super::slab_share`] in lanes: every branch computed, the scalar's choice selected.
+/// [`super::slab_share`] in lanes: every branch computed, the scalar's choice selected. Its
+/// three cases take the tails at `t0`, `t1`, `-t0`, `-t1` only where those are `|t0|` and
+/// `|t1|` (right of the centre `0 <= t0 <= t1`, left `t0 <= t1 <= 0`, across `t0 < 0 < t1`), so
+/// two tails serve all three, with the same bits (a tail reads `-0` as `+0`).
 #[inline(always)]
 fn slab_share(t0: V, t1: V, a: f32, b: f32) -> V {
     let (hi, lo) = if a >= b { (a, b) } else { (b, a) };
@@ -128,9 +141,8 @@ fn slab_share(t0: V, t1: V, a: f32, b: f32) -> V {
         let lin = V::splat(0.5) - t / V::splat(2.0 * hi);
         t.cmp_ge(hi + lo).blend(zero, t.cmp_ge(hi - lo).blend(quad, lin))
     };
-    let right = tail(t0) - tail(t1);
-    let left = tail(-t1) - tail(-t0);
-    let across = V::splat(1.0) - tail(-t0) - tail(t1);
+    let (near, far) = (tail(t0.abs()), tail(t1.abs()));
+    let (right, left, across) = (near - far, far - near, V::splat(1.0) - near - far);
     let share = t0.cmp_ge(0.0).blend(right, t1.cmp_le(0.0).blend(left, across));
     share.cmp_gt(0.0).blend(share, zero)
 }
