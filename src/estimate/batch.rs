@@ -72,7 +72,7 @@ pub fn estimate_batched<F: FitStage>(
                     let r = next.next().expect("one result per fitted frame, checked above");
                     match stage.finish(&setup, r) {
                         Ok(refined) => finalize(&inverse, &layout, &prep, refined),
-                        Err(s) => FrameEstimate::failed(s, prep.det.count),
+                        Err(s) => FrameEstimate::failed(s, prep.peaks),
                     }
                 }
             })

@@ -110,7 +110,7 @@ fn estimate_chunk<F: LaneFit>(
         for ((i, prep, setup), r) in block.iter().flatten().zip(&fits) {
             out[*i] = match fit.lane_finish(setup, r) {
                 Ok(refined) => finalize(&inverse, layout, prep, refined),
-                Err(s) => FrameEstimate::failed(s, prep.det.count),
+                Err(s) => FrameEstimate::failed(s, prep.peaks),
             };
         }
     }

@@ -212,10 +212,15 @@ impl EstimateOptions {
     }
 }
 
-/// A frame after detection and matching.
+/// A frame after detection and matching: what the estimators read of its detection (the
+/// background and the count; the peaks themselves live on in `matched`), not the whole
+/// [`Detection`], whose 16 peak slots every move of a `Prepared` would copy.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Prepared {
-    pub det: Detection,
+    /// The frame's background (median and MAD noise) [ADU].
+    pub background: crate::detect::Background,
+    /// Physical peaks detection found.
+    pub peaks: usize,
     pub matched: Match,
     /// A pixel within 2 px of a matched peak is at or above the saturation level.
     pub saturated: bool,
@@ -245,7 +250,7 @@ pub struct FrameContext<'a> {
 impl FrameContext<'_> {
     /// The frame's background level [ADU].
     pub fn background(&self) -> f64 {
-        self.prep.det.background.level
+        self.prep.background.level
     }
 }
 
@@ -340,7 +345,7 @@ pub fn prepare(
     opts: &EstimateOptions,
     scratch: &mut Vec<f32>,
 ) -> Result<Prepared, (Failure, usize)> {
-    prepare_detected(frame, detected(frame, &opts.detect, scratch), layout, opts)
+    prepare_detected(frame, &detected(frame, &opts.detect, scratch), layout, opts)
 }
 
 /// [`prepare`], from the frame's detection when there is one.
@@ -352,7 +357,7 @@ pub(crate) fn prepare_with(
     scratch: &mut Vec<f32>,
 ) -> Result<Prepared, (Failure, usize)> {
     match det {
-        Some(d) => prepare_detected(frame, *d, layout, opts),
+        Some(d) => prepare_detected(frame, d, layout, opts),
         None => prepare(frame, layout, opts, scratch),
     }
 }
@@ -360,12 +365,12 @@ pub(crate) fn prepare_with(
 /// [`prepare`] after detection: matching, blends, saturation and cut peaks.
 fn prepare_detected(
     frame: &[f32],
-    det: Detected,
+    det: &Detected,
     layout: &Layout,
     opts: &EstimateOptions,
 ) -> Result<Prepared, (Failure, usize)> {
-    let det = det?;
-    let mut matched = match_peaks(layout, &det, &opts.detect).map_err(|f| (f, det.count))?;
+    let det = det.as_ref().map_err(|&e| e)?;
+    let mut matched = match_peaks(layout, det, &opts.detect).map_err(|f| (f, det.count))?;
     if matched.blended.is_none() && opts.blend_sigmas > 0.0 {
         let sigma = |k: usize| opts.width.family(Layout::family(k)).sigma(matched.u[2 * Layout::family(k)]);
         let near = |i: usize, j: usize| {
@@ -393,14 +398,14 @@ fn prepare_detected(
         }
     });
     let excluded = std::array::from_fn(|k| matched.is_blended(k) || cut[k].is_some());
-    Ok(Prepared { det, matched, saturated, excluded, cut })
+    Ok(Prepared { background: det.background, peaks: det.count, matched, saturated, excluded, cut })
 }
 
 /// Refined chip-1 coordinates → pixel coordinates → sun vector, with the frame's status.
 /// `inverse` is the sensor's [`Sensor::inverse_model`], made once for many frames (its
 /// trigonometry was a per-frame cost).
 pub fn finalize(inverse: &InverseModel, layout: &Layout, prep: &Prepared, r: Refined) -> FrameEstimate {
-    let peaks = prep.det.count;
+    let peaks = prep.peaks;
     let mut est = FrameEstimate {
         status: Status::Ok,
         peaks,
@@ -484,7 +489,7 @@ fn estimate_frame_with(
     };
     match est.refine(&FrameContext { frame, prep: &prep }, ws) {
         Ok(r) => finalize(inverse, layout, &prep, r),
-        Err(s) => FrameEstimate::failed(s, prep.det.count),
+        Err(s) => FrameEstimate::failed(s, prep.peaks),
     }
 }
 

@@ -315,7 +315,7 @@ pub fn estimate_batched(
                     let r = results.next().ok_or_else(|| GpuError::Map("fewer NLSQ results than frames".into()))?;
                     match nlsq.finish(&setup, &r) {
                         Ok(refined) => finalize(&inverse, &layout, &prep, refined),
-                        Err(s) => FrameEstimate::failed(s, prep.det.count),
+                        Err(s) => FrameEstimate::failed(s, prep.peaks),
                     }
                 }
             });
