@@ -614,10 +614,16 @@ where
     file.commit()
 }
 
-/// [`num`] appended to `buf`, without a `String`.
+/// [`num`] appended to `buf`, without a `String` or the formatting machinery.
+#[inline]
 pub fn push_num(buf: &mut Vec<u8>, v: f64) {
-    // Writing to a Vec cannot fail.
-    let _ = write!(buf, "{v:?}");
+    // zmij writes ryu's digits several times faster than `{v:?}`, but spells the exponents
+    // from 1e16 `1e+16`; ryu there (and for NaN and the infinities: `NaN`, `inf`, `-inf`).
+    if v.abs() < 1e16 {
+        buf.extend_from_slice(zmij::Buffer::new().format(v).as_bytes());
+    } else {
+        buf.extend_from_slice(ryu::Buffer::new().format(v).as_bytes());
+    }
 }
 
 /// Memory the system can still give this process without swapping [bytes] (Linux
@@ -635,9 +641,13 @@ pub fn gigabytes(bytes: u64) -> String {
     format!("{:.1} GB", bytes as f64 / 1e9)
 }
 
-/// Format a float so it reads back exactly (shortest round trip; exponent form when tiny or huge).
+/// Format a float so it reads back exactly: the shortest digits that do, as ryu spells them
+/// (plain decimals from 1e-5 to below 1e16, exponent form beyond: `1e-7`, `1e16`).
 pub fn num(v: f64) -> String {
-    format!("{v:?}")
+    let mut buf = Vec::with_capacity(24);
+    push_num(&mut buf, v);
+    // Both formatters write ASCII only.
+    String::from_utf8(buf).unwrap_or_default()
 }
 
 #[cfg(test)]
@@ -677,6 +687,30 @@ mod tests {
             push_num(&mut buf, value(i));
             assert_eq!(buf, num(value(i)).into_bytes());
         }
+    }
+
+    /// Numbers are ryu's shortest round trip on both sides of the formatters' 1e16 switch, of
+    /// every exponent and sign, and the words of NaN and the infinities: each reads back to its
+    /// own bits.
+    #[test]
+    fn numbers_are_ryus_shortest_round_trip() {
+        let mut x = 0x2545_f491_4f6c_dd1du64;
+        for case in 0..50_000 {
+            x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            let v = match case % 4 {
+                0 => f64::from_bits(x >> 1),
+                1 => -f64::from_bits(x >> 2),
+                2 => ((x >> 11) as f64 / 9.007_199_254_740_992e15) * 10f64.powi((x % 44) as i32 - 22),
+                _ => [1e16, -1e16, 9_999_999_999_999_998.0, 1e-5, 9.9e-6, 0.0, -0.0, 5e-324][(x % 8) as usize],
+            };
+            if !v.is_finite() {
+                continue;
+            }
+            let text = num(v);
+            assert_eq!(text, ryu::Buffer::new().format(v), "case {case}");
+            assert_eq!(text.parse::<f64>().unwrap().to_bits(), v.to_bits(), "case {case}: {text}");
+        }
+        assert_eq!([f64::NAN, f64::INFINITY, f64::NEG_INFINITY].map(num), ["NaN", "inf", "-inf"]);
     }
 
     fn table(text: &str) -> CsvTable {

@@ -95,14 +95,12 @@ fn engine_for(algorithm: Algorithm, backend: Backend) -> Result<Engine> {
 
 /// Append one output row (the columns of [`COLUMNS`]) to `buf`, numbers as `crate::io::num` writes them.
 fn row(buf: &mut Vec<u8>, id: usize, r: &FrameEstimate, err: Option<f64>) {
-    let (mut fast, mut fmt, mut int) = (zmij::Buffer::new(), ryu::Buffer::new(), itoa::Buffer::new());
-    let mut opt = |buf: &mut Vec<u8>, v: Option<f64>| {
+    let mut int = itoa::Buffer::new();
+    // Finite by the estimators' contract (a NaN would read `NaN`).
+    let opt = |buf: &mut Vec<u8>, v: Option<f64>| {
         buf.push(b',');
         if let Some(v) = v {
-            // Shortest round trip, as `{v:?}`; finite by the estimators' contract, and both
-            // would print a NaN as "NaN" too. zmij writes ryu's digits, but `1e+16` for `1e16`.
-            let text = if v.abs() < 1e16 { fast.format(v) } else { fmt.format(v) };
-            buf.extend_from_slice(text.as_bytes());
+            crate::io::push_num(buf, v);
         }
     };
     // The integers as `{}` writes them, without the formatting machinery.
