@@ -304,12 +304,18 @@ fn frame_rays_turned(
     turns: &[(f32, f32)],
     sun: [f32; 4],
 ) -> Option<([f32; 3], Vec<Ray>)> {
+    let s = unit_sun(sun)?;
+    Some((s, disc.iter().zip(turns).map(|(&d, &t)| disc_ray(p, s, d, t)).collect()))
+}
+
+/// The frame's sun vector normalised; `None` (a dark frame) for a zero or NaN vector or a sun
+/// at or behind the mask's plane.
+fn unit_sun(sun: [f32; 4]) -> Option<[f32; 3]> {
     let n = (sun[0] * sun[0] + sun[1] * sun[1] + sun[2] * sun[2]).sqrt();
     if n.is_nan() || n <= 0.0 || sun[2] <= 0.0 {
         return None;
     }
-    let s = [sun[0] / n, sun[1] / n, sun[2] / n];
-    Some((s, disc.iter().zip(turns).map(|(&d, &t)| disc_ray(p, s, d, t)).collect()))
+    Some([sun[0] / n, sun[1] / n, sun[2] / n])
 }
 
 /// The shader's second phase: pixel `m` from the frame's rays (`sz` = the sun's cosine). Every
@@ -501,13 +507,20 @@ fn ray_reach(p: &OpticsParams, rays: &[Ray], depths: &[f32]) -> Reach {
 /// so its extreme over the rays is the chain at the extreme slope: the union the per-ray loop
 /// builds, bit for bit, for four products per depth instead of a box per ray.
 fn geometric_reach(p: &OpticsParams, rays: &[Ray], depths: &[f32]) -> Reach {
+    let lit = rays.iter().filter(|r| r.irradiance != 0.0).map(|r| (r.tx, r.ty));
+    geometric_reach_of(p, lit, depths)
+}
+
+/// [`geometric_reach`] from the slopes `(tx, ty)` of the lit rays, in ray order.
+#[inline(always)]
+fn geometric_reach_of(p: &OpticsParams, lit: impl Iterator<Item = (f32, f32)>, depths: &[f32]) -> Reach {
     let (w, l, g) = (p.slit_half_width, p.slit_half_length, REACH_MARGIN);
     let mut boxes = [[f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY]; 8];
     // `min`/`max` skip NaN as the loop's box updates do; a slope with no number at all leaves
     // its coordinates of the boxes empty, as there.
     let (mut tx, mut ty) = ([f32::INFINITY, f32::NEG_INFINITY], [f32::INFINITY, f32::NEG_INFINITY]);
-    for r in rays.iter().filter(|r| r.irradiance != 0.0) {
-        (tx, ty) = ([tx[0].min(r.tx), tx[1].max(r.tx)], [ty[0].min(r.ty), ty[1].max(r.ty)]);
+    for (rx, ry) in lit {
+        (tx, ty) = ([tx[0].min(rx), tx[1].max(rx)], [ty[0].min(ry), ty[1].max(ry)]);
     }
     for (k, &depth) in depths.iter().enumerate() {
         // Both ends of each offset range, whatever the sign of `-depth h`.
@@ -549,11 +562,24 @@ pub fn render_main(p: &OpticsParams, disc: &[DiscSample], suns: &[[f32; 4]], out
     let px = p.pixels as usize;
     let table = PixelTable::new(p);
     let turns: Vec<_> = disc.iter().map(|&d| disc_turn(d)).collect();
+    if p.diffraction != DIFFRACTION_FRESNEL {
+        // Geometric optics: rays, reach and pixels in lanes (the same frames bit for bit).
+        let isa = crate::cpu::simd::Isa::current();
+        out.par_chunks_mut(px).zip(suns.par_iter()).for_each_init(lanes::RayLanes::default, |rays, (frame, &sun)| {
+            match unit_sun(sun) {
+                Some(s) => lanes::frame_on(isa, p, s, disc, &turns, &table, rays, frame),
+                None => frame.fill(0.0),
+            }
+        });
+        return;
+    }
     out.par_chunks_mut(px).zip(suns.par_iter()).for_each(|(frame, &sun)| {
         match frame_rays_turned(p, disc, &turns, sun) {
             Some((s, rays)) => {
                 let reach = frame_reach(p, &rays);
-                lanes::frame_from_lanes(p, s[2], &rays, &reach, &table, frame);
+                for (m, v) in frame.iter_mut().enumerate() {
+                    *v = pixel_from_rays_culled(p, s[2], &rays, &reach, m as u32);
+                }
             }
             None => frame.fill(0.0),
         }

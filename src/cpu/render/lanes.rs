@@ -7,9 +7,9 @@
 //! `tests/render_cull.rs` over whole frames). Geometric optics only: with diffraction the
 //! scalar path runs.
 
-use super::{clip_area, PixelTable, Ray, Reach};
-use crate::cpu::simd::{F32x8, Isa, LANES};
-use crate::stages::render::{OpticsParams, DIFFRACTION_FRESNEL};
+use super::{clip_area, PixelTable, Ray};
+use crate::cpu::simd::{F32x8, LANES};
+use crate::stages::render::{DiscSample, OpticsParams};
 
 type V = F32x8;
 
@@ -34,26 +34,80 @@ impl RayLanes {
         }
         r
     }
+
+    /// [`super::disc_ray`] of every disc sample (with its [`super::disc_turn`]) around the unit
+    /// sun `s`, eight samples a vector, into `self`: each lane does the scalar's arithmetic in
+    /// its order (no libm call, nothing fused), so these are [`RayLanes::new`] of the scalar
+    /// rays, bit for bit.
+    #[inline(always)]
+    fn fill(&mut self, p: &OpticsParams, s: [f32; 3], disc: &[DiscSample], turns: &[(f32, f32)]) {
+        self.tx.clear();
+        self.ty.clear();
+        self.irradiance.clear();
+        // The tangent basis depends on the sun alone: once a frame, as scalars.
+        let l = (s[0] * s[0] + s[1] * s[1]).sqrt();
+        let e1 = if l > 1e-6 { [-s[1] / l, s[0] / l, 0.0] } else { [1.0, 0.0, 0.0] };
+        let e2 = [s[1] * e1[2] - s[2] * e1[1], s[2] * e1[0] - s[0] * e1[2], s[0] * e1[1] - s[1] * e1[0]];
+        let (one, zero) = (V::splat(1.0), V::ZERO);
+        for (ds, ts) in disc.chunks(LANES).zip(turns.chunks(LANES)) {
+            let get = |f: &dyn Fn(usize) -> f32| V::from_fn(|i| if i < ds.len() { f(i) } else { 0.0 });
+            let (a, b) = (get(&|i| ds[i].a), get(&|i| ds[i].b));
+            let (c, k) = (get(&|i| ts[i].0), get(&|i| ts[i].1));
+            let (n, weight) = (get(&|i| ds[i].n), get(&|i| ds[i].weight));
+            let dir = |i: usize| V::splat(s[i]) * c + (a * V::splat(e1[i]) + b * V::splat(e2[i])) * k;
+            let dir = [dir(0), dir(1), dir(2)];
+            let sx = (dir[0] * V::splat(p.cos_phi) + dir[1] * V::splat(p.sin_phi)) / n;
+            let sy = (-dir[0] * V::splat(p.sin_phi) + dir[1] * V::splat(p.cos_phi)) / n;
+            let sz = (one - sx * sx - sy * sy).sqrt();
+            let irradiance = weight * dir[2] * fresnel_t(dir[2], p.n_glass) / V::splat(p.fresnel_t0);
+            // The scalar's `Ray::default()` below the horizon, and the padding's zeros.
+            let dark = dir[2].cmp_le(0.0) | V::mask_from_fn(|i| i >= ds.len());
+            self.tx.push(dark.blend(zero, sx / sz));
+            self.ty.push(dark.blend(zero, sy / sz));
+            self.irradiance.push(dark.blend(zero, irradiance));
+        }
+    }
+
+    /// The lit rays' slopes `(tx, ty)` in ray order (the scalar's unlit rays and the padding
+    /// have irradiance 0).
+    #[inline(always)]
+    fn lit_slopes(&self) -> impl Iterator<Item = (f32, f32)> + '_ {
+        (0..self.irradiance.len()).flat_map(move |k| {
+            let (tx, ty, irr) = (self.tx[k].to_array(), self.ty[k].to_array(), self.irradiance[k].to_array());
+            (0..LANES).filter(move |&l| irr[l] != 0.0).map(move |l| (tx[l], ty[l]))
+        })
+    }
 }
 
-/// A frame's pixels ([`super::pixel_from_rays_culled`] each) with the lit sums in lanes, the
-/// reach tested eight pixels at a time, and the per-pixel constants from `t` (geometric optics;
-/// the scalar path with diffraction).
-pub fn frame_from_lanes(p: &OpticsParams, sz: f32, rays: &[Ray], reach: &Reach, t: &PixelTable, out: &mut [f32]) {
-    if p.diffraction == DIFFRACTION_FRESNEL {
-        for (m, v) in out.iter_mut().enumerate() {
-            *v = super::pixel_from_rays_culled(p, sz, rays, reach, m as u32);
-        }
-        return;
-    }
-    frame_on(Isa::current(), p, sz, &RayLanes::new(rays), reach, t, out);
+/// [`super::fresnel_t`] in lanes, the scalar's operations in its order.
+#[inline(always)]
+fn fresnel_t(ci: V, n: f32) -> V {
+    let si2 = V::splat(1.0) - ci * ci;
+    let ct = (V::splat(1.0) - si2 / V::splat(n * n)).max(V::ZERO).sqrt();
+    let nv = V::splat(n);
+    let rs = (ci - nv * ct) / (ci + nv * ct);
+    let rp = (nv * ci - ct) / (nv * ci + ct);
+    V::splat(1.0) - V::splat(0.5) * (rs * rs + rp * rp)
 }
 
 crate::cpu::simd::dispatch! {
-    /// [`frame_from_lanes`]'s geometric frame on a chosen instruction set: the reach tests and
-    /// the lit sums in one clone, so the box tests run in AVX2 too (out of it they were the
-    /// baseline's lane-by-lane loops).
-    fn frame_on(p: &OpticsParams, sz: f32, lanes: &RayLanes, reach: &Reach, t: &PixelTable, out: &mut [f32]) {
+    /// One geometric frame around the unit sun `s` on a chosen instruction set: the disc's rays
+    /// in lanes, the frame's reach from them, the reach tests eight pixels at a time and the lit
+    /// sums, all in one clone ([`super::pixel_from_rays_culled`] of every pixel, bit for bit).
+    #[allow(clippy::too_many_arguments)]
+    pub fn frame_on(
+        p: &OpticsParams,
+        s: [f32; 3],
+        disc: &[DiscSample],
+        turns: &[(f32, f32)],
+        t: &PixelTable,
+        lanes: &mut RayLanes,
+        out: &mut [f32],
+    ) {
+        lanes.fill(p, s, disc, turns);
+        let depths: &[f32] = if p.ghost_gain > 0.0 { &[1.0, 3.0] } else { &[1.0] };
+        let reach = super::geometric_reach_of(p, lanes.lit_slopes(), depths);
+        let sz = s[2];
         for (g, chunk) in out.chunks_mut(LANES).enumerate() {
             let m0 = g * LANES;
             let strips = if chunk.len() == LANES {
@@ -87,7 +141,7 @@ crate::cpu::simd::dispatch! {
 }
 
 /// Every ray's lit area of one pixel, direct then ghost, weighted by irradiance (as
-/// [`super::lit_sum`], bit for bit). `strips` are the pixel's [`Reach::strips_by_depth`]: a
+/// [`super::lit_sum`], bit for bit). `strips` are the pixel's [`super::Reach::strips_by_depth`]: a
 /// strip or depth left out is not clipped, its areas being the exact zeros the full sum would
 /// add (the sum is never -0, so adding +0 leaves its bits).
 #[inline(always)]
@@ -235,7 +289,9 @@ fn lit_area_lanes(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::cpu::render::Reach;
     use crate::cpu::render::{frame_rays, frame_reach, lit_sum, pixel_centre, pixel_rect};
+    use crate::cpu::simd::Isa;
     use crate::sensor::Sensor;
 
     /// Frames of random sensors over the field (ghost on and off, every sign of slope), the
@@ -278,6 +334,45 @@ mod tests {
             let bits = |r: &Reach| r.boxes.map(|b| b.map(f32::to_bits));
             assert_eq!(bits(&fast), bits(&slow), "frame {k}");
         }
+    }
+
+    /// The disc's rays made in lanes are the scalar rays bit for bit (and the lit slopes the
+    /// scalar's lit rays' in order): suns over the field, grazing suns whose disc dips below the
+    /// horizon (the scalar's dark rays), and discs cut short of a whole vector (padding).
+    #[test]
+    fn rays_in_lanes_equal_the_scalar_rays() {
+        use crate::cpu::render::{disc_ray, disc_turn};
+        let opts = crate::render::RenderOptions { noise: false, optics_only: true, sample_scale: 2 };
+        let setup = crate::render::run::Renderer::new(&Sensor::ss411(), opts, 1).setup();
+        let (p, _) = setup.params(0, 1);
+        let disc = &setup.disc;
+        let turns: Vec<_> = disc.iter().map(|&d| disc_turn(d)).collect();
+        let (mut lanes, mut dark, mut lit) = (RayLanes::default(), 0, 0);
+        for k in 0..300 {
+            let z = if k % 3 == 0 { 89.9f32.to_radians() } else { 1.2 * (k as f32 / 300.0).sqrt() };
+            let az = k as f32 * 2.4;
+            let sun = [z.sin() * az.cos(), z.sin() * az.sin(), z.cos(), 0.0];
+            let s = super::super::unit_sun(sun).unwrap();
+            let rays: Vec<Ray> = disc.iter().zip(&turns).map(|(&d, &t)| disc_ray(&p, s, d, t)).collect();
+            for n in [disc.len(), disc.len() - 3, 5] {
+                lanes.fill(&p, s, &disc[..n], &turns[..n]);
+                let want = RayLanes::new(&rays[..n]);
+                let bits = |v: &[V]| v.iter().flat_map(|x| x.to_array().map(f32::to_bits)).collect::<Vec<_>>();
+                assert_eq!(bits(&lanes.tx), bits(&want.tx), "sun {k}, {n} samples");
+                assert_eq!(bits(&lanes.ty), bits(&want.ty), "sun {k}, {n} samples");
+                assert_eq!(bits(&lanes.irradiance), bits(&want.irradiance), "sun {k}, {n} samples");
+                let slopes: Vec<(u32, u32)> = lanes.lit_slopes().map(|(x, y)| (x.to_bits(), y.to_bits())).collect();
+                let scalar: Vec<(u32, u32)> = rays[..n]
+                    .iter()
+                    .filter(|r| r.irradiance != 0.0)
+                    .map(|r| (r.tx.to_bits(), r.ty.to_bits()))
+                    .collect();
+                assert_eq!(slopes, scalar, "sun {k}, {n} samples");
+                dark += rays[..n].iter().filter(|r| r.irradiance == 0.0).count();
+                lit += scalar.len();
+            }
+        }
+        assert!(dark > 1000 && lit > 50_000, "{dark} dark rays, {lit} lit");
     }
 
     /// The box tests over eight pixels at a time give each pixel's own strips.
