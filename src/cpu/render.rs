@@ -82,7 +82,7 @@ pub fn clip_area(rect: &[[f32; 2]; 4], b: [f32; 4]) -> f32 {
         let mut m = 0;
         for i in 0..n {
             let a = poly[i];
-            let c = poly[(i + 1) % n];
+            let c = poly[next(i, n)];
             let (da, dc) = (edge_dist(a, b, edge), edge_dist(c, b, edge));
             if da >= 0.0 {
                 out[m] = a;
@@ -102,10 +102,21 @@ pub fn clip_area(rect: &[[f32; 2]; 4], b: [f32; 4]) -> f32 {
     }
     let mut twice = 0.0;
     for i in 0..n {
-        let (a, c) = (poly[i], poly[(i + 1) % n]);
+        let (a, c) = (poly[i], poly[next(i, n)]);
         twice += a[0] * c[1] - c[0] * a[1];
     }
     0.5 * twice.abs()
+}
+
+/// The vertex after `i` of a polygon of `n`: `(i + 1) % n` without the division (a few tens of
+/// cycles each, and the clipping's inner loop takes one per vertex and edge).
+#[inline(always)]
+fn next(i: usize, n: usize) -> usize {
+    if i + 1 == n {
+        0
+    } else {
+        i + 1
+    }
 }
 
 /// Area of the pixel rectangle (relative to its centre, bounds `±e`) inside box `b`. A box that
@@ -507,21 +518,39 @@ fn ray_reach(p: &OpticsParams, rays: &[Ray], depths: &[f32]) -> Reach {
 /// so its extreme over the rays is the chain at the extreme slope: the union the per-ray loop
 /// builds, bit for bit, for four products per depth instead of a box per ray.
 fn geometric_reach(p: &OpticsParams, rays: &[Ray], depths: &[f32]) -> Reach {
-    let lit = rays.iter().filter(|r| r.irradiance != 0.0).map(|r| (r.tx, r.ty));
-    geometric_reach_of(p, lit, depths)
+    let mut range = SlopeRange::EMPTY;
+    for r in rays.iter().filter(|r| r.irradiance != 0.0) {
+        range.add(r.tx, r.ty);
+    }
+    reach_of_slopes(p, range, depths)
 }
 
-/// [`geometric_reach`] from the slopes `(tx, ty)` of the lit rays, in ray order.
+/// The extreme slopes `[min, max]` of `tx` and `ty` over a frame's lit rays, added in ray order.
+#[derive(Clone, Copy, Debug)]
+struct SlopeRange {
+    tx: [f32; 2],
+    ty: [f32; 2],
+}
+
+impl SlopeRange {
+    const EMPTY: SlopeRange =
+        SlopeRange { tx: [f32::INFINITY, f32::NEG_INFINITY], ty: [f32::INFINITY, f32::NEG_INFINITY] };
+
+    /// One lit ray's slopes. `min`/`max` skip NaN as the per-ray loop's box updates do.
+    #[inline(always)]
+    fn add(&mut self, tx: f32, ty: f32) {
+        (self.tx, self.ty) = ([self.tx[0].min(tx), self.tx[1].max(tx)], [self.ty[0].min(ty), self.ty[1].max(ty)]);
+    }
+}
+
+/// [`geometric_reach`] from the lit rays' extreme slopes.
 #[inline(always)]
-fn geometric_reach_of(p: &OpticsParams, lit: impl Iterator<Item = (f32, f32)>, depths: &[f32]) -> Reach {
+fn reach_of_slopes(p: &OpticsParams, range: SlopeRange, depths: &[f32]) -> Reach {
     let (w, l, g) = (p.slit_half_width, p.slit_half_length, REACH_MARGIN);
     let mut boxes = [[f32::INFINITY, f32::NEG_INFINITY, f32::INFINITY, f32::NEG_INFINITY]; 8];
-    // `min`/`max` skip NaN as the loop's box updates do; a slope with no number at all leaves
-    // its coordinates of the boxes empty, as there.
-    let (mut tx, mut ty) = ([f32::INFINITY, f32::NEG_INFINITY], [f32::INFINITY, f32::NEG_INFINITY]);
-    for (rx, ry) in lit {
-        (tx, ty) = ([tx[0].min(rx), tx[1].max(rx)], [ty[0].min(ry), ty[1].max(ry)]);
-    }
+    // A slope with no number at all leaves its coordinates of the boxes empty, as the per-ray
+    // loop does.
+    let (tx, ty) = (range.tx, range.ty);
     for (k, &depth) in depths.iter().enumerate() {
         // Both ends of each offset range, whatever the sign of `-depth h`.
         let span = |t: [f32; 2]| {

@@ -68,14 +68,20 @@ impl RayLanes {
         }
     }
 
-    /// The lit rays' slopes `(tx, ty)` in ray order (the scalar's unlit rays and the padding
-    /// have irradiance 0).
+    /// The lit rays' extreme slopes, added in ray order (the scalar's unlit rays and the
+    /// padding have irradiance 0).
     #[inline(always)]
-    fn lit_slopes(&self) -> impl Iterator<Item = (f32, f32)> + '_ {
-        (0..self.irradiance.len()).flat_map(move |k| {
+    fn slope_range(&self) -> super::SlopeRange {
+        let mut range = super::SlopeRange::EMPTY;
+        for k in 0..self.irradiance.len() {
             let (tx, ty, irr) = (self.tx[k].to_array(), self.ty[k].to_array(), self.irradiance[k].to_array());
-            (0..LANES).filter(move |&l| irr[l] != 0.0).map(move |l| (tx[l], ty[l]))
-        })
+            for l in 0..LANES {
+                if irr[l] != 0.0 {
+                    range.add(tx[l], ty[l]);
+                }
+            }
+        }
+        range
     }
 }
 
@@ -106,7 +112,7 @@ crate::cpu::simd::dispatch! {
     ) {
         lanes.fill(p, s, disc, turns);
         let depths: &[f32] = if p.ghost_gain > 0.0 { &[1.0, 3.0] } else { &[1.0] };
-        let reach = super::geometric_reach_of(p, lanes.lit_slopes(), depths);
+        let reach = super::reach_of_slopes(p, lanes.slope_range(), depths);
         let sz = s[2];
         for (g, chunk) in out.chunks_mut(LANES).enumerate() {
             let m0 = g * LANES;
@@ -361,13 +367,11 @@ mod tests {
                 assert_eq!(bits(&lanes.tx), bits(&want.tx), "sun {k}, {n} samples");
                 assert_eq!(bits(&lanes.ty), bits(&want.ty), "sun {k}, {n} samples");
                 assert_eq!(bits(&lanes.irradiance), bits(&want.irradiance), "sun {k}, {n} samples");
-                let slopes: Vec<(u32, u32)> = lanes.lit_slopes().map(|(x, y)| (x.to_bits(), y.to_bits())).collect();
-                let scalar: Vec<(u32, u32)> = rays[..n]
-                    .iter()
-                    .filter(|r| r.irradiance != 0.0)
-                    .map(|r| (r.tx.to_bits(), r.ty.to_bits()))
-                    .collect();
-                assert_eq!(slopes, scalar, "sun {k}, {n} samples");
+                let scalar: Vec<Ray> = rays[..n].iter().copied().filter(|r| r.irradiance != 0.0).collect();
+                let (mut want, got) = (super::super::SlopeRange::EMPTY, lanes.slope_range());
+                scalar.iter().for_each(|r| want.add(r.tx, r.ty));
+                let bits = |r: super::super::SlopeRange| [r.tx, r.ty].map(|v| v.map(f32::to_bits));
+                assert_eq!(bits(got), bits(want), "sun {k}, {n} samples");
                 dark += rays[..n].iter().filter(|r| r.irradiance == 0.0).count();
                 lit += scalar.len();
             }
