@@ -4,8 +4,9 @@
 //! end inside the pixel (strip ends, x/y crossings) are clipped lane by lane with
 //! [`super::clip_area`], and the lanes' areas are added to the sum ray by ray as the scalar loop
 //! adds them, so the lit sum is the scalar twin's bit for bit (`tests` below, and
-//! `tests/render_cull.rs` over whole frames). Geometric optics only: with diffraction the
-//! scalar path runs.
+//! `tests/render_cull.rs` over whole frames). A geometric frame runs whole in one dispatched
+//! clone ([`frame_on`]): its rays made in lanes from the disc, its reach, the reach tests and
+//! the lit sums. Geometric optics only: with diffraction the scalar path runs.
 
 use super::{clip_area, PixelTable, Ray};
 use crate::cpu::simd::{F32x8, LANES};
