@@ -481,11 +481,21 @@ impl Reach {
 
 /// The frame's [`Reach`] from its rays (the rays [`lit_sum`] would integrate).
 pub fn frame_reach(p: &OpticsParams, rays: &[Ray]) -> Reach {
-    let depths: &[f32] = if p.ghost_gain > 0.0 { &[1.0, 3.0] } else { &[1.0] };
+    let depths = reach_depths(p);
     if p.diffraction != DIFFRACTION_FRESNEL {
         return geometric_reach(p, rays, depths);
     }
     ray_reach(p, rays, depths)
+}
+
+/// The depths a frame's light lands from, in glass thicknesses: direct, and the ghost's third
+/// pass when the sensor has a ghost.
+fn reach_depths(p: &OpticsParams) -> &'static [f32] {
+    if p.ghost_gain > 0.0 {
+        &[1.0, 3.0]
+    } else {
+        &[1.0]
+    }
 }
 
 /// [`frame_reach`] ray by ray: each lit ray's strip boxes (widened by its diffraction window)

@@ -8,7 +8,7 @@
 //! clone ([`frame_on`]): its rays made in lanes from the disc, its reach, the reach tests and
 //! the lit sums. Geometric optics only: with diffraction the scalar path runs.
 
-use super::{clip_area, PixelTable, Ray};
+use super::{clip_area, PixelTable};
 use crate::cpu::simd::{F32x8, LANES};
 use crate::stages::render::{DiscSample, OpticsParams};
 
@@ -24,11 +24,14 @@ pub struct RayLanes {
 }
 
 impl RayLanes {
-    /// The rays of one frame.
-    pub fn new(rays: &[Ray]) -> RayLanes {
+    /// The rays of one frame, as the scalar twin made them (the reference [`RayLanes::fill`] is
+    /// tested against).
+    #[cfg(test)]
+    fn new(rays: &[super::Ray]) -> RayLanes {
         let mut r = RayLanes::default();
         for chunk in rays.chunks(LANES) {
-            let get = |f: fn(&Ray) -> f32| crate::cpu::simd::array::<f32, LANES>(|l| chunk.get(l).map_or(0.0, f));
+            let get =
+                |f: fn(&super::Ray) -> f32| crate::cpu::simd::array::<f32, LANES>(|l| chunk.get(l).map_or(0.0, f));
             r.tx.push(V::from(get(|r| r.tx)));
             r.ty.push(V::from(get(|r| r.ty)));
             r.irradiance.push(V::from(get(|r| r.irradiance)));
@@ -112,8 +115,7 @@ crate::cpu::simd::dispatch! {
         out: &mut [f32],
     ) {
         lanes.fill(p, s, disc, turns);
-        let depths: &[f32] = if p.ghost_gain > 0.0 { &[1.0, 3.0] } else { &[1.0] };
-        let reach = super::reach_of_slopes(p, lanes.slope_range(), depths);
+        let reach = super::reach_of_slopes(p, lanes.slope_range(), super::reach_depths(p));
         let sz = s[2];
         for (g, chunk) in out.chunks_mut(LANES).enumerate() {
             let m0 = g * LANES;
@@ -134,8 +136,10 @@ crate::cpu::simd::dispatch! {
 }
 
 crate::cpu::simd::dispatch! {
-    /// [`lit_sum`] on a chosen instruction set (the tests hold both to the scalar twin).
-    pub fn lit_sum_lanes(
+    /// [`lit_sum`] on a chosen instruction set, for the tests that hold both to the scalar twin
+    /// pixel by pixel (the renderer runs it inside [`frame_on`]).
+    #[cfg(test)]
+    fn lit_sum_lanes(
         p: &OpticsParams,
         rect: &[[f32; 2]; 4],
         c: [f32; 2],
@@ -296,8 +300,8 @@ fn lit_area_lanes(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cpu::render::Reach;
     use crate::cpu::render::{frame_rays, frame_reach, lit_sum, pixel_centre, pixel_rect};
+    use crate::cpu::render::{Ray, Reach};
     use crate::cpu::simd::Isa;
     use crate::sensor::Sensor;
 
@@ -334,7 +338,7 @@ mod tests {
             if k % 50 == 0 {
                 rays.iter_mut().for_each(|r| r.irradiance = 0.0);
             }
-            let depths: &[f32] = if p.ghost_gain > 0.0 { &[1.0, 3.0] } else { &[1.0] };
+            let depths = super::super::reach_depths(&p);
             let (fast, slow) =
                 (super::super::geometric_reach(&p, &rays, depths), super::super::ray_reach(&p, &rays, depths));
             assert_eq!(fast.n, slow.n);
