@@ -53,8 +53,8 @@ fn cornish_fisher(lambda: f32, u: f32, u2: f32) -> f32 {
 /// `gain` and `dark` are the pixel's entries of the gain and dark patterns.
 #[inline(always)]
 pub fn detector_pixel(p: &DetectorParams, gain: f32, dark: f32, electrons: f32, f: u32, m: u32) -> (u32, f32) {
-    let lambda = gain * electrons + p.dark_e * dark;
-    let ideal = lambda * p.inv_e_per_adu + p.bias_adu;
+    let lambda = expected_charge(p, gain, dark, electrons);
+    let ideal = ideal_adu(p, lambda);
     if p.flags == 0 {
         let q = (ideal + 0.5).floor().clamp(0.0, p.full_scale);
         return (q as u32, ideal);
@@ -66,6 +66,31 @@ pub fn detector_pixel(p: &DetectorParams, gain: f32, dark: f32, electrons: f32, 
     }
     let adu = (charge * p.inv_e_per_adu + p.bias_adu + 0.5).floor().clamp(0.0, p.full_scale);
     (adu as u32, ideal)
+}
+
+/// Expected charge of a pixel [e-]: its gain times the optics' electrons plus its dark charge.
+#[inline(always)]
+fn expected_charge(p: &DetectorParams, gain: f32, dark: f32, electrons: f32) -> f32 {
+    gain * electrons + p.dark_e * dark
+}
+
+/// The ideal value [ADU] of an expected charge: no draw, rounding or clipping.
+#[inline(always)]
+fn ideal_adu(p: &DetectorParams, lambda: f32) -> f32 {
+    lambda * p.inv_e_per_adu + p.bias_adu
+}
+
+/// The ideal frames alone, [`detector_main`]'s `ideal` bit for bit without the noisy counts'
+/// draws (about a seventh of a frame's render): for what needs no noise, such as the Fisher
+/// information of the noise-free frame.
+pub fn ideal_main(p: &DetectorParams, gain: &[f32], electrons: &[f32], ideal: &mut [f32]) {
+    let px = p.pixels as usize;
+    let (gain, dark) = gain.split_at(px);
+    ideal.par_chunks_mut(px).zip(electrons.par_chunks(px)).for_each(|(i, e)| {
+        for m in 0..px {
+            i[m] = ideal_adu(p, expected_charge(p, gain[m], dark[m], e[m]));
+        }
+    });
 }
 
 /// The stage over a batch of one sensor, rayon over frames; `gain` is its gain table (gains, then
@@ -115,8 +140,8 @@ fn detector_lanes(
 ) -> [(u32, f32); LANES] {
     // `simd::array` and loops, not `from_fn` and `map`: those may stay out of line, compiled
     // for the baseline only.
-    let lambda: [f32; LANES] = array(|l| gain[l] * electrons[l] + p.dark_e * dark[l]);
-    let ideal: [f32; LANES] = array(|l| lambda[l] * p.inv_e_per_adu + p.bias_adu);
+    let lambda: [f32; LANES] = array(|l| expected_charge(p, gain[l], dark[l], electrons[l]));
+    let ideal: [f32; LANES] = array(|l| ideal_adu(p, lambda[l]));
     let adc = |x: f32| (x + 0.5).floor().clamp(0.0, p.full_scale) as u32;
     if p.flags == 0 {
         return array(|l| (adc(ideal[l]), ideal[l]));
@@ -189,6 +214,13 @@ mod tests {
                 .unzip();
             assert_eq!(run(Isa::Baseline), one_at_a_time, "flags {flags}");
             assert_eq!(run(Isa::Avx2), one_at_a_time, "flags {flags}");
+            let mut alone = vec![0f32; px];
+            ideal_main(&p, &gain, &electrons, &mut alone);
+            assert_eq!(
+                alone.iter().map(|v| v.to_bits()).collect::<Vec<_>>(),
+                one_at_a_time.1,
+                "ideal alone, flags {flags}"
+            );
         }
         assert!(electrons.iter().any(|&e| e > 1e5) && electrons.iter().filter(|&&e| e < 30.0).count() > 5);
     }

@@ -651,6 +651,17 @@ pub fn render_frames(setup: &RenderSetup, first_id: u32, suns: &[[f32; 4]]) -> F
     Frames { counts, ideal }
 }
 
+/// [`render_frames`]' ideal frames alone (the same bits), without the noisy counts' draws.
+pub fn render_ideal(setup: &RenderSetup, first_id: u32, suns: &[[f32; 4]]) -> Vec<f32> {
+    let (o, d) = setup.params(first_id, suns.len());
+    let n = suns.len() * o.pixels as usize;
+    let mut electrons = vec![0.0f32; n];
+    render_main(&o, &setup.disc, suns, &mut electrons);
+    let mut ideal = vec![0.0f32; n];
+    crate::cpu::detector::ideal_main(&d, &setup.gain, &electrons, &mut ideal);
+    ideal
+}
+
 /// The twin of a batched dispatch over several sensors: each part rendered with its own setup
 /// and noise ids, the frames in part order (the shader's per-frame block lookup gives each frame
 /// exactly what a single-setup batch of its part would).

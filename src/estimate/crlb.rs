@@ -260,7 +260,7 @@ pub fn rendered_bounds(
     s0s: &[[f64; 3]],
 ) -> Vec<Option<[f64; 2]>> {
     let suns: Vec<[f64; 3]> = s0s.iter().flat_map(|&s0| bound_suns(s0)).collect();
-    let frames = renderer.render_cpu(0, &suns).ideal;
+    let frames = renderer.render_cpu_ideal(0, &suns);
     let per = BOUND_SUNS * renderer.sensor.pixels as usize;
     let layout = Layout::new(&renderer.sensor);
     (0..s0s.len())
@@ -359,7 +359,7 @@ pub fn rendered_study(
     let suns: Vec<[f64; 3]> =
         suns.iter().copied().filter(|&s| sensor.forward(s).is_ok_and(|p| p.physical_count() == 4)).collect();
     let quiet = Renderer::new(sensor, RenderOptions { noise: false, ..RenderOptions::default() }, seed);
-    let ideal = quiet.render_cpu(0, &suns).ideal;
+    let ideal = quiet.render_cpu_ideal(0, &suns);
     let repeated: Vec<[f64; 3]> = suns.iter().flat_map(|&s| std::iter::repeat_n(s, repeats)).collect();
     let noisy = Renderer::new(sensor, RenderOptions::default(), seed).render_cpu(0, &repeated).counts;
     let noisy: Vec<f32> = noisy.iter().map(|&c| c as f32).collect();

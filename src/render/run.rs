@@ -58,6 +58,11 @@ impl Renderer {
         crate::cpu::render::render_frames(&self.setup(), first_id, &crate::stages::render::pack_suns(suns))
     }
 
+    /// [`Renderer::render_cpu`]'s ideal frames alone (the same values; no noise drawn).
+    pub fn render_cpu_ideal(&self, first_id: u32, suns: &[[f64; 3]]) -> Vec<f32> {
+        crate::cpu::render::render_ideal(&self.setup(), first_id, &crate::stages::render::pack_suns(suns))
+    }
+
     /// Render on `engine` (the GPU pipelines or the CPU twins).
     pub fn render(&self, engine: &Engine, first_id: u32, suns: &[[f64; 3]]) -> Result<Frames, RenderError> {
         Ok(engine.render(&self.setup(), first_id, suns)?)
