@@ -1,8 +1,8 @@
 //! `[f(0), f(1), ..]` for kernels written as element loops: [`array`] is `std::array::from_fn`
 //! as a loop that inlines into the caller, so a kernel compiled for AVX2 (`cpu::simd::dispatch!`)
 //! runs it as vector operations (`from_fn` itself is a generic the compiler may keep out of line,
-//! compiled for the baseline only). And [`F64x4`], the four f64 lanes of the inverse model and
-//! the angle: in the base layer, so the sensor's geometry can use them.
+//! compiled for the baseline only). And [`F64s`], the f64 lanes of the inverse model and the
+//! angle: in the base layer, so the sensor's geometry can use them.
 
 /// `[f(0), f(1), ..]` as a loop that inlines into the caller's instruction set.
 #[inline(always)]
@@ -14,42 +14,52 @@ pub fn array<T: Copy, const N: usize>(f: impl Fn(usize) -> T) -> [T; N] {
     a
 }
 
-/// Four f64 lanes (one AVX2 register) for the f64 kernels (the inverse model and the angle in a
-/// calibration's cost): a plain array whose every operation is a loop of its own, which a
-/// function compiled for AVX2 (`cpu::simd::dispatch!`) runs as one vector instruction; a
-/// compound per-lane closure is left to the SLP vectoriser, which kept most of it scalar. Each
-/// operation is the IEEE one of `f64` (no contraction to a fused multiply-add), so a lane holds
-/// the bits of the same expression evaluated on one `f64`. Masks are lanes of all-ones or
-/// all-zeros bits.
-#[derive(Debug, Clone, Copy, PartialEq, Default)]
+/// `N` f64 lanes for the f64 kernels (the inverse model and the angle in a calibration's cost):
+/// a plain array whose every operation is a loop of its own, which a function compiled for AVX2
+/// (`cpu::simd::dispatch!`) runs as `N / 4` vector instructions; a compound per-lane closure is
+/// left to the SLP vectoriser, which kept most of it scalar. Each operation is the IEEE one of
+/// `f64` (no contraction to a fused multiply-add), so a lane holds the bits of the same
+/// expression evaluated on one `f64`. Masks are lanes of all-ones or all-zeros bits. More lanes
+/// than a register holds are independent chains side by side: a kernel bound by the latency of
+/// its divisions and roots then keeps the divider busy.
+#[derive(Debug, Clone, Copy, PartialEq)]
 #[repr(C, align(32))]
-pub struct F64x4(pub [f64; 4]);
+pub struct F64s<const N: usize>(pub [f64; N]);
+
+/// Four f64 lanes: one AVX2 register.
+pub type F64x4 = F64s<4>;
+
+impl<const N: usize> Default for F64s<N> {
+    fn default() -> F64s<N> {
+        F64s([0.0; N])
+    }
+}
 
 macro_rules! f64x4_binary {
     ($trait:ident, $method:ident) => {
-        impl std::ops::$trait for F64x4 {
-            type Output = F64x4;
+        impl<const N: usize> std::ops::$trait for F64s<N> {
+            type Output = F64s<N>;
             #[inline(always)]
-            fn $method(self, o: F64x4) -> F64x4 {
-                let mut r = [0.0; 4];
+            fn $method(self, o: F64s<N>) -> F64s<N> {
+                let mut r = [0.0; N];
                 for (i, v) in r.iter_mut().enumerate() {
                     *v = std::ops::$trait::$method(self.0[i], o.0[i]);
                 }
-                F64x4(r)
+                F64s(r)
             }
         }
-        impl std::ops::$trait<f64> for F64x4 {
-            type Output = F64x4;
+        impl<const N: usize> std::ops::$trait<f64> for F64s<N> {
+            type Output = F64s<N>;
             #[inline(always)]
-            fn $method(self, o: f64) -> F64x4 {
-                std::ops::$trait::$method(self, F64x4::splat(o))
+            fn $method(self, o: f64) -> F64s<N> {
+                std::ops::$trait::$method(self, F64s::splat(o))
             }
         }
-        impl std::ops::$trait<F64x4> for f64 {
-            type Output = F64x4;
+        impl<const N: usize> std::ops::$trait<F64s<N>> for f64 {
+            type Output = F64s<N>;
             #[inline(always)]
-            fn $method(self, o: F64x4) -> F64x4 {
-                std::ops::$trait::$method(F64x4::splat(self), o)
+            fn $method(self, o: F64s<N>) -> F64s<N> {
+                std::ops::$trait::$method(F64s::splat(self), o)
             }
         }
     };
@@ -60,108 +70,108 @@ f64x4_binary!(Mul, mul);
 f64x4_binary!(Div, div);
 
 /// Both masks (lane by lane, on the bits).
-impl std::ops::BitAnd for F64x4 {
-    type Output = F64x4;
+impl<const N: usize> std::ops::BitAnd for F64s<N> {
+    type Output = F64s<N>;
     #[inline(always)]
-    fn bitand(self, o: F64x4) -> F64x4 {
+    fn bitand(self, o: F64s<N>) -> F64s<N> {
         self.bits(o, |a, b| a & b)
     }
 }
 
 /// Either mask.
-impl std::ops::BitOr for F64x4 {
-    type Output = F64x4;
+impl<const N: usize> std::ops::BitOr for F64s<N> {
+    type Output = F64s<N>;
     #[inline(always)]
-    fn bitor(self, o: F64x4) -> F64x4 {
+    fn bitor(self, o: F64s<N>) -> F64s<N> {
         self.bits(o, |a, b| a | b)
     }
 }
 
-impl std::ops::Neg for F64x4 {
-    type Output = F64x4;
+impl<const N: usize> std::ops::Neg for F64s<N> {
+    type Output = F64s<N>;
     #[inline(always)]
-    fn neg(self) -> F64x4 {
+    fn neg(self) -> F64s<N> {
         self.map(|v| -v)
     }
 }
 
-impl F64x4 {
+impl<const N: usize> F64s<N> {
     /// Every lane `v`.
     #[inline(always)]
-    pub fn splat(v: f64) -> F64x4 {
-        F64x4([v; 4])
+    pub fn splat(v: f64) -> F64s<N> {
+        F64s([v; N])
     }
 
     #[inline(always)]
-    fn map(self, f: impl Fn(f64) -> f64) -> F64x4 {
-        let mut r = [0.0; 4];
+    fn map(self, f: impl Fn(f64) -> f64) -> F64s<N> {
+        let mut r = [0.0; N];
         for (i, v) in r.iter_mut().enumerate() {
             *v = f(self.0[i]);
         }
-        F64x4(r)
+        F64s(r)
     }
 
     #[inline(always)]
-    fn compare(self, o: F64x4, f: impl Fn(f64, f64) -> bool) -> F64x4 {
-        let mut r = [0.0; 4];
+    fn compare(self, o: F64s<N>, f: impl Fn(f64, f64) -> bool) -> F64s<N> {
+        let mut r = [0.0; N];
         for (i, v) in r.iter_mut().enumerate() {
             *v = f64::from_bits(if f(self.0[i], o.0[i]) { !0 } else { 0 });
         }
-        F64x4(r)
+        F64s(r)
     }
 
     #[inline(always)]
-    fn bits(self, o: F64x4, f: impl Fn(u64, u64) -> u64) -> F64x4 {
-        let mut r = [0.0; 4];
+    fn bits(self, o: F64s<N>, f: impl Fn(u64, u64) -> u64) -> F64s<N> {
+        let mut r = [0.0; N];
         for (i, v) in r.iter_mut().enumerate() {
             *v = f64::from_bits(f(self.0[i].to_bits(), o.0[i].to_bits()));
         }
-        F64x4(r)
+        F64s(r)
     }
 
     #[inline(always)]
-    pub fn sqrt(self) -> F64x4 {
+    pub fn sqrt(self) -> F64s<N> {
         self.map(f64::sqrt)
     }
     #[inline(always)]
-    pub fn abs(self) -> F64x4 {
+    pub fn abs(self) -> F64s<N> {
         self.map(f64::abs)
     }
 
     /// Mask of the lanes where `self > o` (and so on below; false where either is NaN).
     #[inline(always)]
-    pub fn cmp_gt(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_gt(self, o: impl Into<F64s<N>>) -> F64s<N> {
         self.compare(o.into(), |a, b| a > b)
     }
     #[inline(always)]
-    pub fn cmp_ge(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_ge(self, o: impl Into<F64s<N>>) -> F64s<N> {
         self.compare(o.into(), |a, b| a >= b)
     }
     #[inline(always)]
-    pub fn cmp_lt(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_lt(self, o: impl Into<F64s<N>>) -> F64s<N> {
         self.compare(o.into(), |a, b| a < b)
     }
     #[inline(always)]
-    pub fn cmp_le(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_le(self, o: impl Into<F64s<N>>) -> F64s<N> {
         self.compare(o.into(), |a, b| a <= b)
     }
     #[inline(always)]
-    pub fn cmp_eq(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_eq(self, o: impl Into<F64s<N>>) -> F64s<N> {
         self.compare(o.into(), |a, b| a == b)
     }
     #[inline(always)]
-    pub fn cmp_ne(self, o: impl Into<F64x4>) -> F64x4 {
+    pub fn cmp_ne(self, o: impl Into<F64s<N>>) -> F64s<N> {
         self.compare(o.into(), |a, b| a != b)
     }
     /// Mask of the lanes whose sign bit is set (`-0.0` and negative NaNs included).
     #[inline(always)]
-    pub fn sign_negative(self) -> F64x4 {
+    pub fn sign_negative(self) -> F64s<N> {
         self.bits(self, |a, _| if a >> 63 == 1 { !0 } else { 0 })
     }
 
     /// `self` is a mask: `t` where set, `f` elsewhere (as `F32x8::blend`).
     #[inline(always)]
-    pub fn blend(self, t: impl Into<F64x4>, f: impl Into<F64x4>) -> F64x4 {
+    pub fn blend(self, t: impl Into<F64s<N>>, f: impl Into<F64s<N>>) -> F64s<N> {
         let (t, f) = (t.into(), f.into());
         (self & t) | f.bits(self, |y, m| y & !m)
     }
@@ -174,22 +184,22 @@ impl F64x4 {
 
     /// A mask's lanes as booleans.
     #[inline(always)]
-    pub fn lanes(self) -> [bool; 4] {
+    pub fn lanes(self) -> [bool; N] {
         self.0.map(|v| v.to_bits() != 0)
     }
 }
 
-impl From<f64> for F64x4 {
+impl<const N: usize> From<f64> for F64s<N> {
     #[inline(always)]
-    fn from(v: f64) -> F64x4 {
-        F64x4::splat(v)
+    fn from(v: f64) -> F64s<N> {
+        F64s::splat(v)
     }
 }
 
-impl From<[f64; 4]> for F64x4 {
+impl<const N: usize> From<[f64; N]> for F64s<N> {
     #[inline(always)]
-    fn from(v: [f64; 4]) -> F64x4 {
-        F64x4(v)
+    fn from(v: [f64; N]) -> F64s<N> {
+        F64s(v)
     }
 }
 
@@ -223,7 +233,7 @@ mod tests {
     #[test]
     fn operations_are_the_f64_ones_lane_by_lane() {
         for (a, b) in quads() {
-            let (x, y) = (F64x4(a), F64x4(b));
+            let (x, y): (F64x4, F64x4) = (F64s(a), F64s(b));
             let each = |f: fn(f64, f64) -> f64| std::array::from_fn(|l| f(a[l], b[l]));
             assert!(same_bits(x + y, each(|p, q| p + q)), "{a:?} + {b:?}");
             assert!(same_bits(x - y, each(|p, q| p - q)), "{a:?} - {b:?}");

@@ -24,7 +24,7 @@ pub use solve::{
 use crate::cpu::simd::{array, Isa};
 pub use crate::dataset::Truth;
 use crate::engine::Engine;
-use crate::lanes::F64x4;
+use crate::lanes::F64s;
 use crate::sensor::geometry::{angle_between, angle_between_lanes, tangent_basis};
 use thiserror::Error;
 
@@ -106,11 +106,11 @@ impl<'a> StateModel<'a> {
     }
 
     /// [`StateModel::angle_error`] of the observations `first ..` of `lanes` into `out` (as many
-    /// as it holds; `first` a multiple of 4), `miss` where there is no solution: four
-    /// observations at a time in lanes on this CPU's best instruction set ([`angle_errors_on`]),
-    /// the last `out.len() % 4` and every uncommon case one at a time. The lanes give the scalar
-    /// path's angle to within 2 ulp (their `atan2` is a polynomial, not libm's) and the same bits
-    /// on every instruction set.
+    /// as it holds; `first` a multiple of [`GROUP`]), `miss` where there is no solution:
+    /// [`GROUP`] observations at a time in lanes on this CPU's best instruction set
+    /// ([`angle_errors_on`]), the last `out.len() % GROUP` and every uncommon case one at a time.
+    /// The lanes give the scalar path's angle to within 2 ulp (their `atan2` is a polynomial, not
+    /// libm's) and the same bits on every instruction set.
     pub fn angle_errors_into(&self, lanes: &ObservationLanes, first: usize, miss: f64, out: &mut [f64]) {
         angle_errors_on(Isa::current(), self, lanes, first, miss, out)
     }
@@ -118,60 +118,61 @@ impl<'a> StateModel<'a> {
     /// [`StateModel::angle_errors_into`]'s loop: the inverse model
     /// ([`crate::sensor::geometry::InverseModel::apply_soa`], `apply`'s bits), the boresight
     /// rotation (glam's order, its bits) and the angle
-    /// ([`crate::sensor::geometry::angle_between_lanes`]) four lanes at a time.
+    /// ([`crate::sensor::geometry::angle_between_lanes`]) [`GROUP`] lanes at a time.
     #[inline(always)]
     fn angle_errors_lanes(&self, lanes: &ObservationLanes, first: usize, miss: f64, out: &mut [f64]) {
         assert!(
-            first % 4 == 0 && first + out.len() <= lanes.obs.len(),
+            first % GROUP == 0 && first + out.len() <= lanes.obs.len(),
             "observations {first}.. of {}",
             lanes.obs.len()
         );
         let obs = &lanes.obs[first..first + out.len()];
         let b = self.boresight;
         let cols = [b.x_axis.to_array(), b.y_axis.to_array(), b.z_axis.to_array()];
-        let full = out.len() / 4;
-        let quads = &lanes.quads[first / 4..first / 4 + full];
+        let full = out.len() / GROUP;
+        let groups = &lanes.groups[first / GROUP..first / GROUP + full];
         // A block's inverse model first, then its angles: two short loops whose iterations
         // overlap, where one loop of both was bound by its chain of divisions and roots.
-        for ((e, o), q) in out.chunks_mut(4 * BLOCK).zip(obs.chunks(4 * BLOCK)).zip(quads.chunks(BLOCK)) {
-            let mut est = [([[0.0; 4]; 3], [false; 4]); BLOCK];
-            for (est, q) in est.iter_mut().zip(q) {
-                *est = self.inverse.apply_soa(&q.m);
+        let per_block = GROUP * BLOCK;
+        for ((e, o), g) in out.chunks_mut(per_block).zip(obs.chunks(per_block)).zip(groups.chunks(BLOCK)) {
+            let mut est = [([[0.0; GROUP]; 3], [false; GROUP]); BLOCK];
+            for (est, g) in est.iter_mut().zip(g) {
+                *est = self.inverse.apply_soa(&g.m);
             }
-            for (((e, o), q), (est, plain)) in e.chunks_exact_mut(4).zip(o.chunks_exact(4)).zip(q).zip(&est) {
-                let truth: [[f64; 4]; 3] = match &q.sun {
+            for (((e, o), g), (est, plain)) in e.chunks_exact_mut(GROUP).zip(o.chunks_exact(GROUP)).zip(g).zip(&est) {
+                let truth: [[f64; GROUP]; 3] = match &g.sun {
                     // As `glam::DMat3 * DVec3`: columns times components, summed left to right.
                     Some(s) => {
-                        let s = s.map(F64x4);
+                        let s = s.map(F64s);
                         let axis = |a: usize| (cols[0][a] * s[0] + cols[1][a] * s[1] + cols[2][a] * s[2]).0;
                         [axis(0), axis(1), axis(2)]
                     }
                     None => self.platform_suns(o),
                 };
                 e.copy_from_slice(&angle_between_lanes(&truth, est));
-                if *plain != [true; 4] {
+                if *plain != [true; GROUP] {
                     self.uncommon_lanes(o, *plain, miss, e);
                 }
             }
         }
-        for (o, e) in obs[4 * full..].iter().zip(&mut out[4 * full..]) {
+        for (o, e) in obs[GROUP * full..].iter().zip(&mut out[GROUP * full..]) {
             *e = self.angle_error(o).unwrap_or(miss);
         }
     }
 
-    /// Lab-platform truths of four observations by component (out of the lanes' hot loop).
+    /// Lab-platform truths of a group of observations by component (out of the lanes' hot loop).
     #[cold]
     #[inline(never)]
-    fn platform_suns(&self, o: &[Observation]) -> [[f64; 4]; 3] {
-        let suns: [[f64; 3]; 4] = array(|l| self.true_sun(&o[l].truth));
+    fn platform_suns(&self, o: &[Observation]) -> [[f64; GROUP]; 3] {
+        let suns: [[f64; 3]; GROUP] = array(|l| self.true_sun(&o[l].truth));
         array(|a| array(|l| suns[l][a]))
     }
 
     /// The lanes the inverse model's common path left out, one at a time (out of the hot loop).
     #[cold]
     #[inline(never)]
-    fn uncommon_lanes(&self, o: &[Observation], plain: [bool; 4], miss: f64, e: &mut [f64]) {
-        for l in (0..4).filter(|&l| !plain[l]) {
+    fn uncommon_lanes(&self, o: &[Observation], plain: [bool; GROUP], miss: f64, e: &mut [f64]) {
+        for l in (0..GROUP).filter(|&l| !plain[l]) {
             e[l] = self.angle_error(&o[l]).unwrap_or(miss);
         }
     }
@@ -205,29 +206,36 @@ crate::cpu::simd::dispatch! {
     }
 }
 
-/// Quads of observations per block of [`StateModel::angle_errors_into`]'s loop.
-const BLOCK: usize = 8;
+/// Observations a lane group of [`StateModel::angle_errors_into`] takes: four AVX2 registers of
+/// f64, so that each step of the inverse model and the angle has four independent chains of
+/// divisions and roots in flight (a group of four, one register, was bound by their latency:
+/// 772 observations took 19.8 us a cost evaluation on one Zen 3 thread, 15.6 us in groups of 16;
+/// groups of 8 took 17.4-18.9 us).
+pub const GROUP: usize = 16;
 
-/// A fit's observations four at a time, stored by component for the lanes of
+/// Groups per block of [`StateModel::angle_errors_into`]'s loop.
+const BLOCK: usize = 4;
+
+/// A fit's observations [`GROUP`] at a time, stored by component for the lanes of
 /// [`StateModel::angle_errors_into`]: built once per fit, since the peaks and truths stay the
 /// same through every cost evaluation; with the buffer every evaluation writes its errors into.
 pub struct ObservationLanes<'a> {
     obs: &'a [Observation],
-    quads: Vec<Quad>,
+    groups: Vec<Group>,
     errors: std::sync::Mutex<Vec<f64>>,
 }
 
-/// Four consecutive observations by component.
-struct Quad {
+/// [`GROUP`] consecutive observations by component.
+struct Group {
     /// Peak positions, `m[peak][lane]`.
-    m: [[f64; 4]; 4],
-    /// Sun-vector truths before the boresight rotation, `s[axis][lane]`, when all four are.
-    sun: Option<[[f64; 4]; 3]>,
+    m: [[f64; GROUP]; 4],
+    /// Sun-vector truths before the boresight rotation, `s[axis][lane]`, when all are.
+    sun: Option<[[f64; GROUP]; 3]>,
 }
 
 impl<'a> ObservationLanes<'a> {
     pub fn new(obs: &'a [Observation]) -> ObservationLanes<'a> {
-        let quad = |q: &[Observation]| Quad {
+        let group = |q: &[Observation]| Group {
             m: array(|k| array(|l| q[l].m[k])),
             sun: q
                 .iter()
@@ -235,7 +243,7 @@ impl<'a> ObservationLanes<'a> {
                 .then(|| array(|a| array(|l| if let Truth::Sun(s) = q[l].truth { s[a] } else { 0.0 }))),
         };
         let errors = std::sync::Mutex::new(vec![0.0; obs.len()]);
-        ObservationLanes { obs, quads: obs.chunks_exact(4).map(quad).collect(), errors }
+        ObservationLanes { obs, groups: obs.chunks_exact(GROUP).map(group).collect(), errors }
     }
 
     /// The per-observation error buffer of a cost evaluation (one per fit, not per evaluation).
@@ -361,7 +369,7 @@ mod tests {
         let lanes = ObservationLanes::new(&obs);
         let miss = 0.5;
         let (mut worst, mut misses) = (0.0f64, 0);
-        for first in [0, 8] {
+        for first in [0, GROUP] {
             let n = obs.len() - first;
             let (mut base, mut avx) = (vec![0.0; n], vec![0.0; n]);
             angle_errors_on(Isa::Baseline, &model, &lanes, first, miss, &mut base);

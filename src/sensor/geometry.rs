@@ -1,7 +1,7 @@
 //! Forward and inverse sensor models in f64 (thesis §2.1, §3.3). Derivations in `docs/geometry.md`.
 
 use super::Sensor;
-use crate::lanes::F64x4;
+use crate::lanes::F64s;
 use thiserror::Error;
 
 /// Logical peak order used everywhere: x1, x2 (slits at x = -d_x, +d_x), y1, y2 (y = -d_y, +d_y).
@@ -253,25 +253,25 @@ impl InverseModel<'_> {
         self.sun_from_slopes([-a / sensor.h, -b / sensor.h])
     }
 
-    /// [`InverseModel::apply`] of four peak sets at once, as four lanes, stored by component
+    /// [`InverseModel::apply`] of `N` peak sets at once, as `N` lanes, stored by component
     /// (`m[peak][lane]` in, `s[axis][lane]` out): the same operations in the same order per lane,
-    /// as [`F64x4`] operations (a chip is a select) that a kernel compiled for AVX2 runs in one
-    /// register. Lane `l` of the mask is set where `apply` gives `Ok` by its common path (on
+    /// as [`F64s`] operations (a chip is a select) that a kernel compiled for AVX2 runs in
+    /// `N / 4` registers side by side. Lane `l` of the mask is set where `apply` gives `Ok` by its common path (on
     /// the array, refracted, s_z clear of the FOV edge), and the lane then holds `apply`'s bits;
     /// where it is clear the caller must ask `apply` (an error, or a sun within 1e-12 of the
     /// edge's cosine).
     #[inline(always)]
-    pub fn apply_soa(&self, m: &[[f64; 4]; 4]) -> ([[f64; 4]; 3], [bool; 4]) {
+    pub fn apply_soa<const N: usize>(&self, m: &[[f64; N]; 4]) -> ([[f64; N]; 3], [bool; N]) {
         let sensor = self.sensor;
         let (s, c) = self.psi;
         let (sp, cp) = self.phi;
         let (hi, edge) = (sensor.pixels as f64 - 0.5, sensor.chip_pixels() as f64 - 0.5);
         let (pitch, gap_long, gap_trans) = (sensor.pixel_pitch, sensor.gap_long, sensor.gap_trans);
-        let m = m.map(F64x4);
+        let m = m.map(F64s);
         // On the array: `v >= -0.5 && v <= hi`, false for NaN and both infinities.
-        let on = m.iter().fold(F64x4::splat(f64::from_bits(!0)), |on, p| on & p.cmp_ge(-0.5) & p.cmp_le(hi));
+        let on = m.iter().fold(F64s::splat(f64::from_bits(!0)), |on, p| on & p.cmp_ge(-0.5) & p.cmp_le(hi));
         // As `Sensor::plane_coordinate`, the chip a select (`- g s` is `+ g (-s)`, the same bits).
-        let mut plane = [F64x4::default(); 4];
+        let mut plane = [F64s::default(); 4];
         for (k, (p, m)) in plane.iter_mut().zip(m).enumerate() {
             let (rho, cos, sin) = if k < 2 { (sensor.rho_x, c, -s) } else { (sensor.rho_y, s, c) };
             let chip2 = m.cmp_ge(edge);
@@ -323,12 +323,12 @@ pub fn angle_between(a: [f64; 3], b: [f64; 3]) -> f64 {
     cross.atan2(dot)
 }
 
-/// [`angle_between`] of four pairs of vectors stored by component (`a[axis][lane]`): the same
+/// [`angle_between`] of `N` pairs of vectors stored by component (`a[axis][lane]`): the same
 /// cross and dot products, the angle by [`atan2_lanes`] (within 2 ulp of the scalar's, not its
-/// bits). [`F64x4`] operations, for kernels compiled for AVX2.
+/// bits). [`F64s`] operations, for kernels compiled for AVX2.
 #[inline(always)]
-pub fn angle_between_lanes(a: &[[f64; 4]; 3], b: &[[f64; 4]; 3]) -> [f64; 4] {
-    let (a, b) = (a.map(F64x4), b.map(F64x4));
+pub fn angle_between_lanes<const N: usize>(a: &[[f64; N]; 3], b: &[[f64; N]; 3]) -> [f64; N] {
+    let (a, b) = (a.map(F64s), b.map(F64s));
     let c0 = a[1] * b[2] - a[2] * b[1];
     let c1 = a[2] * b[0] - a[0] * b[2];
     let c2 = a[0] * b[1] - a[1] * b[0];
@@ -344,7 +344,7 @@ pub fn angle_between_lanes(a: &[[f64; 4]; 3], b: &[[f64; 4]; 3]) -> [f64; 4] {
 /// of `pi/2` and `pi`. NaN stays NaN; two infinities give NaN (libm: `pi/4` or `3 pi/4`).
 #[inline(always)]
 #[allow(clippy::excessive_precision)] // the coefficients as published
-pub fn atan2_lanes(y: [f64; 4], x: [f64; 4]) -> [f64; 4] {
+pub fn atan2_lanes<const N: usize>(y: [f64; N], x: [f64; N]) -> [f64; N] {
     const P: [f64; 5] = [
         -8.750608600031904122785e-1,
         -1.615753718733365076637e1,
@@ -363,7 +363,7 @@ pub fn atan2_lanes(y: [f64; 4], x: [f64; 4]) -> [f64; 4] {
     // pi/2 less its f64 rounding.
     const MOREBITS: f64 = 6.123233995736765886130e-17;
     use std::f64::consts::{FRAC_PI_2, FRAC_PI_4, PI};
-    let (y, x) = (F64x4(y), F64x4(x));
+    let (y, x) = (F64s(y), F64s(x));
     let (ay, ax) = (y.abs(), x.abs());
     let swap = ay.cmp_gt(ax);
     let (num, den) = (swap.blend(ax, ay), swap.blend(ay, ax));
@@ -466,11 +466,14 @@ mod unit_tests {
         use std::f64::consts::{FRAC_PI_2, PI};
         let y = [0.0, 0.0, 0.0, 0.0, 1.0, 1.0, -1.0, f64::NAN];
         let x = [1.0, -1.0, 0.0, -0.0, 0.0, -0.0, f64::INFINITY, 1.0];
-        let got = [
-            atan2_lanes(y[..4].try_into().unwrap(), x[..4].try_into().unwrap()),
-            atan2_lanes(y[4..].try_into().unwrap(), x[4..].try_into().unwrap()),
+        let got = atan2_lanes(y, x);
+        // Eight lanes (two registers side by side) are two groups of four, bit for bit.
+        let halves = [
+            atan2_lanes::<4>(y[..4].try_into().unwrap(), x[..4].try_into().unwrap()),
+            atan2_lanes::<4>(y[4..].try_into().unwrap(), x[4..].try_into().unwrap()),
         ]
         .concat();
+        assert_eq!(got.map(f64::to_bits)[..], halves.iter().map(|v| v.to_bits()).collect::<Vec<_>>()[..]);
         assert_eq!(got[..7], [0.0, PI, 0.0, PI, FRAC_PI_2, FRAC_PI_2, 0.0]);
         assert!(got[7].is_nan() && atan2_lanes([0.0; 4], [f64::NAN; 4])[0].is_nan());
     }
@@ -561,7 +564,8 @@ mod unit_tests {
                 }
             };
             let m: [[f64; 4]; 4] = std::array::from_fn(|_| set(&mut next));
-            let (s, plain) = model.apply_soa(&std::array::from_fn(|k| std::array::from_fn(|l| m[l][k])));
+            let (s, plain): ([[f64; 4]; 3], [bool; 4]) =
+                model.apply_soa(&std::array::from_fn(|k| std::array::from_fn(|l| m[l][k])));
             for (l, got) in (0..4).map(|l| plain[l].then_some([s[0][l], s[1][l], s[2][l]])).enumerate() {
                 match got {
                     Some(v) => {
