@@ -231,24 +231,28 @@ fn write_outputs(
     }
     let dir = &args.report;
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
-    // The text outputs, each made durable in turn, are written beside the maps' drawing.
-    let (texts, maps) = std::thread::scope(|s| {
-        let texts = s.spawn(|| -> Result<()> {
-            let mut f = AtomicFile::create(&args.out.display().to_string())?;
-            f.write_all(header.as_bytes())
-                .and_then(|_| f.write_all(text.as_bytes()))
-                .context("cannot write the sensor file")?;
-            f.commit()?;
-            let mut f = AtomicFile::create(&dir.join("report.json").display().to_string())?;
-            f.write_all(serde_json::to_string_pretty(&report)?.as_bytes()).context("cannot write the report")?;
-            f.commit()?;
-            write_error_vectors(&dir.join("errors.csv").display().to_string(), start, &r.state, obs)
-        });
+    // Each text output on a thread of its own, beside the maps' drawing: their syncs (a few
+    // milliseconds each on a journalling file system) overlap rather than queue.
+    let write_text = |path: &std::path::Path, bytes: &[u8], what: &str| -> Result<()> {
+        let mut f = AtomicFile::create(&path.display().to_string())?;
+        f.write_all(bytes).with_context(|| format!("cannot write the {what}"))?;
+        Ok(f.commit()?)
+    };
+    let sensor_file = [header.as_bytes(), text.as_bytes()].concat();
+    let report_text = serde_json::to_string_pretty(&report)?;
+    let results = std::thread::scope(|s| {
+        let texts = [
+            s.spawn(|| write_text(&args.out, &sensor_file, "sensor file")),
+            s.spawn(|| write_text(&dir.join("report.json"), report_text.as_bytes(), "report")),
+            s.spawn(|| write_error_vectors(&dir.join("errors.csv").display().to_string(), start, &r.state, obs)),
+        ];
         let maps = fov_maps(dir, start, &r.state, obs);
-        (texts.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic)), maps)
+        let mut all: Vec<Result<()>> =
+            texts.into_iter().map(|t| t.join().unwrap_or_else(|panic| std::panic::resume_unwind(panic))).collect();
+        all.push(maps);
+        all
     });
-    texts?;
-    maps?;
+    results.into_iter().collect::<Result<()>>()?;
     say!(
         "calibrate: mean error {:.4e} -> {:.4e} rad over {} frames ({} iterations)",
         r.before.mean,
