@@ -102,6 +102,19 @@ fn gauss(q: V) -> V {
     beyond.blend(V::splat(0.0), (-q).exp())
 }
 
+/// Whether both of a family's Gaussians are beyond [`CUTOFF`] in every lane at a slot: its
+/// Gaussians are then 0, so its terms of the model (`a g = ±0`, which leave a sum that starts at
+/// +0 as it is), its derivatives and its position column (`±0`, a column [`System::add`] skips
+/// in every lane) change nothing, and the family is skipped: the same bits, without the work,
+/// wherever the amplitudes are finite (an infinite or NaN amplitude, which only an overflowing
+/// step could make, would have made `a g` NaN). The other family's peaks lie along the array
+/// elsewhere, so a slot in one family's window is usually far from the other's.
+#[inline(always)]
+fn family_beyond(q1: V, q2: V) -> bool {
+    let cut = V::splat(CUTOFF as f32);
+    (q1.cmp_gt(cut) & q2.cmp_gt(cut)).all()
+}
+
 impl Block<'_> {
     /// Eq 3.4 at `ref_f + d_f` for both families.
     #[inline(always)]
@@ -253,7 +266,11 @@ impl Rows {
             let e1 = V::from(s.t[i]) - self.fam[i].d;
             let e2 = e1 - self.spacing[i];
             let h = V::splat(0.5) * self.fam[i].inv_s2;
-            m += self.a[2 * i] * gauss(h * e1 * e1) + self.a[2 * i + 1] * gauss(h * e2 * e2);
+            let (q1, q2) = (h * e1 * e1, h * e2 * e2);
+            if family_beyond(q1, q2) {
+                continue;
+            }
+            m += self.a[2 * i] * gauss(q1) + self.a[2 * i + 1] * gauss(q2);
         }
         m
     }
@@ -270,7 +287,11 @@ impl Rows {
             let e1 = t[i] - fam[i].d;
             let e2 = e1 - self.spacing[i];
             let h = V::splat(0.5) * fam[i].inv_s2;
-            let (g1, g2) = (gauss(h * e1 * e1), gauss(h * e2 * e2));
+            let (q1, q2) = (h * e1 * e1, h * e2 * e2);
+            if family_beyond(q1, q2) {
+                continue;
+            }
+            let (g1, g2) = (gauss(q1), gauss(q2));
             let one = V::splat(1.0);
             let dg1 = g1 * e1 * fam[i].inv_s2 * (one + e1 * fam[i].rel_slope);
             let dg2 = g2 * e2 * fam[i].inv_s2 * (one + e2 * fam[i].rel_slope);
