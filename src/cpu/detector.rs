@@ -80,9 +80,10 @@ fn ideal_adu(p: &DetectorParams, lambda: f32) -> f32 {
     lambda * p.inv_e_per_adu + p.bias_adu
 }
 
-/// The ideal frames alone, [`detector_main`]'s `ideal` bit for bit without the noisy counts'
-/// draws (about a seventh of a frame's render): for what needs no noise, such as the Fisher
-/// information of the noise-free frame.
+/// The ideal frames alone, [`detector_main`]'s `ideal` bit for bit without the counts: for what
+/// needs no noise, such as the Fisher information of the noise-free frame. With the noise on,
+/// the counts' draws are about an eighth of a frame's render (445 default-quality frames on one
+/// thread: 18.0 -> 16.1 ms); with it off, only their rounding and buffer (18.2 -> 17.7 ms).
 pub fn ideal_main(p: &DetectorParams, gain: &[f32], electrons: &[f32], ideal: &mut [f32]) {
     let px = p.pixels as usize;
     let (gain, dark) = gain.split_at(px);
