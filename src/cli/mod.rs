@@ -255,7 +255,15 @@ impl log::Log for StderrLog {
     }
     fn log(&self, r: &log::Record<'_>) {
         if self.enabled(r.metadata()) {
-            eprintln!("{}", r.args());
+            // One write a line: stderr is unbuffered, so `eprintln!` made a system call of every
+            // formatted piece (17 for a solver's progress line, from inside its iterations).
+            use std::io::Write as _;
+            let line = format!(
+                "{}
+",
+                r.args()
+            );
+            let _ = std::io::stderr().lock().write_all(line.as_bytes());
         }
     }
     fn flush(&self) {}
