@@ -520,6 +520,23 @@ fn the_runtime_directory_is_one_per_user_and_private() {
     assert_eq!(std::fs::read_dir(tmp.path()).unwrap().count(), 1);
 }
 
+/// `bench calibrate` on a few observations: the scalar loop, the lanes on every instruction set
+/// this CPU has and the pool, each timed, and the lanes within 2 ulp of the scalar loop (the
+/// polynomial `atan2`); a count past its limit is refused.
+#[test]
+fn bench_calibrate_times_the_cost_on_every_path() {
+    let out = suncal(&["bench", "calibrate", "--n", "100"], None);
+    let text = stdout(&out);
+    for part in ["cpu f64 scalar loop (1 thread)", "cpu f64 lanes of 16, sse2 (1 thread)", "cpu f64 lanes, pool ("] {
+        assert!(text.contains(part), "{part} missing:\n{text}");
+    }
+    assert_eq!(text.matches("us/evaluation").count(), text.lines().filter(|l| l.contains("cpu f64")).count());
+    let at = text.find("worst ").unwrap_or_else(|| panic!("no worst ulp line:\n{text}")) + "worst ".len();
+    let worst: f64 = text[at..].split_whitespace().next().and_then(|v| v.parse().ok()).expect("a number of ulps");
+    assert!(worst <= 2.0, "lanes {worst} ulp from the scalar loop:\n{text}");
+    fails_cleanly(&["bench", "calibrate", "--n", "2000000"], None, "--n");
+}
+
 /// `bench image` on two frames: the CPU twins' three lines, and on an adapter the GPU's, whose
 /// Jacobian step (renders and stage together) must give the twins' normal equations.
 #[test]

@@ -67,10 +67,10 @@ impl Write for Report<'_> {
 }
 
 /// Timed repetitions per case; the best one is reported.
-const REPEATS: usize = 3;
+pub(crate) const REPEATS: usize = 3;
 
 /// Best wall time of `REPEATS` runs of `f`, after one untimed warm-up run.
-fn best_of<T>(mut f: impl FnMut() -> T) -> Duration {
+pub(crate) fn best_of<T>(mut f: impl FnMut() -> T) -> Duration {
     black_box(f());
     (0..REPEATS)
         .map(|_| {
@@ -83,7 +83,7 @@ fn best_of<T>(mut f: impl FnMut() -> T) -> Duration {
 }
 
 /// `n` unit sun vectors on a golden-angle spiral, uniform in solid angle over the field of view.
-fn spiral(sensor: &Sensor, n: usize) -> Vec<[f64; 3]> {
+pub(crate) fn spiral(sensor: &Sensor, n: usize) -> Vec<[f64; 3]> {
     let cos_fov = sensor.fov_half_angle().cos();
     let golden = std::f64::consts::PI * (3.0 - 5f64.sqrt());
     (0..n)

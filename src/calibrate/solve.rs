@@ -404,7 +404,7 @@ impl CostFunction for Problem<'_> {
 
 /// Observations per parallel task of a cost evaluation (a few tasks per thread for a typical set;
 /// a multiple of the lanes' group).
-const COST_CHUNK: usize = 12 * crate::calibrate::GROUP;
+pub const COST_CHUNK: usize = 12 * crate::calibrate::GROUP;
 
 impl Operator for Problem<'_> {
     type Param = DVector<f64>;

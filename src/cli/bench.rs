@@ -22,6 +22,9 @@ pub enum BenchTarget {
     /// The image-domain calibration's Jacobian step (derivative renders and stage image_normal)
     /// on the CPU twins and the GPU, --n frames (default 200).
     Image,
+    /// The vector-domain calibration's cost: evaluations over --n observations (default 800),
+    /// the scalar loop against the lanes on each instruction set and on the pool.
+    Calibrate,
     /// Whole processes on one dataset (--dataset): `suncal estimate` (NLSQ lanes and scalar
     /// twin, centroid, linear phase) against the independent numpy implementation (--numpy).
     Numpy,
@@ -78,6 +81,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     let n = args.n.unwrap_or(match args.what {
         BenchTarget::Sweep => 100,
         BenchTarget::Image => 200,
+        BenchTarget::Calibrate => 800,
         _ => 1_000_000,
     });
     if n == 0 || n > 100_000_000 {
@@ -85,6 +89,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     }
     if matches!(args.what, BenchTarget::Image) && n > 20_000 {
         bail!("bench image --n is a count of frames, each rendered 15 times: at most 20000 (got {n})");
+    }
+    if matches!(args.what, BenchTarget::Calibrate) && n > 1_000_000 {
+        bail!("bench calibrate --n is a count of observations, evaluated 200 times on each path: at most 1000000 (got {n})");
     }
     if matches!(args.what, BenchTarget::Sweep) && n > 10_000 {
         bail!("bench sweep --n is a count of points: at most 10000 (got {n})");
@@ -118,6 +125,7 @@ fn bench(args: &BenchArgs, n: usize, report: &mut Report<'_>) -> Result<()> {
         }
         BenchTarget::Sweep => bench_sweep(n, report)?,
         BenchTarget::Image => super::bench_image::bench_image(n, report)?,
+        BenchTarget::Calibrate => super::bench_calibrate::bench_calibrate(n, report),
         BenchTarget::Numpy => {
             if args.parts.contains(&NumpyPart::Estimate) {
                 let Some(ds) = &args.dataset else {

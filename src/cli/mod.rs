@@ -11,6 +11,7 @@
 
 pub mod args;
 pub mod bench;
+pub mod bench_calibrate;
 pub mod bench_image;
 pub mod calibrate;
 pub mod demo;
