@@ -35,7 +35,7 @@ impl<const N: usize> Default for F64s<N> {
     }
 }
 
-macro_rules! f64x4_binary {
+macro_rules! f64s_binary {
     ($trait:ident, $method:ident) => {
         impl<const N: usize> std::ops::$trait for F64s<N> {
             type Output = F64s<N>;
@@ -64,10 +64,10 @@ macro_rules! f64x4_binary {
         }
     };
 }
-f64x4_binary!(Add, add);
-f64x4_binary!(Sub, sub);
-f64x4_binary!(Mul, mul);
-f64x4_binary!(Div, div);
+f64s_binary!(Add, add);
+f64s_binary!(Sub, sub);
+f64s_binary!(Mul, mul);
+f64s_binary!(Div, div);
 
 /// Both masks (lane by lane, on the bits).
 impl<const N: usize> std::ops::BitAnd for F64s<N> {

@@ -84,3 +84,22 @@ fn culled_frames_are_bit_identical_to_unculled_ones() {
     eprintln!("direct light: {lit} of {total} pixels lit ({:.1}%)", 100.0 * lit as f64 / total as f64);
     assert!(lit > 0 && lit * 4 < total);
 }
+
+/// The ideal frames alone (`Renderer::render_cpu_ideal`, which the noise model's bound renders)
+/// are `render_cpu`'s ideal frames bit for bit, noise on and off, on random sensors and suns
+/// (grazing ones included); and the frames are lit, so the comparison is not of backgrounds only.
+#[test]
+fn ideal_frames_alone_equal_the_full_renders() {
+    let mut rng = ChaCha8Rng::seed_from_u64(41);
+    for noise in [false, true] {
+        let sensor = random_sensor(&mut rng);
+        let s0 = suns(&mut rng, 40);
+        let r = Renderer::new(&sensor, RenderOptions { noise, ..RenderOptions::default() }, 3);
+        let full = r.render_cpu(7, &s0).ideal;
+        let alone = r.render_cpu_ideal(7, &s0);
+        assert_eq!(full.len(), alone.len());
+        assert!(full.iter().zip(&alone).all(|(a, b)| a.to_bits() == b.to_bits()), "noise {noise}");
+        let (lo, hi) = full.iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+        assert!(hi > lo + 100.0, "noise {noise}: frames unlit ({lo}..{hi} ADU)");
+    }
+}
