@@ -259,11 +259,7 @@ impl log::Log for StderrLog {
             // One write a line: stderr is unbuffered, so `eprintln!` made a system call of every
             // formatted piece (17 for a solver's progress line, from inside its iterations).
             use std::io::Write as _;
-            let line = format!(
-                "{}
-",
-                r.args()
-            );
+            let line = format!("{}\n", r.args());
             let _ = std::io::stderr().lock().write_all(line.as_bytes());
         }
     }

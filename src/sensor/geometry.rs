@@ -256,10 +256,10 @@ impl InverseModel<'_> {
     /// [`InverseModel::apply`] of `N` peak sets at once, as `N` lanes, stored by component
     /// (`m[peak][lane]` in, `s[axis][lane]` out): the same operations in the same order per lane,
     /// as [`F64s`] operations (a chip is a select) that a kernel compiled for AVX2 runs in
-    /// `N / 4` registers side by side. Lane `l` of the mask is set where `apply` gives `Ok` by its common path (on
-    /// the array, refracted, s_z clear of the FOV edge), and the lane then holds `apply`'s bits;
-    /// where it is clear the caller must ask `apply` (an error, or a sun within 1e-12 of the
-    /// edge's cosine).
+    /// `N / 4` registers side by side. Lane `l` of the mask is set where `apply` gives `Ok` by
+    /// its common path (on the array, refracted, s_z clear of the FOV edge), and the lane then
+    /// holds `apply`'s bits; where it is clear the caller must ask `apply` (an error, or a sun
+    /// within 1e-12 of the edge's cosine).
     #[inline(always)]
     pub fn apply_soa<const N: usize>(&self, m: &[[f64; N]; 4]) -> ([[f64; N]; 3], [bool; N]) {
         let sensor = self.sensor;
