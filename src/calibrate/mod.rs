@@ -115,6 +115,16 @@ impl<'a> StateModel<'a> {
         angle_errors_on(Isa::current(), self, lanes, first, miss, out)
     }
 
+    /// [`StateModel::angle_errors_into`] of every observation of `lanes` over the pool, in tasks
+    /// of [`COST_CHUNK`] (as a cost evaluation runs them; from a pool thread, so that the tasks are
+    /// a join rather than a wake-up of the pool).
+    pub fn angle_errors_pooled(&self, lanes: &ObservationLanes, miss: f64, out: &mut [f64]) {
+        use rayon::prelude::*;
+        out.par_chunks_mut(COST_CHUNK)
+            .enumerate()
+            .for_each(|(c, out)| self.angle_errors_into(lanes, c * COST_CHUNK, miss, out));
+    }
+
     /// [`StateModel::angle_errors_into`]'s loop: the inverse model
     /// ([`crate::sensor::geometry::InverseModel::apply_soa`], `apply`'s bits), the boresight
     /// rotation (glam's order, its bits) and the angle
@@ -212,6 +222,10 @@ crate::cpu::simd::dispatch! {
 /// 772 observations took 19.8 us a cost evaluation on one Zen 3 thread, 15.6 us in groups of 16;
 /// groups of 8 took 17.4-18.9 us).
 pub const GROUP: usize = 16;
+
+/// Observations per parallel task of [`StateModel::angle_errors_pooled`] (a few tasks per thread
+/// for a typical set; a multiple of the lanes' group).
+pub const COST_CHUNK: usize = 12 * GROUP;
 
 /// Groups per block of [`StateModel::angle_errors_into`]'s loop.
 const BLOCK: usize = 4;

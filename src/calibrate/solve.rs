@@ -392,19 +392,13 @@ impl CostFunction for Problem<'_> {
         let model = s.model();
         let lanes = &self.lanes;
         let mut e = lanes.errors();
-        e.par_chunks_mut(COST_CHUNK)
-            .enumerate()
-            .for_each(|(c, out)| model.angle_errors_into(lanes, c * COST_CHUNK, miss, out));
+        model.angle_errors_pooled(lanes, miss, &mut e);
         Ok(match self.cost {
             Cost::Sum => e.iter().sum(),
             Cost::SumSq => e.iter().map(|v| v * v).sum(),
         })
     }
 }
-
-/// Observations per parallel task of a cost evaluation (a few tasks per thread for a typical set;
-/// a multiple of the lanes' group).
-pub const COST_CHUNK: usize = 12 * crate::calibrate::GROUP;
 
 impl Operator for Problem<'_> {
     type Param = DVector<f64>;

@@ -3,11 +3,9 @@
 //! one-at-a-time loop against the lanes on each instruction set and on the pool, in one run.
 
 use crate::bench::{best_of, spiral, Report, REPEATS};
-use crate::calibrate::solve::COST_CHUNK;
-use crate::calibrate::{angle_errors_on, CalState, Observation, ObservationLanes, Truth, GROUP};
+use crate::calibrate::{angle_errors_on, CalState, Observation, ObservationLanes, Truth, COST_CHUNK, GROUP};
 use crate::cpu::simd::Isa;
 use crate::Sensor;
-use rayon::prelude::*;
 use std::fmt::Write;
 use std::hint::black_box;
 use std::time::Duration;
@@ -96,9 +94,7 @@ pub fn bench_calibrate(n: usize, report: &mut Report<'_>) {
         || {
             best_of(|| {
                 for _ in 0..EVALUATIONS {
-                    got.par_chunks_mut(COST_CHUNK)
-                        .enumerate()
-                        .for_each(|(c, out)| model.angle_errors_into(&lanes, c * COST_CHUNK, miss, out));
+                    model.angle_errors_pooled(&lanes, miss, &mut got);
                     black_box(&got);
                 }
             })

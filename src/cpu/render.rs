@@ -642,24 +642,30 @@ pub fn render_main_unculled(p: &OpticsParams, disc: &[DiscSample], suns: &[[f32;
 /// Both render stages on the CPU twins: the optics over a batch, then the detector; the twin of
 /// GPU host's `RenderKernel::run`.
 pub fn render_frames(setup: &RenderSetup, first_id: u32, suns: &[[f32; 4]]) -> Frames {
-    let (o, d) = setup.params(first_id, suns.len());
-    let n = suns.len() * o.pixels as usize;
-    let mut electrons = vec![0.0f32; n];
-    render_main(&o, &setup.disc, suns, &mut electrons);
-    let (mut counts, mut ideal) = (vec![0u32; n], vec![0.0f32; n]);
+    let (d, electrons) = optics_stage(setup, first_id, suns);
+    let (mut counts, mut ideal) = (vec![0u32; electrons.len()], vec![0.0f32; electrons.len()]);
     crate::cpu::detector::detector_main(&d, &setup.gain, &electrons, &mut counts, &mut ideal);
     Frames { counts, ideal }
 }
 
 /// [`render_frames`]' ideal frames alone (the same bits), without the noisy counts' draws.
 pub fn render_ideal(setup: &RenderSetup, first_id: u32, suns: &[[f32; 4]]) -> Vec<f32> {
-    let (o, d) = setup.params(first_id, suns.len());
-    let n = suns.len() * o.pixels as usize;
-    let mut electrons = vec![0.0f32; n];
-    render_main(&o, &setup.disc, suns, &mut electrons);
-    let mut ideal = vec![0.0f32; n];
+    let (d, electrons) = optics_stage(setup, first_id, suns);
+    let mut ideal = vec![0.0f32; electrons.len()];
     crate::cpu::detector::ideal_main(&d, &setup.gain, &electrons, &mut ideal);
     ideal
+}
+
+/// The optics stage of a batch (its electrons per pixel) and the detector stage's parameters.
+fn optics_stage(
+    setup: &RenderSetup,
+    first_id: u32,
+    suns: &[[f32; 4]],
+) -> (crate::stages::detector::DetectorParams, Vec<f32>) {
+    let (o, d) = setup.params(first_id, suns.len());
+    let mut electrons = vec![0.0f32; suns.len() * o.pixels as usize];
+    render_main(&o, &setup.disc, suns, &mut electrons);
+    (d, electrons)
 }
 
 /// The twin of a batched dispatch over several sensors: each part rendered with its own setup
