@@ -1,6 +1,7 @@
 //! Vector-domain calibration recovers known parameters from synthetic peak sets.
 
 use suncal::calibrate::params::parse_params;
+use suncal::calibrate::solve::{minimise, SolveOptions};
 use suncal::calibrate::{calibrate, CalState, Cost, Observation, SolverKind, Truth};
 use suncal::fieldpoints::annulus_points;
 use suncal::mounting::{ideal_command, LabMounting};
@@ -66,6 +67,33 @@ fn nelder_mead_minimises_the_sum_of_angles() {
     let r = calibrate(&start, &specs, &obs, Cost::Sum, SolverKind::NelderMead, false).unwrap();
     assert!(r.after.mean < 1e-3 * r.before.mean, "{:?} -> {:?}", r.before, r.after);
     assert!((r.state.sensor.gap_long - truth.gap_long).abs() < 1e-7, "{}", r.state.sensor.gap_long);
+}
+
+/// The seed of a re-fit (the solver without the statistics) is the full fit's minimum, bit for
+/// bit, on both solvers; its counts are the fit's less the statistics' 1 + 2p residual evaluations.
+#[test]
+fn a_seed_pass_is_the_fits_minimum_without_its_statistics() {
+    let truth = truth_sensor();
+    let obs = sun_observations(&truth);
+    let specs = parse_params("rho_x,rho_y,h,psi").unwrap();
+    let mut start_sensor = truth.clone();
+    start_sensor.rho_x += 1e-4;
+    start_sensor.h -= 5e-5;
+    start_sensor.psi += 2e-3;
+    let start = CalState::new(start_sensor);
+    for (cost, solver) in [(Cost::Sum, SolverKind::NelderMead), (Cost::SumSq, SolverKind::GaussNewton)] {
+        let full = calibrate(&start, &specs, &obs, cost, solver, false).unwrap();
+        let seed = minimise(&start, &specs, &obs, &SolveOptions::new(cost, solver)).unwrap();
+        for p in &specs {
+            assert_eq!(seed.state.get(p.name).to_bits(), full.state.get(p.name).to_bits(), "{solver:?} {}", p.name);
+        }
+        assert_ne!(seed.state.get("h").to_bits(), start.get("h").to_bits(), "{solver:?}: the seed did not move");
+        assert_eq!(seed.iterations, full.iterations, "{solver:?}");
+        assert_eq!(seed.evaluations.nfev, full.evaluations.nfev, "{solver:?}");
+        assert_eq!(seed.evaluations.njev, full.evaluations.njev, "{solver:?}");
+        let statistics = 1 + 2 * specs.len() as u64;
+        assert_eq!(seed.evaluations.model_evaluations + statistics, full.evaluations.model_evaluations, "{solver:?}");
+    }
 }
 
 #[test]

@@ -4,7 +4,7 @@
 //! residuals are compared with. And the Table 3.2 stages (`--stages`).
 
 use super::params::{CalState, ParamSpec};
-use super::solve::{calibrate_beside, CalibrationResult, Cost, Domain, PeakNoise, SolveOptions, SolverKind};
+use super::solve::{calibrate_beside, minimise, CalibrationResult, Cost, Domain, PeakNoise, SolveOptions, SolverKind};
 use super::{detections, error_stats, image, observations, CalibrateError, Observation, Truth};
 use crate::dataset::Dataset;
 use crate::engine::Engine;
@@ -142,30 +142,25 @@ fn calibration_pass_detected(
         )));
     }
     let refits = opts.refit && specs.iter().any(|p| p.refits_peaks);
-    // The noise model only judges the fit that is reported: a first pass that a re-fit replaces
-    // (it passes on its counts alone) does not need one. The bound is rendered beside the solver.
-    let solve = |state: &CalState, obs: &[Observation], reported: bool| {
-        let mut so = SolveOptions::new(opts.cost, opts.solver);
-        so.progress = opts.progress;
-        let judged = opts.noise_check && reported;
-        calibrate_beside(
-            state,
-            specs,
-            obs,
-            &so,
-            || if judged { peak_noise_bound(state, obs) } else { PeakNoise::Unknown },
-        )
+    let mut so = SolveOptions::new(opts.cost, opts.solver);
+    so.progress = opts.progress;
+    // The noise model judges the reported fit, its bound rendered beside the solver.
+    let judged = |state: &CalState, obs: &[Observation]| {
+        let noise = || if opts.noise_check { peak_noise_bound(state, obs) } else { PeakNoise::Unknown };
+        calibrate_beside(state, specs, obs, &so, noise)
     };
-    let r = solve(start, &obs, !refits)?;
     if !refits {
+        let r = judged(start, &obs)?;
         return correct_bias(ds, truths, start, specs, opts, &observe, engine, r, obs);
     }
+    // A first pass that the re-fit replaces seeds it and passes on its counts: no statistics.
+    let seed = minimise(start, specs, &obs, &so)?;
     log::info!("calibrate: re-fitting peaks with the updated geometry");
-    let again = observe(&r.state.sensor)?;
-    let mut r2 = solve(&r.state, &again, true)?;
+    let again = observe(&seed.state.sensor)?;
+    let mut r2 = judged(&seed.state, &again)?;
     // Before/after on the same frames: the start's errors on the final set.
     r2.set_before(start, &again);
-    r2.absorb_earlier_pass(&r);
+    r2.absorb_seed(&seed);
     correct_bias(ds, truths, start, specs, opts, &observe, engine, r2, again)
 }
 

@@ -290,11 +290,12 @@ impl CalibrationResult {
         self.message = self.compose_message(None);
     }
 
-    /// Fold an earlier pass into this one (its counts and iterations add; `before` stays this one's).
-    pub fn absorb_earlier_pass(&mut self, earlier: &CalibrationResult) {
-        self.evaluations += earlier.evaluations;
-        self.iterations += earlier.iterations;
-        self.passes += earlier.passes;
+    /// Fold the pass that seeded this one into it (its counts and iterations add; `before` stays
+    /// this one's).
+    pub fn absorb_seed(&mut self, seed: &Seed) {
+        self.evaluations += seed.evaluations;
+        self.iterations += seed.iterations;
+        self.passes += 1;
         self.message = self.compose_message(None);
     }
 
@@ -517,28 +518,14 @@ pub fn calibrate_beside(
     opts: &SolveOptions,
     peak_noise: impl FnOnce() -> PeakNoise + Send,
 ) -> Result<CalibrationResult, CalibrateError> {
-    if obs.len() * 2 <= specs.len() {
-        return Err(CalibrateError::Invalid(format!(
-            "{} observations cannot determine {} parameters",
-            obs.len(),
-            specs.len()
-        )));
-    }
+    check_determined(obs, specs)?;
     let counter = Counter::default();
     let lanes = ObservationLanes::new(obs);
     let problem = Problem { base: start, specs, lanes: &lanes, cost: opts.cost, counter: &counter };
     let x0 = DVector::from_vec(start.to_scaled(specs));
     // The solver runs on a pool thread: each cost evaluation's parallel chunks are then a
     // work-stealing join, not a wake-up of the pool and a wait for it (~1300 evaluations).
-    let (run, peak_noise) = rayon::scope(|_| {
-        rayon::join(
-            || match opts.solver {
-                SolverKind::NelderMead => nelder_mead(problem, x0, opts.progress),
-                SolverKind::GaussNewton => gauss_newton(problem, x0, opts.progress),
-            },
-            peak_noise,
-        )
-    });
+    let (run, peak_noise) = rayon::scope(|_| rayon::join(|| run_solver(problem, x0, opts), peak_noise));
     check_peak_noise(&peak_noise, obs.len())?;
     let run = run?;
     let x = run.x.clone();
@@ -617,6 +604,57 @@ pub fn calibrate_beside(
     };
     result.finish(run.status, run.stop_reason);
     Ok(result)
+}
+
+/// The fit of a pass whose result only seeds the next (the first pass before a re-fit of the
+/// peaks): its minimum and counts, without the statistics at it, which the next pass's replace.
+#[derive(Debug, Clone)]
+pub struct Seed {
+    pub state: CalState,
+    pub iterations: u64,
+    pub evaluations: EvalCounts,
+}
+
+/// [`calibrate_with`]'s solver alone: the minimum of `opts.cost` from `start`, as a [`Seed`]
+/// (no residuals, Jacobian, standard errors or misfit test).
+pub fn minimise(
+    start: &CalState,
+    specs: &[ParamSpec],
+    obs: &[Observation],
+    opts: &SolveOptions,
+) -> Result<Seed, CalibrateError> {
+    check_determined(obs, specs)?;
+    let counter = Counter::default();
+    let lanes = ObservationLanes::new(obs);
+    let problem = Problem { base: start, specs, lanes: &lanes, cost: opts.cost, counter: &counter };
+    let x0 = DVector::from_vec(start.to_scaled(specs));
+    // On a pool thread, as in [`calibrate_beside`].
+    let run = rayon::scope(|_| run_solver(problem, x0, opts))?;
+    Ok(Seed {
+        state: start.with_scaled(specs, run.x.as_slice()),
+        iterations: run.iterations,
+        evaluations: counter.get(),
+    })
+}
+
+/// More observations' residuals (two each) than parameters, or why not.
+fn check_determined(obs: &[Observation], specs: &[ParamSpec]) -> Result<(), CalibrateError> {
+    if obs.len() * 2 <= specs.len() {
+        return Err(CalibrateError::Invalid(format!(
+            "{} observations cannot determine {} parameters",
+            obs.len(),
+            specs.len()
+        )));
+    }
+    Ok(())
+}
+
+/// The chosen argmin solver from `x0`.
+fn run_solver(problem: Problem, x0: DVector<f64>, opts: &SolveOptions) -> Result<Run, CalibrateError> {
+    match opts.solver {
+        SolverKind::NelderMead => nelder_mead(problem, x0, opts.progress),
+        SolverKind::GaussNewton => gauss_newton(problem, x0, opts.progress),
+    }
 }
 
 /// The misfit warning: what was seen, the likely causes, and how to read the standard errors.
