@@ -521,10 +521,11 @@ fn the_runtime_directory_is_one_per_user_and_private() {
 }
 
 /// `bench calibrate` on a few observations: the scalar loop, the lanes on every instruction set
-/// this CPU has and the pool, each timed, and the lanes within 2 ulp of the scalar loop (the
-/// polynomial `atan2`); a count past its limit is refused.
+/// this CPU has and the pool, each timed, for the cost and for the residuals; the cost's lanes
+/// within 2 ulp of the scalar loop (the polynomial `atan2`), the residuals' bit for bit; a count
+/// past its limit is refused.
 #[test]
-fn bench_calibrate_times_the_cost_on_every_path() {
+fn bench_calibrate_times_the_cost_and_residuals_on_every_path() {
     let out = suncal(&["bench", "calibrate", "--n", "100"], None);
     let text = stdout(&out);
     for part in ["cpu f64 scalar loop (1 thread)", "cpu f64 lanes of 16, sse2 (1 thread)", "cpu f64 lanes, pool ("] {
@@ -534,6 +535,11 @@ fn bench_calibrate_times_the_cost_on_every_path() {
     let at = text.find("worst ").unwrap_or_else(|| panic!("no worst ulp line:\n{text}")) + "worst ".len();
     let worst: f64 = text[at..].split_whitespace().next().and_then(|v| v.parse().ok()).expect("a number of ulps");
     assert!(worst <= 2.0, "lanes {worst} ulp from the scalar loop:\n{text}");
+    // The residuals' section: its own rows, and the lanes give the scalar loop's bits.
+    let residuals =
+        text.split("calibration residuals").nth(1).unwrap_or_else(|| panic!("no residuals section:\n{text}"));
+    assert!(residuals.matches("us/evaluation").count() >= 3, "residual rows missing:\n{text}");
+    assert!(residuals.contains("lanes against the scalar loop: 0 components of different bits"), "{text}");
     fails_cleanly(&["bench", "calibrate", "--n", "2000000"], None, "--n");
 }
 

@@ -12,14 +12,13 @@
 
 use super::params::{CalState, ParamSpec};
 use super::solve::{calibrate, statistics_from, Cost, SolverKind};
-use super::{CalibrateError, Observation, Truth};
+use super::{CalibrateError, Observation, ObservationLanes, Truth};
 use crate::engine::Engine;
 use crate::estimate::width_model::WidthModel;
 use crate::estimate::{estimate_frames, Algorithm, EstimateOptions, Status};
 use crate::render::run::Renderer;
 use crate::render::RenderOptions;
 use nalgebra::DVector;
-use rayon::prelude::*;
 
 /// How the correction runs.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -125,7 +124,8 @@ pub fn indirect_inference(
 }
 /// White-noise standard errors of `state`'s fit, scaled units (the correction's yardstick).
 fn scaled_sigma(state: &CalState, specs: &[ParamSpec], obs: &[Observation]) -> Vec<f64> {
-    let f = |x: &DVector<f64>| residuals(&state.with_scaled(specs, x.as_slice()), obs);
+    let lanes = ObservationLanes::new(obs);
+    let f = |x: &DVector<f64>| residuals(&state.with_scaled(specs, x.as_slice()), &lanes);
     let x = DVector::from_vec(state.to_scaled(specs));
     let j = super::solve::fd_jacobian(&f, &x);
     let r = f(&x);
@@ -133,9 +133,10 @@ fn scaled_sigma(state: &CalState, specs: &[ParamSpec], obs: &[Observation]) -> V
     statistics_from(specs, &j, s2).std_errors.iter().zip(specs).map(|(s, p)| s / p.scale).collect()
 }
 
-fn residuals(state: &CalState, obs: &[Observation]) -> DVector<f64> {
-    let model = state.model();
-    let r: Vec<[f64; 2]> = obs.par_iter().map(|o| model.residual(o)).collect();
+/// Every observation's residual under `state`, in lanes over the pool, two components each.
+fn residuals(state: &CalState, lanes: &ObservationLanes) -> DVector<f64> {
+    let mut r = vec![[0.0; 2]; lanes.len()];
+    state.model().residuals_pooled(lanes, &mut r);
     DVector::from_iterator(r.len() * 2, r.into_iter().flatten())
 }
 
@@ -165,8 +166,9 @@ fn statistics_at(
     let by_id: std::collections::HashMap<u64, Observation> = sim.iter().map(|o| (o.id, *o)).collect();
     let (meas, sim): (Vec<Observation>, Vec<Observation>) =
         meas.iter().filter_map(|o| by_id.get(&o.id).map(|s| (*o, *s))).unzip();
-    let bias = residuals(state, &sim);
-    let f = |x: &DVector<f64>| residuals(&state.with_scaled(specs, x.as_slice()), &meas) - &bias;
+    let bias = residuals(state, &ObservationLanes::new(&sim));
+    let lanes = ObservationLanes::new(&meas);
+    let f = |x: &DVector<f64>| residuals(&state.with_scaled(specs, x.as_slice()), &lanes) - &bias;
     let x = DVector::from_vec(state.to_scaled(specs));
     let j = super::solve::fd_jacobian(&f, &x);
     let r = f(&x);

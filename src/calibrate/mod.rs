@@ -170,6 +170,75 @@ impl<'a> StateModel<'a> {
         }
     }
 
+    /// [`StateModel::residual`] of the observations `first ..` of `lanes` into `out` (as many as
+    /// it holds; `first` a multiple of [`GROUP`]), [`GROUP`] at a time in lanes on this CPU's
+    /// best instruction set: `residual`'s bits (the same operations in its order, the angle by
+    /// libm's `atan2` lane by lane).
+    pub fn residuals_into(&self, lanes: &ObservationLanes, first: usize, out: &mut [[f64; 2]]) {
+        residuals_on(Isa::current(), self, lanes, first, out)
+    }
+
+    /// [`StateModel::residuals_into`] of every observation of `lanes` over the pool, in tasks of
+    /// [`COST_CHUNK`] (from a pool thread they are a join, as in [`Self::angle_errors_pooled`]).
+    pub fn residuals_pooled(&self, lanes: &ObservationLanes, out: &mut [[f64; 2]]) {
+        use rayon::prelude::*;
+        out.par_chunks_mut(COST_CHUNK).enumerate().for_each(|(c, out)| self.residuals_into(lanes, c * COST_CHUNK, out));
+    }
+
+    /// [`StateModel::residuals_into`]'s loop: the inverse model
+    /// ([`crate::sensor::geometry::InverseModel::apply_soa`]), the boresight rotation and its
+    /// transpose (glam's order), the cross and dot products and the projection on the stored
+    /// basis in lanes; groups with a lab-platform truth and the lanes `apply_soa` leaves out go
+    /// through `residual` itself.
+    #[inline(always)]
+    fn residuals_lanes(&self, lanes: &ObservationLanes, first: usize, out: &mut [[f64; 2]]) {
+        assert!(
+            first % GROUP == 0 && first + out.len() <= lanes.obs.len(),
+            "observations {first}.. of {}",
+            lanes.obs.len()
+        );
+        let obs = &lanes.obs[first..first + out.len()];
+        let b = self.boresight;
+        let cols = [b.x_axis.to_array(), b.y_axis.to_array(), b.z_axis.to_array()];
+        let full = out.len() / GROUP;
+        let groups = &lanes.groups[first / GROUP..first / GROUP + full];
+        for ((r, o), g) in out.chunks_exact_mut(GROUP).zip(obs.chunks_exact(GROUP)).zip(groups) {
+            let (Some(sun), Some([e1, e2])) = (&g.sun, &g.basis) else {
+                self.scalar_residuals(o, r);
+                continue;
+            };
+            let (est, plain) = self.inverse.apply_soa(&g.m);
+            let (s, e) = (sun.map(F64s), est.map(F64s));
+            // t = B s, columns times components summed left to right (glam's `DMat3 * DVec3`).
+            let t: [F64s<GROUP>; 3] = array(|a| cols[0][a] * s[0] + cols[1][a] * s[1] + cols[2][a] * s[2]);
+            let c = [t[1] * e[2] - t[2] * e[1], t[2] * e[0] - t[0] * e[2], t[0] * e[1] - t[1] * e[0]];
+            let sine = (c[0] * c[0] + c[1] * c[1] + c[2] * c[2]).sqrt().0;
+            let cosine = (t[0] * e[0] + t[1] * e[1] + t[2] * e[2]).0;
+            let k: [f64; GROUP] = array(|l| if sine[l] > 0.0 { sine[l].atan2(cosine[l]) / sine[l] } else { 1.0 });
+            // Bᵀ c: the columns of Bᵀ are the rows of B.
+            let back: [F64s<GROUP>; 3] = array(|a| cols[a][0] * c[0] + cols[a][1] * c[1] + cols[a][2] * c[2]);
+            let along = |e: &[[f64; GROUP]; 3]| {
+                let e = e.map(F64s);
+                (back[0] * e[0] + back[1] * e[1] + back[2] * e[2]).0
+            };
+            let (p1, p2) = (along(e1), along(e2));
+            for l in 0..GROUP {
+                r[l] = if plain[l] { [k[l] * p1[l], k[l] * p2[l]] } else { self.residual(&o[l]) };
+            }
+        }
+        self.scalar_residuals(&obs[GROUP * full..], &mut out[GROUP * full..]);
+    }
+
+    /// [`StateModel::residual`] one observation at a time (a group with lab-platform truths, and
+    /// the tail past the last whole group).
+    #[cold]
+    #[inline(never)]
+    fn scalar_residuals(&self, obs: &[Observation], out: &mut [[f64; 2]]) {
+        for (r, o) in out.iter_mut().zip(obs) {
+            *r = self.residual(o);
+        }
+    }
+
     /// Lab-platform truths of a group of observations by component (out of the lanes' hot loop).
     #[cold]
     #[inline(never)]
@@ -216,6 +285,13 @@ crate::cpu::simd::dispatch! {
     }
 }
 
+crate::cpu::simd::dispatch! {
+    /// [`StateModel::residuals_into`] on a chosen instruction set (the parity test runs each).
+    pub fn residuals_on(model: &StateModel<'_>, lanes: &ObservationLanes<'_>, first: usize, out: &mut [[f64; 2]]) {
+        model.residuals_lanes(lanes, first, out)
+    }
+}
+
 /// Observations a lane group of [`StateModel::angle_errors_into`] takes: four AVX2 registers of
 /// f64, so that each step of the inverse model and the angle has four independent chains of
 /// divisions and roots in flight (a group of four, one register, was bound by their latency:
@@ -245,19 +321,40 @@ struct Group {
     m: [[f64; GROUP]; 4],
     /// Sun-vector truths before the boresight rotation, `s[axis][lane]`, when all are.
     sun: Option<[[f64; GROUP]; 3]>,
+    /// With `sun`: the residual's basis of each truth's tangent plane ([`tangent_basis`]),
+    /// `basis[k][axis][lane]` for `e1`, `e2`.
+    basis: Option<[[[f64; GROUP]; 3]; 2]>,
 }
 
 impl<'a> ObservationLanes<'a> {
     pub fn new(obs: &'a [Observation]) -> ObservationLanes<'a> {
-        let group = |q: &[Observation]| Group {
-            m: array(|k| array(|l| q[l].m[k])),
-            sun: q
+        let group = |q: &[Observation]| {
+            let suns: Option<[[f64; 3]; GROUP]> = q
                 .iter()
                 .all(|o| matches!(o.truth, Truth::Sun(_)))
-                .then(|| array(|a| array(|l| if let Truth::Sun(s) = q[l].truth { s[a] } else { 0.0 }))),
+                .then(|| array(|l| if let Truth::Sun(s) = q[l].truth { s } else { [0.0; 3] }));
+            let by_axis = |v: [[f64; 3]; GROUP]| array(|a| array(|l| v[l][a]));
+            Group {
+                m: array(|k| array(|l| q[l].m[k])),
+                sun: suns.map(by_axis),
+                basis: suns.map(|s| {
+                    let b = s.map(tangent_basis);
+                    [by_axis(b.map(|b| b.0)), by_axis(b.map(|b| b.1))]
+                }),
+            }
         };
         let errors = std::sync::Mutex::new(vec![0.0; obs.len()]);
         ObservationLanes { obs, groups: obs.chunks_exact(GROUP).map(group).collect(), errors }
+    }
+
+    /// The number of observations.
+    pub fn len(&self) -> usize {
+        self.obs.len()
+    }
+
+    /// Whether there are none.
+    pub fn is_empty(&self) -> bool {
+        self.obs.is_empty()
     }
 
     /// The per-observation error buffer of a cost evaluation (one per fit, not per evaluation).
@@ -341,12 +438,9 @@ mod tests {
     use crate::sensor::geometry::sun_from_angles;
     use crate::Sensor;
 
-    /// The cost's lanes against `angle_error` one observation at a time: real suns (a tilted
-    /// boresight), misses (peaks off the array, NaN), suns at the FOV edge, a block of lab-platform
-    /// truths among them, a tail past the last four and a start inside the set; on both
-    /// instruction sets, which agree bit for bit.
-    #[test]
-    fn angle_error_lanes_equal_the_scalar_to_two_ulps() {
+    /// A tilted boresight and 1003 observations of a slightly different sensor: real suns,
+    /// misses (peaks off the array, NaN), suns at the FOV edge and a block of lab-platform truths.
+    fn mixed_observations() -> (CalState, Vec<Observation>) {
         use crate::mounting::PlatformCommand;
         let mut state = CalState::new(Sensor::ss411());
         state.set("boresight.rx", 2e-3);
@@ -359,7 +453,7 @@ mod tests {
             s
         };
         let fov = truth_sensor.fov_half_angle();
-        let obs: Vec<Observation> = (0..1003u64)
+        let obs = (0..1003u64)
             .map(|i| {
                 let zeta = match i % 7 {
                     5 => fov - 1e-13,
@@ -379,6 +473,15 @@ mod tests {
                 Observation { id: i, m, truth }
             })
             .collect();
+        (state, obs)
+    }
+
+    /// The cost's lanes against `angle_error` one observation at a time ([`mixed_observations`],
+    /// a tail past the last group and a start inside the set), on both instruction sets, which
+    /// agree bit for bit.
+    #[test]
+    fn angle_error_lanes_equal_the_scalar_to_two_ulps() {
+        let (state, obs) = mixed_observations();
         let model = state.model();
         let lanes = ObservationLanes::new(&obs);
         let miss = 0.5;
@@ -398,6 +501,33 @@ mod tests {
         }
         assert!(worst <= 2.0, "worst {worst} ulp");
         assert!(misses > 100, "{misses} misses: the test must reach the scalar path");
+    }
+
+    /// The residuals' lanes give `residual`'s bits on both instruction sets ([`mixed_observations`],
+    /// a start inside the set, a tail past the last group), and through the pool.
+    #[test]
+    fn residual_lanes_equal_the_scalar_bit_for_bit() {
+        let (state, obs) = mixed_observations();
+        let model = state.model();
+        let lanes = ObservationLanes::new(&obs);
+        let bits = |r: &[[f64; 2]]| r.iter().flat_map(|r| r.map(f64::to_bits)).collect::<Vec<u64>>();
+        let (mut penalties, mut nonzero) = (0, 0);
+        for first in [0, GROUP, 3 * GROUP] {
+            let want: Vec<[f64; 2]> = obs[first..].iter().map(|o| model.residual(o)).collect();
+            penalties += want.iter().filter(|r| **r == [NO_SOLUTION_PENALTY; 2]).count();
+            nonzero += want.iter().filter(|r| r[0] != 0.0 && r[0].is_finite() && r[0].abs() < 1.0).count();
+            for isa in [Isa::Baseline, Isa::Avx2] {
+                let mut got = vec![[0.0; 2]; want.len()];
+                residuals_on(isa, &model, &lanes, first, &mut got);
+                assert_eq!(bits(&got), bits(&want), "{isa:?} from {first}");
+            }
+        }
+        let mut pooled = vec![[0.0; 2]; obs.len()];
+        model.residuals_pooled(&lanes, &mut pooled);
+        let want: Vec<[f64; 2]> = obs.iter().map(|o| model.residual(o)).collect();
+        assert_eq!(bits(&pooled), bits(&want), "pool");
+        assert!(penalties > 100, "{penalties} misses: the test must reach the scalar path");
+        assert!(nonzero > 1500, "{nonzero} real residuals");
     }
 
     #[test]

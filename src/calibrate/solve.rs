@@ -375,7 +375,8 @@ impl Problem<'_> {
     fn residuals(&self, x: &DVector<f64>) -> DVector<f64> {
         let s = self.state(x);
         let model = s.model();
-        let r: Vec<[f64; 2]> = self.lanes.obs.par_iter().map(|o| model.residual(o)).collect();
+        let mut r = vec![[0.0; 2]; self.lanes.obs.len()];
+        model.residuals_pooled(self.lanes, &mut r);
         DVector::from_iterator(2 * r.len(), r.into_iter().flatten())
     }
 }

@@ -1,9 +1,12 @@
 //! `suncal bench calibrate`: one evaluation of the vector-domain calibration's cost (eq 2.41: the
-//! inverse model and the angular error of every observation at one parameter state), the scalar
-//! one-at-a-time loop against the lanes on each instruction set and on the pool, in one run.
+//! inverse model and the angular error of every observation at one parameter state), and of its
+//! residual vector (the statistics' and Gauss–Newton's), the scalar one-at-a-time loop against
+//! the lanes on each instruction set and on the pool, in one run.
 
 use crate::bench::{best_of, spiral, Report, REPEATS};
-use crate::calibrate::{angle_errors_on, CalState, Observation, ObservationLanes, Truth, COST_CHUNK, GROUP};
+use crate::calibrate::{
+    angle_errors_on, residuals_on, CalState, Observation, ObservationLanes, StateModel, Truth, COST_CHUNK, GROUP,
+};
 use crate::cpu::simd::Isa;
 use crate::Sensor;
 use std::fmt::Write;
@@ -103,4 +106,57 @@ pub fn bench_calibrate(n: usize, report: &mut Report<'_>) {
     );
     row(report, &format!("cpu f64 lanes, pool ({threads} threads, {COST_CHUNK} a task)"), n, t, scalar);
     let _ = writeln!(report, "  lanes against the scalar loop: worst {worst:.1} ulp");
+    bench_residuals(&model, &obs, &lanes, report);
+}
+
+/// The residual vector (two components an observation, [`StateModel::residual`]): the scalar
+/// loop against the lanes ([`residuals_on`]) on each instruction set and on the pool, and how
+/// many components differ from the scalar's bits (none should).
+fn bench_residuals(model: &StateModel<'_>, obs: &[Observation], lanes: &ObservationLanes<'_>, report: &mut Report<'_>) {
+    let n = obs.len();
+    let _ = writeln!(report, "calibration residuals (the statistics' and Gauss-Newton's), the same {n} observations");
+    let mut want = vec![[0.0; 2]; n];
+    let scalar = best_of(|| {
+        for _ in 0..EVALUATIONS {
+            for (r, o) in want.iter_mut().zip(obs) {
+                *r = model.residual(o);
+            }
+            black_box(&want);
+        }
+    });
+    row(report, "cpu f64 scalar loop (1 thread)", n, scalar, scalar);
+    let mut isas = vec![Isa::Baseline];
+    if Isa::current() != Isa::Baseline {
+        isas.push(Isa::current());
+    }
+    let mut differ = 0;
+    let mut got = vec![[0.0; 2]; n];
+    let mut count = |got: &[[f64; 2]]| {
+        differ += got.iter().flatten().zip(want.iter().flatten()).filter(|(g, w)| g.to_bits() != w.to_bits()).count()
+    };
+    for isa in isas {
+        let t = best_of(|| {
+            for _ in 0..EVALUATIONS {
+                residuals_on(isa, model, lanes, 0, &mut got);
+                black_box(&got);
+            }
+        });
+        row(report, &format!("cpu f64 lanes of {GROUP}, {} (1 thread)", isa.name()), n, t, scalar);
+        count(&got);
+    }
+    let threads = rayon::current_num_threads();
+    let (t, ()) = rayon::join(
+        || {
+            best_of(|| {
+                for _ in 0..EVALUATIONS {
+                    model.residuals_pooled(lanes, &mut got);
+                    black_box(&got);
+                }
+            })
+        },
+        || (),
+    );
+    row(report, &format!("cpu f64 lanes, pool ({threads} threads, {COST_CHUNK} a task)"), n, t, scalar);
+    count(&got);
+    let _ = writeln!(report, "  lanes against the scalar loop: {differ} components of different bits");
 }
