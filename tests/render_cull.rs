@@ -99,6 +99,9 @@ fn ideal_frames_alone_equal_the_full_renders() {
         let alone = r.render_cpu_ideal(7, &s0);
         assert_eq!(full.len(), alone.len());
         assert!(full.iter().zip(&alone).all(|(a, b)| a.to_bits() == b.to_bits()), "noise {noise}");
+        // The engine's ideal-only render (the bias correction's, `render --noise off`'s) is this one.
+        let engine = r.render_ideal(&suncal::engine::Engine::Cpu, 7, &s0).unwrap();
+        assert!(engine.iter().zip(&alone).all(|(a, b)| a.to_bits() == b.to_bits()) && engine.len() == alone.len());
         let (lo, hi) = full.iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
         assert!(hi > lo + 100.0, "noise {noise}: frames unlit ({lo}..{hi} ADU)");
     }

@@ -81,7 +81,7 @@ fn simulated_frames(state: &CalState, truths: &[Truth], engine: &Engine) -> Resu
     let renderer =
         Renderer::new(&state.to_sensor(), RenderOptions { noise: false, optics_only: false, sample_scale: 1 }, 0);
     let suns: Vec<[f64; 3]> = truths.iter().map(|t| state.true_sun(t)).collect();
-    Ok(renderer.render(engine, 0, &suns).map_err(|e| CalibrateError::Invalid(e.to_string()))?.ideal)
+    renderer.render_ideal(engine, 0, &suns).map_err(|e| CalibrateError::Invalid(e.to_string()))
 }
 
 /// Correct a vector-domain fit for the estimator's bias (see the module). `fitted` is the

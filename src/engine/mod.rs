@@ -116,6 +116,17 @@ impl Engine {
         }
     }
 
+    /// [`Engine::render`]'s ideal frames alone, for callers that read no counts: the CPU twins
+    /// draw no noise for them ([`crate::cpu::render::render_ideal`], the same values); a GPU runs
+    /// both stages and keeps the ideal frames.
+    pub fn render_ideal(&self, setup: &RenderSetup, first_id: u32, suns: &[[f64; 3]]) -> Result<Vec<f32>, GpuError> {
+        let packed = crate::stages::render::pack_suns(suns);
+        match self {
+            Engine::Gpu(gpu) => Ok(gpu.render_kernel()?.run(gpu, setup, first_id, &packed)?.ideal),
+            Engine::Cpu => Ok(crate::cpu::render::render_ideal(setup, first_id, &packed)),
+        }
+    }
+
     /// Stages `render` then `detector` over several sensors at once: `parts` of `setups`, their
     /// sun vectors in part order (see [`crate::stages::render::RenderBatch`]); on a GPU as few
     /// dispatches as fit, each frame reading its own sensor block.

@@ -67,6 +67,11 @@ impl Renderer {
     pub fn render(&self, engine: &Engine, first_id: u32, suns: &[[f64; 3]]) -> Result<Frames, RenderError> {
         Ok(engine.render(&self.setup(), first_id, suns)?)
     }
+
+    /// [`Renderer::render`]'s ideal frames alone ([`Engine::render_ideal`]).
+    pub fn render_ideal(&self, engine: &Engine, first_id: u32, suns: &[[f64; 3]]) -> Result<Vec<f32>, RenderError> {
+        Ok(engine.render_ideal(&self.setup(), first_id, suns)?)
+    }
 }
 
 /// One frame to render: its id, the truth it came from and the sun vector the sensor sees.
@@ -121,7 +126,11 @@ pub fn render_dataset(
                 let chunk: Vec<FrameSpec> = (start..(start + CHUNK).min(n)).map(frame).collect();
                 // Frame ids run consecutively from the first (`render --first-id`), so a chunk's do too.
                 let suns: Vec<[f64; 3]> = chunk.iter().map(|f| f.s0).collect();
-                let out = engine.render(&setup, chunk[0].id, &suns)?;
+                let out = if ideal_only {
+                    Frames { counts: Vec::new(), ideal: engine.render_ideal(&setup, chunk[0].id, &suns)? }
+                } else {
+                    engine.render(&setup, chunk[0].id, &suns)?
+                };
                 if give.send(out).is_err() {
                     break; // the writer stopped on an error, which it returns
                 }
