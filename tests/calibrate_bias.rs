@@ -68,7 +68,7 @@ fn run(seed: u64, n: usize, noisy: bool) -> Vec<(f64, f64)> {
     }
     let (r, _) = fit.unwrap();
     let (frames, truths) = set(&truth, n, seed, noisy);
-    let m = Measured { frames: &frames, truths: &truths, quantised: noisy };
+    let m = Measured { frames: &frames, truths: &truths, quantised: noisy, detections: None };
     let c = indirect_inference(&r.state, &specs, m, &BiasOptions::new(Algorithm::Nlsq), &Engine::Cpu).unwrap();
     let want = CalState::new(truth);
     specs
@@ -94,7 +94,7 @@ fn noise_free_sets_are_corrected_onto_the_truth() {
         state = calibrate(&state, &specs, &obs, Cost::SumSq, SolverKind::GaussNewton, false).unwrap().state;
     }
     let (frames, truths) = set(&truth, 300, 1, false);
-    let m = Measured { frames: &frames, truths: &truths, quantised: false };
+    let m = Measured { frames: &frames, truths: &truths, quantised: false, detections: None };
     let c = indirect_inference(&state, &specs, m, &BiasOptions::new(Algorithm::Nlsq), &Engine::Cpu).unwrap();
     let want = CalState::new(truth);
     for p in &specs {

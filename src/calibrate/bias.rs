@@ -15,7 +15,7 @@ use super::solve::{calibrate, statistics_from, Cost, SolverKind};
 use super::{CalibrateError, Observation, ObservationLanes, Truth};
 use crate::engine::Engine;
 use crate::estimate::width_model::WidthModel;
-use crate::estimate::{estimate_frames, Algorithm, EstimateOptions, Status};
+use crate::estimate::{estimate_frames_detected, Algorithm, Detections, EstimateOptions, Status};
 use crate::render::run::Renderer;
 use crate::render::RenderOptions;
 use nalgebra::DVector;
@@ -48,14 +48,18 @@ pub struct Measured<'a> {
     pub frames: &'a [f32],
     pub truths: &'a [Truth],
     pub quantised: bool,
+    /// The frames' detections when they are made already (detection does not depend on the
+    /// sensor, so every round matches the same physical peaks); `None`: detected each round.
+    pub detections: Option<&'a Detections>,
 }
 
 /// Peaks of `frames` estimated with `state`'s sensor, as observations of `truths` (ids are
-/// frame rows; frames without an answer are left out).
+/// frame rows; frames without an answer are left out), matched from `detections` where given.
 fn peaks(
     state: &CalState,
     frames: &[f32],
     truths: &[Truth],
+    detections: Option<&Detections>,
     quantised: bool,
     opts: &BiasOptions,
     engine: &Engine,
@@ -64,7 +68,7 @@ fn peaks(
     let mut eo = EstimateOptions::new(&sensor, opts.algorithm);
     eo.width = opts.width;
     eo.noise.quantised = quantised;
-    let est = estimate_frames(&sensor, frames, &eo, engine)?;
+    let est = estimate_frames_detected(&sensor, frames, detections, &eo, engine)?;
     Ok(est
         .iter()
         .zip(truths)
@@ -107,9 +111,10 @@ pub fn indirect_inference(
     for _ in 0..opts.rounds.max(1) {
         rounds += 1;
         let state = fitted.with_scaled(specs, theta.as_slice());
-        let meas = peaks(&state, measured.frames, measured.truths, measured.quantised, opts, engine)?;
+        let meas =
+            peaks(&state, measured.frames, measured.truths, measured.detections, measured.quantised, opts, engine)?;
         let sim_frames = simulated_frames(&state, measured.truths, engine)?;
-        let sim = peaks(&state, &sim_frames, measured.truths, false, opts, engine)?;
+        let sim = peaks(&state, &sim_frames, measured.truths, None, false, opts, engine)?;
         let sig: &Vec<f64> = sigma.get_or_insert_with(|| scaled_sigma(&state, specs, &meas));
         let step = fit(&state, &meas)? - fit(&state, &sim)?;
         let moved = (0..theta.len()).map(|k| step[k].abs() / sig[k].max(1e-300)).fold(0.0, f64::max);
@@ -159,9 +164,9 @@ fn statistics_at(
     (rounds, converged): (usize, bool),
     theta_hat: &DVector<f64>,
 ) -> Result<BiasCorrection, CalibrateError> {
-    let meas = peaks(state, measured.frames, measured.truths, measured.quantised, opts, engine)?;
+    let meas = peaks(state, measured.frames, measured.truths, measured.detections, measured.quantised, opts, engine)?;
     let sim_frames = simulated_frames(state, measured.truths, engine)?;
-    let sim = peaks(state, &sim_frames, measured.truths, false, opts, engine)?;
+    let sim = peaks(state, &sim_frames, measured.truths, None, false, opts, engine)?;
     // Pairs of the frames both sets answered, by frame row.
     let by_id: std::collections::HashMap<u64, Observation> = sim.iter().map(|o| (o.id, *o)).collect();
     let (meas, sim): (Vec<Observation>, Vec<Observation>) =

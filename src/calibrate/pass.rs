@@ -151,7 +151,7 @@ fn calibration_pass_detected(
     };
     if !refits {
         let r = judged(start, &obs)?;
-        return correct_bias(ds, truths, start, specs, opts, &observe, engine, r, obs);
+        return correct_bias(ds, truths, dets, start, specs, opts, &observe, engine, r, obs);
     }
     // A first pass that the re-fit replaces seeds it and passes on its counts: no statistics.
     let seed = minimise(start, specs, &obs, &so)?;
@@ -161,7 +161,7 @@ fn calibration_pass_detected(
     // Before/after on the same frames: the start's errors on the final set.
     r2.set_before(start, &again);
     r2.absorb_seed(&seed);
-    correct_bias(ds, truths, start, specs, opts, &observe, engine, r2, again)
+    correct_bias(ds, truths, dets, start, specs, opts, &observe, engine, r2, again)
 }
 
 /// Apply the estimator-bias correction to a vector-domain fit (when asked): the corrected state,
@@ -170,6 +170,7 @@ fn calibration_pass_detected(
 fn correct_bias(
     ds: &Dataset,
     truths: &[Truth],
+    dets: &Detections,
     start: &CalState,
     specs: &[ParamSpec],
     opts: &PassOptions,
@@ -182,8 +183,12 @@ fn correct_bias(
         return Ok((r, obs));
     }
     log::info!("calibrate: removing the estimator's bias (indirect inference: the set rendered at the fit)");
-    let measured =
-        super::bias::Measured { frames: &ds.frames, truths, quantised: ds.dtype == crate::dataset::npy::Dtype::U16 };
+    let measured = super::bias::Measured {
+        frames: &ds.frames,
+        truths,
+        quantised: ds.dtype == crate::dataset::npy::Dtype::U16,
+        detections: Some(dets),
+    };
     let mut bo = super::bias::BiasOptions::new(opts.algorithm);
     bo.width = opts.width;
     let c = super::bias::indirect_inference(&r.state, specs, measured, &bo, engine)?;
