@@ -108,6 +108,16 @@ fn noise_free_sets_are_corrected_onto_the_truth() {
         c.noise_rms,
         c.bias_rms
     );
+    // Matching the measured frames from detections made once gives the same correction, bit for
+    // bit, as detecting them every round.
+    let opts = suncal::estimate::EstimateOptions::new(&state.sensor, Algorithm::Nlsq);
+    let dets = suncal::estimate::Detections::of(&frames, state.sensor.pixels as usize, &opts.detect);
+    let m = Measured { detections: Some(&dets), ..m };
+    let once = indirect_inference(&state, &specs, m, &BiasOptions::new(Algorithm::Nlsq), &Engine::Cpu).unwrap();
+    for p in &specs {
+        assert_eq!(once.state.get(p.name).to_bits(), c.state.get(p.name).to_bits(), "{}", p.name);
+    }
+    assert_eq!(once.std_errors, c.std_errors);
 }
 
 #[test]
