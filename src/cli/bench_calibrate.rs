@@ -32,6 +32,21 @@ fn observations(sensor: &Sensor, n: usize) -> Vec<Observation> {
         .collect()
 }
 
+/// The baseline, and this CPU's best instruction set where it is another.
+fn instruction_sets() -> Vec<Isa> {
+    let mut isas = vec![Isa::Baseline];
+    if Isa::current() != Isa::Baseline {
+        isas.push(Isa::current());
+    }
+    isas
+}
+
+/// Best time of `run` on a pool thread, as the solver runs (`calibrate_beside`): each
+/// evaluation's chunks are then a join inside the pool, not an injection from outside and a wait.
+fn on_pool(run: impl FnMut() + Send) -> Duration {
+    rayon::join(|| best_of(run), || ()).0
+}
+
 fn row(report: &mut Report<'_>, what: &str, n: usize, t: Duration, base: Duration) {
     let per_eval = t.as_secs_f64().max(1e-12) / EVALUATIONS as f64;
     let ratio = base.as_secs_f64() / t.as_secs_f64().max(1e-12);
@@ -71,12 +86,8 @@ pub fn bench_calibrate(n: usize, report: &mut Report<'_>) {
         }
     });
     row(report, "cpu f64 scalar loop (1 thread)", n, scalar, scalar);
-    let mut isas = vec![Isa::Baseline];
-    if Isa::current() != Isa::Baseline {
-        isas.push(Isa::current());
-    }
     let mut worst = 0.0f64;
-    for isa in isas {
+    for isa in instruction_sets() {
         let mut got = vec![0.0; n];
         let t = best_of(|| {
             for _ in 0..EVALUATIONS {
@@ -91,19 +102,12 @@ pub fn bench_calibrate(n: usize, report: &mut Report<'_>) {
     }
     let mut got = vec![0.0; n];
     let threads = rayon::current_num_threads();
-    // On a pool thread, as the solver runs (`calibrate_beside`): each evaluation's chunks are then
-    // a join inside the pool, not an injection from outside and a wait for it.
-    let (t, ()) = rayon::join(
-        || {
-            best_of(|| {
-                for _ in 0..EVALUATIONS {
-                    model.angle_errors_pooled(&lanes, miss, &mut got);
-                    black_box(&got);
-                }
-            })
-        },
-        || (),
-    );
+    let t = on_pool(|| {
+        for _ in 0..EVALUATIONS {
+            model.angle_errors_pooled(&lanes, miss, &mut got);
+            black_box(&got);
+        }
+    });
     row(report, &format!("cpu f64 lanes, pool ({threads} threads, {COST_CHUNK} a task)"), n, t, scalar);
     let _ = writeln!(report, "  lanes against the scalar loop: worst {worst:.1} ulp");
     bench_residuals(&model, &obs, &lanes, report);
@@ -125,16 +129,12 @@ fn bench_residuals(model: &StateModel<'_>, obs: &[Observation], lanes: &Observat
         }
     });
     row(report, "cpu f64 scalar loop (1 thread)", n, scalar, scalar);
-    let mut isas = vec![Isa::Baseline];
-    if Isa::current() != Isa::Baseline {
-        isas.push(Isa::current());
-    }
     let mut differ = 0;
     let mut got = vec![[0.0; 2]; n];
     let mut count = |got: &[[f64; 2]]| {
         differ += got.iter().flatten().zip(want.iter().flatten()).filter(|(g, w)| g.to_bits() != w.to_bits()).count()
     };
-    for isa in isas {
+    for isa in instruction_sets() {
         let t = best_of(|| {
             for _ in 0..EVALUATIONS {
                 residuals_on(isa, model, lanes, 0, &mut got);
@@ -145,17 +145,12 @@ fn bench_residuals(model: &StateModel<'_>, obs: &[Observation], lanes: &Observat
         count(&got);
     }
     let threads = rayon::current_num_threads();
-    let (t, ()) = rayon::join(
-        || {
-            best_of(|| {
-                for _ in 0..EVALUATIONS {
-                    model.residuals_pooled(lanes, &mut got);
-                    black_box(&got);
-                }
-            })
-        },
-        || (),
-    );
+    let t = on_pool(|| {
+        for _ in 0..EVALUATIONS {
+            model.residuals_pooled(lanes, &mut got);
+            black_box(&got);
+        }
+    });
     row(report, &format!("cpu f64 lanes, pool ({threads} threads, {COST_CHUNK} a task)"), n, t, scalar);
     count(&got);
     let _ = writeln!(report, "  lanes against the scalar loop: {differ} components of different bits");
