@@ -22,8 +22,9 @@ pub enum BenchTarget {
     /// The image-domain calibration's Jacobian step (derivative renders and stage image_normal)
     /// on the CPU twins and the GPU, --n frames (default 200).
     Image,
-    /// The vector-domain calibration's cost: evaluations over --n observations (default 800),
-    /// the scalar loop against the lanes on each instruction set and on the pool.
+    /// The vector-domain calibration's cost and residual vector: evaluations over --n
+    /// observations (default 800), the scalar loop against the lanes on each instruction set and
+    /// on the pool.
     Calibrate,
     /// Whole processes on one dataset (--dataset): `suncal estimate` (NLSQ lanes and scalar
     /// twin, centroid, linear phase) against the independent numpy implementation (--numpy).
