@@ -11,7 +11,7 @@
 //! `s² (JᵀJ)⁻¹` treats as white only what is white.
 
 use super::params::{CalState, ParamSpec};
-use super::solve::{calibrate, statistics_from, Cost, SolverKind};
+use super::solve::{minimise, statistics_from, Cost, SolveOptions, SolverKind};
 use super::{CalibrateError, Observation, ObservationLanes, Truth};
 use crate::engine::Engine;
 use crate::estimate::width_model::WidthModel;
@@ -103,20 +103,39 @@ pub fn indirect_inference(
     let theta_hat = DVector::from_vec(fitted.to_scaled(specs));
     let mut theta = theta_hat.clone();
     let (mut rounds, mut converged) = (0, false);
+    // Only the minimum of each fit is used: no statistics at it (`solve::minimise`).
     let fit = |state: &CalState, obs: &[Observation]| -> Result<DVector<f64>, CalibrateError> {
-        let r = calibrate(state, specs, obs, Cost::SumSq, SolverKind::GaussNewton, false)?;
-        Ok(DVector::from_vec(r.state.to_scaled(specs)))
+        let seed = minimise(state, specs, obs, &SolveOptions::new(Cost::SumSq, SolverKind::GaussNewton))?;
+        Ok(DVector::from_vec(seed.state.to_scaled(specs)))
     };
     let mut sigma = None;
     for _ in 0..opts.rounds.max(1) {
         rounds += 1;
         let state = fitted.with_scaled(specs, theta.as_slice());
-        let meas =
-            peaks(&state, measured.frames, measured.truths, measured.detections, measured.quantised, opts, engine)?;
-        let sim_frames = simulated_frames(&state, measured.truths, engine)?;
-        let sim = peaks(&state, &sim_frames, measured.truths, None, false, opts, engine)?;
+        // The measured side (peaks, fit) beside the simulated one (render, peaks, fit): the two
+        // share no data, and the fits' serial steps leave the render a core.
+        let (measured_side, simulated_side) = rayon::join(
+            || -> Result<_, CalibrateError> {
+                let meas = peaks(
+                    &state,
+                    measured.frames,
+                    measured.truths,
+                    measured.detections,
+                    measured.quantised,
+                    opts,
+                    engine,
+                )?;
+                let at = fit(&state, &meas)?;
+                Ok((meas, at))
+            },
+            || -> Result<_, CalibrateError> {
+                let sim_frames = simulated_frames(&state, measured.truths, engine)?;
+                fit(&state, &peaks(&state, &sim_frames, measured.truths, None, false, opts, engine)?)
+            },
+        );
+        let (meas, at_meas) = measured_side?;
         let sig: &Vec<f64> = sigma.get_or_insert_with(|| scaled_sigma(&state, specs, &meas));
-        let step = fit(&state, &meas)? - fit(&state, &sim)?;
+        let step = at_meas - simulated_side?;
         let moved = (0..theta.len()).map(|k| step[k].abs() / sig[k].max(1e-300)).fold(0.0, f64::max);
         theta += step;
         if moved < opts.tolerance_sigma {
