@@ -157,8 +157,9 @@ pub struct Background {
 }
 
 /// Median and MAD of `frame`. Frames of integer counts in `[0, 65535]` (every uint16 dataset)
-/// take [`background_counts`], a select on the counts without a copy; any other frame is copied
-/// into `scratch` (no allocation once it has grown) and selected there. Both give the same
+/// take [`background_counts`], a select on the counts without a copy; any other finite frame
+/// (float32 frames, an ideal render's) is copied into `scratch` as integer keys (no allocation
+/// once it has grown) and selected there ([`background_keys`]). All give [`background_select`]'s
 /// numbers.
 pub fn background(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
     let stats = FrameStats::of(frame);
@@ -240,17 +241,73 @@ impl FrameStats {
         lane_stats(frame).unwrap_or_else(|| any_stats(frame))
     }
 
-    /// Median and MAD: [`counts_background`] for a frame of counts, else copy and select.
+    /// Median and MAD: [`counts_background`] for a frame of counts, [`background_keys`] for
+    /// any other finite frame, copy and select for the rest.
     #[inline(always)]
     fn background(&self, frame: &[f32], scratch: &mut Vec<f32>) -> Background {
         if self.counts {
             return counts_background(frame, self.low as u32, scratch);
         }
+        if self.finite {
+            return background_keys(frame, scratch);
+        }
         background_select(frame, scratch)
     }
 }
 
-/// Median and MAD by copy and select (any finite frame).
+/// Median and MAD of a finite frame, exactly as [`background_select`] finds them, selected on
+/// integer keys: the floats' `total_cmp` order as unsigned integers, then the deviations' bits
+/// (not negative), so each comparison of the two selects is one integer compare instead of
+/// `total_cmp`'s transform of both sides (1.24x on float frames of 256 pixels, BENCHMARKS.md).
+/// The lower middle value is the keys' maximum below the median where `median_in_place` folds
+/// `f32::max`: the same value, but for the sign of a zero, which the mean with the upper middle
+/// value (not below it) does not keep.
+pub fn background_keys(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
+    if frame.is_empty() {
+        return background_select(frame, scratch);
+    }
+    scratch.clear();
+    scratch.resize(frame.len(), 0.0);
+    let keys: &mut [u32] = bytemuck::cast_slice_mut(scratch.as_mut_slice());
+    for (k, &v) in keys.iter_mut().zip(frame) {
+        *k = order_key(v);
+    }
+    let level = median_of_keys(keys, from_order_key);
+    let at = level as f32;
+    for k in keys.iter_mut() {
+        *k = (from_order_key(*k) - at).abs().to_bits();
+    }
+    let mad = median_of_keys(keys, f32::from_bits);
+    Background { level, noise: 1.4826 * mad }
+}
+
+/// [`median_in_place`] on order keys, `value` the float of a key.
+#[inline(always)]
+fn median_of_keys(keys: &mut [u32], value: impl Fn(u32) -> f32) -> f64 {
+    let n = keys.len();
+    let (_, &mut hi, _) = keys.select_nth_unstable(n / 2);
+    if n % 2 == 1 {
+        return value(hi) as f64;
+    }
+    let lo = keys[..n / 2].iter().copied().fold(0, u32::max);
+    0.5 * (value(lo) as f64 + value(hi) as f64)
+}
+
+/// `f32::total_cmp`'s order as unsigned integers: the sign bit set for non-negative floats,
+/// every bit flipped for negative ones.
+#[inline(always)]
+fn order_key(v: f32) -> u32 {
+    let b = v.to_bits();
+    b ^ (((b as i32) >> 31) as u32 | 0x8000_0000)
+}
+
+/// The float of an [`order_key`].
+#[inline(always)]
+fn from_order_key(k: u32) -> f32 {
+    f32::from_bits(if k & 0x8000_0000 != 0 { k ^ 0x8000_0000 } else { !k })
+}
+
+/// Median and MAD by copy and select (any frame): the reference the others are held to.
 pub fn background_select(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
     scratch.clear();
     scratch.extend_from_slice(frame);
@@ -284,7 +341,7 @@ const COUNT_BINS: usize = 1024;
 /// pixels; the MAD walks outward from the median over the same bins, the deviations `|v - median|`
 /// (integers or halves) counted as the integers `|2 v - 2 median|`. A frame whose median or MAD
 /// reaches past [`COUNT_BINS`] above its minimum (mostly bright, or wildly spread) is selected
-/// by copy instead.
+/// on keys instead ([`background_keys`]).
 pub fn background_counts(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
     let lo = frame.iter().copied().fold(f32::INFINITY, f32::min) as u32;
     counts_background(frame, lo, scratch)
@@ -297,11 +354,11 @@ pub fn background_counts(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
 fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Background {
     let n = frame.len();
     if n == 0 || n > u16::MAX as usize {
-        return background_select(frame, scratch);
+        return background_keys(frame, scratch);
     }
     histogram_background::<65>(frame, lo)
         .or_else(|| histogram_background::<{ COUNT_BINS + 1 }>(frame, lo))
-        .unwrap_or_else(|| background_select(frame, scratch))
+        .unwrap_or_else(|| background_keys(frame, scratch))
 }
 
 /// The histogram rule of [`background_counts`] over `LEN - 1` bins above `lo` and one overflow
@@ -753,6 +810,62 @@ mod tests {
         // A non-integer frame goes through the copy; both agree on it too.
         let f = [1.5f32, 2.25, 9.0, 3.0];
         assert_eq!(background(&f, &mut Vec::new()), background_select(&f, &mut Vec::new()));
+    }
+
+    /// Selecting on integer keys gives copy and select's median and MAD bit for bit, directly
+    /// and through [`background`], on frames made to break it: ties and plateaus, signed zeros,
+    /// negative and subnormal values, a range of many decades, one pixel, more than 65535
+    /// pixels, and the fractional background of an ideal render.
+    #[test]
+    fn key_select_equals_copy_and_select() {
+        let mut lcg = lcg(4242);
+        let mut next = move || lcg() >> 11;
+        let unit = |x: u64| x as f64 / (1u64 << 53) as f64;
+        let special = [0.0f32, -0.0, f32::MIN_POSITIVE, -1e-45, 1e-45, f32::MAX, f32::MIN, 1.0, -1.0];
+        let mut zeros = 0;
+        for case in 0..3000 {
+            let n = [256usize, 255, 1, 2, 3, 4, 17, 512, 1000][case % 9] + if case == 7 { 70_000 } else { 0 };
+            let frame: Vec<f32> = (0..n)
+                .map(|_| match case % 6 {
+                    // An ideal render: a smooth dark level with a few bright peaks.
+                    0 => {
+                        66.0 + 6.0 * unit(next()) as f32
+                            + if next() % 16 == 0 { 2800.0 * unit(next()) as f32 } else { 0.0 }
+                    }
+                    // Few distinct values: plateaus and ties around the middle ranks.
+                    1 => [1.5f32, 2.5, 2.5, 3.25][(next() % 4) as usize],
+                    // Signed zeros, subnormals and extremes among ordinary values.
+                    2 => {
+                        if next() % 3 == 0 {
+                            special[(next() % 9) as usize]
+                        } else {
+                            (unit(next()) as f32 - 0.5) * 10.0
+                        }
+                    }
+                    // Many decades of magnitude, either sign.
+                    3 => ((unit(next()) - 0.5) * 60.0).exp2() as f32 * if next() % 2 == 0 { 1.0 } else { -1.0 },
+                    // Zeros of both signs and one other value.
+                    4 => [0.0f32, -0.0, 7.0][(next() % 3) as usize],
+                    // Any finite bit pattern.
+                    _ => loop {
+                        let v = f32::from_bits(next() as u32);
+                        if v.is_finite() {
+                            break v;
+                        }
+                    },
+                })
+                .collect();
+            let want = background_select(&frame, &mut Vec::new());
+            let bits = |b: Background| (b.level.to_bits(), b.noise.to_bits());
+            let keys = background_keys(&frame, &mut Vec::new());
+            assert_eq!(bits(keys), bits(want), "case {case}: {keys:?} against {want:?}");
+            // A frame of counts with a negative zero takes the histogram, whose median of zeros
+            // is +0 where the select may give -0: the same value.
+            let got = background(&frame, &mut Vec::new());
+            assert!(got.level == want.level && got.noise.to_bits() == want.noise.to_bits(), "case {case}: {got:?}");
+            zeros += (want.level == 0.0) as usize;
+        }
+        assert!(zeros > 100, "{zeros} frames with a zero median");
     }
 
     /// The integer-lane pass over a frame of counts gives what the scalar pass gives, and leaves
