@@ -349,7 +349,8 @@ pub fn background_counts(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
 
 /// [`background_counts`] given the frame's minimum `lo`: a narrow histogram first (the dark
 /// background of a sun-sensor frame spans a few tens of counts; 64 bins are cheap to clear),
-/// the full [`COUNT_BINS`] when the median or MAD lies beyond it, copy and select past that.
+/// the full [`COUNT_BINS`] when the median or MAD lies beyond it, the key select
+/// ([`background_keys`]) past that.
 #[inline(always)]
 fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Background {
     let n = frame.len();
