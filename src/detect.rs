@@ -176,32 +176,22 @@ crate::cpu::simd::dispatch! {
 /// The pass over a frame of counts, in integer lanes: the bits of non-negative floats order
 /// as the floats do, so the brightest and faintest pixel are a `max` and `min` of bits, and a
 /// count is a bit pattern at most 65535.0's that is an integer. The largest pattern bounds them
-/// all, so the loop tests only integrality; a negative value (sign bit), a NaN or an infinity
-/// has a pattern above 65535.0's. `None` for any other frame.
+/// all, so the loop tests only integrality (exact below 2^22 by rounding); a negative value (sign
+/// bit), a NaN or an infinity has a pattern above 65535.0's. `None` for any other frame. One flat
+/// fold of three reductions, which the compiler keeps in vector lanes (a loop over lanes inside a
+/// loop over octets it vectorised across the octets, with a transpose per four).
 #[inline(always)]
 fn lane_stats(frame: &[f32]) -> Option<FrameStats> {
     const ROUND: f32 = 12_582_912.0; // 1.5 * 2^23: `(v + ROUND) - ROUND == v` for |v| below 2^22
     const TOP: u32 = 0x477f_ff00; // 65535.0
-    let chunks = frame.chunks_exact(LANES);
-    let (mut hi, mut lo, mut fraction) = ([0u32; LANES], [u32::MAX; LANES], [false; LANES]);
-    for c in chunks.clone() {
-        for i in 0..LANES {
-            let (v, b) = (c[i], c[i].to_bits());
-            hi[i] = hi[i].max(b);
-            lo[i] = lo[i].min(b);
-            fraction[i] |= (v + ROUND) - ROUND != v;
-        }
-    }
-    for &v in chunks.remainder() {
+    let (hi, lo, fraction) = frame.iter().fold((0u32, u32::MAX, 0u32), |(hi, lo, fraction), &v| {
         let b = v.to_bits();
-        (hi[0], lo[0]) = (hi[0].max(b), lo[0].min(b));
-        fraction[0] |= v.floor() != v;
-    }
-    let top = hi.into_iter().fold(0, u32::max);
-    (top <= TOP && !fraction.contains(&true) && !frame.is_empty()).then(|| FrameStats {
+        (hi.max(b), lo.min(b), fraction | ((v + ROUND) - ROUND != v) as u32)
+    });
+    (hi <= TOP && fraction == 0 && !frame.is_empty()).then(|| FrameStats {
         finite: true,
-        top: f32::from_bits(top),
-        low: f32::from_bits(lo.into_iter().fold(u32::MAX, u32::min)),
+        top: f32::from_bits(hi),
+        low: f32::from_bits(lo),
         counts: true,
     })
 }
@@ -332,111 +322,165 @@ fn median_in_place(v: &mut [f32]) -> f64 {
     0.5 * (lo as f64 + hi as f64)
 }
 
-/// Bins of [`background_counts`]'s histogram above the frame's minimum.
-const COUNT_BINS: usize = 1024;
+/// [`rank_background`] pads its 16-bit lanes to whole groups of this many (one AVX2 register).
+const RANK_GROUP: usize = 16;
+/// Offsets from the frame's minimum are clamped here: below it every count of
+/// [`rank_background`] is exact, and twice it still fits an `i16`.
+const RANK_CLAMP: i16 = 16_383;
 
 /// Median and MAD of a frame of integer counts in `[0, 65535]`, exactly as
-/// [`background_select`] finds them, from one histogram of the counts above the frame's
-/// minimum (no copy, no sort): the median is the bin where the cumulative count reaches half the
-/// pixels; the MAD walks outward from the median over the same bins, the deviations `|v - median|`
-/// (integers or halves) counted as the integers `|2 v - 2 median|`. A frame whose median or MAD
-/// reaches past [`COUNT_BINS`] above its minimum (mostly bright, or wildly spread) is selected
-/// on keys instead ([`background_keys`]).
+/// [`background_select`] finds them, without a sort: [`rank_background`], and the key select
+/// ([`background_keys`]) for the frames it leaves (a median or MAD far above the minimum).
 pub fn background_counts(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
     let lo = frame.iter().copied().fold(f32::INFINITY, f32::min) as u32;
     counts_background(frame, lo, scratch)
 }
 
-/// [`background_counts`] given the frame's minimum `lo`: a narrow histogram first (the dark
-/// background of a sun-sensor frame spans a few tens of counts; 64 bins are cheap to clear),
-/// the full [`COUNT_BINS`] when the median or MAD lies beyond it, the key select
-/// ([`background_keys`]) past that.
-#[inline(always)]
-fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Background {
-    let n = frame.len();
-    if n == 0 || n > u16::MAX as usize {
-        return background_keys(frame, scratch);
-    }
-    histogram_background::<65>(frame, lo)
-        .or_else(|| histogram_background::<{ COUNT_BINS + 1 }>(frame, lo))
-        .unwrap_or_else(|| background_keys(frame, scratch))
+std::thread_local! {
+    /// The last frame's median offset and doubled MAD on this thread: where
+    /// [`rank_background`]'s searches start. Frames of one set have alike backgrounds, so this
+    /// saves most of the counts (14 to 6 a frame on the SS-411 set, BENCHMARKS.md); the answers
+    /// do not depend on it.
+    static RANK_HINTS: std::cell::Cell<(i16, i16)> = const { std::cell::Cell::new((8, 6)) };
 }
 
-/// The histogram rule of [`background_counts`] over `LEN - 1` bins above `lo` and one overflow
-/// bin; `None` where the median or the MAD reaches the overflow bin.
+/// [`background_counts`] given the frame's minimum `lo`.
 #[inline(always)]
-fn histogram_background<const LEN: usize>(frame: &[f32], lo: u32) -> Option<Background> {
+fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Background {
+    rank_background(frame, lo, scratch).unwrap_or_else(|| background_keys(frame, scratch))
+}
+
+/// The median and MAD of a frame of counts by counting instead of sorting. An order statistic
+/// of rank `r` is the smallest `t` with more than `r` values at or below it, and such a count
+/// over a frame is 16 pixels a compare in 16-bit lanes. So the offsets from the minimum `lo`
+/// are stored once as `i16` (clamped to [`RANK_CLAMP`]), the median's two middle ranks are found by
+/// a doubling then bisecting search over `t` from the last frame's answer ([`RANK_HINTS`]), and
+/// the deviations `|v - median|` are the integers `|2 v - 2 median|` (half-units), searched the
+/// same way. The count at `t - 1` that the
+/// bisection ends on tells whether the lower middle rank of an even count is the same value;
+/// where it is not, it is the largest value below. `None` (the caller selects instead) for an
+/// empty frame, one of more than 65535 pixels, or one whose median or MAD reaches the clamp,
+/// where the clamped counts would differ from the true ones.
+#[inline(always)]
+fn rank_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Option<Background> {
     let n = frame.len();
-    let bins = LEN - 1;
-    // One histogram per lane: runs of equal dark pixels would otherwise chain every
-    // increment through one counter's store and load.
-    let mut parts = [[0u16; LEN]; LANES];
-    // Bins eight at a time in vector lanes, without a float-to-int conversion: for an integer
-    // count `c` at or above `lo`, `c - lo + 2^23` is exact and its bits are `0x4B00_0000 + (c - lo)`.
-    // (Any other value lands in some bin, never out of bounds; such frames do not come here.)
-    let lo_f = lo as f32;
-    let bin = |v: f32| ((v - lo_f + 8_388_608.0).to_bits().wrapping_sub(0x4B00_0000)).min(bins as u32) as usize;
-    let octets = frame.chunks_exact(LANES);
-    for (k, &v) in octets.remainder().iter().enumerate() {
-        parts[k][bin(v)] += 1;
+    if n == 0 || n > u16::MAX as usize {
+        return None; // a count is a `u16`
     }
-    for o in octets {
-        let b: [usize; LANES] = std::array::from_fn(|k| bin(o[k]));
-        for (k, &b) in b.iter().enumerate() {
-            parts[k][b] += 1;
-        }
+    // The scratch's floats hold the offsets, two to a float, padded to whole groups.
+    let need = n.div_ceil(RANK_GROUP) * RANK_GROUP / 2;
+    if scratch.len() < need {
+        scratch.resize(need, 0.0);
     }
-    let mut merged = [0u16; LEN];
-    for p in &parts {
-        for (m, &c) in merged.iter_mut().zip(p) {
-            *m += c; // at most n <= 65535 in all
-        }
-    }
-    let hist = |b: usize| merged[b] as usize;
-    // Ranks of the two middle order statistics (equal for odd n).
+    let lanes: &mut [i16] = bytemuck::cast_slice_mut(&mut scratch[..need]);
     let ranks = if n % 2 == 1 { [n / 2, n / 2] } else { [n / 2 - 1, n / 2] };
-    let mut at = [0usize; 2];
-    let mut cum = 0usize;
-    let mut r = 0;
-    for b in 0..bins {
-        cum += hist(b);
-        while r < 2 && cum > ranks[r] {
-            at[r] = b;
-            r += 1;
-        }
-        if r == 2 {
-            break;
-        }
+    // Offsets without a float-to-int conversion: for an integer count `c >= lo` below 2^23,
+    // `min(c - lo, clamp) + 2^23` is exact and its low 15 bits are the offset.
+    let lo_f = lo as f32;
+    // (The mask, a no-op on offsets, lets the compiler narrow eight lanes with one pack.)
+    let offset = |v: f32| (((v - lo_f).min(RANK_CLAMP as f32) + 8_388_608.0).to_bits() & 0x7FFF) as i16;
+    for (d, &v) in lanes.iter_mut().zip(frame) {
+        *d = offset(v);
     }
-    if r < 2 {
+    // Padding above every probe: never counted.
+    lanes[n..].fill(i16::MAX);
+    // Median offsets: every offset is at or below the clamp, so the search ends there at most.
+    let (x_hint, e_hint) = RANK_HINTS.get();
+    let (x1, below) = order_statistic(lanes, ranks[1], RANK_CLAMP, x_hint);
+    if x1 >= RANK_CLAMP {
         return None;
     }
-    let level = lo as f64 + 0.5 * (at[0] + at[1]) as f64;
-    // Deviations: bin b lies |2 b - s| half-units from the median, s = at[0] + at[1].
-    let s = (at[0] + at[1]) as i64;
-    let mut dev = [0i64; 2];
-    let (mut cum, mut r) = (0usize, 0);
-    for d in 0..=2 * bins as i64 {
-        // Past the histogram's top on the high side the overflow bin hides the order.
-        if s + d >= 2 * bins as i64 {
-            return None;
-        }
-        // Bins at exactly d half-units: 2 b = s - d and 2 b = s + d (one bin when d = 0).
-        for two_b in if d == 0 { [s, -1] } else { [s - d, s + d] } {
-            if two_b >= 0 && two_b % 2 == 0 && (two_b / 2) < bins as i64 {
-                cum += hist((two_b / 2) as usize);
+    let x0 = lower_middle(lanes, ranks[0], x1, below);
+    let s = x0 + x1; // twice the median's offset, at most 2 RANK_CLAMP - 2
+    for d in lanes[..n].iter_mut() {
+        *d = (2 * *d - s).abs();
+    }
+    // A clamped offset's deviation is at least `2 RANK_CLAMP - s`, below its true one: the
+    // counts below that are exact.
+    let edge = 2 * RANK_CLAMP - s;
+    let (e1, below) = order_statistic(lanes, ranks[1], s.max(edge), e_hint);
+    if e1 >= edge {
+        return None;
+    }
+    RANK_HINTS.set((x1, e1));
+    let e0 = lower_middle(lanes, ranks[0], e1, below);
+    let level = lo as f64 + 0.5 * (x0 as f64 + x1 as f64);
+    let mad = 0.25 * (e0 as f64 + e1 as f64);
+    Some(Background { level, noise: 1.4826 * mad })
+}
+
+/// Values of `lanes` at or below `t` (padding, `i16::MAX`, is above every `t` searched). One
+/// flat reduction, which the compiler keeps in 16-bit vector lanes; `lanes` has at most 65535
+/// values that count.
+#[inline(always)]
+fn count_at_most(lanes: &[i16], t: i16) -> usize {
+    lanes.iter().fold(0u16, |c, &d| c.wrapping_add((d <= t) as u16)) as usize
+}
+
+/// The order statistic of rank `r` of `lanes`' values, all in `[0, top]` (but padding): the
+/// smallest `t` with more than `r` values at or below it, and the count at or below `t - 1`.
+/// Steps that double away from `guess` bracket it, bisection closes the bracket: about
+/// `2 log2 |x - guess|` counts, so a good guess (the last frame's answer) saves most of them.
+/// The answer does not depend on the guess.
+#[inline(always)]
+fn order_statistic(lanes: &[i16], r: usize, top: i16, guess: i16) -> (i16, usize) {
+    let count = |t: i32| count_at_most(lanes, t as i16);
+    let top = top as i32;
+    // Invariant: count(a) <= r < count(b), with count(-1) = 0.
+    let (mut a, mut count_a, mut b);
+    let g = (guess as i32).clamp(0, top);
+    let c = count(g);
+    let mut step = 1;
+    if c > r {
+        b = g;
+        loop {
+            let t = b - step;
+            if t < 0 {
+                (a, count_a) = (-1, 0);
+                break;
             }
+            let c = count(t);
+            if c <= r {
+                (a, count_a) = (t, c);
+                break;
+            }
+            (b, step) = (t, 2 * step);
         }
-        while r < 2 && cum > ranks[r] {
-            dev[r] = d;
-            r += 1;
-        }
-        if r == 2 {
-            break;
+    } else {
+        (a, count_a) = (g, c);
+        loop {
+            if a >= top {
+                return (top as i16, count_a); // not reached while `top` bounds every value
+            }
+            let t = (a + step).min(top);
+            let c = count(t);
+            if c > r {
+                b = t;
+                break;
+            }
+            (a, count_a, step) = (t, c, 2 * step);
         }
     }
-    let mad = 0.25 * (dev[0] + dev[1]) as f64;
-    Some(Background { level, noise: 1.4826 * mad })
+    while b - a > 1 {
+        let m = a + (b - a) / 2;
+        let c = count(m);
+        if c > r {
+            b = m;
+        } else {
+            (a, count_a) = (m, c);
+        }
+    }
+    (b as i16, count_a)
+}
+
+/// The order statistic of rank `r0 = r1 - 1` given that of `r1`, `x1`, and `below`, the count of
+/// values under `x1`: `x1` again if at most `r0` values lie under it, else the largest of them.
+#[inline(always)]
+fn lower_middle(lanes: &[i16], r0: usize, x1: i16, below: usize) -> i16 {
+    if below <= r0 {
+        return x1;
+    }
+    lanes.iter().fold(i16::MIN, |m, &d| m.max(if d < x1 { d } else { i16::MIN }))
 }
 
 /// One physical peak: the pixel of the maximum and a 3-point refined position.
@@ -547,7 +591,7 @@ pub fn find_peaks(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> 
 }
 
 crate::cpu::simd::dispatch! {
-    /// [`find_peaks`] compiled for `isa`, the frame pass, histogram and candidate mask inlined
+    /// [`find_peaks`] compiled for `isa`, the frame pass, rank search and candidate mask inlined
     /// into it: integer and comparison lanes and the same f64 operations, so the same
     /// detection on both instruction sets (`detection_is_the_same_on_both_instruction_sets`).
     pub fn find_peaks_on(frame: &[f32], cfg: &DetectConfig, scratch: &mut Vec<f32>) -> Result<Detection, Failure> {
@@ -564,21 +608,26 @@ crate::cpu::simd::dispatch! {
         // eight pixels at a time give a mask of the candidates, exactly.
         let t = threshold as f32;
         let t = if t as f64 > threshold { t.next_down() } else { t };
-        let octets = frame.chunks_exact(LANES);
-        let (whole, rest) = (octets.len(), octets.remainder());
+        let octet = |o: &[f32]| F32x8::from(<[f32; LANES]>::try_from(o).unwrap_or_default());
+        let groups = frame.chunks_exact(LANES * SCAN_OCTETS);
+        let (whole, last) = (groups.len(), groups.remainder().chunks_exact(LANES));
         // Four octets at a time: their brightest pixel a lane first, and the octets' masks only
         // where that rises above the threshold (most of a frame is dark background).
-        for (g, group) in frame[..LANES * whole].chunks(LANES * SCAN_OCTETS).enumerate() {
-            let lanes = group.chunks_exact(LANES).map(|o| F32x8::from(<[f32; LANES]>::try_from(o).unwrap_or_default()));
-            if !lanes.clone().fold(F32x8::splat(f32::NEG_INFINITY), F32x8::max).cmp_gt(t).any() {
+        for (g, group) in groups.enumerate() {
+            let lanes: [F32x8; SCAN_OCTETS] = std::array::from_fn(|k| octet(&group[LANES * k..LANES * (k + 1)]));
+            if !lanes.into_iter().fold(F32x8::splat(f32::NEG_INFINITY), F32x8::max).cmp_gt(t).any() {
                 continue;
             }
-            for (k, v) in lanes.enumerate() {
+            for (k, v) in lanes.into_iter().enumerate() {
                 add_maxima(&mut det, frame, SCAN_OCTETS * g + k, v.cmp_gt(t).bitmask())?;
             }
         }
+        let rest = last.remainder();
+        for (k, o) in last.enumerate() {
+            add_maxima(&mut det, frame, SCAN_OCTETS * whole + k, octet(o).cmp_gt(t).bitmask())?;
+        }
         let tail = rest.iter().enumerate().fold(0u32, |m, (k, &v)| m | ((v > t) as u32) << k);
-        add_maxima(&mut det, frame, whole, tail)?;
+        add_maxima(&mut det, frame, frame.len() / LANES, tail)?;
         Ok(det)
     }
 }
@@ -788,29 +837,87 @@ mod tests {
         }
     }
 
+    /// The rank search gives copy and select's median and MAD, and hands back exactly the
+    /// frames where its clamp would change them: sun-sensor-like frames, heavy ties, odd and even
+    /// lengths (a padded last group), the full 16-bit range, medians and MADs on either side of
+    /// the clamp, mostly bright frames; one scratch for all, as detection reuses it.
     #[test]
     fn counts_select_equals_copy_and_select() {
-        // Background-like frames with peaks, odd and even lengths, heavy ties, full range.
         let mut lcg = lcg(12345);
         let mut next = move || (lcg() >> 33) as u32;
-        for case in 0..700 {
-            let n = [256usize, 255, 1, 2, 7, 64][case % 6];
-            // 3 and 40 stay in the narrow histogram; 100 and 130 put the median or the MAD at
-            // its edge (the wide one takes over); past 1024 the copy does.
-            let spread = [3u32, 40, 100, 130, 1000, 1500, 65536][case % 7];
+        let mut scratch = Vec::new();
+        let (mut ranked, mut handed_back) = (0, 0);
+        for case in 0..1400 {
+            let n = [256usize, 255, 1, 2, 7, 64, 1000, 17, 3, 4][case % 10];
+            let (base, spread) = [
+                (100, 3u32),
+                (100, 40),
+                (100, 130),
+                (100, 1500),
+                (100, 65536),
+                (16_340, 60), // the median's offset about the clamp (some pixels at 0)
+                (16_383, 1),  // the median's offset exactly at the clamp
+                (0, 32_768),  // a MAD about the clamp's edge
+                (65_000, 536),
+            ][case % 9];
             let frame: Vec<f32> = (0..n)
                 .map(|_| {
-                    let v = if next() % 10 == 0 { next() % 65536 } else { 100 + next() % spread };
+                    let v = match next() % 10 {
+                        0 => next() % 65536,
+                        1 if case % 9 >= 5 => 0,
+                        _ => base + next() % spread,
+                    };
                     v.min(65535) as f32
                 })
                 .collect();
-            let a = background_counts(&frame, &mut Vec::new());
-            let b = background_select(&frame, &mut Vec::new());
-            assert_eq!(a, b, "case {case}: {frame:?}");
+            let want = background_select(&frame, &mut Vec::new());
+            let lo = frame.iter().copied().fold(f32::INFINITY, f32::min) as u32;
+            // Where the searches start does not change the answer.
+            RANK_HINTS.set([(0, 0), (RANK_CLAMP, i16::MAX), (8, 6), (-3, 1)][case % 4]);
+            match rank_background(&frame, lo, &mut scratch) {
+                Some(got) => {
+                    assert_eq!(got, want, "case {case}: {frame:?}");
+                    ranked += 1;
+                }
+                None => {
+                    // Sun-sensor-like frames (the first four kinds, 64 pixels or more) rank.
+                    assert!(case % 9 >= 4 || n < 64, "case {case} handed back: {frame:?}");
+                    handed_back += 1
+                }
+            }
+            assert_eq!(background_counts(&frame, &mut scratch), want, "case {case}: {frame:?}");
         }
+        assert!(ranked > 800 && handed_back > 300, "ranked {ranked}, handed back {handed_back}");
         // A non-integer frame goes through the copy; both agree on it too.
         let f = [1.5f32, 2.25, 9.0, 3.0];
         assert_eq!(background(&f, &mut Vec::new()), background_select(&f, &mut Vec::new()));
+    }
+
+    /// The rank search's order statistics against a sort, for every rank of small sets, with
+    /// values at the search's top and padding in the last group.
+    #[test]
+    fn order_statistics_equal_a_sort() {
+        let mut lcg = lcg(77);
+        let mut next = move || (lcg() >> 33) as u32;
+        for case in 0..300 {
+            let n = 1 + case % 40;
+            let top = [0i16, 1, 7, 100, RANK_CLAMP][case % 5];
+            let values: Vec<i16> = (0..n).map(|_| (next() % (top as u32 + 1)) as i16).collect();
+            let mut lanes = vec![i16::MAX; n.div_ceil(RANK_GROUP) * RANK_GROUP];
+            lanes[..n].copy_from_slice(&values);
+            let mut sorted = values.clone();
+            sorted.sort();
+            for r in 0..n {
+                let guess = [0, top, top / 2, 3, -5][(case + r) % 5];
+                let (x, below) = order_statistic(&lanes, r, top, guess);
+                assert_eq!(x, sorted[r], "case {case}, rank {r}");
+                assert_eq!(below, sorted.iter().filter(|&&v| v < x).count(), "case {case}, rank {r}");
+                if r > 0 {
+                    let (x1, below) = order_statistic(&lanes, r, top, guess);
+                    assert_eq!(lower_middle(&lanes, r - 1, x1, below), sorted[r - 1], "case {case}, rank {r}");
+                }
+            }
+        }
     }
 
     /// Selecting on integer keys gives copy and select's median and MAD bit for bit, directly
@@ -860,8 +967,8 @@ mod tests {
             let bits = |b: Background| (b.level.to_bits(), b.noise.to_bits());
             let keys = background_keys(&frame, &mut Vec::new());
             assert_eq!(bits(keys), bits(want), "case {case}: {keys:?} against {want:?}");
-            // A frame of counts with a negative zero takes the histogram, whose median of zeros
-            // is +0 where the select may give -0: the same value.
+            // A frame of counts with a negative zero takes the rank search, whose median of
+            // zeros is +0 where the select may give -0: the same value.
             let got = background(&frame, &mut Vec::new());
             assert!(got.level == want.level && got.noise.to_bits() == want.noise.to_bits(), "case {case}: {got:?}");
             zeros += (want.level == 0.0) as usize;
@@ -970,7 +1077,7 @@ mod tests {
     }
 
     /// The AVX2 clone of detection gives the baseline's detections and failures, on frames of
-    /// counts (both histograms and the copy), fractional frames and frames with a NaN.
+    /// counts (the rank search and the key select), fractional frames and frames with a NaN.
     #[test]
     fn detection_is_the_same_on_both_instruction_sets() {
         // (Without AVX2 both calls run the baseline; CI's machines have it.)
