@@ -4,7 +4,7 @@
 //! Layers, top to bottom; a module imports only from layers below its own (ARCHITECTURE.md,
 //! checked by `tests/layers.rs`):
 //! 1. [`cli`]: the command line, the only place that prints or draws progress.
-//! 2. Workflows: [`calibrate`], [`precision`], [`widthfit`], [`ekf`], [`bench`].
+//! 2. Workflows: [`calibrate`], [`precision`], [`widthfit`], [`ekf`], [`bench`](mod@bench).
 //! 3. Batch domain: [`estimate`] (with [`detect`], [`peakfit`]) and [`render`].
 //! 4. [`engine`]: `--backend` resolved once, each stage run on the GPU or its CPU twin.
 //! 5. [`gpu`] (device and one kernel helper) and [`cpu`] (the twins).

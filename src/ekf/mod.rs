@@ -9,7 +9,7 @@
 //! - [`study`]: truth simulation, Monte Carlo, the four cases, consistency statistics, sweeps.
 //! - [`frames`]: the filter fed by sun vectors estimated from frames rendered along the
 //!   trajectory, beside the geometry-fed filter on the same truths.
-//! - [`cli`]: `suncal ekf` (arguments, CSV/JSON/PNG outputs).
+//! - [`crate::cli::ekf`]: `suncal ekf` (arguments, CSV/JSON/PNG outputs).
 //!
 //! The choices the thesis leaves open, and how the results compare with it, are in `docs/ekf.md`.
 

@@ -44,7 +44,7 @@ pub struct NlsqConfig {
 /// The CPU path of a batch's NLSQ fits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum CpuFit {
-    /// Blocks of [`LANES`] frames in f32 lanes, in lockstep ([`crate::cpu::nlsq_lanes`]), on
+    /// Blocks of [`LANES`](crate::cpu::simd::LANES) frames in f32 lanes, in lockstep ([`crate::cpu::nlsq_lanes`]), on
     /// the best instruction set of this CPU (AVX2 + FMA where it has them).
     #[default]
     Lanes,
@@ -269,7 +269,7 @@ enum Stage {
     Fit(Box<super::Prepared>, NlsqFrame),
 }
 
-/// NLSQ of every frame as one batch per block: [`prepare`] and [`Nlsq::setup`] over rayon, the
+/// NLSQ of every frame as one batch per block: [`prepare`](crate::estimate::prepare) and [`Nlsq::setup`] over rayon, the
 /// fits by the engine's `nlsq` stage (the WGSL kernel on a GPU), [`finalize`] over rayon.
 pub fn estimate_batched(
     engine: &Engine,

@@ -41,7 +41,7 @@ pub struct NlsqParams {
     pub width_x: [f32; 4],
     /// Eq 3.4 of the y family.
     pub width_y: [f32; 4],
-    /// `(spacing_x, spacing_y, delta_x, delta_y)` of the [`Layout`] [px].
+    /// `(spacing_x, spacing_y, delta_x, delta_y)` of the [`Layout`](crate::detect::Layout) [px].
     pub geom: [f32; 4],
     /// `(1 / e_per_adu, read + quantisation variance [ADU²], bias [ADU], saturation level [ADU])`.
     pub noise: [f32; 4],

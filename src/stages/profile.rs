@@ -1,6 +1,6 @@
 //! Contract of `shaders/profile.wgsl` (the profile-matched fit: each logical peak modelled by
 //! the optics' line-spread function, for a batch of frames in f32, one workgroup per frame),
-//! shared by its CPU twin [`crate::cpu::profile`] and its host [`crate::gpu::profile`]. The
+//! shared by its CPU twin [`crate::cpu::profile`] and its host [`crate::gpu::ProfileKernel`]. The
 //! uniform block is built from the estimator's settings in [`crate::estimate::profile`].
 //!
 //! The line-spread function along the array (chip-1 pixel units): the slit's strip, a box of
