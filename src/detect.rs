@@ -353,14 +353,15 @@ fn counts_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Backgrou
 /// The median and MAD of a frame of counts by counting instead of sorting. An order statistic
 /// of rank `r` is the smallest `t` with more than `r` values at or below it, and such a count
 /// over a frame is 16 pixels a compare in 16-bit lanes. So the offsets from the minimum `lo`
-/// are stored once as `i16` (clamped to [`RANK_CLAMP`]), the median's two middle ranks are found by
-/// a doubling then bisecting search over `t` from the last frame's answer ([`RANK_HINTS`]), and
-/// the deviations `|v - median|` are the integers `|2 v - 2 median|` (half-units), searched the
-/// same way. The count at `t - 1` that the
-/// bisection ends on tells whether the lower middle rank of an even count is the same value;
-/// where it is not, it is the largest value below. `None` (the caller selects instead) for an
-/// empty frame, one of more than 65535 pixels, or one whose median or MAD reaches the clamp,
-/// where the clamped counts would differ from the true ones.
+/// are stored once as `i16` (clamped to [`RANK_CLAMP`]); the median's middle ranks are found
+/// by a doubling then bisecting search over `t` from the last frame's answer
+/// ([`RANK_HINTS`]); the deviations `|v - median|` are the integers `|2 v - 2 median|`
+/// (half-units), searched the same way. The count at `t - 1` on which the bisection ends tells
+/// whether the lower middle rank of an even count is the same value; where it is not, it is
+/// the largest value below. `None` (the caller selects instead) for an empty frame, one of more
+/// than 65535 pixels, or one whose median or MAD reaches the clamp, where the clamped counts
+/// would differ from the true ones. (The median's own clamp test is implied by the MAD's: with
+/// the median at the clamp, half the offsets are there, and their deviations reach its edge.)
 #[inline(always)]
 fn rank_background(frame: &[f32], lo: u32, scratch: &mut Vec<f32>) -> Option<Background> {
     let n = frame.len();
