@@ -369,6 +369,30 @@ fn prepare_detected(
     layout: &Layout,
     opts: &EstimateOptions,
 ) -> Result<Prepared, (Failure, usize)> {
+    prepare_detected_on(crate::cpu::simd::Isa::current(), frame, det, layout, opts)
+}
+
+crate::cpu::simd::dispatch! {
+    /// [`prepare_detected`] compiled for `isa`: on AVX2 its roundings are instructions, not
+    /// libm calls; nothing is fused, so the preparations are the same on both.
+    fn prepare_detected_on(
+        frame: &[f32],
+        det: &Detected,
+        layout: &Layout,
+        opts: &EstimateOptions,
+    ) -> Result<Prepared, (Failure, usize)> {
+        prepare_detected_frame(frame, det, layout, opts)
+    }
+}
+
+/// [`prepare_detected`]'s body, inlined into each instruction set's [`prepare_detected_on`].
+#[inline(always)]
+fn prepare_detected_frame(
+    frame: &[f32],
+    det: &Detected,
+    layout: &Layout,
+    opts: &EstimateOptions,
+) -> Result<Prepared, (Failure, usize)> {
     let det = det.as_ref().map_err(|&e| e)?;
     let mut matched = match_peaks(layout, det, &opts.detect).map_err(|f| (f, det.count))?;
     if matched.blended.is_none() && opts.blend_sigmas > 0.0 {

@@ -146,8 +146,15 @@ impl Nlsq {
     /// closer than `blend_px`) is left out, as §2.3.3 does for linear-phase: each pair is then
     /// fitted on its other member, the spacing fixed (two overlapping flat-topped strips are a
     /// shape no pair of Gaussians fits, and the misfit would pull both pairs); the blended
-    /// peaks keep their partners' amplitudes (tied).
+    /// peaks keep their partners' amplitudes (tied). Runs on this CPU's best instruction set
+    /// ([`setup_on`]).
     pub fn setup(&self, ctx: &FrameContext<'_>) -> NlsqFrame {
+        setup_on(crate::cpu::simd::Isa::current(), self, ctx)
+    }
+
+    /// [`Nlsq::setup`]'s body, inlined into each instruction set's [`setup_on`].
+    #[inline(always)]
+    fn setup_frame(&self, ctx: &FrameContext<'_>) -> NlsqFrame {
         let (frame, mt) = (ctx.frame, &ctx.prep.matched);
         let bg = ctx.background();
         let m = mt.m(&self.layout);
@@ -198,6 +205,14 @@ impl Nlsq {
             iterations: out.iterations(),
             residual_rms: Some(out.pos[2] as f64),
         })
+    }
+}
+
+crate::cpu::simd::dispatch! {
+    /// [`Nlsq::setup`] compiled for `isa`: on AVX2 its six roundings are instructions, not libm
+    /// calls; nothing is fused, so the setups are the same on both.
+    fn setup_on(nlsq: &Nlsq, ctx: &FrameContext<'_>) -> NlsqFrame {
+        nlsq.setup_frame(ctx)
     }
 }
 
@@ -328,6 +343,42 @@ pub fn estimate_batched(
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The AVX2 clones of the preparation and of the NLSQ setup give the baseline's, to the bit,
+    /// on noisy frames over the field of view (blended pairs and cut peaks among them).
+    #[test]
+    fn preparation_and_setup_are_the_same_on_both_instruction_sets() {
+        use crate::cpu::simd::Isa;
+        use crate::estimate::synth::{draw, expected_frame, truth, SynthSpec};
+        use rand::SeedableRng;
+        // (Without AVX2 both calls run the baseline; CI's machines have it.)
+        let sensor = Sensor::ss411();
+        let opts = EstimateOptions::new(&sensor, super::super::Algorithm::Nlsq);
+        let layout = Layout::new(&sensor);
+        let nlsq = Nlsq::new(layout, &opts);
+        let (spec, noise) = (SynthSpec::default(), NoiseModel::from_sensor(&sensor));
+        let mut rng = rand::rngs::StdRng::seed_from_u64(23);
+        let (mut set_up, mut failed, mut left_out) = (0, 0, 0);
+        for i in 0..500 {
+            let (a, b) = (i as f64 * 0.61, 2.6 * (i as f64 / 500.0));
+            let Ok(t) = truth(&sensor, &spec, [b * a.cos(), b * a.sin(), 1.0]) else { continue };
+            let frame = draw(&expected_frame(&layout, &spec.width, t.u, t.amp, spec.background_adu), &noise, &mut rng);
+            let det = super::super::detected(&frame, &opts.detect, &mut Vec::new());
+            let [x, y] = [Isa::Baseline, Isa::Avx2]
+                .map(|isa| super::super::prepare_detected_on(isa, &frame, &det, &layout, &opts));
+            assert_eq!(x, y, "frame {i}");
+            let Ok(prep) = x else {
+                failed += 1;
+                continue;
+            };
+            let ctx = FrameContext { frame: &frame, prep: &prep };
+            let [p, q] = [Isa::Baseline, Isa::Avx2].map(|isa| setup_on(isa, &nlsq, &ctx));
+            assert_eq!(bytemuck::bytes_of(&p), bytemuck::bytes_of(&q), "frame {i}");
+            set_up += 1;
+            left_out += prep.excluded.contains(&true) as usize;
+        }
+        assert!(set_up > 300 && left_out > 5, "set up {set_up}, with peaks left out {left_out}, failed {failed}");
+    }
 
     #[test]
     fn ranges_merge() {
