@@ -53,10 +53,15 @@ impl Centroid {
     #[inline(always)]
     pub fn window_centroid(&self, frame: &[f32], bg: f64, f: usize, lo: usize, hi: usize) -> Option<f64> {
         let (mut s, mut sk) = (0.0, 0.0);
+        // `Layout::u_of_pixel` with the pixel index counted in f64 (exact): a `usize` to `f64`
+        // conversion is five instructions on x86-64, the count one.
+        let (chip, delta) = (self.layout.chip, self.layout.delta[f]);
+        let mut kf = lo as f64;
         for (k, &v) in frame.iter().enumerate().take(hi + 1).skip(lo) {
             let w = v as f64 - bg;
             s += w;
-            sk += w * self.layout.u_of_pixel(f, k);
+            sk += w * (kf + if k >= chip { delta } else { 0.0 });
+            kf += 1.0;
         }
         (s > 0.0).then(|| sk / s)
     }
