@@ -44,8 +44,9 @@ pub struct NlsqConfig {
 /// The CPU path of a batch's NLSQ fits.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, clap::ValueEnum)]
 pub enum CpuFit {
-    /// Blocks of [`LANES`](crate::cpu::simd::LANES) frames in f32 lanes, in lockstep ([`crate::cpu::nlsq_lanes`]), on
-    /// the best instruction set of this CPU (AVX2 + FMA where it has them).
+    /// Blocks of [`LANES`](crate::cpu::simd::LANES) frames in f32 lanes, in lockstep
+    /// ([`crate::cpu::nlsq_lanes`]), on the best instruction set of this CPU (AVX2 + FMA where
+    /// it has them).
     #[default]
     Lanes,
     /// The same lanes on the build's baseline instruction set (SSE2 on x86-64), for
@@ -284,8 +285,9 @@ enum Stage {
     Fit(Box<super::Prepared>, NlsqFrame),
 }
 
-/// NLSQ of every frame as one batch per block: [`prepare`](crate::estimate::prepare) and [`Nlsq::setup`] over rayon, the
-/// fits by the engine's `nlsq` stage (the WGSL kernel on a GPU), [`finalize`] over rayon.
+/// NLSQ of every frame as one batch per block: [`prepare`](crate::estimate::prepare) and
+/// [`Nlsq::setup`] over rayon, the fits by the engine's `nlsq` stage (the WGSL kernel on a GPU),
+/// [`finalize`] over rayon.
 pub fn estimate_batched(
     engine: &Engine,
     sensor: &Sensor,
