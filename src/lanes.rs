@@ -1,7 +1,7 @@
-//! `[f(0), f(1), ..]` for kernels written as element loops: [`array`](fn@array) is `std::array::from_fn`
-//! as a loop that inlines into the caller, so a kernel compiled for AVX2 (`cpu::simd::dispatch!`)
-//! runs it as vector operations (`from_fn` itself is a generic the compiler may keep out of line,
-//! compiled for the baseline only). And [`F64s`], the f64 lanes of the inverse model and the
+//! `[f(0), f(1), ..]` for kernels written as element loops: [`array`](fn@array) is
+//! `std::array::from_fn` as a loop that inlines into the caller, so a kernel compiled for AVX2
+//! (`cpu::simd::dispatch!`) runs it as vector operations (`from_fn` itself is a generic the
+//! compiler may keep out of line, compiled for the baseline only). And [`F64s`], the f64 lanes of the inverse model and the
 //! angle: in the base layer, so the sensor's geometry can use them.
 
 /// `[f(0), f(1), ..]` as a loop that inlines into the caller's instruction set.
