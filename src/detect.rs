@@ -157,9 +157,9 @@ pub struct Background {
 }
 
 /// Median and MAD of `frame`. Frames of integer counts in `[0, 65535]` (every uint16 dataset)
-/// take [`background_counts`], a select on the counts without a copy; any other finite frame
-/// (float32 frames, an ideal render's) is copied into `scratch` as integer keys (no allocation
-/// once it has grown) and selected there ([`background_keys`]). All give [`background_select`]'s
+/// take [`background_counts`], a rank search on their offsets as `i16` in `scratch`; any other
+/// finite frame (float32 frames, an ideal render's) is copied into `scratch` as integer keys and
+/// selected there ([`background_keys`]); neither allocates once `scratch` has grown. All give [`background_select`]'s
 /// numbers.
 pub fn background(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
     let stats = FrameStats::of(frame);
@@ -914,8 +914,7 @@ mod tests {
                 assert_eq!(x, sorted[r], "case {case}, rank {r}");
                 assert_eq!(below, sorted.iter().filter(|&&v| v < x).count(), "case {case}, rank {r}");
                 if r > 0 {
-                    let (x1, below) = order_statistic(&lanes, r, top, guess);
-                    assert_eq!(lower_middle(&lanes, r - 1, x1, below), sorted[r - 1], "case {case}, rank {r}");
+                    assert_eq!(lower_middle(&lanes, r - 1, x, below), sorted[r - 1], "case {case}, rank {r}");
                 }
             }
         }
