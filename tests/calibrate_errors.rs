@@ -25,7 +25,13 @@ fn error_vectors_match_the_report_and_load_as_an_ekf_bias_map() {
     let r = ["render", "--sensor", &d("truth.toml"), "--points", "150", "--annuli", "5", "--fov-deg", "60"];
     ok(&suncal(&[&r[..], &["--seed", "4", "--backend", "cpu", "--out", &d("set")]].concat()));
     let c = ["calibrate", "--dataset", &d("set"), "--sensor", "assets/ss411.toml", "--params", "rho_x,rho_y,h"];
-    ok(&suncal(&[&c[..], &["--backend", "cpu", "--out", &d("cal.toml"), "--report", &d("rep")]].concat()));
+    let table = ok(&suncal(&[&c[..], &["--backend", "cpu", "--out", &d("cal.toml"), "--report", &d("rep")]].concat()));
+    // Without --report: the same fit, sensor file and table, and nothing else written.
+    let bare = ok(&suncal(&[&c[..], &["--backend", "cpu", "--out", &d("bare/cal.toml")]].concat()));
+    assert_eq!(bare, table);
+    assert_eq!(std::fs::read_to_string(d("bare/cal.toml")).unwrap(), std::fs::read_to_string(d("cal.toml")).unwrap());
+    let written: Vec<_> = std::fs::read_dir(d("bare")).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(written, ["cal.toml"]);
     let rep: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("rep/report.json")).unwrap()).unwrap();
 
     let text = std::fs::read_to_string(d("rep/errors.csv")).unwrap();

@@ -370,8 +370,10 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
 
 /// `bench numpy` calibration: `suncal calibrate` of `--calibration-set` (vector domain, NLSQ
 /// peaks, Nelder–Mead on eq 2.41, rho_x, rho_y, h, phi, psi, no bias correction) against
-/// numpy_calibrate.py doing the same, both whole processes, best of two. suncal also writes its
-/// report (report.json, errors.csv, the FOV maps, the noise-model bounds), which numpy skips.
+/// numpy_calibrate.py doing the same, all whole processes, best of two. Two suncal rows: with
+/// `--report` (report.json, errors.csv, the two FOV maps), which numpy skips, and without it (the
+/// sensor file and the table, as numpy writes its fitted parameters). Both compute the
+/// noise-model bounds, which numpy does not.
 fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
     let Some(set) = &args.calibration_set else {
         return Ok("  calibration: not compared (no --calibration-set; `suncal demo` makes one)\n".into());
@@ -379,20 +381,23 @@ fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
     let params = "rho_x,rho_y,h,phi,psi";
     let exe = std::env::current_exe()?;
     let tmp = Scratch::new("calibrate")?;
-    let ours = best_of_two(&mut || {
-        timed(
-            std::process::Command::new(&exe)
-                .args(["--force", "calibrate", "--backend", "cpu", "--no-bias-correction", "--params", params])
+    let ours = |report: bool| {
+        best_of_two(&mut || {
+            let mut cmd = std::process::Command::new(&exe);
+            cmd.args(["--force", "calibrate", "--backend", "cpu", "--no-bias-correction", "--params", params])
                 .arg("--sensor")
                 .arg(&args.calibration_sensor)
                 .arg("--dataset")
                 .arg(set)
                 .arg("--out")
-                .arg(tmp.0.join("cal.toml"))
-                .arg("--report")
-                .arg(tmp.0.join("report")),
-        )
-    })?;
+                .arg(tmp.0.join("cal.toml"));
+            if report {
+                cmd.arg("--report").arg(tmp.0.join("report"));
+            }
+            timed(&mut cmd)
+        })
+    };
+    let (with_report, bare) = (ours(true)?, ours(false)?);
     let script = sibling_script(args, "numpy_calibrate.py");
     let theirs = best_of_two(&mut || {
         timed(
@@ -406,8 +411,12 @@ fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
         )
     })?;
     let frames = crate::dataset::npy::open_npy(&set.join("frames.npy"), true)?.shape().0;
-    let row = numpy_row("calibrate (vector)", frames, ours, theirs);
-    Ok(format!("{row}   ({frames} frames, {params}, no bias correction)\n"))
+    let what = format!("({frames} frames, {params}, no bias correction");
+    Ok(format!(
+        "{}   {what}, with --report)\n{}   {what}, no report)\n",
+        numpy_row("calibrate (vector)", frames, with_report, theirs),
+        numpy_row("calibrate (no report)", frames, bare, theirs)
+    ))
 }
 
 /// `bench numpy`: each estimator as a whole `suncal estimate` process of this binary and as a

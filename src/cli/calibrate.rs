@@ -1,5 +1,6 @@
-//! `suncal calibrate`: a dataset with truth in, a calibrated sensor file out, and a report
-//! directory (report.json, FOV error maps before and after, per-frame error vectors).
+//! `suncal calibrate`: a dataset with truth in, a calibrated sensor file out, and (with
+//! `--report`) a report directory (report.json, FOV error maps before and after, per-frame error
+//! vectors).
 
 use super::check_outputs;
 use crate::calibrate::params::{parse_params, CalState};
@@ -75,9 +76,10 @@ pub struct CalibrateArgs {
     /// message, nfev, njev, cost and its definition, parameters with standard errors, covariance,
     /// residuals against the noise model, warnings, stages), the FOV error maps before and after
     /// (PNG) and errors.csv (every frame's error vector after calibration: a bias map for
-    /// `suncal ekf --sensor`).
+    /// `suncal ekf --sensor`). Without it only the sensor file and the table on stdout are
+    /// written (as a tolerance study's loop wants them); the fit and its statistics are the same.
     #[arg(long)]
-    pub report: PathBuf,
+    pub report: Option<PathBuf>,
 }
 
 /// Run `suncal calibrate`.
@@ -86,7 +88,9 @@ pub fn run(args: &CalibrateArgs, force: bool) -> Result<()> {
     if args.stages && args.domain == Domain::Image {
         bail!("--stages: the Table 3.2 stages run in the vector domain only; drop --domain image or --stages");
     }
-    check_outputs(&[("--out", &args.out), ("--report", &args.report)], force)?;
+    let mut outputs = vec![("--out", args.out.as_path())];
+    outputs.extend(args.report.as_deref().map(|r| ("--report", r)));
+    check_outputs(&outputs, force)?;
     let ds = Dataset::load(&args.dataset, args.sensor.as_deref())?;
     for n in &ds.notes {
         eprintln!("suncal: {n}");
@@ -229,8 +233,6 @@ fn write_outputs(
     for w in &r.warnings {
         eprintln!("calibrate: warning: {w}");
     }
-    let dir = &args.report;
-    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     // Each text output on a thread of its own, beside the maps' drawing: their syncs (a few
     // milliseconds each on a journalling file system) overlap rather than queue.
     let write_text = |path: &std::path::Path, bytes: &[u8], what: &str| -> Result<()> {
@@ -239,6 +241,11 @@ fn write_outputs(
         Ok(f.commit()?)
     };
     let sensor_file = [header.as_bytes(), text.as_bytes()].concat();
+    let Some(dir) = &args.report else {
+        write_text(&args.out, &sensor_file, "sensor file")?;
+        return say_result(r, obs.len());
+    };
+    std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
     let report_text = serde_json::to_string_pretty(&report)?;
     let results = std::thread::scope(|s| {
         let texts = [
@@ -253,11 +260,16 @@ fn write_outputs(
         all
     });
     results.into_iter().collect::<Result<()>>()?;
+    say_result(r, obs.len())
+}
+
+/// The result's summary and parameter table on stdout (`used`: the observations fitted).
+fn say_result(r: &CalibrationResult, used: usize) -> Result<()> {
     say!(
         "calibrate: mean error {:.4e} -> {:.4e} rad over {} frames ({} iterations)",
         r.before.mean,
         r.after.mean,
-        obs.len(),
+        used,
         r.iterations
     );
     say!(
