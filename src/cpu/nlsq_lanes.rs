@@ -343,18 +343,20 @@ fn damped_step(a: &[V; NT], g: &[V; NP], lambda: V) -> ([V; NP], V) {
         aii.cmp_gt(zero).blend(one / aii.sqrt(), one)
     });
     let mut ok = one.cmp_gt(zero);
-    let mut l = [zero; NT];
+    // The factor as a full square, `l[j][i]` for the packed `l[tri(j, i)]`: indices the compiler
+    // can bound (no checks in the loops), the same operations in the same order.
+    let mut l = [[zero; NP]; NP];
     for i in 0..NP {
         for j in 0..=i {
             let mut s = if i == j { one + lambda } else { a[tri(j, i)] * d[i] * d[j] };
             for k in 0..j {
-                s -= l[tri(k, i)] * l[tri(k, j)];
+                s -= l[k][i] * l[k][j];
             }
             if i == j {
                 ok &= s.cmp_gt(zero);
-                l[tri(i, i)] = s.sqrt();
+                l[i][i] = s.sqrt();
             } else {
-                l[tri(j, i)] = s / l[tri(j, j)];
+                l[j][i] = s / l[j][j];
             }
         }
     }
@@ -362,16 +364,16 @@ fn damped_step(a: &[V; NT], g: &[V; NP], lambda: V) -> ([V; NP], V) {
     for i in 0..NP {
         let mut s = g[i] * d[i];
         for k in 0..i {
-            s -= l[tri(k, i)] * x[k];
+            s -= l[k][i] * x[k];
         }
-        x[i] = s / l[tri(i, i)];
+        x[i] = s / l[i][i];
     }
     for i in (0..NP).rev() {
         let mut s = x[i];
         for k in i + 1..NP {
-            s -= l[tri(i, k)] * x[k];
+            s -= l[i][k] * x[k];
         }
-        x[i] = s / l[tri(i, i)];
+        x[i] = s / l[i][i];
     }
     (crate::cpu::simd::array(|i| x[i] * d[i]), ok)
 }
