@@ -216,20 +216,6 @@ fn write_outputs(
         obs.len(),
         r.specs.iter().map(|p| p.name).collect::<Vec<_>>().join(",")
     );
-    let mut report = serde_json::json!({
-        "dataset": args.dataset.display().to_string(),
-        "sensor_from": ds.sensor_from,
-        "algorithm": args.algorithm.name(),
-        "cost_option": args.cost,
-        "frames_used": obs.len(),
-        "frames_total": ds.n_frames,
-        "mean_error_rad_before": r.before.mean,
-        "mean_error_rad_after": r.after.mean,
-    });
-    if let (Some(m), serde_json::Value::Object(fit)) = (report.as_object_mut(), report::fit_json(r, start)) {
-        m.extend(fit);
-        m.insert("stages".into(), serde_json::Value::Array(stages));
-    }
     for w in &r.warnings {
         eprintln!("calibrate: warning: {w}");
     }
@@ -246,6 +232,20 @@ fn write_outputs(
         return say_result(r, obs.len());
     };
     std::fs::create_dir_all(dir).with_context(|| format!("{}: cannot create", dir.display()))?;
+    let mut report = serde_json::json!({
+        "dataset": args.dataset.display().to_string(),
+        "sensor_from": ds.sensor_from,
+        "algorithm": args.algorithm.name(),
+        "cost_option": args.cost,
+        "frames_used": obs.len(),
+        "frames_total": ds.n_frames,
+        "mean_error_rad_before": r.before.mean,
+        "mean_error_rad_after": r.after.mean,
+    });
+    if let (Some(m), serde_json::Value::Object(fit)) = (report.as_object_mut(), report::fit_json(r, start)) {
+        m.extend(fit);
+        m.insert("stages".into(), serde_json::Value::Array(stages));
+    }
     let report_text = serde_json::to_string_pretty(&report)?;
     let results = std::thread::scope(|s| {
         let texts = [
