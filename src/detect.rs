@@ -159,8 +159,8 @@ pub struct Background {
 /// Median and MAD of `frame`. Frames of integer counts in `[0, 65535]` (every uint16 dataset)
 /// take [`background_counts`], a rank search on their offsets as `i16` in `scratch`; any other
 /// finite frame (float32 frames, an ideal render's) is copied into `scratch` as integer keys and
-/// selected there ([`background_keys`]); neither allocates once `scratch` has grown. All give [`background_select`]'s
-/// numbers.
+/// selected there ([`background_keys`]); neither allocates once `scratch` has grown. All give
+/// [`background_select`]'s numbers.
 pub fn background(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
     let stats = FrameStats::of(frame);
     stats.background(frame, scratch)

@@ -219,8 +219,6 @@ fn write_outputs(
     for w in &r.warnings {
         eprintln!("calibrate: warning: {w}");
     }
-    // Each text output on a thread of its own, beside the maps' drawing: their syncs (a few
-    // milliseconds each on a journalling file system) overlap rather than queue.
     let write_text = |path: &std::path::Path, bytes: &[u8], what: &str| -> Result<()> {
         let mut f = AtomicFile::create(&path.display().to_string())?;
         f.write_all(bytes).with_context(|| format!("cannot write the {what}"))?;
@@ -247,6 +245,8 @@ fn write_outputs(
         m.insert("stages".into(), serde_json::Value::Array(stages));
     }
     let report_text = serde_json::to_string_pretty(&report)?;
+    // Each text output on a thread of its own, beside the maps' drawing: their syncs (a few
+    // milliseconds each on a journalling file system) overlap rather than queue.
     let results = std::thread::scope(|s| {
         let texts = [
             s.spawn(|| write_text(&args.out, &sensor_file, "sensor file")),
