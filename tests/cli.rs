@@ -543,6 +543,20 @@ fn bench_calibrate_times_the_cost_and_residuals_on_every_path() {
     fails_cleanly(&["bench", "calibrate", "--n", "2000000"], None, "--n");
 }
 
+/// `bench numpy` checks what it will read before it times anything: a missing script, an
+/// interpreter that cannot run or has no numpy, each one line naming the flag.
+#[test]
+fn bench_numpy_names_a_missing_input_before_timing() {
+    let script = concat!(env!("CARGO_MANIFEST_DIR"), "/bench/numpy_ref.py");
+    fails_cleanly(&["bench", "numpy", "--numpy", "/nonexistent/numpy_ref.py"], None, "no numpy script /nonexistent/");
+    fails_cleanly(
+        &["bench", "numpy", "--numpy", script, "--python", "/nonexistent/python3"],
+        None,
+        "cannot run --python /nonexistent/python3",
+    );
+    fails_cleanly(&["bench", "numpy", "--numpy", script, "--python", "false"], None, "cannot import numpy");
+}
+
 /// `bench image` on two frames: the CPU twins' three lines, and on an adapter the GPU's, whose
 /// Jacobian step (renders and stage together) must give the twins' normal equations.
 #[test]

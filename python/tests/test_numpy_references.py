@@ -79,3 +79,22 @@ def test_numpy_calibration_finds_suncals_parameters(cli, tmp_path):
     for k in ("h", "psi", "rho_x"):
         a = ours["parameters"][k]
         assert abs(a["value"] - a["start"]) > 20 * a["std_error"], (k, a)
+
+
+def test_bench_numpy_runs_outside_the_checkout(cli, tmp_path):
+    """`suncal bench numpy` from a directory that is not the repository: the calibration starts
+    from the embedded sensor (no --calibration-sensor), every row is timed, and a missing set is
+    named before anything runs."""
+    ds = tmp_path / "set"
+    cli.run("render", "--sensor", manufactured(tmp_path), "--points", 200, "--annuli", 6, "--fov-deg", 60,
+            "--seed", 5, "--backend", "cpu", "--out", ds)  # fmt: skip
+    common = ["bench", "numpy", "--numpy", BENCH / "numpy_ref.py", "--python", sys.executable]
+    p = subprocess.run([cli.exe, *map(str, common), "--parts", "render,calibrate", "--render-frames", "40",
+                        "--calibration-set", ds], capture_output=True, text=True, cwd=tmp_path)  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    rows = {m[1].strip(): float(m[2]) for m in re.finditer(r"^  (\S.*?)\s+suncal .*?([\d.]+)x", p.stdout, re.M)}
+    assert set(rows) == {"render (cpu)", "calibrate (vector)", "calibrate (no report)"}, p.stdout
+    assert all(r > 0 for r in rows.values()), rows
+    missing = tmp_path / "nothing"
+    err = cli.error(*common, "--parts", "calibrate", "--calibration-set", missing)
+    assert err == f"bench numpy: --calibration-set: no {missing / 'frames.npy'}", err

@@ -60,9 +60,10 @@ pub struct BenchArgs {
     /// `calibration-set` of `suncal demo`); without it the calibration is not compared.
     #[arg(long = "calibration-set")]
     pub calibration_set: Option<std::path::PathBuf>,
-    /// Starting sensor of the `bench numpy` calibration.
-    #[arg(long = "calibration-sensor", default_value = "assets/ss411.toml")]
-    pub calibration_sensor: std::path::PathBuf,
+    /// Starting sensor of the `bench numpy` calibration; the embedded default SS-411 when
+    /// omitted (written to the bench's scratch directory, so that numpy reads the same file).
+    #[arg(long = "calibration-sensor")]
+    pub calibration_sensor: Option<std::path::PathBuf>,
 }
 
 /// The comparisons of `bench numpy`.
@@ -128,6 +129,7 @@ fn bench(args: &BenchArgs, n: usize, report: &mut Report<'_>) -> Result<()> {
         BenchTarget::Image => super::bench_image::bench_image(n, report)?,
         BenchTarget::Calibrate => super::bench_calibrate::bench_calibrate(n, report),
         BenchTarget::Numpy => {
+            check_numpy_inputs(args)?;
             if args.parts.contains(&NumpyPart::Estimate) {
                 let Some(ds) = &args.dataset else {
                     bail!("bench numpy needs --dataset DIR (or --parts without estimate)")
@@ -280,7 +282,11 @@ fn bench_sweep(n: usize, report: &mut Report<'_>) -> Result<()> {
 /// Wall time of one child process [s]; its stdout and stderr are discarded (stderr kept on failure).
 fn timed(cmd: &mut std::process::Command) -> Result<f64> {
     let t = std::time::Instant::now();
-    let out = cmd.stdout(std::process::Stdio::null()).stderr(std::process::Stdio::piped()).output()?;
+    let out = cmd
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .map_err(|e| anyhow::anyhow!("cannot run {:?}: {e}", cmd.get_program()))?;
     let secs = t.elapsed().as_secs_f64();
     if !out.status.success() {
         bail!("{:?} failed: {}", cmd.get_program(), String::from_utf8_lossy(&out.stderr).trim());
@@ -302,6 +308,46 @@ fn numpy_row(what: &str, n: usize, ours: f64, theirs: f64) -> String {
         n as f64 / theirs,
         theirs / ours
     )
+}
+
+/// Everything `bench numpy` reads, checked before anything is timed: a missing script, an
+/// interpreter without numpy or a missing set fails in the first second, not after minutes of
+/// the other parts.
+fn check_numpy_inputs(args: &BenchArgs) -> Result<()> {
+    let has = |part| args.parts.contains(&part);
+    let scripts = [
+        (NumpyPart::Estimate, args.numpy.clone()),
+        (NumpyPart::Render, sibling_script(args, "numpy_render.py")),
+        (NumpyPart::Calibrate, sibling_script(args, "numpy_calibrate.py")),
+    ];
+    for (_, script) in scripts.iter().filter(|(part, _)| has(*part)) {
+        if !script.is_file() {
+            bail!(
+                "bench numpy: no numpy script {} (--numpy names bench/numpy_ref.py, with its siblings beside it)",
+                script.display()
+            );
+        }
+    }
+    let probe = std::process::Command::new(&args.python)
+        .args(["-c", "import numpy"])
+        .output()
+        .map_err(|e| anyhow::anyhow!("bench numpy: cannot run --python {}: {e}", args.python))?;
+    if !probe.status.success() {
+        bail!("bench numpy: --python {} cannot import numpy", args.python);
+    }
+    let sets = [
+        (NumpyPart::Estimate, "--dataset", args.dataset.as_ref()),
+        (NumpyPart::Calibrate, "--calibration-set", args.calibration_set.as_ref()),
+    ];
+    for (_, flag, dir) in sets.iter().filter(|(part, _, _)| has(*part)) {
+        if let Some(frames) = dir.map(|d| d.join("frames.npy")).filter(|f| !f.is_file()) {
+            bail!("bench numpy: {flag}: no {}", frames.display());
+        }
+    }
+    if let Some(sensor) = args.calibration_sensor.as_ref().filter(|s| has(NumpyPart::Calibrate) && !s.is_file()) {
+        bail!("bench numpy: --calibration-sensor: no file {}", sensor.display());
+    }
+    Ok(())
 }
 
 /// A scratch directory of `bench numpy`, removed when dropped.
@@ -381,12 +427,20 @@ fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
     let params = "rho_x,rho_y,h,phi,psi";
     let exe = std::env::current_exe()?;
     let tmp = Scratch::new("calibrate")?;
+    let sensor = match &args.calibration_sensor {
+        Some(path) => path.clone(),
+        None => {
+            let path = tmp.0.join("ss411.toml");
+            std::fs::write(&path, crate::sensor::DEFAULT_SENSOR_TOML)?;
+            path
+        }
+    };
     let ours = |report: bool| {
         best_of_two(&mut || {
             let mut cmd = std::process::Command::new(&exe);
             cmd.args(["--force", "calibrate", "--backend", "cpu", "--no-bias-correction", "--params", params])
                 .arg("--sensor")
-                .arg(&args.calibration_sensor)
+                .arg(&sensor)
                 .arg("--dataset")
                 .arg(set)
                 .arg("--out")
@@ -405,7 +459,7 @@ fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
                 .arg(&script)
                 .arg(set)
                 .arg("--sensor")
-                .arg(&args.calibration_sensor)
+                .arg(&sensor)
                 .args(["--params", params, "--out"])
                 .arg(tmp.0.join("np_cal.json")),
         )
