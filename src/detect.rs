@@ -61,15 +61,16 @@ pub struct DetectConfig {
     /// ... and by this fraction of the brightest pixel's height above the background (rejects
     /// the mask ghost, 0.5 % of the direct light, and stray-light bumps).
     pub rel_height: f64,
-    /// Largest |eq 2.14 term| of a pair, `|(u2 - u1) - spacing|`, for a consistent match [px].
+    /// Largest |eq 2.14 term| of a pair, `|(u2 - u1) - spacing|`, for a consistent match \[px\].
     pub spacing_tol_px: f64,
     /// Extra tolerance for a pair whose member is a merged (shared) physical peak: the merged
-    /// maximum lies between the two logical peaks, at most this far from either [px].
+    /// maximum lies between the two logical peaks, at most this far from either \[px\].
     pub merge_px: f64,
-    /// Two consistent assignments whose logical positions differ by more than this are ambiguous [px].
+    /// Two consistent assignments whose logical positions differ by more than this are
+    /// ambiguous \[px\].
     pub ambiguity_px: f64,
     /// An x and a y logical peak closer than this are *blended* (merged into one maximum, or
-    /// resolved but overlapping): the estimators locate both pairs from their other members [px].
+    /// resolved but overlapping): the estimators locate both pairs from their other members \[px\].
     pub blend_px: f64,
 }
 
@@ -93,7 +94,7 @@ pub struct Layout {
     pub pixels: usize,
     /// Pixels per chip: chip 2 starts at this index.
     pub chip: usize,
-    /// Pair spacing per family, `u2 - u1` (eq 2.12/2.13 with the y spacing `D_y / sin psi`) [px].
+    /// Pair spacing per family, `u2 - u1` (eq 2.12/2.13 with the y spacing `D_y / sin psi`) \[px\].
     pub spacing: [f64; 2],
     /// Per family: chip-2 pixel `k` sits at chip-1 coordinate `k + delta` (gap_long, gap_trans).
     pub delta: [f64; 2],
@@ -150,9 +151,9 @@ impl Layout {
 /// The frame's background level and noise, estimated robustly (most pixels see no slit).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Background {
-    /// Median pixel value [ADU].
+    /// Median pixel value \[ADU\].
     pub level: f64,
-    /// Noise sigma from the median absolute deviation, `1.4826 MAD` [ADU].
+    /// Noise sigma from the median absolute deviation, `1.4826 MAD` \[ADU\].
     pub noise: f64,
 }
 
@@ -329,7 +330,7 @@ const RANK_GROUP: usize = 16;
 const RANK_CLAMP: i16 = 16_383;
 
 /// Median and MAD of a frame of integer counts in `[0, 65535]`, exactly as
-/// [`background_select`] finds them, without a sort: [`rank_background`], and the key select
+/// [`background_select`] finds them, without a sort: `rank_background`, and the key select
 /// ([`background_keys`]) for the frames it leaves (a median or MAD far above the minimum).
 pub fn background_counts(frame: &[f32], scratch: &mut Vec<f32>) -> Background {
     let lo = frame.iter().copied().fold(f32::INFINITY, f32::min) as u32;
@@ -489,9 +490,9 @@ fn lower_middle(lanes: &[i16], r0: usize, x1: i16, below: usize) -> i16 {
 pub struct PhysicalPeak {
     /// Pixel index of the maximum.
     pub index: usize,
-    /// Vertex of the parabola through the maximum and its two neighbours, within ±0.5 px [px].
+    /// Vertex of the parabola through the maximum and its two neighbours, within ±0.5 px \[px\].
     pub position: f64,
-    /// Height of the maximum above the background [ADU].
+    /// Height of the maximum above the background \[ADU\].
     pub height: f64,
 }
 
@@ -499,7 +500,7 @@ pub struct PhysicalPeak {
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Detection {
     pub background: Background,
-    /// Pixels must exceed this [ADU].
+    /// Pixels must exceed this \[ADU\].
     pub threshold: f64,
     pub peaks: [PhysicalPeak; MAX_PEAKS],
     pub count: usize,

@@ -8,9 +8,9 @@ use thiserror::Error;
 pub struct FieldPoint {
     pub id: usize,
     pub s0: [f64; 3],
-    /// Off-boresight angle [rad].
+    /// Off-boresight angle \[rad\].
     pub zeta: f64,
-    /// Azimuth from +x toward +y [rad].
+    /// Azimuth from +x toward +y \[rad\].
     pub azimuth: f64,
     /// 0 for the centre sample, else the annulus number 1..=m.
     pub annulus: usize,

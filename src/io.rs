@@ -310,7 +310,7 @@ fn by_row<T: Send>(n: usize, f: impl Fn(usize) -> Result<T, IoError> + Sync) -> 
 const WRITE_BACK_BYTES: u64 = 4 << 20;
 
 /// A buffered file writer that makes its file durable while it is being written: every
-/// [`WRITE_BACK_BYTES`] a background thread runs `fdatasync` on it, so the writeback and the
+/// `WRITE_BACK_BYTES` a background thread runs `fdatasync` on it, so the writeback and the
 /// disk's cache flush (on this VM ≈1.3 ms a MB, and `sync_file_range` hints did not shorten the final
 /// `fsync`) overlap the work that produces the bytes, and [`WriteBack::sync`] waits for the tail
 /// only. The syncer's first error is kept and returned by [`WriteBack::sync`]: an `fsync` error is
@@ -626,7 +626,7 @@ pub fn push_num(buf: &mut Vec<u8>, v: f64) {
     }
 }
 
-/// Memory the system can still give this process without swapping [bytes] (Linux
+/// Memory the system can still give this process without swapping \[bytes\] (Linux
 /// `MemAvailable`), `None` where unknown: a guard that turns an allocation the machine cannot
 /// hold into an error before it is attempted (the kernel would kill the process instead).
 pub fn available_memory() -> Option<u64> {

@@ -9,9 +9,9 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields, default)]
 pub struct LabMounting {
-    /// Tip: rotation about the sensor x axis between mounting face and sensor [rad].
+    /// Tip: rotation about the sensor x axis between mounting face and sensor \[rad\].
     pub eta1: f64,
-    /// Tilt: rotation about the sensor y axis [rad].
+    /// Tilt: rotation about the sensor y axis \[rad\].
     pub eta2: f64,
     /// Lamp position r1 (lab frame, from the platform's centre of rotation), y component, in
     /// units of its x component (the thesis fixes r1_x = 1, the scale drops out on normalising).
@@ -22,7 +22,7 @@ pub struct LabMounting {
     pub r2: [f64; 3],
 }
 
-/// One platform command: outer, middle and inner axis angles [rad].
+/// One platform command: outer, middle and inner axis angles \[rad\].
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct PlatformCommand {
     /// Outer axis (azimuth): about the lab's vertical z.

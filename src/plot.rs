@@ -34,7 +34,7 @@ pub enum PlotError {
 
 type Result<T> = std::result::Result<T, PlotError>;
 
-/// Default image size [px].
+/// Default image size \[px\].
 pub const SIZE: (u32, u32) = (1000, 640);
 
 static FONT: Once = Once::new();
@@ -324,7 +324,7 @@ where
 
 /// A colour-coded scatter map: every `(x, y, value)` drawn as a filled dot whose colour is
 /// `value` on the viridis scale between the smallest and largest finite value, with a colour
-/// bar labelled `value_label` (its unit included, e.g. "error [mrad]"). Points whose value is
+/// bar labelled `value_label` (its unit included, e.g. "error \[mrad\]"). Points whose value is
 /// not finite (a failed centre, no detection) are drawn as grey crosses and counted on the bar.
 /// Used for field-of-view maps (x, y = zeta cos(azimuth), zeta sin(azimuth) in degrees).
 /// Writes a PNG atomically; the axes share one scale so circles stay round.

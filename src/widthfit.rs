@@ -43,9 +43,9 @@ pub struct WidthSample {
     pub sigma: f64,
 }
 
-/// Peaks closer than this to another logical peak are left out (their fits would mix) [px].
+/// Peaks closer than this to another logical peak are left out (their fits would mix) \[px\].
 pub const ISOLATION_PX: f64 = 7.0;
-/// Half window of each single-peak fit [px].
+/// Half window of each single-peak fit \[px\].
 pub const HALF_WINDOW: usize = 4;
 
 /// Width samples from frames (row-major) and their estimates: isolated peaks away from the chip

@@ -52,7 +52,7 @@ pub const COST_TOL: f64 = 2e-7;
 /// Iteration cap (trial steps, accepted or not).
 pub const MAX_ITERS: u64 = 25;
 
-/// One raw frame [ADU] and its truth.
+/// One raw frame \[ADU\] and its truth.
 #[derive(Debug, Clone, PartialEq)]
 pub struct ImageObservation {
     pub id: u64,
@@ -106,7 +106,7 @@ pub struct NormalSystem {
     pub jtr: DVector<f64>,
     /// `r^T r` of the noise-weighted residuals from the stage (f32 per frame).
     pub rtr: f64,
-    /// The same chi2 in f64 on the host ([`KernelProblem::chi2`]): the accept test and the report.
+    /// The same chi2 in f64 on the host (`KernelProblem::chi2`): the accept test and the report.
     pub chi2: f64,
     /// Frames whose prediction had no contrast (gain not fitted, no Jacobian).
     pub flat: usize,

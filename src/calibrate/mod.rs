@@ -373,7 +373,7 @@ fn norm(a: [f64; 3]) -> f64 {
     dot(a, a).sqrt()
 }
 
-/// Error statistics of a set of angular errors [rad].
+/// Error statistics of a set of angular errors \[rad\].
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct ErrorStats {
     pub count: usize,

@@ -217,7 +217,7 @@ pub struct BiasCorrection {
     pub std_errors: Vec<f64>,
     pub covariance: Vec<Vec<f64>>,
     pub correlations: Vec<Vec<f64>>,
-    /// Rms of the bias-free residual components [rad], and of the bias (simulated) ones.
+    /// Rms of the bias-free residual components \[rad\], and of the bias (simulated) ones.
     pub noise_rms: [f64; 2],
     pub bias_rms: [f64; 2],
     /// Observations used (those whose simulated frame also gave peaks).
@@ -230,7 +230,7 @@ pub struct BiasCorrection {
 pub struct CalibrationResult {
     pub state: CalState,
     pub specs: Vec<ParamSpec>,
-    /// Angular error statistics of the start and of the fit [rad].
+    /// Angular error statistics of the start and of the fit \[rad\].
     pub before: ErrorStats,
     pub after: ErrorStats,
     /// Solver iterations, summed over restarts and passes.
@@ -334,9 +334,9 @@ pub enum PeakNoise {
     /// No noise model: the residuals are summarised, not compared with a prediction.
     Unknown,
     /// Every one of the four peak positions of every frame has independent noise of this standard
-    /// deviation [px] (a pair's mean position then `sigma / sqrt 2`).
+    /// deviation \[px\] (a pair's mean position then `sigma / sqrt 2`).
     PerPeak(f64),
-    /// The standard deviation of each frame's two pair-mean positions `[x, y]` [px], one entry
+    /// The standard deviation of each frame's two pair-mean positions `[x, y]` \[px\], one entry
     /// per observation (None: no prediction for that frame), and where it comes from.
     PairMeans { sigma: Vec<Option<[f64; 2]>>, source: String },
 }

@@ -2,7 +2,7 @@
 //! in one run: the central-difference derivative frames (`2P + 1` full-quality renders of every
 //! frame, one batched render) and the `image_normal` stage over them (each frame's `JᵀJ`, `Jᵀr`
 //! with its gain and offset eliminated), exactly as `calibrate --domain image` takes them for its
-//! last steps and its covariance ([`KernelProblem`]). Ratios are against the CPU twins.
+//! last steps and its covariance (`KernelProblem`). Ratios are against the CPU twins.
 
 use crate::bench::Report;
 use crate::calibrate::image::noise_weights;

@@ -16,6 +16,8 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 /// Arguments of `suncal estimate`.
+// The fields' docs are `--help` text, plain and not markdown: a `[deg]` there is a unit.
+#[allow(rustdoc::broken_intra_doc_links)]
 #[derive(clap::Args, Debug)]
 pub struct EstimateArgs {
     /// Dataset directory: frames.npy (uint16 or float32 [N, pixels]), optional truth.csv and manifest.json.

@@ -9,6 +9,8 @@ use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 
 /// Arguments of `suncal fieldpoints`.
+// The fields' docs are `--help` text, plain and not markdown: a `[deg]` there is a unit.
+#[allow(rustdoc::broken_intra_doc_links)]
 #[derive(clap::Args, Debug)]
 pub struct FieldpointsArgs {
     /// Total number of points M, the centre sample included.

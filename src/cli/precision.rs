@@ -18,6 +18,8 @@ use std::io::Write;
 use std::path::PathBuf;
 
 /// Arguments of `suncal precision`.
+// The fields' docs are `--help` text, plain and not markdown: a `[deg]` there is a unit.
+#[allow(rustdoc::broken_intra_doc_links)]
 #[derive(clap::Args, Debug)]
 pub struct PrecisionArgs {
     /// Sensor that renders the frames (the true one): a file or a preset (`ss411`, `ss256`);

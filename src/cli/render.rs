@@ -23,6 +23,8 @@ use std::time::Instant;
 pub const MAX_FRAMES: usize = 50_000_000;
 
 /// Arguments of `suncal render`.
+// The fields' docs are `--help` text, plain and not markdown: a `[deg]` there is a unit.
+#[allow(rustdoc::broken_intra_doc_links)]
 #[derive(clap::Args, Debug)]
 pub struct RenderArgs {
     /// Sensor file (TOML); the embedded default SS-411 when omitted.

@@ -3,8 +3,9 @@
 //!
 //! Expected charge `lambda = gain[m] * electrons + dark_e * dark[m]` (the gain table holds a
 //! sensor's gain pattern, then its dark pattern); the ideal frame is `lambda / g + bias`
-//! [ADU] with no draw, rounding or clipping. The noisy frame draws shot noise (Poisson, photon and
-//! dark together), adds read noise (Gaussian), converts, rounds and saturates at full scale.
+//! \[ADU\] with no draw, rounding or clipping. The noisy frame draws shot noise (Poisson,
+//! photon and dark together), adds read noise (Gaussian), converts, rounds and saturates at
+//! full scale.
 //! Draws are Philox4x32-10 keyed by (seed; frame id, pixel, draw): independent of batching.
 
 use crate::cpu::simd::{array, LANES};

@@ -230,7 +230,7 @@ pub fn cost_change(c: &Consts, f: &NlsqFrame, frame: &[f32], theta: &[f64; NP], 
 /// A trial is accepted when the cost rises by at most this fraction (rounding of the sum).
 pub const ACCEPT_REL: f64 = 1e-6;
 
-/// Steps with every position below this [px] and every amplitude below this fraction are
+/// Steps with every position below this \[px\] and every amplitude below this fraction are
 /// taken as plain Gauss–Newton steps, without the cost test: their cost change (~1e-1 for
 /// 1e-3 px at the bound's curvature) is below what f32 resolves of a cost of ~1e4 with the
 /// GPU's `exp`, so the test would reject good steps on rounding and stall the GPU short of the

@@ -39,7 +39,7 @@ pub fn profile_main(params: &ProfileParams, setups: &[ProfileFrame], frames: &[f
 /// The uniform block in f64.
 #[derive(Debug, Clone, Copy)]
 pub struct Consts {
-    /// Active length `a` and the swept heights `c_x, c_y` [px].
+    /// Active length `a` and the swept heights `c_x, c_y` \[px\].
     pub a: f64,
     pub c: [f64; 2],
     pub spacing: [f64; 2],
@@ -57,7 +57,7 @@ pub struct Consts {
     pub weighted: bool,
     pub free_width: bool,
     pub free_softness: bool,
-    /// Responsivity and outward shift [px] of the two pixels beside the chip boundary.
+    /// Responsivity and outward shift \[px\] of the two pixels beside the chip boundary.
     pub edge_response: f64,
     pub edge_shift: f64,
 }
@@ -272,7 +272,7 @@ fn pixels<'a>(c: &'a Consts, f: &'a ProfileFrame, frame: &'a [f32]) -> impl Iter
 /// Most window pixels whose model values [`ModelCache`] keeps (windows are ~50 pixels).
 pub const CACHE_PIXELS: usize = 512;
 
-/// The model values at theta of the usable pixels in [`pixels`] order, kept by
+/// The model values at theta of the usable pixels in `pixels` order, kept by
 /// [`accumulate_cached`] for the next trial-cost pass. The shader recomputes them; the values
 /// are the same, so the twin computes the same function with a third fewer model passes.
 pub struct ModelCache {
@@ -389,18 +389,18 @@ pub fn residuals(c: &Consts, f: &ProfileFrame, frame: &[f32], theta: &[f64; NP])
 /// A trial is accepted when the cost rises by at most this fraction (rounding of the sum).
 pub const ACCEPT_REL: f64 = 1e-6;
 
-/// Steps below this (pixel-unit parameters [px], heights relatively) skip the cost test, as
+/// Steps below this (pixel-unit parameters \[px\], heights relatively) skip the cost test, as
 /// NLSQ's `TRUST_STEP`: f32 cannot resolve their cost change.
 pub const TRUST_STEP: f64 = 1e-3;
 
-/// Shape steps (widths, softness) below this count as converged [px]. The shape is a
+/// Shape steps (widths, softness) below this count as converged \[px\]. The shape is a
 /// nuisance: on peaks that are not flat-topped (a blurred or Gaussian-like peak) `W` and `s`
 /// trade along a nearly flat valley (`W²/12 + s²` fixed), where LM creeps by ~1e-3 px a
 /// trial while the positions, orthogonal to it by symmetry, have long settled.
 pub const SHAPE_TOL: f64 = 1e-2;
 
 /// Whether every step is below its tolerance: heights relative to `tol_rel`, positions
-/// `tol_px`, shape `tol_shape` [px].
+/// `tol_px`, shape `tol_shape` \[px\].
 pub fn below(theta: &[f64; NP], step: &[f64; NP], tol_px: f64, tol_rel: f64, tol_shape: f64) -> bool {
     (0..4).all(|i| step[i].abs() < tol_rel * theta[i].abs().max(1.0))
         && (4..6).all(|i| step[i].abs() < tol_px)

@@ -55,7 +55,7 @@ fn erfc_scaled(z: V) -> V {
         * t
 }
 
-/// `erfc(z)` for `z >= 0` in lanes ([`erfc_scaled`] times `exp(-z²)`).
+/// `erfc(z)` for `z >= 0` in lanes (`erfc_scaled` times `exp(-z²)`).
 #[inline(always)]
 pub fn erfc_pos(z: V) -> V {
     erfc_scaled(z) * (-z * z).exp()

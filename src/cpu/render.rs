@@ -21,7 +21,7 @@ pub mod fresnel;
 pub mod lanes;
 
 /// A direction's contribution: glass slopes `(s_x/s_z, s_y/s_z)`, relative irradiance and the
-/// wavelength in the glass `lambda / n` [m] (diffraction).
+/// wavelength in the glass `lambda / n` \[m\] (diffraction).
 #[derive(Clone, Copy, Debug, Default)]
 pub struct Ray {
     pub tx: f32,
@@ -390,7 +390,7 @@ fn electrons(p: &OpticsParams, sz: f32, response: f32, profile: f32, lit: f32) -
 /// What every frame of a batch (one [`OpticsParams`]) shares per pixel, computed once: the
 /// centre and the bounds `c ± e` that [`Reach`] tests, the edge response, the stray profile (a
 /// cosine per pixel, once per batch instead of per frame), and the pixel rectangle. The same
-/// values [`pixel_centre`], [`pixel_rect`] and [`stray_profile`] give, so the same frames.
+/// values [`pixel_centre`], `pixel_rect` and [`stray_profile`] give, so the same frames.
 #[derive(Debug, Clone)]
 pub struct PixelTable {
     centre: Vec<[f32; 2]>,
@@ -426,7 +426,7 @@ impl PixelTable {
     }
 }
 
-/// Rounding margin of [`Reach`] [m]: the boxes of [`lit_area`] are formed relative to each pixel
+/// Rounding margin of [`Reach`] \[m\]: the boxes of [`lit_area`] are formed relative to each pixel
 /// centre in f32, the reach in absolute coordinates; their edges differ by a few ulp of the array
 /// coordinates (~1e-9 m at centimetres), far inside this 1 um.
 pub const REACH_MARGIN: f32 = 1e-6;
@@ -479,7 +479,7 @@ impl Reach {
     }
 }
 
-/// The frame's [`Reach`] from its rays (the rays [`lit_sum`] would integrate).
+/// The frame's [`Reach`] from its rays (the rays `lit_sum` would integrate).
 pub fn frame_reach(p: &OpticsParams, rays: &[Ray]) -> Reach {
     let depths = reach_depths(p);
     if p.diffraction != DIFFRACTION_FRESNEL {

@@ -41,7 +41,7 @@ fn invalid(msg: String) -> DatasetError {
 pub struct Dataset {
     /// The directory it was read from.
     pub dir: PathBuf,
-    /// Row-major `[frame][pixel]` [ADU].
+    /// Row-major `[frame][pixel]` \[ADU\].
     pub frames: Vec<f32>,
     pub n_frames: usize,
     pub dtype: Dtype,

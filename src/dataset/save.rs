@@ -16,7 +16,7 @@ use crate::sensor::geometry::angle_between;
 use crate::sensor::Sensor;
 use std::path::Path;
 
-/// The measured frames of a dataset (`frames.npy`), row-major `[frame][pixel]` [ADU].
+/// The measured frames of a dataset (`frames.npy`), row-major `[frame][pixel]` \[ADU\].
 #[derive(Debug, Clone, Copy)]
 pub enum FrameData<'a> {
     /// Integer counts, as an ADC writes them (`<u2`).

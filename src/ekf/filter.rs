@@ -18,9 +18,9 @@ use nalgebra::{SMatrix, SVector};
 pub struct FilterConfig {
     /// The body model (the filter knows the true inertia).
     pub body: RigidBody,
-    /// Time between measurements [s].
+    /// Time between measurements \[s\].
     pub dt: f64,
-    /// Largest body rotation per RK4 step [rad]; sets the substeps of eq 5.8/5.9.
+    /// Largest body rotation per RK4 step \[rad\]; sets the substeps of eq 5.8/5.9.
     pub max_turn: f64,
     /// Q_C of eq 5.10 on the rates: spectral density of a white angular acceleration,
     /// per axis [rad² s⁻³] (L maps it onto ẇ).
@@ -28,7 +28,7 @@ pub struct FilterConfig {
     /// Spectral density of a white tangent disturbance on `s` [rad² s⁻¹]; 0 by default
     /// (the kinematics are exact).
     pub q_s: f64,
-    /// The sun-sensor noise the filter assumes: angular standard deviation [rad] (eq 5.35).
+    /// The sun-sensor noise the filter assumes: angular standard deviation \[rad\] (eq 5.35).
     pub sigma: f64,
 }
 

@@ -146,7 +146,7 @@ impl FrameSensor {
     }
 
     /// The geometry-fed counterpart: the mismatch map of the true and believed sensor files
-    /// and isotropic noise `sigma` [rad].
+    /// and isotropic noise `sigma` \[rad\].
     pub fn geometry_model(&self, sigma: f64) -> SensorModel {
         let map = BiasMap::from_mismatch(self.truth(), &self.believed, MAP_SPACING_DEG.to_radians());
         let source = "the frame sensor's two files (truth vs the estimator's)".to_string();
@@ -154,7 +154,7 @@ impl FrameSensor {
     }
 }
 
-/// The frame sensor's noise as a lab measures it, in eq 5.35's sigma [rad].
+/// The frame sensor's noise as a lab measures it, in eq 5.35's sigma \[rad\].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize)]
 pub struct FrameNoise {
     /// Image-to-image noise: blind to every error that repeats at one direction (the
@@ -205,7 +205,7 @@ pub struct ReadingStats {
     /// Samples with a reading, and without (failed frames or out of view).
     pub count: usize,
     pub missing: usize,
-    /// Mean, rms and largest angle [rad].
+    /// Mean, rms and largest angle \[rad\].
     pub mean: f64,
     pub rms: f64,
     pub max: f64,

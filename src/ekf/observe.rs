@@ -76,7 +76,7 @@ pub fn tangent_basis(s: &Vec3) -> SMatrix<f64, 3, 2> {
 }
 
 /// Noise covariance of one unit sun-vector measurement `z` whose angular error has standard
-/// deviation `sigma` [rad] in a random direction (eq 5.35): `sigma²/2 (I - z zᵀ)`, i.e.
+/// deviation `sigma` \[rad\] in a random direction (eq 5.35): `sigma²/2 (I - z zᵀ)`, i.e.
 /// `sigma²/2` on each tangent axis and nothing along `z` (to first order).
 pub fn sun_noise_cov(z: &Vec3, sigma: f64) -> Mat3 {
     let z = z.normalize();
@@ -196,9 +196,9 @@ pub struct RelSetup {
     pub model: RelModel,
     /// The body model used by [`RelModel::Exact`] and [`RelModel::Rate`].
     pub body: RigidBody,
-    /// Time between the three measurements [s].
+    /// Time between the three measurements \[s\].
     pub dt: f64,
-    /// Largest rotation per RK4 step of the back-propagation [rad].
+    /// Largest rotation per RK4 step of the back-propagation \[rad\].
     pub max_turn: f64,
     /// Model the noise correlation between the relative and the sun-vector parts.
     pub cross_cov: bool,

@@ -36,11 +36,11 @@ use rand::Rng;
 use rand_distr::{Distribution, StandardNormal};
 use std::sync::Arc;
 
-/// The generic sensor's noise, §5.4 [deg].
+/// The generic sensor's noise, §5.4 \[deg\].
 pub const GENERIC_SIGMA_DEG: f64 = 0.07;
-/// The SS-411 model's image-to-image noise, §5.5 [deg].
+/// The SS-411 model's image-to-image noise, §5.5 \[deg\].
 pub const SS411_SIGMA_DEG: f64 = 0.005;
-/// Grid spacing of the built-in and resampled bias maps [deg].
+/// Grid spacing of the built-in and resampled bias maps \[deg\].
 pub const MAP_SPACING_DEG: f64 = 1.0;
 
 /// The built-in model mismatch behind the default SS-411 bias map: the "true" sensor is the
@@ -48,9 +48,9 @@ pub const MAP_SPACING_DEG: f64 = 1.0;
 /// values (n = 1.51, no gaps).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
 pub struct Mismatch {
-    /// True longitudinal chip gap [m] (nominal 0).
+    /// True longitudinal chip gap \[m\] (nominal 0).
     pub gap_long: f64,
-    /// True transverse chip gap [m] (nominal 0).
+    /// True transverse chip gap \[m\] (nominal 0).
     pub gap_trans: f64,
     /// True refraction index of the mask glass (nominal 1.51).
     pub n_glass: f64,
@@ -78,12 +78,12 @@ impl Mismatch {
 pub enum SensorModel {
     /// Zero-mean noise only (eq 5.35).
     Generic {
-        /// Angular noise standard deviation [rad].
+        /// Angular noise standard deviation \[rad\].
         sigma: f64,
     },
     /// A field-of-view bias map plus noise (eq 5.36, 5.37).
     Biased {
-        /// Angular noise standard deviation [rad].
+        /// Angular noise standard deviation \[rad\].
         sigma: f64,
         /// The bias map.
         map: Arc<BiasMap>,
@@ -178,7 +178,7 @@ impl SensorModel {
         }
     }
 
-    /// The noise standard deviation [rad].
+    /// The noise standard deviation \[rad\].
     pub fn sigma(&self) -> f64 {
         match self {
             SensorModel::Generic { sigma } | SensorModel::Biased { sigma, .. } => *sigma,
@@ -269,7 +269,7 @@ impl BiasMap {
     }
 
     /// Sample `f` (direction → error vector, `None` where undefined) at every node ahead of the
-    /// horizon (ζ < 90°); undefined nodes are filled from their neighbours ([`fill_holes`]).
+    /// horizon (ζ < 90°); undefined nodes are filled from their neighbours (`fill_holes`).
     pub fn from_fn(fov: f64, step: f64, f: impl Fn(&Vec3) -> Option<Vec3>) -> BiasMap {
         let (n, _) = Self::grid(fov, step);
         let mut map = BiasMap { fov, step, n, nodes: vec![Vec3::zeros(); n * n] };
@@ -311,7 +311,7 @@ impl BiasMap {
     /// Load a calibration's error map from CSV. Columns: the true direction as `s0x,s0y,s0z`
     /// (sensor frame, need not be unit) or as `zeta_deg,azimuth_deg`, and the error vector
     /// `ex,ey,ez = s_est - s_true`; other columns are ignored. Field of view: the largest ζ in
-    /// the file. Resampled with [`BiasMap::from_scattered`] at `step` [rad].
+    /// the file. Resampled with [`BiasMap::from_scattered`] at `step` \[rad\].
     pub fn load_csv(path: &str, step: f64) -> Result<BiasMap> {
         // One line: the I/O error already names the file and its cause.
         let t = read_csv(path).map_err(SensorModelError::BiasMapRead)?;
@@ -371,7 +371,7 @@ impl BiasMap {
         BiasMap { nodes: self.nodes.iter().map(|e| e * f).collect(), ..self.clone() }
     }
 
-    /// Field-of-view half angle [rad].
+    /// Field-of-view half angle \[rad\].
     pub fn fov(&self) -> f64 {
         self.fov
     }
@@ -398,7 +398,7 @@ impl BiasMap {
         Some(e)
     }
 
-    /// Sample points for a plot: `(ζ cos α, ζ sin α)` in degrees and `|e|` [rad], every node
+    /// Sample points for a plot: `(ζ cos α, ζ sin α)` in degrees and `|e|` \[rad\], every node
     /// inside the field of view.
     pub fn magnitude_points(&self) -> Vec<(f64, f64, f64)> {
         let mut out = Vec::new();
@@ -413,7 +413,7 @@ impl BiasMap {
         out
     }
 
-    /// Mean and largest `|e|` over the nodes inside the field of view [rad].
+    /// Mean and largest `|e|` over the nodes inside the field of view \[rad\].
     pub fn magnitude_stats(&self) -> (f64, f64) {
         let m = self.magnitude_points();
         let mean = m.iter().map(|p| p.2).sum::<f64>() / m.len().max(1) as f64;

@@ -41,18 +41,18 @@ pub struct Scenario {
     pub w0: Vec3,
     /// Initial body-frame sun direction (unit).
     pub sun0: Vec3,
-    /// Measurement interval [s].
+    /// Measurement interval \[s\].
     pub dt: f64,
-    /// Simulated time [s].
+    /// Simulated time \[s\].
     pub duration: f64,
-    /// Statistics use samples at `t >= settle` [s].
+    /// Statistics use samples at `t >= settle` \[s\].
     pub settle: f64,
     /// Spectral density of a white random angular acceleration in the truth, per axis
     /// [rad² s⁻³] (held constant over each measurement interval). 0: torque free.
     pub truth_q: f64,
     /// Initial rate error, per axis standard deviation [rad/s] (§5.2.5: 0.001 deg/s).
     pub sigma_w0: f64,
-    /// Largest rotation per RK4 step of the filter [rad]; the truth uses a quarter of it.
+    /// Largest rotation per RK4 step of the filter \[rad\]; the truth uses a quarter of it.
     pub max_turn: f64,
 }
 
@@ -159,7 +159,7 @@ pub struct Step {
     pub est: State,
     /// Error vector magnitude `|ŝ - s|` (the thesis' metric).
     pub err: f64,
-    /// Angle between ŝ and s [rad] (`atan2` form).
+    /// Angle between ŝ and s \[rad\] (`atan2` form).
     pub angle: f64,
     /// `|ŵ - w|` [rad/s].
     pub rate_err: f64,

@@ -7,7 +7,7 @@
 //! pair spacings fixed, the background known),
 //!
 //! `F_ij = sum_k (d mu_k / d theta_i)(d mu_k / d theta_j) / var_k`,
-//! `var_k = max(mu_k - bias, 0) / g + (read / g)^2 (+ 1/12 for integer counts)` [ADU],
+//! `var_k = max(mu_k - bias, 0) / g + (read / g)^2 (+ 1/12 for integer counts)` \[ADU\],
 //!
 //! and `var(u_f1) >= (F^-1)_ff`. The derivatives are central differences of
 //! [`synth::expected_frame`], so the bound shares no code with the NLSQ's analytic Jacobian.
@@ -57,7 +57,7 @@ pub fn fisher(
     f
 }
 
-/// The bound's standard deviations `[sd(u_x1), sd(u_y1)]` [px]; `None` if F is singular.
+/// The bound's standard deviations `[sd(u_x1), sd(u_y1)]` \[px\]; `None` if F is singular.
 pub fn position_bound(
     layout: &Layout,
     width: &WidthModel,
@@ -78,11 +78,11 @@ pub struct EfficiencyRow {
     /// Frames with status ok (of all drawn).
     pub frames: usize,
     pub drawn: usize,
-    /// RMS error of the pair positions `[x, y]` [px].
+    /// RMS error of the pair positions `[x, y]` \[px\].
     pub rms_px: [f64; 2],
-    /// Mean error (bias) of the pair positions over all frames [px].
+    /// Mean error (bias) of the pair positions over all frames \[px\].
     pub bias_px: [f64; 2],
-    /// RMS of the per-frame bound over the same frames [px].
+    /// RMS of the per-frame bound over the same frames \[px\].
     pub bound_px: [f64; 2],
     /// `sqrt(sum err^2 / sum bound^2)` over both families: 1 is efficient.
     pub efficiency: f64,
@@ -247,7 +247,7 @@ fn summarise(configs: &[Config], per_point: &[Option<Vec<Sums>>], repeats: usize
 /// The bound for the renderer's own peak shape: the Fisher information of the noise-free
 /// rendered frame with respect to two small rotations of the sun (about the mounting x and y
 /// axes) and a brightness scale, by central differences of renders; mapped to the pair
-/// positions through the forward model; the brightness marginalised. `[sd(u_x1), sd(u_y1)]` [px].
+/// positions through the forward model; the brightness marginalised. `[sd(u_x1), sd(u_y1)]` \[px\].
 pub fn rendered_bound(renderer: &crate::render::run::Renderer, noise: &NoiseModel, s0: [f64; 3]) -> Option<[f64; 2]> {
     rendered_bounds(renderer, noise, &[s0])[0]
 }

@@ -20,9 +20,9 @@ pub struct EfficiencyBin {
     pub zeta_hi_deg: f64,
     /// Frames ok for this estimator (of those with a bound).
     pub n: usize,
-    /// RMS pair-position error over both families [px].
+    /// RMS pair-position error over both families \[px\].
     pub rms_px: f64,
-    /// RMS bound over the same frames [px].
+    /// RMS bound over the same frames \[px\].
     pub bound_px: f64,
     /// `rms / bound`: 1 is efficient (bias counts: one frame per point).
     pub efficiency: f64,
@@ -30,7 +30,7 @@ pub struct EfficiencyBin {
     pub overall: bool,
 }
 
-/// Band width of the table [deg].
+/// Band width of the table \[deg\].
 pub const BAND_DEG: f64 = 10.0;
 
 /// The study's frames: at most `max_frames` of those whose four peaks are distinct, evenly

@@ -37,7 +37,7 @@ pub struct LinearPhaseConfig {
     pub window_sigmas: f64,
     /// Most rounds (each one FFT pair per family, the reference rebuilt at the new estimate).
     pub iterations: u32,
-    /// Stop when both pairs moved less than this in a round [px].
+    /// Stop when both pairs moved less than this in a round \[px\].
     pub tol_px: f64,
     /// Frequencies whose reference power is below this fraction of the largest are left out.
     pub min_power: f64,
@@ -89,7 +89,8 @@ struct Window {
     hi: usize,
 }
 
-/// The phase line fit of one cross spectrum: slope alpha [px] and the weighted rms residual [rad].
+/// The phase line fit of one cross spectrum: slope alpha \[px\] and the weighted rms residual
+/// \[rad\].
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct PhaseFit {
     pub alpha: f64,

@@ -170,13 +170,13 @@ pub struct EstimateOptions {
     pub profile: profile::ProfileConfig,
     /// Noise model (NLSQ weights); by default the sensor's detector section.
     pub noise: NoiseModel,
-    /// Pixels at or above this value are saturated [ADU]; by default the ADC's full scale.
+    /// Pixels at or above this value are saturated \[ADU\]; by default the ADC's full scale.
     pub saturation_adu: f64,
     /// An x and a y peak closer than `max(detect.blend_px, blend_sigmas × sigma)` are blended
     /// (sigma: the wider of the two peaks' widths); 0 leaves only `blend_px`.
     pub blend_sigmas: f64,
     /// A peak within `3 sigma + 1 px` of the chip boundary is left to its pair partner when the
-    /// family's gap offset `|delta|` exceeds this [px], and one that close to an array end
+    /// family's gap offset `|delta|` exceeds this \[px\], and one that close to an array end
     /// always when finite: the centroid cannot see the light that falls into the gap or off the
     /// array (NLSQ and linear-phase model it: infinite).
     pub gap_tolerance_px: f64,
@@ -217,7 +217,7 @@ impl EstimateOptions {
 /// [`Detection`], whose 16 peak slots every move of a `Prepared` would copy.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Prepared {
-    /// The frame's background (median and MAD noise) [ADU].
+    /// The frame's background (median and MAD noise) \[ADU\].
     pub background: crate::detect::Background,
     /// Physical peaks detection found.
     pub peaks: usize,
@@ -241,14 +241,14 @@ impl Prepared {
 /// What an estimator sees of one frame.
 #[derive(Debug, Clone, Copy)]
 pub struct FrameContext<'a> {
-    /// The frame's pixels [ADU].
+    /// The frame's pixels \[ADU\].
     pub frame: &'a [f32],
     /// Detection, matching and the saturation flag.
     pub prep: &'a Prepared,
 }
 
 impl FrameContext<'_> {
-    /// The frame's background level [ADU].
+    /// The frame's background level \[ADU\].
     pub fn background(&self) -> f64 {
         self.prep.background.level
     }
@@ -261,8 +261,8 @@ pub struct Refined {
     pub u: [f64; 4],
     /// Iterations (NLSQ: LM trials; linear-phase: rounds; centroid: 0).
     pub iterations: u32,
-    /// NLSQ: rms of data − model over the fitted pixels [ADU]; linear-phase: rms of the phase
-    /// line fit [rad]; centroid: none.
+    /// NLSQ: rms of data − model over the fitted pixels \[ADU\]; linear-phase: rms of the phase
+    /// line fit \[rad\]; centroid: none.
     pub residual_rms: Option<f64>,
 }
 

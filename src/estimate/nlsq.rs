@@ -24,11 +24,11 @@ use rayon::prelude::*;
 pub struct NlsqConfig {
     /// Most LM trials (each one evaluation of the model over the windows).
     pub max_iter: u32,
-    /// Converged when both position steps are below this [px] ...
+    /// Converged when both position steps are below this \[px\] ...
     pub tol_px: f64,
     /// ... and every amplitude step below this fraction of the amplitude.
     pub tol_rel: f64,
-    /// A position that moves further than this from its start has diverged [px].
+    /// A position that moves further than this from its start has diverged \[px\].
     pub max_shift_px: f64,
     /// Initial Marquardt damping (relative to the Jacobi-scaled normal equations).
     pub lambda0: f64,
@@ -148,7 +148,7 @@ impl Nlsq {
     /// fitted on its other member, the spacing fixed (two overlapping flat-topped strips are a
     /// shape no pair of Gaussians fits, and the misfit would pull both pairs); the blended
     /// peaks keep their partners' amplitudes (tied). Runs on this CPU's best instruction set
-    /// ([`setup_on`]).
+    /// (`setup_on`).
     pub fn setup(&self, ctx: &FrameContext<'_>) -> NlsqFrame {
         setup_on(crate::cpu::simd::Isa::current(), self, ctx)
     }

@@ -28,11 +28,11 @@ pub struct ProfileConfig {
     /// Most LM trials. 30 keeps an invocation of the shader inside Mesa's software loop budget
     /// ([`crate::stages::profile::loop_edges`]); fits converge in 4–10.
     pub max_iter: u32,
-    /// Converged when every pixel-unit step (positions, widths, softness) is below this [px] ...
+    /// Converged when every pixel-unit step (positions, widths, softness) is below this \[px\] ...
     pub tol_px: f64,
     /// ... and every height step below this fraction of the height.
     pub tol_rel: f64,
-    /// A position that moves further than this from its start has diverged [px].
+    /// A position that moves further than this from its start has diverged \[px\].
     pub max_shift_px: f64,
     /// Initial Marquardt damping.
     pub lambda0: f64,
@@ -45,9 +45,9 @@ pub struct ProfileConfig {
     pub free_width: bool,
     /// Fit the edge softness; otherwise it stays at [`ProfileConfig::softness_px`].
     pub free_softness: bool,
-    /// Starting (or held) edge softness [px]: the sun disc's rms at the boresight is ~0.14 px.
+    /// Starting (or held) edge softness \[px\]: the sun disc's rms at the boresight is ~0.14 px.
     pub softness_px: f64,
-    /// Each window reaches this far beyond a strip's edge [px].
+    /// Each window reaches this far beyond a strip's edge \[px\].
     pub margin_px: f64,
     /// Which CPU path fits the frames (the GPU runs the kernel whatever this says).
     pub cpu: CpuFit,
@@ -71,7 +71,7 @@ impl Default for ProfileConfig {
     }
 }
 
-/// The optics' fixed part of the line-spread function of `sensor`, per family [px]:
+/// The optics' fixed part of the line-spread function of `sensor`, per family \[px\]:
 /// `(W, c)` of the x and y slits and the active length `a`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Aperture {
@@ -104,7 +104,7 @@ impl Aperture {
     /// active rows: the strips meet at a height `y` across the array where
     /// `|t_x - t_y + y (tan psi + cot psi)| < (W_x + W_y) / 2`, so within `|y| <= h / 2` once
     /// the separation is below half of both footprints and both swept heights; plus three rms
-    /// of a 0.25 px softness either side [px]. Closer, the light of the crossing is not the
+    /// of a 0.25 px softness either side \[px\]. Closer, the light of the crossing is not the
     /// sum of the two profiles (the mask passes it once) and the pair is left out, as NLSQ
     /// does for merged peaks.
     pub fn blend_px(&self) -> f64 {

@@ -46,7 +46,7 @@ pub struct ErrorStats {
     pub max_mrad: f64,
 }
 
-/// Statistics of `errs` [rad]; `None` when empty. The mean and RMS sum in the given order (a
+/// Statistics of `errs` \[rad\]; `None` when empty. The mean and RMS sum in the given order (a
 /// run's frame order); the nearest-rank 95th percentile and the maximum are order statistics
 /// under `total_cmp` found by selection, the elements a sort would put there, without a sort.
 pub fn error_stats(errs: &[f64]) -> Option<ErrorStats> {
@@ -71,7 +71,7 @@ pub struct AngleBin {
     pub stats: Option<ErrorStats>,
 }
 
-/// Width of the off-boresight rings of the report [deg].
+/// Width of the off-boresight rings of the report \[deg\].
 pub const BIN_DEG: f64 = 5.0;
 
 /// One algorithm's accuracy on one dataset.
@@ -86,7 +86,7 @@ pub struct AccuracyReport {
     pub by_angle: Vec<AngleBin>,
 }
 
-/// Angular error of every ok frame against its truth `s0` [rad] (`atan2(|a×b|, a·b)`).
+/// Angular error of every ok frame against its truth `s0` \[rad\] (`atan2(|a×b|, a·b)`).
 pub fn frame_errors(results: &[FrameEstimate], truth: &[[f64; 3]]) -> Vec<Option<f64>> {
     results
         .iter()
@@ -100,7 +100,7 @@ fn zeta_deg(t: &[f64; 3]) -> f64 {
     angle_between(*t, [0.0, 0.0, 1.0]).to_degrees()
 }
 
-/// Every truth's off-boresight angle [deg], the rings' key of [`accuracy_of`]: a streamed run
+/// Every truth's off-boresight angle \[deg\], the rings' key of [`accuracy_of`]: a streamed run
 /// finds them beside the fit, as soon as truth.csv is read, not in the summary's serial tail.
 pub fn truth_zetas(truth: &[[f64; 3]]) -> Vec<f64> {
     truth.par_iter().map(zeta_deg).collect()

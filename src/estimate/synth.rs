@@ -15,10 +15,10 @@ use rand_distr::{Distribution, Normal, Poisson};
 /// What a model-matched frame looks like.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SynthSpec {
-    /// Peak height above the background at normal incidence [ADU]; scaled by the sun's
+    /// Peak height above the background at normal incidence \[ADU\]; scaled by the sun's
     /// cosine (the renderer's peaks are ~2700 ADU at the boresight).
     pub amplitude_adu: f64,
-    /// Background level [ADU] (bias + dark + stray in a rendered frame).
+    /// Background level \[ADU\] (bias + dark + stray in a rendered frame).
     pub background_adu: f64,
     /// Peak widths.
     pub width: WidthModel,
@@ -37,7 +37,7 @@ pub struct SynthTruth {
     pub u: [f64; 4],
     /// Pixel coordinates `[m_x1, m_x2, m_y1, m_y2]`.
     pub m: [f64; 4],
-    /// Peak heights `a1..a4` [ADU].
+    /// Peak heights `a1..a4` \[ADU\].
     pub amp: [f64; 4],
 }
 
@@ -51,7 +51,7 @@ pub fn truth(sensor: &Sensor, spec: &SynthSpec, s0: [f64; 3]) -> Result<SynthTru
     Ok(SynthTruth { u, m, amp: [spec.amplitude_adu * s[2]; 4] })
 }
 
-/// Expected value of every pixel [ADU]: background plus the four sampled Gaussians, each pixel
+/// Expected value of every pixel \[ADU\]: background plus the four sampled Gaussians, each pixel
 /// at its chip-1 coordinate, each pair sharing the width of its first peak's position (eq 3.7).
 pub fn expected_frame(layout: &Layout, width: &WidthModel, u: [f64; 4], amp: [f64; 4], bg: f64) -> Vec<f64> {
     (0..layout.pixels)
@@ -68,7 +68,7 @@ pub fn expected_frame(layout: &Layout, width: &WidthModel, u: [f64; 4], amp: [f6
         .collect()
 }
 
-/// One noisy draw of `expected` [ADU]: Poisson electrons of the signal above bias, Gaussian
+/// One noisy draw of `expected` \[ADU\]: Poisson electrons of the signal above bias, Gaussian
 /// read noise, converted back to ADU; rounded to counts when the model is quantised.
 pub fn draw(expected: &[f64], noise: &NoiseModel, rng: &mut impl Rng) -> Vec<f32> {
     let g = noise.e_per_adu;

@@ -1,7 +1,7 @@
 //! Peak width model (thesis §3.2, eq 3.4–3.8): the Gaussian width sigma of each logical peak as an
 //! even quartic of its position along the array, one curve per logical-peak family (x pair, y pair).
 //!
-//! `sigma(x) = a (x - x0)^4 + b (x - x0)^2 + c` [px] (eq 3.4), with `x` the position of the
+//! `sigma(x) = a (x - x0)^4 + b (x - x0)^2 + c` \[px\] (eq 3.4), with `x` the position of the
 //! family's *first* peak (m_x1 or m_y1) on chip 1's pixel scale (the pixel coordinate on chip 1;
 //! on chip 2 it is `m + delta`, the position the peak would have on a gapless array — the two
 //! agree when the sensor has no gaps). The second peak of a pair uses the first's curve shifted by
@@ -42,12 +42,12 @@ pub enum WidthModelError {
     Invalid { file: String, family: &'static str, message: String },
 }
 
-/// Smallest width a curve may give anywhere on the array [px].
+/// Smallest width a curve may give anywhere on the array \[px\].
 pub const MIN_SIGMA_PX: f64 = 0.2;
-/// Largest width a curve may give anywhere on the array [px].
+/// Largest width a curve may give anywhere on the array \[px\].
 pub const MAX_SIGMA_PX: f64 = 20.0;
 
-/// Eq 3.4 for one family: `sigma(x) = a (x - x0)^4 + b (x - x0)^2 + c` [px].
+/// Eq 3.4 for one family: `sigma(x) = a (x - x0)^4 + b (x - x0)^2 + c` \[px\].
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Quartic {
@@ -55,14 +55,14 @@ pub struct Quartic {
     pub a: f64,
     /// Quadratic coefficient B [px^-1].
     pub b: f64,
-    /// Width at the minimum, C [px].
+    /// Width at the minimum, C \[px\].
     pub c: f64,
-    /// Position of the minimum, x0 [px].
+    /// Position of the minimum, x0 \[px\].
     pub x0: f64,
 }
 
 impl Quartic {
-    /// A constant width `sigma` [px].
+    /// A constant width `sigma` \[px\].
     pub fn constant(sigma: f64) -> Quartic {
         Quartic { a: 0.0, b: 0.0, c: sigma, x0: 0.0 }
     }

@@ -43,11 +43,11 @@ macro_rules! invalid {
 /// What to render and test.
 #[derive(Debug, Clone, PartialEq)]
 pub struct PrecisionConfig {
-    /// Centre direction: off-boresight angle and azimuth [rad].
+    /// Centre direction: off-boresight angle and azimuth \[rad\].
     pub center: (f64, f64),
     /// Images of the centre point (the reference set), K.
     pub repeats: usize,
-    /// Ring offsets from the centre [rad], increasing.
+    /// Ring offsets from the centre \[rad\], increasing.
     pub rings: Vec<f64>,
     /// Points per ring.
     pub ring_points: usize,
@@ -55,7 +55,7 @@ pub struct PrecisionConfig {
     pub controls: usize,
     /// Confidence at which motion counts as detected.
     pub confidence: f64,
-    /// Platform positioning error, rms per axis [rad] (the rendered direction wanders, the truth
+    /// Platform positioning error, rms per axis \[rad\] (the rendered direction wanders, the truth
     /// stays the commanded one).
     pub platform_sigma: f64,
     /// Seed of the platform error (the renderer's noise has its own).
@@ -201,33 +201,33 @@ pub struct RingResult {
     pub offset_rad: f64,
     /// Frames with an estimate.
     pub n: usize,
-    /// Mean angle between the ring's estimates and the reference's mean estimate [rad].
+    /// Mean angle between the ring's estimates and the reference's mean estimate \[rad\].
     pub mean_angle_rad: f64,
     pub welch: Welch,
     pub detected: bool,
-    /// Eq 4.21 after the ring's best-rotation bias removal [rad].
+    /// Eq 4.21 after the ring's best-rotation bias removal \[rad\].
     pub rms_rad: f64,
     /// Eq 4.22: `rms / offset`.
     pub nrms: f64,
-    /// RMS before bias removal [rad].
+    /// RMS before bias removal \[rad\].
     pub rms_raw_rad: f64,
 }
 
 /// The whole test's outcome.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct PrecisionSummary {
-    /// Smallest ring offset from which every larger ring detects motion [rad] (None: none did).
+    /// Smallest ring offset from which every larger ring detects motion \[rad\] (None: none did).
     pub motion_limit_rad: Option<f64>,
-    /// The undetected ring below and the detected ring at the limit [rad].
+    /// The undetected ring below and the detected ring at the limit \[rad\].
     pub motion_limit_bracket_rad: Option<(f64, f64)>,
-    /// Where the confidence crosses the threshold, interpolated in log offset [rad].
+    /// Where the confidence crosses the threshold, interpolated in log offset \[rad\].
     pub motion_limit_interp_rad: Option<f64>,
     pub confidence: f64,
     /// Fraction of zero-offset control rings that "detected motion".
     pub false_alarm_rate: Option<f64>,
-    /// Ring offset with the smallest normalised RMS [rad].
+    /// Ring offset with the smallest normalised RMS \[rad\].
     pub nrms_min_offset_rad: f64,
-    /// Scatter of the reference estimates about their mean: rms angle [rad].
+    /// Scatter of the reference estimates about their mean: rms angle \[rad\].
     pub reference_rms_rad: f64,
     pub reference_n: usize,
     pub failed_frames: usize,
@@ -418,7 +418,8 @@ pub fn error_points(cfg: &PrecisionConfig, set: &PrecisionSet, est: &[Option<[f6
 }
 
 /// One centre of the precision map: where it is, the seed its frames were drawn with, and its
-/// result — (interpolated motion limit [rad], RMS at the map's ring [rad]) — or why it failed.
+/// result — (interpolated motion limit \[rad\], RMS at the map's ring \[rad\]) — or why it
+/// failed.
 #[derive(Debug, Clone, PartialEq)]
 pub struct MapCell {
     pub x_deg: f64,

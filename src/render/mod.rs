@@ -224,7 +224,7 @@ pub fn spectral_indices(t_k: f64, n_glass: f64, count: usize) -> Vec<f64> {
     spectral_samples(t_k, n_glass, count).into_iter().map(|(_, n)| n).collect()
 }
 
-/// The detected spectrum's photon-weighted mean wavelength [nm]: the one wavelength of
+/// The detected spectrum's photon-weighted mean wavelength \[nm\]: the one wavelength of
 /// monochromatic renders (`dispersion = "none"`), which diffraction needs.
 pub fn mean_wavelength_nm(t_k: f64) -> f64 {
     let (mut sw, mut swl) = (0.0, 0.0);

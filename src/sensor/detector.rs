@@ -15,11 +15,11 @@ pub struct Detector {
     pub e_per_adu: f64,
     /// ADC bit depth; counts saturate at `2^bits - 1`.
     pub adc_bits: u32,
-    /// Electrical offset [ADU].
+    /// Electrical offset \[ADU\].
     pub bias_adu: f64,
     /// Read noise [electrons rms].
     pub read_noise_e: f64,
-    /// Mean dark charge per exposure [electrons].
+    /// Mean dark charge per exposure \[electrons\].
     pub dark_e: f64,
     /// Fixed-pattern gain nonuniformity (PRNU), relative rms.
     pub prnu: f64,
@@ -34,7 +34,7 @@ pub struct Detector {
     pub ghost_fraction: f64,
     /// Responsivity of the two pixels next to the chip gap (Fig 2.3 shows them warped).
     pub edge_response: f64,
-    /// Shift of those two pixels' active areas away from the gap [m].
+    /// Shift of those two pixels' active areas away from the gap \[m\].
     pub edge_shift: f64,
     /// Photon and dark shot noise on/off.
     pub shot_noise: bool,

@@ -117,7 +117,7 @@ impl Sensor {
         [sx / sz, sy / sz]
     }
 
-    /// Where the four strips' centre lines lie on the array plane: `[X1, X2, Y1, Y2]` [m].
+    /// Where the four strips' centre lines lie on the array plane: `[X1, X2, Y1, Y2]` \[m\].
     /// Eq 2.3/2.4 before division by the pixel pitch: a ray through the slit at x = ∓d_x
     /// travels along -s and lands at `x = ∓d_x - h s_x / s_z` (eq 2.4 with its s_y fix for y).
     pub fn strip_lines(&self, s0: [f64; 3]) -> [f64; 4] {
@@ -384,7 +384,7 @@ pub fn atan2_lanes<const N: usize>(y: [f64; N], x: [f64; N]) -> [f64; N] {
     reflect.blend(PI + (2.0 * MOREBITS - r), r).0
 }
 
-/// Unit vector at `zeta` off boresight and `azimuth` from +x toward +y [rad].
+/// Unit vector at `zeta` off boresight and `azimuth` from +x toward +y \[rad\].
 pub fn sun_from_angles(zeta: f64, azimuth: f64) -> [f64; 3] {
     let (sz, cz) = zeta.sin_cos();
     let (sa, ca) = azimuth.sin_cos();

@@ -31,26 +31,27 @@ pub struct Sensor {
     pub phi: f64,
     /// Image-array angle: the array direction is `u = (cos psi, sin psi)` in the array plane.
     pub psi: f64,
-    /// x location of pixel 0's centre in the array plane [m].
+    /// x location of pixel 0's centre in the array plane \[m\].
     pub rho_x: f64,
-    /// y location of pixel 0's centre in the array plane [m].
+    /// y location of pixel 0's centre in the array plane \[m\].
     pub rho_y: f64,
-    /// Mask-to-array distance, the glass thickness [m].
+    /// Mask-to-array distance, the glass thickness \[m\].
     pub h: f64,
-    /// Half the distance between the two x slits (the slits lie at x = ±d_x) [m].
+    /// Half the distance between the two x slits (the slits lie at x = ±d_x) \[m\].
     /// Table 2.1 calls it "half-slit width"; eq 2.3 uses it as this half spacing.
     pub d_x: f64,
-    /// Half the distance between the two y slits (y = ±d_y) [m].
+    /// Half the distance between the two y slits (y = ±d_y) \[m\].
     pub d_y: f64,
     /// Refraction index of the mask glass.
     pub n_glass: f64,
-    /// Pixel pitch along the array, gamma (aka Delta T) [m].
+    /// Pixel pitch along the array, gamma (aka Delta T) \[m\].
     pub pixel_pitch: f64,
     /// Number of pixels: two chips of `pixels / 2` end to end.
     pub pixels: u32,
-    /// Longitudinal gap G between the chips, along the array (eq 3.9) [m].
+    /// Longitudinal gap G between the chips, along the array (eq 3.9) \[m\].
     pub gap_long: f64,
-    /// Transverse gap G_T: chip 2's line is offset by `gap_trans * v`, `v = (-sin psi, cos psi)` [m].
+    /// Transverse gap G_T: chip 2's line is offset by `gap_trans * v`,
+    /// `v = (-sin psi, cos psi)` \[m\].
     pub gap_trans: f64,
 
     /// Field of view and peak-overlap rules.
@@ -81,9 +82,9 @@ pub struct Sensor {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Field {
-    /// Half-angle of the field of view [deg]; the SS-411 has a 70 deg half angle (140 deg arc).
+    /// Half-angle of the field of view \[deg\]; the SS-411 has a 70 deg half angle (140 deg arc).
     pub fov_half_angle_deg: f64,
-    /// Two logical peaks closer than this [px] read out as one physical peak (the 3-peak case).
+    /// Two logical peaks closer than this \[px\] read out as one physical peak (the 3-peak case).
     /// Default 3 px: eq 2.10's 5-pixel window cannot report two maxima 2 px apart, and two
     /// Gaussians of sigma 1.15 px merge into one maximum below 2 sigma = 2.3 px.
     pub overlap_px: f64,
@@ -99,11 +100,11 @@ impl Default for Field {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Slits {
-    /// Each slit's own width [m]. Assumption: 140 um, chosen so the renderer's noise-free peaks
+    /// Each slit's own width \[m\]. Assumption: 140 um, chosen so the renderer's noise-free peaks
     /// have a Gaussian-fit sigma of 1.15 px at the boresight (the thesis' NLSQ width); a 100 um
     /// slit gives 0.84 px (docs/render.md, `examples/width_study.rs`).
     pub width: f64,
-    /// Each slit's length [m]. Assumption: long enough that its ends never reach the array.
+    /// Each slit's length \[m\]. Assumption: long enough that its ends never reach the array.
     pub length: f64,
     /// Propagation from the slits to the array: `"none"` (geometric optics: each strip is the
     /// slit's box) or `"fresnel"` (scalar Fresnel diffraction of every wavelength sample through
@@ -121,9 +122,9 @@ impl Default for Slits {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct PixelArea {
-    /// Active length along the array [m]; the rest of the pitch is dead space.
+    /// Active length along the array \[m\]; the rest of the pitch is dead space.
     pub active_length: f64,
-    /// Active height across the array [m].
+    /// Active height across the array \[m\].
     pub active_height: f64,
 }
 
@@ -151,7 +152,7 @@ impl Sensor {
         self.pixels / 2
     }
 
-    /// Field-of-view half angle [rad].
+    /// Field-of-view half angle \[rad\].
     pub fn fov_half_angle(&self) -> f64 {
         self.field.fov_half_angle_deg.to_radians()
     }

@@ -10,7 +10,7 @@ pub struct NoiseModel {
     pub e_per_adu: f64,
     /// Read noise [e- rms].
     pub read_noise_e: f64,
-    /// Electrical offset [ADU] (carries no shot noise).
+    /// Electrical offset \[ADU\] (carries no shot noise).
     pub bias_adu: f64,
     /// Photon and dark shot noise present.
     pub shot_noise: bool,
@@ -40,14 +40,14 @@ impl NoiseModel {
         }
     }
 
-    /// Variance that does not depend on the signal: read noise and quantisation [ADU²],
+    /// Variance that does not depend on the signal: read noise and quantisation \[ADU²\],
     /// never below 1e-3 ADU² so that weights stay finite on noise-free frames.
     pub fn floor_variance(&self) -> f64 {
         let read = self.read_noise_e / self.e_per_adu;
         (read * read + if self.quantised { 1.0 / 12.0 } else { 0.0 }).max(1e-3)
     }
 
-    /// Variance of a pixel whose expected value is `mean` [ADU²].
+    /// Variance of a pixel whose expected value is `mean` \[ADU²\].
     pub fn variance(&self, mean: f64) -> f64 {
         (mean - self.bias_adu).max(0.0) * self.inv_gain() + self.floor_variance()
     }

@@ -7,7 +7,7 @@ use serde::{Deserialize, Serialize};
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct Source {
-    /// Angular diameter of the disc [deg]: 0.533 deg, the mean solar diameter at 1 AU.
+    /// Angular diameter of the disc \[deg\]: 0.533 deg, the mean solar diameter at 1 AU.
     pub angular_diameter_deg: f64,
     /// Linear limb-darkening coefficient u in `I(mu) = 1 - u (1 - mu)`; 0 is a uniform disc
     /// (the lab's xenon lamp behind an iris), ~0.6 the visible sun.
@@ -16,7 +16,7 @@ pub struct Source {
     pub rings: u32,
     /// Sectors per ring.
     pub sectors: u32,
-    /// Colour temperature of the source's blackbody spectrum [K] (the sun: 5778 K; a xenon arc
+    /// Colour temperature of the source's blackbody spectrum \[K\] (the sun: 5778 K; a xenon arc
     /// lamp is close to 6000 K in the visible).
     pub temperature_k: f64,
     /// Glass dispersion across the detected band: `"bk7"` (Sellmeier, the crown glass whose

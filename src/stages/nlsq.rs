@@ -37,11 +37,11 @@ pub const FLAG_WEIGHTED: u32 = 1;
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 pub struct NlsqParams {
-    /// Eq 3.4 of the x family: `(a, b, c, x0)`, sigma as a function of u_x1 [px].
+    /// Eq 3.4 of the x family: `(a, b, c, x0)`, sigma as a function of u_x1 \[px\].
     pub width_x: [f32; 4],
     /// Eq 3.4 of the y family.
     pub width_y: [f32; 4],
-    /// `(spacing_x, spacing_y, delta_x, delta_y)` of the [`Layout`](crate::detect::Layout) [px].
+    /// `(spacing_x, spacing_y, delta_x, delta_y)` of the [`Layout`](crate::detect::Layout) \[px\].
     pub geom: [f32; 4],
     /// `(1 / e_per_adu, read + quantisation variance [ADU²], bias [ADU], saturation level [ADU])`.
     pub noise: [f32; 4],

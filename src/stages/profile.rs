@@ -40,7 +40,7 @@ pub const FLAG_FREE_WIDTH: u32 = 2;
 /// Fit the edge softness `s_x, s_y`.
 pub const FLAG_FREE_SOFTNESS: u32 = 4;
 
-/// The smallest edge softness the fit may reach [px]: below it the edges are steps to f32.
+/// The smallest edge softness the fit may reach \[px\]: below it the edges are steps to f32.
 pub const MIN_SOFTNESS: f32 = 0.02;
 
 /// Upper bound on the loop back edges invocation 0 takes (it also solves) for `max_iter` LM
@@ -60,9 +60,10 @@ pub fn loop_edges(max_iter: u32, window_pixels: u32) -> u64 {
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
 pub struct ProfileParams {
-    /// `(a, c_x, c_y, 0)`: the active length and the swept active heights of the two families [px].
+    /// `(a, c_x, c_y, 0)`: the active length and the swept active heights of the two
+    /// families \[px\].
     pub aperture: [f32; 4],
-    /// `(spacing_x, spacing_y, delta_x, delta_y)` of the [`crate::detect::Layout`] [px].
+    /// `(spacing_x, spacing_y, delta_x, delta_y)` of the [`crate::detect::Layout`] \[px\].
     pub geom: [f32; 4],
     /// `(1 / e_per_adu, read + quantisation variance [ADU²], bias [ADU], saturation level [ADU])`.
     pub noise: [f32; 4],
@@ -84,7 +85,7 @@ pub struct ProfileFrame {
     pub amp: [f32; 4],
     /// `(d_x, d_y, ref_x, ref_y)`: `u_x1 = ref_x + d_x`, `u_y1 = ref_y + d_y` (chip-1 coordinates).
     pub pos: [f32; 4],
-    /// Starting `(W_x, W_y, s_x, s_y)` [px].
+    /// Starting `(W_x, W_y, s_x, s_y)` \[px\].
     pub shape: [f32; 4],
     /// Pixel windows `[lo[i], hi[i])`, disjoint; unused ones have `lo == hi`.
     pub lo: [u32; 4],
@@ -105,7 +106,7 @@ pub struct ProfileOut {
     pub amp: [f32; 4],
     /// `(d_x, d_y, residual rms [ADU], weighted chi-square per pixel)`.
     pub pos: [f32; 4],
-    /// Fitted `(W_x, W_y, s_x, s_y)` [px].
+    /// Fitted `(W_x, W_y, s_x, s_y)` \[px\].
     pub shape: [f32; 4],
     /// `(iterations, status, pixels used, 0)`.
     pub info: [u32; 4],

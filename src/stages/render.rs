@@ -93,7 +93,7 @@ pub const DIFFRACTION_NONE: u32 = 0;
 pub const DIFFRACTION_FRESNEL: u32 = 1;
 
 /// One stratified sample of the source: angular offsets along the tangent basis, weight, the
-/// glass index at the sample's wavelength, and that vacuum wavelength [m] (diffraction).
+/// glass index at the sample's wavelength, and that vacuum wavelength \[m\] (diffraction).
 /// Keep in sync with `struct DiscSample` in shaders/render.wgsl.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, PartialEq, Pod, Zeroable)]
@@ -112,7 +112,8 @@ pub fn pack_suns(suns: &[[f64; 3]]) -> Vec<[f32; 4]> {
     suns.iter().map(|s| [s[0] as f32, s[1] as f32, s[2] as f32, 0.0]).collect()
 }
 
-/// Frames of one batch: ADC counts and the ideal expected value [ADU], row-major `[frame][pixel]`.
+/// Frames of one batch: ADC counts and the ideal expected value \[ADU\], row-major
+/// `[frame][pixel]`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Frames {
     pub counts: Vec<u32>,

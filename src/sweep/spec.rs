@@ -40,13 +40,13 @@ pub struct PointsSpec {
     pub count: Option<usize>,
     /// Annuli of the annulus set (eq 2.35–2.39).
     pub annuli: Option<usize>,
-    /// Edge of the annulus set, zeta_max [deg].
+    /// Edge of the annulus set, zeta_max \[deg\].
     pub fov_deg: Option<f64>,
-    /// All points on one cone this far off boresight [deg], evenly in azimuth.
+    /// All points on one cone this far off boresight \[deg\], evenly in azimuth.
     pub cone_deg: Option<f64>,
     /// Sun vectors (CSV id,s0x,s0y,s0z, sensor frame), relative to the spec file.
     pub sun: Option<PathBuf>,
-    /// Turn the points about the boresight [deg] (a held-out set that shares no direction with
+    /// Turn the points about the boresight \[deg\] (a held-out set that shares no direction with
     /// the calibration set).
     #[serde(default)]
     pub turn_deg: f64,

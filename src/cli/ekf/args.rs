@@ -11,6 +11,8 @@ use anyhow::{bail, Result};
 use std::path::PathBuf;
 
 /// Rate sensing with an EKF (thesis chapter 5): one case, or the four-case study.
+// The fields' docs are `--help` text, plain and not markdown: a `[deg]` there is a unit.
+#[allow(rustdoc::broken_intra_doc_links)]
 #[derive(clap::Args, Debug, Clone)]
 pub struct EkfArgs {
     /// Sensor model: `generic` (sigma 0.07 deg, no bias), `ss411` (built-in bias map, sigma

@@ -1,10 +1,10 @@
 //! `suncal ekf`: one case or the four-case study, with per-step CSV, `summary.json` and PNG
 //! plots (like thesis Figs 5.1–5.6) written atomically into `--out`.
 //!
-//! - [`args`]: the arguments and their checks.
-//! - [`geometry`]: the geometry-fed cases (one case, the four-case study, the sweep).
-//! - [`frames`]: `--frames`, the filter fed by estimated frames beside its geometry-fed twin.
-//! - [`out`]: what every case writes and prints.
+//! - `args`: the arguments and their checks.
+//! - `geometry`: the geometry-fed cases (one case, the four-case study, the sweep).
+//! - `frames`: `--frames`, the filter fed by estimated frames beside its geometry-fed twin.
+//! - `out`: what every case writes and prints.
 
 mod args;
 mod frames;
