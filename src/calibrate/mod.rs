@@ -384,17 +384,14 @@ pub struct ErrorStats {
     pub max: f64,
 }
 
-/// Mean, RMS, 95th percentile and max of the observations' errors under `state`.
+/// Mean, RMS, nearest-rank 95th percentile and max of the observations' errors under `state`
+/// ([`crate::estimate::report::spread`]; zeros when no observation has a solution).
 pub fn error_stats(state: &CalState, obs: &[Observation]) -> ErrorStats {
     let model = state.model();
     let mut e: Vec<f64> = obs.iter().filter_map(|o| model.angle_error(o)).collect();
     let failed = obs.len() - e.len();
-    e.sort_by(f64::total_cmp);
-    let n = e.len().max(1) as f64;
-    let mean = e.iter().sum::<f64>() / n;
-    let rms = (e.iter().map(|x| x * x).sum::<f64>() / n).sqrt();
-    let p95 = e.get(((e.len() as f64 * 0.95).ceil() as usize).saturating_sub(1)).copied().unwrap_or(0.0);
-    ErrorStats { count: e.len(), failed, mean, rms, p95, max: e.last().copied().unwrap_or(0.0) }
+    let s = crate::estimate::report::spread(&mut e).unwrap_or_default();
+    ErrorStats { count: e.len(), failed, mean: s.mean, rms: s.rms, p95: s.p95, max: s.max }
 }
 
 /// Peak positions of every frame under `sensor` (frames whose estimate failed are left out),

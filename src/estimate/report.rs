@@ -46,21 +46,36 @@ pub struct ErrorStats {
     pub max_mrad: f64,
 }
 
-/// Statistics of `errs` \[rad\]; `None` when empty. The mean and RMS sum in the given order (a
-/// run's frame order); the nearest-rank 95th percentile and the maximum are order statistics
-/// under `total_cmp` found by selection, the elements a sort would put there, without a sort.
+/// Statistics of `errs` \[rad\] in mrad ([`spread`]); `None` when empty.
 pub fn error_stats(errs: &[f64]) -> Option<ErrorStats> {
-    if errs.is_empty() {
+    let mut v: Vec<f64> = errs.iter().map(|e| e * 1e3).collect();
+    let s = spread(&mut v)?;
+    Some(ErrorStats { n: v.len(), mean_mrad: s.mean, rms_mrad: s.rms, p95_mrad: s.p95, max_mrad: s.max })
+}
+
+/// Mean, RMS, nearest-rank 95th percentile and maximum of a set of errors, in their unit.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Spread {
+    pub mean: f64,
+    pub rms: f64,
+    pub p95: f64,
+    pub max: f64,
+}
+
+/// The [`Spread`] of `v` (reordered); `None` when empty. The mean and RMS sum in the given
+/// order (a run's frame order); the percentile and the maximum are order statistics under
+/// `total_cmp` found by selection, the elements a sort would put there, without a sort.
+pub fn spread(v: &mut [f64]) -> Option<Spread> {
+    let n = v.len();
+    if n == 0 {
         return None;
     }
-    let mut v: Vec<f64> = errs.iter().map(|e| e * 1e3).collect();
-    let n = v.len();
-    let mean_mrad = v.iter().sum::<f64>() / n as f64;
-    let rms_mrad = (v.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
-    let max_mrad = v.iter().copied().max_by(f64::total_cmp)?;
+    let mean = v.iter().sum::<f64>() / n as f64;
+    let rms = (v.iter().map(|e| e * e).sum::<f64>() / n as f64).sqrt();
+    let max = v.iter().copied().max_by(f64::total_cmp)?;
     let rank = ((0.95 * n as f64).ceil() as usize).clamp(1, n);
-    let (_, &mut p95_mrad, _) = v.select_nth_unstable_by(rank - 1, f64::total_cmp);
-    Some(ErrorStats { n, mean_mrad, rms_mrad, p95_mrad, max_mrad })
+    let (_, &mut p95, _) = v.select_nth_unstable_by(rank - 1, f64::total_cmp);
+    Some(Spread { mean, rms, p95, max })
 }
 
 /// One ring of off-boresight angle.
