@@ -543,6 +543,30 @@ fn bench_calibrate_times_the_cost_and_residuals_on_every_path() {
     fails_cleanly(&["bench", "calibrate", "--n", "2000000"], None, "--n");
 }
 
+/// A noisy set without its ideal frames (deleted to save space) still estimates, with a note; a
+/// set whose noisy frames are gone is refused rather than read as its ideal frames.
+#[test]
+fn a_set_needs_the_frames_it_reads_and_only_those() {
+    let dir = tempfile::tempdir().unwrap();
+    let set = dir.path().join("set");
+    let (set_s, out) = (set.to_str().unwrap(), dir.path().join("e.csv"));
+    let render = ["render", "--points", "40", "--annuli", "3", "--fov-deg", "40", "--seed", "2", "--out", set_s];
+    stdout(&suncal(&render, None));
+    let ideal = std::fs::read(set.join("frames_ideal.npy")).unwrap();
+    std::fs::remove_file(set.join("frames_ideal.npy")).unwrap();
+    let out_s = out.to_str().unwrap();
+    let estimate =
+        ["--force", "estimate", "--backend", "cpu", "--algorithm", "centroid", "--dataset", set_s, "--out", out_s];
+    let r = suncal(&estimate, None);
+    let err = String::from_utf8_lossy(&r.stderr);
+    assert!(r.status.success(), "{err}");
+    assert!(err.contains("names frames_ideal.npy, which is not in") && err.contains("(not read here)"), "{err}");
+    assert_eq!(std::fs::read_to_string(&out).unwrap().lines().count(), 41);
+    std::fs::write(set.join("frames_ideal.npy"), ideal).unwrap();
+    std::fs::remove_file(set.join("frames.npy")).unwrap();
+    fails_cleanly(&estimate, None, "names frames.npy as the frames");
+}
+
 /// `bench numpy` checks what it will read before it times anything: a missing script, an
 /// interpreter that cannot run or has no numpy, each one line naming the flag.
 #[test]

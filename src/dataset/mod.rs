@@ -117,7 +117,7 @@ impl Dataset {
             return Err(invalid(format!("{}: no frames", frames_file.display())));
         }
         if let Some(m) = &manifest {
-            check_manifest(dir, m, &frames_file, rows, cols)?;
+            check_manifest(dir, m, &frames_file, rows, cols, &mut notes)?;
         }
         let ds = Dataset {
             dir: dir.to_path_buf(),
@@ -189,8 +189,16 @@ pub fn read_manifest(dir: &Path) -> Result<Option<Manifest>, DatasetError> {
 }
 
 /// A manifest must agree with the files it describes: frame and pixel counts, and which frame
-/// file a noisy or a noise-off render wrote.
-fn check_manifest(dir: &Path, m: &Manifest, frames_file: &Path, rows: usize, cols: usize) -> Result<(), DatasetError> {
+/// file a noisy or a noise-off render wrote. A named file that this run does not read (a noisy
+/// set's `frames_ideal.npy`, often deleted to save space) may be missing: a note says so.
+fn check_manifest(
+    dir: &Path,
+    m: &Manifest,
+    frames_file: &Path,
+    rows: usize,
+    cols: usize,
+    notes: &mut Vec<String>,
+) -> Result<(), DatasetError> {
     let name = dir.join("manifest.json").display().to_string();
     let used = frames_file.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
     if let Some(c) = &m.counts {
@@ -206,9 +214,10 @@ fn check_manifest(dir: &Path, m: &Manifest, frames_file: &Path, rows: usize, col
         if named != used {
             return Err(invalid(format!("{name}: names {named} as the frames but the directory's frames are {used}")));
         }
-        for file in [Some(&f.ideal), f.frames.as_ref()].into_iter().flatten() {
+        // The frames in use exist (they were just opened); any other file is only noted.
+        for file in [Some(&f.ideal), f.frames.as_ref()].into_iter().flatten().filter(|f| **f != used) {
             if !dir.join(file).exists() {
-                return Err(invalid(format!("{name}: names {file}, which is not in {}", dir.display())));
+                notes.push(format!("{name}: names {file}, which is not in {} (not read here)", dir.display()));
             }
         }
     }
