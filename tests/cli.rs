@@ -565,6 +565,10 @@ fn a_set_needs_the_frames_it_reads_and_only_those() {
     std::fs::write(set.join("frames_ideal.npy"), ideal).unwrap();
     std::fs::remove_file(set.join("frames.npy")).unwrap();
     fails_cleanly(&estimate, None, "names frames.npy as the frames");
+    // The frames file named in place of its set: the message names the set.
+    let file = set.join("frames_ideal.npy");
+    let named = ["estimate", "--backend", "cpu", "--algorithm", "centroid", "--dataset", file.to_str().unwrap()];
+    fails_cleanly(&[&named[..], &["--out", out_s]].concat(), None, &format!("(the set is {set_s})"));
 }
 
 /// `bench numpy` checks what it will read before it times anything: a missing script, an

@@ -96,7 +96,11 @@ impl Dataset {
         stream: bool,
     ) -> Result<(Dataset, FrameSource), DatasetError> {
         if !dir.is_dir() {
-            return Err(invalid(format!("{}: no such dataset directory", dir.display())));
+            let what = match dir.parent().filter(|_| dir.is_file()) {
+                Some(parent) => format!("a file, not a dataset directory (the set is {})", parent.display()),
+                None => "no such dataset directory".to_string(),
+            };
+            return Err(invalid(format!("{}: {what}", dir.display())));
         }
         let mut notes = Vec::new();
         let frames_file = frames_path(dir, &mut notes)?;
