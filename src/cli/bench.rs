@@ -356,7 +356,7 @@ struct Scratch(std::path::PathBuf);
 impl Scratch {
     fn new(what: &str) -> Result<Scratch> {
         let dir = std::env::temp_dir().join(format!("suncal-bench-numpy-{what}-{}", std::process::id()));
-        std::fs::create_dir_all(&dir)?;
+        std::fs::create_dir_all(&dir).map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", dir.display()))?;
         Ok(Scratch(dir))
     }
 }
@@ -431,7 +431,8 @@ fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
         Some(path) => path.clone(),
         None => {
             let path = tmp.0.join("ss411.toml");
-            std::fs::write(&path, crate::sensor::DEFAULT_SENSOR_TOML)?;
+            std::fs::write(&path, crate::sensor::DEFAULT_SENSOR_TOML)
+                .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", path.display()))?;
             path
         }
     };
