@@ -436,14 +436,17 @@ impl AtomicFile {
             return Ok(AtomicFile { target: None, out: Some(out), name: "<stdout>".into() });
         }
         let final_path = PathBuf::from(path);
-        // As a dataset's or a report's directory: the folders an output names are made, so that
-        // a long run does not fail only at its end, when it writes this file.
-        if let Some(parent) = final_path.parent().filter(|p| !p.as_os_str().is_empty()) {
-            std::fs::create_dir_all(parent).map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
-        }
         let tmp = temp_name(&final_path);
-        let f = temps::create_tracked(&tmp, || File::create(&tmp))
-            .map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
+        // As a dataset's or a report's directory: the folders an output names are made, so that
+        // a long run does not fail only at its end, when it writes this file. Made inside the
+        // tracked step: once a signal has removed the run's temporaries, a file meant for a
+        // removed dataset directory must not make that directory again.
+        let parent = final_path.parent().filter(|p| !p.as_os_str().is_empty());
+        let f = temps::create_tracked(&tmp, || {
+            parent.map_or(Ok(()), std::fs::create_dir_all)?;
+            File::create(&tmp)
+        })
+        .map_err(|source| IoError::Io { file: path.to_string(), error: source })?;
         let out: Box<dyn SyncWrite> = Box::new(WriteBack::new(f));
         Ok(AtomicFile { target: Some((tmp, final_path)), out: Some(out), name: path.to_string() })
     }
