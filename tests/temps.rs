@@ -35,4 +35,10 @@ fn clean_up_removes_a_directory_written_into_and_refuses_new_temporaries() {
     let err = temps::create_tracked(&late, || std::fs::write(&late, b"x")).unwrap_err();
     assert_eq!(err.kind(), std::io::ErrorKind::Interrupted);
     assert!(!late.exists());
+    // Nor does a file meant for the removed directory (a render's main thread writing truth.csv)
+    // make that directory again on its way.
+    let truth = dir.join("truth.csv");
+    let err = suncal::io::AtomicFile::create(truth.to_str().unwrap()).err().expect("refused once interrupted");
+    assert!(err.to_string().contains("being interrupted"), "{err}");
+    assert!(!dir.exists(), "the removed directory was made again");
 }
