@@ -96,9 +96,12 @@ impl Dataset {
         stream: bool,
     ) -> Result<(Dataset, FrameSource), DatasetError> {
         if !dir.is_dir() {
-            let what = match dir.parent().filter(|_| dir.is_file()) {
-                Some(parent) => format!("a file, not a dataset directory (the set is {})", parent.display()),
-                None => "no such dataset directory".to_string(),
+            let what = if dir.is_file() {
+                // `frames.npy` alone names the working directory's set.
+                let set = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+                format!("a file, not a dataset directory (the set is {})", set.display())
+            } else {
+                "no such dataset directory".to_string()
             };
             return Err(invalid(format!("{}: {what}", dir.display())));
         }
