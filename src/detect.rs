@@ -477,12 +477,15 @@ fn order_statistic(lanes: &[i16], r: usize, top: i16, guess: i16) -> (i16, usize
 
 /// The order statistic of rank `r0 = r1 - 1` given that of `r1`, `x1`, and `below`, the count of
 /// values under `x1`: `x1` again if at most `r0` values lie under it, else the largest of them.
+/// Every value is at least 0 (offsets and deviations; padding is above `x1`) and one lies under
+/// `x1`, so a value at or above it may count as 0: a mask, which the compiler keeps in 16-bit
+/// lanes (a choice of `i16::MIN` there it compiled to a branch a pixel).
 #[inline(always)]
 fn lower_middle(lanes: &[i16], r0: usize, x1: i16, below: usize) -> i16 {
     if below <= r0 {
         return x1;
     }
-    lanes.iter().fold(i16::MIN, |m, &d| m.max(if d < x1 { d } else { i16::MIN }))
+    lanes.iter().fold(0, |m, &d| m.max(d & -i16::from(d < x1)))
 }
 
 /// One physical peak: the pixel of the maximum and a 3-point refined position.
