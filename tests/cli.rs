@@ -3,9 +3,12 @@
 use std::io::Write;
 use std::process::{Command, Output, Stdio};
 
+/// Run the binary without `XDG_RUNTIME_DIR`, as on a headless node, whatever this process has
+/// (CI exports one for the library's GPU tests): the CLI must keep Mesa quiet on its own.
 fn suncal(args: &[&str], stdin: Option<&str>) -> Output {
     let mut child = Command::new(env!("CARGO_BIN_EXE_suncal"))
         .args(args)
+        .env_remove("XDG_RUNTIME_DIR")
         .stdin(Stdio::piped())
         .stdout(Stdio::piped())
         .stderr(Stdio::piped())
