@@ -138,7 +138,7 @@ fn bench(args: &BenchArgs, n: usize, report: &mut Report<'_>) -> Result<()> {
             } else {
                 let _ = writeln!(
                     report,
-                    "bench numpy: whole processes, best of 2 (1 past a minute), {} CPU threads",
+                    "bench numpy: whole processes, {BEST_OF_TEXT}, {} CPU threads",
                     rayon::current_num_threads()
                 );
             }
@@ -294,10 +294,32 @@ fn timed(cmd: &mut std::process::Command) -> Result<f64> {
     Ok(secs)
 }
 
-/// Best of two runs, or the one run when it took over a minute.
-fn best_of_two(f: &mut dyn FnMut() -> Result<f64>) -> Result<f64> {
-    let first = f()?;
-    Ok(if first > 60.0 { first } else { first.min(f()?) })
+/// Most runs of one side of a `bench numpy` row ([`best_of`]).
+const BEST_OF_RUNS: usize = 5;
+/// Seconds of runs after which [`best_of`] stops (once it has two).
+const BEST_OF_BUDGET_S: f64 = 10.0;
+/// What `bench numpy` says of its timing.
+const BEST_OF_TEXT: &str = "fastest of 2-5 runs a side (until 10 s are spent; 1 past a minute), fresh outputs each";
+
+/// The fastest of a few runs of `f`, the one the machine's other work disturbed least: up to
+/// [`BEST_OF_RUNS`], until [`BEST_OF_BUDGET_S`] are spent, at least two unless the first took
+/// over a minute. A short run suffers most from a moment's noise, and costs least to repeat. The
+/// paths of `fresh` are removed before each run, outside its time, so that every run writes its
+/// outputs anew: replacing a 16 MB file costs ext4 9-24 ms inside `rename`, which a first run
+/// never pays (BENCHMARKS.md, fifteenth round).
+fn best_of(fresh: &[&std::path::Path], f: &mut dyn FnMut() -> Result<f64>) -> Result<f64> {
+    let (mut best, mut spent) = (f64::INFINITY, 0.0);
+    for run in 0..BEST_OF_RUNS {
+        for path in fresh {
+            let _ = if path.is_dir() { std::fs::remove_dir_all(path) } else { std::fs::remove_file(path) };
+        }
+        let secs = f()?;
+        (best, spent) = (best.min(secs), spent + secs);
+        if (run == 0 && secs > 60.0) || (run > 0 && spent >= BEST_OF_BUDGET_S) {
+            break;
+        }
+    }
+    Ok(best)
 }
 
 /// One `bench numpy` row: `n` frames in `ours` seconds against `theirs`, and the ratio.
@@ -374,7 +396,8 @@ fn sibling_script(args: &BenchArgs, name: &str) -> std::path::PathBuf {
 
 /// `bench numpy` render: `suncal render` of `--render-frames` field points at default quality
 /// (noisy and ideal frames, truth, manifest) against numpy_render.py rendering the same sun
-/// directions (from that render's truth.csv and manifest), both whole processes, best of two.
+/// directions (from that render's truth.csv and manifest), both whole processes, the fastest of
+/// a few ([`best_of`]).
 fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
     let n = args.render_frames;
     if n == 0 {
@@ -388,7 +411,7 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
     let set = tmp.0.join("set");
     // 40 annuli over the field of view, as the estimator sets; fewer for a small --render-frames.
     let annuli = (n / 50).clamp(1, 40).to_string();
-    let ours = best_of_two(&mut || {
+    let ours = best_of(&[&set], &mut || {
         timed(
             std::process::Command::new(&exe)
                 .args(["--force", "render", "--backend", "cpu", "--points", &n.to_string()])
@@ -397,7 +420,8 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
         )
     })?;
     let script = sibling_script(args, "numpy_render.py");
-    let theirs = best_of_two(&mut || {
+    let (np_frames, np_ideal) = (tmp.0.join("np_frames.npy"), tmp.0.join("np_frames_ideal.npy"));
+    let theirs = best_of(&[&np_frames, &np_ideal], &mut || {
         timed(
             std::process::Command::new(&args.python)
                 .arg(&script)
@@ -406,9 +430,9 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
                 .arg("--truth")
                 .arg(set.join("truth.csv"))
                 .arg("--out")
-                .arg(tmp.0.join("np_frames.npy"))
+                .arg(&np_frames)
                 .arg("--ideal-out")
-                .arg(tmp.0.join("np_frames_ideal.npy")),
+                .arg(&np_ideal),
         )
     })?;
     Ok(format!("{}   ({n} frames, default quality, noisy + ideal)\n", numpy_row("render (cpu)", n, ours, theirs)))
@@ -416,10 +440,10 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
 
 /// `bench numpy` calibration: `suncal calibrate` of `--calibration-set` (vector domain, NLSQ
 /// peaks, Nelder–Mead on eq 2.41, rho_x, rho_y, h, phi, psi, no bias correction) against
-/// numpy_calibrate.py doing the same, all whole processes, best of two. Two suncal rows: with
-/// `--report` (report.json, errors.csv, the two FOV maps), which numpy skips, and without it (the
-/// sensor file and the table, as numpy writes its fitted parameters). Both compute the
-/// noise-model bounds, which numpy does not.
+/// numpy_calibrate.py doing the same, all whole processes, the fastest of a few ([`best_of`]).
+/// Two suncal rows: with `--report` (report.json, errors.csv, the two FOV maps), which numpy
+/// skips, and without it (the sensor file and the table, as numpy writes its fitted parameters).
+/// Both compute the noise-model bounds, which numpy does not.
 fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
     let Some(set) = &args.calibration_set else {
         return Ok("  calibration: not compared (no --calibration-set; `suncal demo` makes one)\n".into());
@@ -436,8 +460,9 @@ fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
             path
         }
     };
+    let (out, report_dir) = (tmp.0.join("cal.toml"), tmp.0.join("report"));
     let ours = |report: bool| {
-        best_of_two(&mut || {
+        best_of(&[&out, &report_dir], &mut || {
             let mut cmd = std::process::Command::new(&exe);
             cmd.args(["--force", "calibrate", "--backend", "cpu", "--no-bias-correction", "--params", params])
                 .arg("--sensor")
@@ -445,16 +470,17 @@ fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
                 .arg("--dataset")
                 .arg(set)
                 .arg("--out")
-                .arg(tmp.0.join("cal.toml"));
+                .arg(&out);
             if report {
-                cmd.arg("--report").arg(tmp.0.join("report"));
+                cmd.arg("--report").arg(&report_dir);
             }
             timed(&mut cmd)
         })
     };
     let (with_report, bare) = (ours(true)?, ours(false)?);
     let script = sibling_script(args, "numpy_calibrate.py");
-    let theirs = best_of_two(&mut || {
+    let np_out = tmp.0.join("np_cal.json");
+    let theirs = best_of(&[&np_out], &mut || {
         timed(
             std::process::Command::new(&args.python)
                 .arg(&script)
@@ -462,7 +488,7 @@ fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
                 .arg("--sensor")
                 .arg(&sensor)
                 .args(["--params", params, "--out"])
-                .arg(tmp.0.join("np_cal.json")),
+                .arg(&np_out),
         )
     })?;
     let frames = crate::dataset::npy::open_npy(&set.join("frames.npy"), true)?.shape().0;
@@ -475,8 +501,9 @@ fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
 }
 
 /// `bench numpy`: each estimator as a whole `suncal estimate` process of this binary and as a
-/// whole process of the numpy script on the same dataset, best of two, in one run; the ratios are
-/// numpy time over suncal time. The script is given the dataset's layout and noise model.
+/// whole process of the numpy script on the same dataset, the fastest of a few ([`best_of`]), in
+/// one run; the ratios are numpy time over suncal time. The script is given the dataset's layout
+/// and noise model.
 fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, report: &mut Report<'_>) -> Result<()> {
     use crate::detect::Layout;
     use crate::estimate::{dataset_options, width_model::WidthModel, Algorithm};
@@ -507,13 +534,12 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, rep
     let (simd, cpu_avx2) = (crate::cpu::simd::Isa::current().name(), crate::cpu::simd::avx2_available());
     let _ = writeln!(
         report,
-        "bench numpy: {n} frames of {}, whole processes, best of 2 (1 past a minute), {} CPU threads; lanes on {simd} (CPU has AVX2+FMA: {cpu_avx2})",
+        "bench numpy: {n} frames of {}, whole processes, {BEST_OF_TEXT}, {} CPU threads; lanes on {simd} (CPU has AVX2+FMA: {cpu_avx2})",
         ds.display(),
         rayon::current_num_threads()
     );
     let _ = writeln!(report, "  numpy script arguments: {}", layout_args.join(" "));
     let result = (|| -> Result<()> {
-        let best = best_of_two;
         let runs: [(&str, &str, &str); 4] = [
             ("nlsq", "nlsq", "lanes"),
             ("nlsq", "nlsq", "scalar"),
@@ -521,8 +547,8 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, rep
             ("linear-phase", "linear-phase", "lanes"),
         ];
         for (alg, np_alg, cpu) in runs {
-            let out = tmp.join("est.csv");
-            let ours = best(&mut || {
+            let (out, np_out) = (tmp.join("est.csv"), tmp.join("np.csv"));
+            let ours = best_of(&[&out], &mut || {
                 timed(
                     std::process::Command::new(&exe)
                         .args(["--force", "estimate", "--backend", "cpu", "--algorithm", alg, "--nlsq-cpu", cpu])
@@ -532,7 +558,7 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, rep
                         .arg(&out),
                 )
             })?;
-            let theirs = best(&mut || {
+            let theirs = best_of(&[&np_out], &mut || {
                 timed(
                     std::process::Command::new(python)
                         .arg(script)
@@ -540,7 +566,7 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, rep
                         .args(["--algorithm", np_alg])
                         .args(&layout_args)
                         .arg("--out")
-                        .arg(tmp.join("np.csv")),
+                        .arg(&np_out),
                 )
             })?;
             let what = if alg == "nlsq" { format!("nlsq ({cpu})") } else { alg.to_string() };
@@ -549,4 +575,39 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, rep
         Ok(())
     })();
     result
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Runs the policy takes for runs of a given length, and each starts without the last one's
+    /// outputs.
+    #[test]
+    fn best_of_repeats_short_runs_and_starts_each_fresh() {
+        let runs = |secs: &[f64]| {
+            let mut k = 0;
+            let best = best_of(&[], &mut || {
+                k += 1;
+                Ok(secs[(k - 1).min(secs.len() - 1)])
+            })
+            .unwrap();
+            (k, best)
+        };
+        assert_eq!(runs(&[0.03, 0.02, 0.05]), (5, 0.02), "short runs: all five");
+        assert_eq!(runs(&[6.0, 5.0]), (2, 5.0), "two runs spend the budget");
+        assert_eq!(runs(&[3.0, 4.0, 2.5, 9.0]), (4, 2.5), "until ten seconds are spent");
+        assert_eq!(runs(&[61.0, 1.0]), (1, 61.0), "one run past a minute");
+        let dir = tempfile::tempdir().unwrap();
+        let (file, folder) = (dir.path().join("out.csv"), dir.path().join("report"));
+        let mut seen = Vec::new();
+        best_of(&[&file, &folder], &mut || {
+            seen.push(file.exists() || folder.exists());
+            std::fs::write(&file, "x")?;
+            std::fs::create_dir_all(folder.join("inner"))?;
+            Ok(0.01)
+        })
+        .unwrap();
+        assert_eq!(seen, [false; BEST_OF_RUNS], "every run starts without the outputs");
+    }
 }
