@@ -575,11 +575,15 @@ fn a_set_needs_the_frames_it_reads_and_only_those() {
 }
 
 /// `bench numpy` checks what it will read before it times anything: a missing script, an
-/// interpreter that cannot run or has no numpy, each one line naming the flag.
+/// interpreter that cannot run or has no numpy, an `--n` it would not use, each one line naming
+/// the flag.
 #[test]
 fn bench_numpy_names_a_missing_input_before_timing() {
     let script = concat!(env!("CARGO_MANIFEST_DIR"), "/bench/numpy_ref.py");
     fails_cleanly(&["bench", "numpy", "--numpy", "/nonexistent/numpy_ref.py"], None, "no numpy script /nonexistent/");
+    // --n sizes the set it renders without --dataset: with one, or without estimators, a mistake.
+    fails_cleanly(&["bench", "numpy", "--dataset", "/tmp", "--n", "500"], None, "--n is the size of the set");
+    fails_cleanly(&["bench", "numpy", "--parts", "calibrate", "--n", "500"], None, "--n is the size of the set");
     fails_cleanly(
         &["bench", "numpy", "--numpy", script, "--python", "/nonexistent/python3"],
         None,

@@ -295,6 +295,48 @@ fn sigterm_and_sigint_leave_no_temporaries() {
     }
 }
 
+/// `bench numpy` renders a set of hundreds of megabytes into the temp directory when given none;
+/// a Ctrl-C (SIGINT to the whole process group, the bench and its render) leaves none of it.
+#[cfg(unix)]
+#[test]
+fn an_interrupted_bench_leaves_no_scratch() {
+    use std::os::unix::process::CommandExt as _;
+    let t = tempfile::tempdir().unwrap();
+    let scratch = |dir: &Path| -> Vec<String> {
+        std::fs::read_dir(dir)
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+            .filter(|n| n.starts_with("suncal-bench-numpy-"))
+            .collect()
+    };
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/numpy_ref.py");
+    // `true -c "import numpy"` succeeds: the bench gets past its checks without a Python.
+    let mut bench = Command::new(env!("CARGO_BIN_EXE_suncal"))
+        .args(["bench", "numpy", "--python", "true", "--parts", "estimate", "--n", "100000", "--numpy", s(&script)])
+        .env("TMPDIR", t.path())
+        .process_group(0)
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Until the render has begun writing its set inside the bench's scratch directory.
+    let t0 = Instant::now();
+    let rendering = || scratch(t.path()).iter().any(|d| !hidden(&t.path().join(d)).is_empty());
+    while !rendering() && t0.elapsed() < Duration::from_secs(30) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(rendering(), "the bench never started its render: {:?}", scratch(t.path()));
+    let group = format!("-{}", bench.id());
+    assert!(Command::new("kill").args(["-INT", "--", &group]).status().unwrap().success());
+    assert_eq!(bench.wait().unwrap().code(), Some(130));
+    // The render is not the bench's to wait for: give it the time to remove its own temporary.
+    let t1 = Instant::now();
+    while !scratch(t.path()).is_empty() && t1.elapsed() < Duration::from_secs(10) {
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    assert!(scratch(t.path()).is_empty(), "left {:?}", scratch(t.path()));
+}
+
 #[test]
 fn a_dataset_larger_than_memory_is_an_error_not_a_kill() {
     let Some(avail) = suncal::io::available_memory() else {

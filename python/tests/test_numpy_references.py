@@ -8,6 +8,7 @@ the calibrations by the simplex's last steps (observed 3.4e-5 of a standard erro
 """
 
 import json
+import os
 import re
 import subprocess
 import sys
@@ -79,6 +80,28 @@ def test_numpy_calibration_finds_suncals_parameters(cli, tmp_path):
     for k in ("h", "psi", "rho_x"):
         a = ours["parameters"][k]
         assert abs(a["value"] - a["start"]) > 20 * a["std_error"], (k, a)
+
+
+def test_bench_numpy_makes_its_own_sets(cli, tmp_path):
+    """Without --dataset and --calibration-set, `suncal bench numpy` renders the usual set (--n
+    frames) and the demo's calibration set into its scratch directory, times every row on them,
+    and leaves nothing behind in the temp directory."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    args = ["bench", "numpy", "--numpy", BENCH / "numpy_ref.py", "--python", sys.executable,
+            "--parts", "estimate,calibrate", "--n", 300]  # fmt: skip
+    p = subprocess.run([cli.exe, *map(str, args)], capture_output=True, text=True, cwd=tmp_path,
+                       env={**os.environ, "TMPDIR": str(tmp)})  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    assert "rendering the usual set (no --dataset)" in p.stdout, p.stdout
+    assert "rendering the demo's calibration set (no --calibration-set)" in p.stdout, p.stdout
+    assert "bench numpy: 300 frames of" in p.stdout, p.stdout
+    rows = {m[1].strip(): float(m[2]) for m in re.finditer(r"^  (\S.*?)\s+suncal .*?([\d.]+)x", p.stdout, re.M)}
+    want = {"nlsq (lanes)", "nlsq (scalar)", "centroid", "linear-phase", "calibrate (vector)", "calibrate (no report)"}
+    assert set(rows) == want, p.stdout
+    assert all(r > 0 for r in rows.values()), rows
+    assert "(800 frames," in p.stdout, p.stdout
+    assert not [q.name for q in tmp.iterdir() if q.name.startswith("suncal-bench-numpy-")]
 
 
 def test_bench_numpy_runs_outside_the_checkout(cli, tmp_path):

@@ -37,10 +37,13 @@ pub struct BenchArgs {
     /// What to measure.
     #[arg(value_enum, default_value = "forward")]
     pub what: BenchTarget,
-    /// Batch size (sweep: points; default 1000000, sweep 100).
+    /// Batch size (sweep: points; default 1000000, sweep 100; numpy: frames of the set rendered
+    /// when --dataset is not given, default 100000).
     #[arg(long)]
     pub n: Option<usize>,
-    /// Dataset directory of `bench numpy` (frames.npy as `suncal render` writes it).
+    /// Dataset directory of `bench numpy` (frames.npy as `suncal render` writes it); without
+    /// it, the usual set of BENCHMARKS.md (--n frames over 40 annuli of the 70 deg field, seed 9)
+    /// is rendered into a scratch directory for the run.
     #[arg(long)]
     pub dataset: Option<std::path::PathBuf>,
     /// The numpy reference script of `bench numpy`.
@@ -57,7 +60,8 @@ pub struct BenchArgs {
     #[arg(long = "render-frames", default_value_t = 2000)]
     pub render_frames: usize,
     /// Calibration set of `bench numpy` (frames.npy + truth.csv of sun vectors, e.g. the
-    /// `calibration-set` of `suncal demo`); without it the calibration is not compared.
+    /// `calibration-set` of `suncal demo`); without it, the demo's set (800 frames of its
+    /// manufactured sensor, 12 annuli, seed 1) is rendered into a scratch directory for the run.
     #[arg(long = "calibration-set")]
     pub calibration_set: Option<std::path::PathBuf>,
     /// Starting sensor of the `bench numpy` calibration; the embedded default SS-411 when
@@ -84,6 +88,7 @@ pub fn run(args: &BenchArgs) -> Result<()> {
         BenchTarget::Sweep => 100,
         BenchTarget::Image => 200,
         BenchTarget::Calibrate => 800,
+        BenchTarget::Numpy => 100_000,
         _ => 1_000_000,
     });
     if n == 0 || n > 100_000_000 {
@@ -130,11 +135,14 @@ fn bench(args: &BenchArgs, n: usize, report: &mut Report<'_>) -> Result<()> {
         BenchTarget::Calibrate => super::bench_calibrate::bench_calibrate(n, report),
         BenchTarget::Numpy => {
             check_numpy_inputs(args)?;
+            // Sets the run makes itself (when not given) live here until the bench ends.
+            let made = Scratch::new("sets")?;
             if args.parts.contains(&NumpyPart::Estimate) {
-                let Some(ds) = &args.dataset else {
-                    bail!("bench numpy needs --dataset DIR (or --parts without estimate)")
+                let ds = match &args.dataset {
+                    Some(ds) => ds.clone(),
+                    None => usual_set(&made.0, n, report)?,
                 };
-                bench_numpy(ds, &args.numpy, &args.python, report)?;
+                bench_numpy(&ds, &args.numpy, &args.python, report)?;
             } else {
                 let _ = writeln!(
                     report,
@@ -146,7 +154,11 @@ fn bench(args: &BenchArgs, n: usize, report: &mut Report<'_>) -> Result<()> {
                 let _ = write!(report, "{}", bench_numpy_render(args)?);
             }
             if args.parts.contains(&NumpyPart::Calibrate) {
-                let _ = write!(report, "{}", bench_numpy_calibrate(args)?);
+                let set = match &args.calibration_set {
+                    Some(set) => set.clone(),
+                    None => demo_calibration_set(&made.0, report)?,
+                };
+                let _ = write!(report, "{}", bench_numpy_calibrate(args, &set)?);
             }
         }
     }
@@ -337,6 +349,9 @@ fn numpy_row(what: &str, n: usize, ours: f64, theirs: f64) -> String {
 /// the other parts.
 fn check_numpy_inputs(args: &BenchArgs) -> Result<()> {
     let has = |part| args.parts.contains(&part);
+    if args.n.is_some() && (args.dataset.is_some() || !has(NumpyPart::Estimate)) {
+        bail!("bench numpy: --n is the size of the set it renders for the estimators without --dataset; here it is not used");
+    }
     let scripts = [
         (NumpyPart::Estimate, args.numpy.clone()),
         (NumpyPart::Render, sibling_script(args, "numpy_render.py")),
@@ -372,13 +387,15 @@ fn check_numpy_inputs(args: &BenchArgs) -> Result<()> {
     Ok(())
 }
 
-/// A scratch directory of `bench numpy`, removed when dropped.
+/// A scratch directory of `bench numpy`, removed when dropped, and by the signal handler's
+/// clean-up when the bench is interrupted (a rendered set is hundreds of megabytes).
 struct Scratch(std::path::PathBuf);
 
 impl Scratch {
     fn new(what: &str) -> Result<Scratch> {
         let dir = std::env::temp_dir().join(format!("suncal-bench-numpy-{what}-{}", std::process::id()));
-        std::fs::create_dir_all(&dir).map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", dir.display()))?;
+        crate::io::temps::create_tracked(&dir, || std::fs::create_dir_all(&dir))
+            .map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", dir.display()))?;
         Ok(Scratch(dir))
     }
 }
@@ -386,7 +403,44 @@ impl Scratch {
 impl Drop for Scratch {
     fn drop(&mut self) {
         let _ = std::fs::remove_dir_all(&self.0);
+        crate::io::temps::untrack(&self.0);
     }
+}
+
+/// Render a set with this binary (`suncal render --backend cpu ARGS --out DIR`), saying so first.
+fn render_set(dir: &std::path::Path, args: &[&str], what: &str, report: &mut Report<'_>) -> Result<()> {
+    use std::fmt::Write as _;
+    let _ = writeln!(report, "bench numpy: rendering {what} into {} (render {})", dir.display(), args.join(" "));
+    let exe = std::env::current_exe()?;
+    timed(std::process::Command::new(&exe).args(["render", "--backend", "cpu"]).args(args).arg("--out").arg(dir))?;
+    Ok(())
+}
+
+/// The usual set of BENCHMARKS.md, `n` frames (40 annuli over the 70 deg field, seed 9; fewer
+/// annuli for a small `n`), in `scratch`: what `bench numpy` estimates without `--dataset`.
+fn usual_set(scratch: &std::path::Path, n: usize, report: &mut Report<'_>) -> Result<std::path::PathBuf> {
+    if n < 2 {
+        bail!("bench numpy --n {n}: the set it renders needs at least 2 frames");
+    }
+    let dir = scratch.join("estimate-set");
+    let (points, annuli) = (n.to_string(), (n / 50).clamp(1, 40).to_string());
+    let args = ["--points", &points, "--annuli", &annuli, "--fov-deg", "70", "--seed", "9"];
+    render_set(&dir, &args, "the usual set (no --dataset)", report)?;
+    Ok(dir)
+}
+
+/// The calibration set of `suncal demo` (800 frames of its manufactured sensor, 12 annuli over
+/// the 70 deg field, seed 1) in `scratch`: what `bench numpy` calibrates without
+/// `--calibration-set`.
+fn demo_calibration_set(scratch: &std::path::Path, report: &mut Report<'_>) -> Result<std::path::PathBuf> {
+    let sensor = scratch.join("manufactured.toml");
+    std::fs::write(&sensor, toml::to_string(&super::demo::demo_truth_sensor())?)
+        .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", sensor.display()))?;
+    let dir = scratch.join("calibration-set");
+    let sensor_arg = sensor.to_string_lossy();
+    let args = ["--sensor", &sensor_arg, "--points", "800", "--annuli", "12", "--fov-deg", "70", "--seed", "1"];
+    render_set(&dir, &args, "the demo's calibration set (no --calibration-set)", report)?;
+    Ok(dir)
 }
 
 /// The numpy script `name` beside `--numpy`.
@@ -444,10 +498,7 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
 /// Two suncal rows: with `--report` (report.json, errors.csv, the two FOV maps), which numpy
 /// skips, and without it (the sensor file and the table, as numpy writes its fitted parameters).
 /// Both compute the noise-model bounds, which numpy does not.
-fn bench_numpy_calibrate(args: &BenchArgs) -> Result<String> {
-    let Some(set) = &args.calibration_set else {
-        return Ok("  calibration: not compared (no --calibration-set; `suncal demo` makes one)\n".into());
-    };
+fn bench_numpy_calibrate(args: &BenchArgs, set: &std::path::Path) -> Result<String> {
     let params = "rho_x,rho_y,h,phi,psi";
     let exe = std::env::current_exe()?;
     let tmp = Scratch::new("calibrate")?;

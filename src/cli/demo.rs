@@ -85,8 +85,9 @@ pub fn run(args: &DemoArgs, force: bool) -> Result<()> {
     demo_estimate_and_calibrate(&dir, &root, &truth, &engine)
 }
 
-/// The nominal sensor with manufacturing deviations (what the demo calibrates back).
-fn demo_truth_sensor() -> Sensor {
+/// The nominal sensor with manufacturing deviations (what the demo calibrates back, and what
+/// `bench numpy` renders its calibration set of when it is given none).
+pub fn demo_truth_sensor() -> Sensor {
     let mut s = Sensor::ss411();
     s.rho_x += 4e-5;
     s.rho_y -= 3e-5;
