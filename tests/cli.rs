@@ -584,6 +584,7 @@ fn bench_numpy_names_a_missing_input_before_timing() {
     // --n sizes the set it renders without --dataset: with one, or without estimators, a mistake.
     fails_cleanly(&["bench", "numpy", "--dataset", "/tmp", "--n", "500"], None, "--n is the size of the set");
     fails_cleanly(&["bench", "numpy", "--parts", "calibrate", "--n", "500"], None, "--n is the size of the set");
+    fails_cleanly(&["bench", "numpy", "--n", "2000000"], None, "at most 1000000 (got 2000000)");
     fails_cleanly(
         &["bench", "numpy", "--numpy", script, "--python", "/nonexistent/python3"],
         None,

@@ -100,6 +100,9 @@ pub fn run(args: &BenchArgs) -> Result<()> {
     if matches!(args.what, BenchTarget::Calibrate) && n > 1_000_000 {
         bail!("bench calibrate --n is a count of observations, evaluated 200 times on each path: at most 1000000 (got {n})");
     }
+    if matches!(args.what, BenchTarget::Numpy) && n > 1_000_000 {
+        bail!("bench numpy --n is a count of frames it renders (1.7 kB each on disk), and numpy fits them: at most 1000000 (got {n})");
+    }
     if matches!(args.what, BenchTarget::Sweep) && n > 10_000 {
         bail!("bench sweep --n is a count of points: at most 10000 (got {n})");
     }
