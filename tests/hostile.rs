@@ -319,9 +319,17 @@ fn an_interrupted_bench_leaves_no_scratch() {
         .stderr(Stdio::null())
         .spawn()
         .unwrap();
-    // Until the render has begun writing its set inside the bench's scratch directory.
+    // Until the render is writing its frames inside the bench's scratch directory (past making
+    // its files: a render that makes one after the bench's clean-up makes its folders again).
     let t0 = Instant::now();
-    let rendering = || scratch(t.path()).iter().any(|d| !hidden(&t.path().join(d)).is_empty());
+    let rendering = || {
+        scratch(t.path()).iter().any(|d| {
+            let dir = t.path().join(d);
+            hidden(&dir)
+                .iter()
+                .any(|h| std::fs::metadata(dir.join(h).join("frames.npy")).is_ok_and(|m| m.len() > 1 << 20))
+        })
+    };
     while !rendering() && t0.elapsed() < Duration::from_secs(30) {
         std::thread::sleep(Duration::from_millis(5));
     }
