@@ -419,16 +419,22 @@ fn render_set(dir: &std::path::Path, args: &[&str], what: &str, report: &mut Rep
     Ok(())
 }
 
-/// The usual set of BENCHMARKS.md, `n` frames (40 annuli over the 70 deg field, seed 9; fewer
-/// annuli for a small `n`), in `scratch`: what `bench numpy` estimates without `--dataset`.
+/// `suncal render` arguments of the usual set of BENCHMARKS.md, `n` frames: 40 annuli over the
+/// 70 deg field, seed 9 (fewer annuli for a small `n`). What `bench numpy` estimates without
+/// `--dataset`, and what its render part renders.
+fn usual_set_args(n: usize) -> [String; 8] {
+    let annuli = (n / 50).clamp(1, 40);
+    ["--points", &n.to_string(), "--annuli", &annuli.to_string(), "--fov-deg", "70", "--seed", "9"].map(String::from)
+}
+
+/// The usual set ([`usual_set_args`]) of `n` frames in `scratch`.
 fn usual_set(scratch: &std::path::Path, n: usize, report: &mut Report<'_>) -> Result<std::path::PathBuf> {
     if n < 2 {
         bail!("bench numpy --n {n}: the set it renders needs at least 2 frames");
     }
     let dir = scratch.join("estimate-set");
-    let (points, annuli) = (n.to_string(), (n / 50).clamp(1, 40).to_string());
-    let args = ["--points", &points, "--annuli", &annuli, "--fov-deg", "70", "--seed", "9"];
-    render_set(&dir, &args, "the usual set (no --dataset)", report)?;
+    let args = usual_set_args(n);
+    render_set(&dir, &args.each_ref().map(String::as_str), "the usual set (no --dataset)", report)?;
     Ok(dir)
 }
 
@@ -466,13 +472,13 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
     let exe = std::env::current_exe()?;
     let tmp = Scratch::new("render")?;
     let set = tmp.0.join("set");
-    // 40 annuli over the field of view, as the estimator sets; fewer for a small --render-frames.
-    let annuli = (n / 50).clamp(1, 40).to_string();
+    let usual = usual_set_args(n);
     let ours = best_of(&[&set], &mut || {
         timed(
             std::process::Command::new(&exe)
-                .args(["--force", "render", "--backend", "cpu", "--points", &n.to_string()])
-                .args(["--annuli", &annuli, "--fov-deg", "70", "--seed", "9", "--out"])
+                .args(["--force", "render", "--backend", "cpu"])
+                .args(&usual)
+                .arg("--out")
                 .arg(&set),
         )
     })?;
