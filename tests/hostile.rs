@@ -336,13 +336,50 @@ fn an_interrupted_bench_leaves_no_scratch() {
     assert!(rendering(), "the bench never started its render: {:?}", scratch(t.path()));
     let group = format!("-{}", bench.id());
     assert!(Command::new("kill").args(["-INT", "--", &group]).status().unwrap().success());
+    // The bench waits for its render to stop before it removes the scratch and exits.
     assert_eq!(bench.wait().unwrap().code(), Some(130));
-    // The render is not the bench's to wait for: give it the time to remove its own temporary.
-    let t1 = Instant::now();
-    while !scratch(t.path()).is_empty() && t1.elapsed() < Duration::from_secs(10) {
-        std::thread::sleep(Duration::from_millis(10));
-    }
     assert!(scratch(t.path()).is_empty(), "left {:?}", scratch(t.path()));
+}
+
+/// A signal to the bench alone (`kill PID`, as a job scheduler or a script may send it) stops its
+/// running child too, before the bench removes its scratch: no process of the bench outlives
+/// it, and nothing is written back into the removed directory.
+#[cfg(target_os = "linux")]
+#[test]
+fn a_bench_signalled_alone_stops_its_child() {
+    let t = tempfile::tempdir().unwrap();
+    let script = Path::new(env!("CARGO_MANIFEST_DIR")).join("bench/numpy_ref.py");
+    let mut bench = Command::new(env!("CARGO_BIN_EXE_suncal"))
+        .args(["bench", "numpy", "--python", "true", "--parts", "estimate", "--n", "100000", "--numpy", s(&script)])
+        .env("TMPDIR", t.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::null())
+        .spawn()
+        .unwrap();
+    // Processes whose command line names the bench's temp directory: its render.
+    let tmp = t.path().to_string_lossy().into_owned();
+    let children = || -> Vec<String> {
+        std::fs::read_dir("/proc")
+            .unwrap()
+            .filter_map(|e| std::fs::read(e.ok()?.path().join("cmdline")).ok())
+            .map(|c| String::from_utf8_lossy(&c).replace('\0', " "))
+            .filter(|c| c.contains(&tmp) && c.contains(" render "))
+            .collect()
+    };
+    let t0 = Instant::now();
+    while children().is_empty() && t0.elapsed() < Duration::from_secs(30) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    assert!(!children().is_empty(), "the bench never started its render");
+    assert!(Command::new("kill").args(["-TERM", &bench.id().to_string()]).status().unwrap().success());
+    assert_eq!(bench.wait().unwrap().code(), Some(143));
+    assert_eq!(children(), Vec::<String>::new(), "outlived the bench");
+    let left: Vec<_> = std::fs::read_dir(t.path())
+        .unwrap()
+        .map(|e| e.unwrap().file_name().to_string_lossy().into_owned())
+        .filter(|n| n.starts_with("suncal-bench-numpy-"))
+        .collect();
+    assert!(left.is_empty(), "left {left:?}");
 }
 
 #[test]

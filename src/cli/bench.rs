@@ -240,24 +240,26 @@ fn bench_sweep(n: usize, report: &mut Report<'_>) -> Result<()> {
             let first = (i * SWEEP_FRAMES).to_string();
             let render =
                 ["render", "--points", "400", "--annuli", "8", "--fov-deg", "60", "--seed", "1", "--backend", "cpu"];
-            let ok = std::process::Command::new(&exe)
-                .args(render)
-                .args(["--first-id", &first, "--sensor"])
-                .arg(&sf)
-                .arg("--out")
-                .arg(&ds)
-                .stderr(std::process::Stdio::null())
-                .status()?
-                .success()
-                && std::process::Command::new(&exe)
-                    .args(["estimate", "--algorithm", "nlsq", "--backend", "cpu", "--dataset"])
-                    .arg(&ds)
+            let ok = super::children::status(
+                std::process::Command::new(&exe)
+                    .args(render)
+                    .args(["--first-id", &first, "--sensor"])
+                    .arg(&sf)
                     .arg("--out")
-                    .arg(&est)
-                    .stdout(std::process::Stdio::null())
-                    .stderr(std::process::Stdio::null())
-                    .status()?
-                    .success();
+                    .arg(&ds)
+                    .stderr(std::process::Stdio::null()),
+            )?
+            .success()
+                && super::children::status(
+                    std::process::Command::new(&exe)
+                        .args(["estimate", "--algorithm", "nlsq", "--backend", "cpu", "--dataset"])
+                        .arg(&ds)
+                        .arg("--out")
+                        .arg(&est)
+                        .stdout(std::process::Stdio::null())
+                        .stderr(std::process::Stdio::null()),
+                )?
+                .success();
             if !ok {
                 bail!("bench sweep: the separate render + estimate of point {i} failed");
             }
@@ -297,14 +299,11 @@ fn bench_sweep(n: usize, report: &mut Report<'_>) -> Result<()> {
 /// Wall time of one child process [s]; its stdout and stderr are discarded (stderr kept on failure).
 fn timed(cmd: &mut std::process::Command) -> Result<f64> {
     let t = std::time::Instant::now();
-    let out = cmd
-        .stdout(std::process::Stdio::null())
-        .stderr(std::process::Stdio::piped())
-        .output()
+    let (status, stderr) = super::children::status_and_stderr(cmd.stdout(std::process::Stdio::null()))
         .map_err(|e| anyhow::anyhow!("cannot run {:?}: {e}", cmd.get_program()))?;
     let secs = t.elapsed().as_secs_f64();
-    if !out.status.success() {
-        bail!("{:?} failed: {}", cmd.get_program(), String::from_utf8_lossy(&out.stderr).trim());
+    if !status.success() {
+        bail!("{:?} failed: {}", cmd.get_program(), String::from_utf8_lossy(&stderr).trim());
     }
     Ok(secs)
 }
@@ -368,11 +367,11 @@ fn check_numpy_inputs(args: &BenchArgs) -> Result<()> {
             );
         }
     }
-    let probe = std::process::Command::new(&args.python)
-        .args(["-c", "import numpy"])
-        .output()
-        .map_err(|e| anyhow::anyhow!("bench numpy: cannot run --python {}: {e}", args.python))?;
-    if !probe.status.success() {
+    let (probe, _) = super::children::status_and_stderr(
+        std::process::Command::new(&args.python).args(["-c", "import numpy"]).stdout(std::process::Stdio::null()),
+    )
+    .map_err(|e| anyhow::anyhow!("bench numpy: cannot run --python {}: {e}", args.python))?;
+    if !probe.success() {
         bail!("bench numpy: --python {} cannot import numpy", args.python);
     }
     let sets = [

@@ -14,6 +14,7 @@ pub mod bench;
 pub mod bench_calibrate;
 pub mod bench_image;
 pub mod calibrate;
+pub mod children;
 pub mod demo;
 pub mod ekf;
 pub mod estimate;
@@ -266,14 +267,16 @@ impl log::Log for StderrLog {
     fn flush(&self) {}
 }
 
-/// SIGINT, SIGTERM (Slurm's time limit) and SIGHUP remove this run's temporaries (hidden
-/// `.NAME.tmp-PID` files and dataset directories, and write locks) and exit with 128 + the signal.
+/// SIGINT, SIGTERM (Slurm's time limit) and SIGHUP stop this run's child processes
+/// ([`children::stop_all`], the same signal), remove its temporaries (hidden `.NAME.tmp-PID` files
+/// and dataset directories, and write locks) and exit with 128 + the signal.
 fn clean_up_on_signals() {
     use signal_hook::consts::{SIGHUP, SIGINT, SIGTERM};
     let Ok(mut signals) = signal_hook::iterator::Signals::new([SIGINT, SIGTERM, SIGHUP]) else { return };
     std::thread::spawn(move || {
         if let Some(sig) = signals.forever().next() {
             INTERRUPTED.store(true, std::sync::atomic::Ordering::SeqCst);
+            children::stop_all(sig);
             let n = crate::io::temps::remove_all();
             eprintln!("suncal: interrupted by signal {sig}; removed {n} temporaries of this run");
             std::process::exit(128 + sig);
