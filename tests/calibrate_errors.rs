@@ -33,6 +33,29 @@ fn error_vectors_match_the_report_and_load_as_an_ekf_bias_map() {
     let written: Vec<_> = std::fs::read_dir(d("bare")).unwrap().map(|e| e.unwrap().file_name()).collect();
     assert_eq!(written, ["cal.toml"]);
     let rep: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(d("rep/report.json")).unwrap()).unwrap();
+    // Without the peak-noise model: the same fit and sensor file, the residual-scaled standard
+    // errors alone, no chi2 line, and a report that says there was no noise model.
+    let nn = ["--backend", "cpu", "--no-noise-check", "--out", &d("nn/cal.toml"), "--report", &d("nn/rep")];
+    let lean = ok(&suncal(&[&c[..], &nn[..]].concat()));
+    assert_eq!(std::fs::read_to_string(d("nn/cal.toml")).unwrap(), std::fs::read_to_string(d("cal.toml")).unwrap());
+    assert!(table.contains("chi2/dof") && !lean.contains("chi2/dof"), "{lean}");
+    let rows = |t: &str| -> Vec<Vec<String>> {
+        let from = t.lines().position(|l| l.contains("std error (noise model)")).unwrap() + 1;
+        t.lines().skip(from).map(|l| l.split_whitespace().map(String::from).collect()).collect()
+    };
+    let (full, lean_rows) = (rows(&table), rows(&lean));
+    assert_eq!(full.len(), 3);
+    for (f, l) in full.iter().zip(&lean_rows) {
+        assert_eq!((&f[..3], l.len(), l[3].as_str()), (&l[..3], 4, "-"), "{f:?} {l:?}");
+        assert_ne!(f[3], "-");
+    }
+    let lean_rep: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(d("nn/rep/report.json")).unwrap()).unwrap();
+    assert!(rep["residuals"]["noise_model"].is_string(), "{}", rep["residuals"]);
+    assert!(lean_rep["residuals"]["noise_model"].is_null(), "{}", lean_rep["residuals"]);
+    let refused = suncal(&[&c[..], &["--domain", "image", "--no-noise-check", "--out", &d("img.toml")]].concat());
+    let err = String::from_utf8_lossy(&refused.stderr);
+    assert!(!refused.status.success() && err.trim().lines().count() == 1 && err.contains("--no-noise-check"), "{err}");
 
     let text = std::fs::read_to_string(d("rep/errors.csv")).unwrap();
     let mut lines = text.lines();

@@ -97,7 +97,8 @@ def test_bench_numpy_makes_its_own_sets(cli, tmp_path):
     assert "rendering the demo's calibration set (no --calibration-set)" in p.stdout, p.stdout
     assert "bench numpy: 300 frames of" in p.stdout, p.stdout
     rows = {m[1].strip(): float(m[2]) for m in re.finditer(r"^  (\S.*?)\s+suncal .*?([\d.]+)x", p.stdout, re.M)}
-    want = {"nlsq (lanes)", "nlsq (scalar)", "centroid", "linear-phase", "calibrate (vector)", "calibrate (no report)"}
+    want = {"nlsq (lanes)", "nlsq (scalar)", "centroid", "linear-phase", "calibrate (vector)", "calibrate (no report)",
+            "calibrate (lean)"}
     assert set(rows) == want, p.stdout
     assert all(r > 0 for r in rows.values()), rows
     assert "(800 frames," in p.stdout, p.stdout
@@ -116,7 +117,7 @@ def test_bench_numpy_runs_outside_the_checkout(cli, tmp_path):
                         "--calibration-set", ds], capture_output=True, text=True, cwd=tmp_path)  # fmt: skip
     assert p.returncode == 0, p.stderr
     rows = {m[1].strip(): float(m[2]) for m in re.finditer(r"^  (\S.*?)\s+suncal .*?([\d.]+)x", p.stdout, re.M)}
-    assert set(rows) == {"render (cpu)", "calibrate (vector)", "calibrate (no report)"}, p.stdout
+    assert set(rows) == {"render (cpu)", "calibrate (vector)", "calibrate (no report)", "calibrate (lean)"}, p.stdout
     assert all(r > 0 for r in rows.values()), rows
     missing = tmp_path / "nothing"
     err = cli.error(*common, "--parts", "calibrate", "--calibration-set", missing)

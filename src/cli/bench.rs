@@ -503,9 +503,10 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
 /// `bench numpy` calibration: `suncal calibrate` of `--calibration-set` (vector domain, NLSQ
 /// peaks, Nelder–Mead on eq 2.41, rho_x, rho_y, h, phi, psi, no bias correction) against
 /// numpy_calibrate.py doing the same, all whole processes, the fastest of a few ([`best_of`]).
-/// Two suncal rows: with `--report` (report.json, errors.csv, the two FOV maps), which numpy
-/// skips, and without it (the sensor file and the table, as numpy writes its fitted parameters).
-/// Both compute the noise-model bounds, which numpy does not.
+/// Three suncal rows: with `--report` (report.json, errors.csv, the two FOV maps), which numpy
+/// skips; without it (the sensor file and the table, as numpy writes its fitted parameters); and
+/// without it and without the peak-noise model (`--no-noise-check`), which numpy does not
+/// compute either: the like-for-like row.
 fn bench_numpy_calibrate(args: &BenchArgs, set: &std::path::Path) -> Result<String> {
     let params = "rho_x,rho_y,h,phi,psi";
     let exe = std::env::current_exe()?;
@@ -520,7 +521,7 @@ fn bench_numpy_calibrate(args: &BenchArgs, set: &std::path::Path) -> Result<Stri
         }
     };
     let (out, report_dir) = (tmp.0.join("cal.toml"), tmp.0.join("report"));
-    let ours = |report: bool| {
+    let ours = |report: bool, noise_check: bool| {
         best_of(&[&out, &report_dir], &mut || {
             let mut cmd = std::process::Command::new(&exe);
             cmd.args(["--force", "calibrate", "--backend", "cpu", "--no-bias-correction", "--params", params])
@@ -533,10 +534,13 @@ fn bench_numpy_calibrate(args: &BenchArgs, set: &std::path::Path) -> Result<Stri
             if report {
                 cmd.arg("--report").arg(&report_dir);
             }
+            if !noise_check {
+                cmd.arg("--no-noise-check");
+            }
             timed(&mut cmd)
         })
     };
-    let (with_report, bare) = (ours(true)?, ours(false)?);
+    let (with_report, bare, lean) = (ours(true, true)?, ours(false, true)?, ours(false, false)?);
     let script = sibling_script(args, "numpy_calibrate.py");
     let np_out = tmp.0.join("np_cal.json");
     let theirs = best_of(&[&np_out], &mut || {
@@ -553,9 +557,10 @@ fn bench_numpy_calibrate(args: &BenchArgs, set: &std::path::Path) -> Result<Stri
     let frames = crate::dataset::npy::open_npy(&set.join("frames.npy"), true)?.shape().0;
     let what = format!("({frames} frames, {params}, no bias correction");
     Ok(format!(
-        "{}   {what}, with --report)\n{}   {what}, no report)\n",
+        "{}   {what}, with --report)\n{}   {what}, no report)\n{}   {what}, no report, no noise model: as numpy)\n",
         numpy_row("calibrate (vector)", frames, with_report, theirs),
-        numpy_row("calibrate (no report)", frames, bare, theirs)
+        numpy_row("calibrate (no report)", frames, bare, theirs),
+        numpy_row("calibrate (lean)", frames, lean, theirs)
     ))
 }
 
