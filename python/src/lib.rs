@@ -755,7 +755,7 @@ fn stats_dict<'py>(py: Python<'py>, s: &ErrorStats) -> PyResult<Bound<'py, PyDic
 /// Calibrate sensor and mounting parameters against the truth of every frame (vector or image
 /// domain), as `suncal calibrate` does; returns a dict the package turns into a `CalibrationResult`.
 #[pyfunction]
-#[pyo3(signature = (sensor, frames, truth = None, platform_deg = None, params = None, algorithm = "nlsq", solver = "nelder-mead", cost = "sum", domain = "vector", sigma = None, width_model = None, backend = "auto", refit = true, bias_correction = true))]
+#[pyo3(signature = (sensor, frames, truth = None, platform_deg = None, params = None, algorithm = "nlsq", solver = "nelder-mead", cost = "sum", domain = "vector", sigma = None, width_model = None, backend = "auto", refit = true, bias_correction = true, noise_check = true))]
 #[allow(clippy::too_many_arguments)]
 fn _calibrate<'py>(
     py: Python<'py>,
@@ -773,6 +773,7 @@ fn _calibrate<'py>(
     backend: &str,
     refit: bool,
     bias_correction: bool,
+    noise_check: bool,
 ) -> PyResult<Bound<'py, PyDict>> {
     let start_sensor = sensor_arg(sensor)?;
     let list: String = match params {
@@ -797,6 +798,9 @@ fn _calibrate<'py>(
         "image" => Domain::Image,
         _ => return Err(bad(format!("domain: unknown `{domain}` (one of vector, image)"))),
     };
+    if !noise_check && domain == Domain::Image {
+        return Err(bad("noise_check: the image domain's misfit test is its pixel chi2, which renders nothing"));
+    }
     let width = match (sigma, &width_model) {
         (None, None) => WidthModel::default(),
         _ => width_arg(sigma, width_model, start_sensor.pixels)?,
@@ -831,6 +835,7 @@ fn _calibrate<'py>(
     opts.width = width;
     opts.refit = refit;
     opts.bias_correction = bias_correction;
+    opts.noise_check = noise_check;
     // The library's pass, the one `suncal calibrate` runs.
     let (r, used) = py
         .detach(|| calibration_pass(&ds, &truths, &start, &specs, &opts, &engine).map(|(r, o)| (r, o.len())))

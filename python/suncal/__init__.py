@@ -262,6 +262,7 @@ def calibrate(
     backend: str = "auto",
     refit: bool = True,
     bias_correction: bool = True,
+    noise_check: bool = True,
 ) -> CalibrationResult:
     """Calibrate sensor and mounting parameters against the truth of every frame, as
     ``suncal calibrate`` does (thesis §2.4.4, §3.3).
@@ -288,6 +289,10 @@ def calibrate(
         bias_correction: remove the peak estimator's bias from the vector-domain parameters by
             indirect inference (the set rendered at the fit and estimated the same way), as the
             command line does by default; False tunes the parameters to this estimator's peaks.
+        noise_check: compare the vector-domain residuals with the peak-noise model (the
+            Cramér-Rao bound on rendered ideal frames: ``chi2_dof``, ``misfit``,
+            ``std_errors_noise``); False leaves the model out (about a third of a calibration's
+            CPU), as ``suncal calibrate --no-noise-check``: the same fit, those three None/False.
 
     Returns:
         a ``CalibrationResult`` (see its documentation).
@@ -325,6 +330,7 @@ def calibrate(
         backend,
         refit,
         bias_correction,
+        noise_check,
     )
     order = [
         "x", "success", "status", "message", "fun", "cost_definition", "nit", "nfev", "njev", "stop_reason",

@@ -282,6 +282,7 @@ def calibrate(
     backend: str = "auto",
     refit: bool = True,
     bias_correction: bool = True,
+    noise_check: bool = True,
 ) -> CalibrationResult:
     """Fit sensor and mounting parameters to the truth, as ``suncal calibrate``.
 
@@ -290,5 +291,6 @@ def calibrate(
     rendered set). ``params``: e.g. ``["rho_x", "rho_y", "phi", "psi", "h", "rx", "ry"]`` or
     ``"h,n_glass,tip_tilt,r1,r2"`` (see ``CALIBRATION_PARAMS``). ``solver``: ``"nelder-mead"``
     or ``"gauss-newton"``; ``cost``: ``"sum"`` or ``"sum-sq"``; ``domain``: ``"vector"`` or
-    ``"image"``; ``sigma`` [px] / ``width_model``: NLSQ peak widths.
+    ``"image"``; ``sigma`` [px] / ``width_model``: NLSQ peak widths. ``noise_check=False``
+    leaves out the vector domain's peak-noise model (``chi2_dof``, ``std_errors_noise`` None).
     """

@@ -111,3 +111,17 @@ def test_bias_correction_moves_the_fit_and_can_be_switched_off(manufactured):
     truth = np.array([true.h, true.rho_x])
     assert np.all(np.abs(corrected.x - truth) < np.abs(plain.x - truth)), (corrected.x, plain.x, truth)
     assert corrected.success and plain.success
+
+
+def test_noise_check_off_is_the_same_fit_without_the_noise_model(manufactured):
+    d, _ = manufactured
+    nominal = suncal.Sensor.from_toml(ROOT / "assets" / "ss411.toml")
+    kw = dict(params=["h", "rho_x"], bias_correction=False, backend="cpu")
+    full = suncal.calibrate(d / "set", nominal, **kw)
+    lean = suncal.calibrate(d / "set", nominal, noise_check=False, **kw)
+    np.testing.assert_array_equal(lean.x, full.x)
+    np.testing.assert_array_equal(lean.std_errors, full.std_errors)
+    assert full.chi2_dof is not None and full.std_errors_noise is not None, full
+    assert lean.chi2_dof is None and lean.std_errors_noise is None and not lean.misfit, lean
+    with pytest.raises(ValueError, match="noise_check: the image domain"):
+        suncal.calibrate(d / "set", nominal, domain="image", noise_check=False, **kw)
