@@ -308,32 +308,52 @@ fn timed(cmd: &mut std::process::Command) -> Result<f64> {
     Ok(secs)
 }
 
-/// Most runs of one side of a `bench numpy` row ([`best_of`]).
+/// Most runs of one side of a `bench numpy` row ([`best_of_each`]).
 const BEST_OF_RUNS: usize = 5;
-/// Seconds of runs after which [`best_of`] stops (once it has two).
+/// Seconds of runs after which a side stops (once it has two).
 const BEST_OF_BUDGET_S: f64 = 10.0;
 /// What `bench numpy` says of its timing.
-const BEST_OF_TEXT: &str = "fastest of 2-5 runs a side (until 10 s are spent; 1 past a minute), fresh outputs each";
+const BEST_OF_TEXT: &str =
+    "fastest of 2-5 runs a side, the sides taking turns (until 10 s are spent; 1 past a minute), fresh outputs each";
 
-/// The fastest of a few runs of `f`, the one the machine's other work disturbed least: up to
-/// [`BEST_OF_RUNS`], until [`BEST_OF_BUDGET_S`] are spent, at least two unless the first took
-/// over a minute. A short run suffers most from a moment's noise, and costs least to repeat. The
-/// paths of `fresh` are removed before each run, outside its time, so that every run writes its
-/// outputs anew: replacing a 16 MB file costs ext4 9-24 ms inside `rename`, which a first run
-/// never pays (BENCHMARKS.md, fifteenth round).
-fn best_of(fresh: &[&std::path::Path], f: &mut dyn FnMut() -> Result<f64>) -> Result<f64> {
-    let (mut best, mut spent) = (f64::INFINITY, 0.0);
+/// One side of a `bench numpy` row: the outputs its runs write, and a run (its seconds).
+struct Side<'a> {
+    fresh: &'a [&'a std::path::Path],
+    run: &'a mut dyn FnMut() -> Result<f64>,
+}
+
+/// The fastest of a few runs of each side, the one the machine's other work disturbed least: up
+/// to [`BEST_OF_RUNS`] a side, until it has spent [`BEST_OF_BUDGET_S`], at least two unless its
+/// first took over a minute. A short run suffers most from a moment's noise, and costs least to
+/// repeat. The sides take turns, run by run, so that the short side's runs spread over the long
+/// side's minutes rather than falling in one noisy second, and every side's fastest run comes
+/// from the same stretch of the machine's load. The paths of `fresh` are removed before each
+/// run, outside its time, so that every run writes its outputs anew: replacing a 16 MB file
+/// costs ext4 9-24 ms inside `rename`, which a first run never pays (BENCHMARKS.md, fifteenth
+/// round).
+fn best_of_each(sides: &mut [Side<'_>]) -> Result<Vec<f64>> {
+    // Per side: the fastest run, the seconds spent, and whether it has run enough.
+    let mut state = vec![(f64::INFINITY, 0.0, false); sides.len()];
     for run in 0..BEST_OF_RUNS {
-        for path in fresh {
-            let _ = if path.is_dir() { std::fs::remove_dir_all(path) } else { std::fs::remove_file(path) };
-        }
-        let secs = f()?;
-        (best, spent) = (best.min(secs), spent + secs);
-        if (run == 0 && secs > 60.0) || (run > 0 && spent >= BEST_OF_BUDGET_S) {
-            break;
+        for (side, (best, spent, done)) in sides.iter_mut().zip(state.iter_mut()) {
+            if *done {
+                continue;
+            }
+            for path in side.fresh {
+                let _ = if path.is_dir() { std::fs::remove_dir_all(path) } else { std::fs::remove_file(path) };
+            }
+            let secs = (side.run)()?;
+            (*best, *spent) = (best.min(secs), *spent + secs);
+            *done = (run == 0 && secs > 60.0) || (run > 0 && *spent >= BEST_OF_BUDGET_S);
         }
     }
-    Ok(best)
+    Ok(state.into_iter().map(|(best, _, _)| best).collect())
+}
+
+/// [`best_of_each`] of one side and another: `(ours, theirs)`.
+fn best_of_pair<'a>(ours: Side<'a>, theirs: Side<'a>) -> Result<(f64, f64)> {
+    let best = best_of_each(&mut [ours, theirs])?;
+    Ok((best[0], best[1]))
 }
 
 /// One `bench numpy` row: `n` frames in `ours` seconds against `theirs`, and the ratio.
@@ -472,31 +492,40 @@ fn bench_numpy_render(args: &BenchArgs) -> Result<String> {
     let tmp = Scratch::new("render")?;
     let set = tmp.0.join("set");
     let usual = usual_set_args(n);
-    let ours = best_of(&[&set], &mut || {
-        timed(
-            std::process::Command::new(&exe)
-                .args(["--force", "render", "--backend", "cpu"])
-                .args(&usual)
-                .arg("--out")
-                .arg(&set),
-        )
-    })?;
     let script = sibling_script(args, "numpy_render.py");
     let (np_frames, np_ideal) = (tmp.0.join("np_frames.npy"), tmp.0.join("np_frames_ideal.npy"));
-    let theirs = best_of(&[&np_frames, &np_ideal], &mut || {
-        timed(
-            std::process::Command::new(&args.python)
-                .arg(&script)
-                .arg("--sensor")
-                .arg(set.join("manifest.json"))
-                .arg("--truth")
-                .arg(set.join("truth.csv"))
-                .arg("--out")
-                .arg(&np_frames)
-                .arg("--ideal-out")
-                .arg(&np_ideal),
-        )
-    })?;
+    // Ours first in every turn: numpy renders the truth.csv and manifest our run has just written.
+    let (ours, theirs) = best_of_pair(
+        Side {
+            fresh: &[&set],
+            run: &mut || {
+                timed(
+                    std::process::Command::new(&exe)
+                        .args(["--force", "render", "--backend", "cpu"])
+                        .args(&usual)
+                        .arg("--out")
+                        .arg(&set),
+                )
+            },
+        },
+        Side {
+            fresh: &[&np_frames, &np_ideal],
+            run: &mut || {
+                timed(
+                    std::process::Command::new(&args.python)
+                        .arg(&script)
+                        .arg("--sensor")
+                        .arg(set.join("manifest.json"))
+                        .arg("--truth")
+                        .arg(set.join("truth.csv"))
+                        .arg("--out")
+                        .arg(&np_frames)
+                        .arg("--ideal-out")
+                        .arg(&np_ideal),
+                )
+            },
+        },
+    )?;
     Ok(format!("{}   ({n} frames, default quality, noisy + ideal)\n", numpy_row("render (cpu)", n, ours, theirs)))
 }
 
@@ -522,28 +551,25 @@ fn bench_numpy_calibrate(args: &BenchArgs, set: &std::path::Path) -> Result<Stri
     };
     let (out, report_dir) = (tmp.0.join("cal.toml"), tmp.0.join("report"));
     let ours = |report: bool, noise_check: bool| {
-        best_of(&[&out, &report_dir], &mut || {
-            let mut cmd = std::process::Command::new(&exe);
-            cmd.args(["--force", "calibrate", "--backend", "cpu", "--no-bias-correction", "--params", params])
-                .arg("--sensor")
-                .arg(&sensor)
-                .arg("--dataset")
-                .arg(set)
-                .arg("--out")
-                .arg(&out);
-            if report {
-                cmd.arg("--report").arg(&report_dir);
-            }
-            if !noise_check {
-                cmd.arg("--no-noise-check");
-            }
-            timed(&mut cmd)
-        })
+        let mut cmd = std::process::Command::new(&exe);
+        cmd.args(["--force", "calibrate", "--backend", "cpu", "--no-bias-correction", "--params", params])
+            .arg("--sensor")
+            .arg(&sensor)
+            .arg("--dataset")
+            .arg(set)
+            .arg("--out")
+            .arg(&out);
+        if report {
+            cmd.arg("--report").arg(&report_dir);
+        }
+        if !noise_check {
+            cmd.arg("--no-noise-check");
+        }
+        move || timed(&mut cmd)
     };
-    let (with_report, bare, lean) = (ours(true, true)?, ours(false, true)?, ours(false, false)?);
     let script = sibling_script(args, "numpy_calibrate.py");
     let np_out = tmp.0.join("np_cal.json");
-    let theirs = best_of(&[&np_out], &mut || {
+    let mut theirs = || {
         timed(
             std::process::Command::new(&args.python)
                 .arg(&script)
@@ -553,7 +579,16 @@ fn bench_numpy_calibrate(args: &BenchArgs, set: &std::path::Path) -> Result<Stri
                 .args(["--params", params, "--out"])
                 .arg(&np_out),
         )
-    })?;
+    };
+    let fresh: [&std::path::Path; 2] = [&out, &report_dir];
+    let (mut with_report, mut bare, mut lean) = (ours(true, true), ours(false, true), ours(false, false));
+    let best = best_of_each(&mut [
+        Side { fresh: &fresh, run: &mut with_report },
+        Side { fresh: &fresh, run: &mut bare },
+        Side { fresh: &fresh, run: &mut lean },
+        Side { fresh: &[&np_out], run: &mut theirs },
+    ])?;
+    let [with_report, bare, lean, theirs] = [best[0], best[1], best[2], best[3]];
     let frames = crate::dataset::npy::open_npy(&set.join("frames.npy"), true)?.shape().0;
     let what = format!("({frames} frames, {params}, no bias correction");
     Ok(format!(
@@ -612,27 +647,44 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, rep
         ];
         for (alg, np_alg, cpu) in runs {
             let (out, np_out) = (tmp.join("est.csv"), tmp.join("np.csv"));
-            let ours = best_of(&[&out], &mut || {
-                timed(
-                    std::process::Command::new(&exe)
-                        .args(["--force", "estimate", "--backend", "cpu", "--algorithm", alg, "--nlsq-cpu", cpu])
-                        .arg("--dataset")
-                        .arg(ds)
-                        .arg("--out")
-                        .arg(&out),
-                )
-            })?;
-            let theirs = best_of(&[&np_out], &mut || {
-                timed(
-                    std::process::Command::new(python)
-                        .arg(script)
-                        .arg(ds)
-                        .args(["--algorithm", np_alg])
-                        .args(&layout_args)
-                        .arg("--out")
-                        .arg(&np_out),
-                )
-            })?;
+            let (ours, theirs) = best_of_pair(
+                Side {
+                    fresh: &[&out],
+                    run: &mut || {
+                        timed(
+                            std::process::Command::new(&exe)
+                                .args([
+                                    "--force",
+                                    "estimate",
+                                    "--backend",
+                                    "cpu",
+                                    "--algorithm",
+                                    alg,
+                                    "--nlsq-cpu",
+                                    cpu,
+                                ])
+                                .arg("--dataset")
+                                .arg(ds)
+                                .arg("--out")
+                                .arg(&out),
+                        )
+                    },
+                },
+                Side {
+                    fresh: &[&np_out],
+                    run: &mut || {
+                        timed(
+                            std::process::Command::new(python)
+                                .arg(script)
+                                .arg(ds)
+                                .args(["--algorithm", np_alg])
+                                .args(&layout_args)
+                                .arg("--out")
+                                .arg(&np_out),
+                        )
+                    },
+                },
+            )?;
             let what = if alg == "nlsq" { format!("nlsq ({cpu})") } else { alg.to_string() };
             let _ = writeln!(report, "{}", numpy_row(&what, n, ours, theirs));
         }
@@ -645,32 +697,50 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, rep
 mod tests {
     use super::*;
 
-    /// Runs the policy takes for runs of a given length, and each starts without the last one's
-    /// outputs.
+    /// Runs the policy takes for runs of a given length, each starting without the last one's
+    /// outputs, and the sides taking turns.
     #[test]
-    fn best_of_repeats_short_runs_and_starts_each_fresh() {
+    fn best_of_each_repeats_short_runs_takes_turns_and_starts_each_fresh() {
         let runs = |secs: &[f64]| {
             let mut k = 0;
-            let best = best_of(&[], &mut || {
-                k += 1;
-                Ok(secs[(k - 1).min(secs.len() - 1)])
-            })
+            let best = best_of_each(&mut [Side {
+                fresh: &[],
+                run: &mut || {
+                    k += 1;
+                    Ok(secs[(k - 1).min(secs.len() - 1)])
+                },
+            }])
             .unwrap();
-            (k, best)
+            (k, best[0])
         };
         assert_eq!(runs(&[0.03, 0.02, 0.05]), (5, 0.02), "short runs: all five");
         assert_eq!(runs(&[6.0, 5.0]), (2, 5.0), "two runs spend the budget");
         assert_eq!(runs(&[3.0, 4.0, 2.5, 9.0]), (4, 2.5), "until ten seconds are spent");
         assert_eq!(runs(&[61.0, 1.0]), (1, 61.0), "one run past a minute");
+        // A short side and a long one: turns while both run, then the short side's last runs.
+        let order = std::cell::RefCell::new(String::new());
+        let mut short = || {
+            order.borrow_mut().push('s');
+            Ok(0.01)
+        };
+        let mut long = || {
+            order.borrow_mut().push('L');
+            Ok(6.0)
+        };
+        let (s, l) = best_of_pair(Side { fresh: &[], run: &mut short }, Side { fresh: &[], run: &mut long }).unwrap();
+        assert_eq!((order.borrow().as_str(), s, l), ("sLsLsss", 0.01, 6.0));
         let dir = tempfile::tempdir().unwrap();
         let (file, folder) = (dir.path().join("out.csv"), dir.path().join("report"));
         let mut seen = Vec::new();
-        best_of(&[&file, &folder], &mut || {
-            seen.push(file.exists() || folder.exists());
-            std::fs::write(&file, "x")?;
-            std::fs::create_dir_all(folder.join("inner"))?;
-            Ok(0.01)
-        })
+        best_of_each(&mut [Side {
+            fresh: &[&file, &folder],
+            run: &mut || {
+                seen.push(file.exists() || folder.exists());
+                std::fs::write(&file, "x")?;
+                std::fs::create_dir_all(folder.join("inner"))?;
+                Ok(0.01)
+            },
+        }])
         .unwrap();
         assert_eq!(seen, [false; BEST_OF_RUNS], "every run starts without the outputs");
     }
