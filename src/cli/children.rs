@@ -32,9 +32,10 @@ fn spawn(cmd: &mut Command) -> std::io::Result<Child> {
 
 /// Wait until `child` has exited, unregister it, then reap it. Once [`stop_all`] has taken the
 /// registry the child is left unreaped, and this thread parks until the process exits: its id
-/// must stay the child's while `stop_all` may still signal it.
+/// must stay the child's while `stop_all` may still signal it. Should the wait fail, the child
+/// is unregistered and left unreaped (its id then stays its own until this process exits).
 fn finish(child: &mut Child) -> std::io::Result<ExitStatus> {
-    exited(child.id())?;
+    let seen = exited(child.id());
     let stopping = match children().as_mut() {
         Some(list) => {
             list.retain(|&p| p != child.id());
@@ -47,6 +48,7 @@ fn finish(child: &mut Child) -> std::io::Result<ExitStatus> {
             std::thread::park();
         }
     }
+    seen?;
     child.wait()
 }
 
