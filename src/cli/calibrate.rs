@@ -66,11 +66,12 @@ pub struct CalibrateArgs {
     /// the parameters are physical and their standard errors are of the noise alone.
     #[arg(long = "no-bias-correction")]
     pub no_bias_correction: bool,
-    /// Vector domain: leave out the peak-noise model, the Cramér–Rao bound of the peaks on the renderer's ideal
-    /// frames (about 480 renders, a third of a default vector-domain calibration's CPU), the
-    /// misfit test against it (chi2/dof) and the noise-model standard errors. The fit, the
-    /// sensor file and the residual-scaled standard errors are the same; report.json says
-    /// `noise_model: null`. For loops of calibrations that do not read the misfit test.
+    /// Vector domain: leave out the peak-noise model, the Cramér–Rao bound of the peaks on the
+    /// renderer's ideal frames (about 480 renders, a third of a default vector-domain
+    /// calibration's CPU), the misfit test against it (chi2/dof) and the noise-model standard
+    /// errors. The fit, the sensor file and the residual-scaled standard errors are the same;
+    /// report.json says `noise_model: null`. For loops of calibrations that do not read the
+    /// misfit test.
     #[arg(long = "no-noise-check")]
     pub no_noise_check: bool,
     /// Engine for NLSQ and rendering.
@@ -96,7 +97,7 @@ pub fn run(args: &CalibrateArgs, force: bool) -> Result<()> {
         bail!("--stages: the Table 3.2 stages run in the vector domain only; drop --domain image or --stages");
     }
     if args.no_noise_check && args.domain == Domain::Image {
-        bail!("--no-noise-check: the image domain's misfit test is its pixel chi2, which renders nothing; drop --no-noise-check");
+        bail!("--no-noise-check: the image domain's misfit test (pixel chi2) renders nothing; drop the flag");
     }
     let mut outputs = vec![("--out", args.out.as_path())];
     outputs.extend(args.report.as_deref().map(|r| ("--report", r)));
