@@ -70,7 +70,8 @@ fn exited(pid: u32) -> std::io::Result<()> {
     }
 }
 
-/// Without `waitid` the child is reaped by [`Child::wait`] while still registered.
+/// Without `waitid` (not unix) nothing is waited for here: the child is unregistered at once and
+/// reaped by [`Child::wait`], and [`stop_all`] signals nothing there.
 #[cfg(not(unix))]
 fn exited(_pid: u32) -> std::io::Result<()> {
     Ok(())
