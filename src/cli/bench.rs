@@ -457,16 +457,22 @@ fn usual_set(scratch: &std::path::Path, n: usize, report: &mut Report<'_>) -> Re
     Ok(dir)
 }
 
-/// The calibration set of `suncal demo` (800 frames of its manufactured sensor, 12 annuli over
-/// the 70 deg field, seed 1) in `scratch`: what `bench numpy` calibrates without
-/// `--calibration-set`.
+/// The calibration set of `suncal demo` ([`super::demo::DEMO_SET`] of its manufactured sensor)
+/// in `scratch`: what `bench numpy` calibrates without `--calibration-set`.
 fn demo_calibration_set(scratch: &std::path::Path, report: &mut Report<'_>) -> Result<std::path::PathBuf> {
     let sensor = scratch.join("manufactured.toml");
     std::fs::write(&sensor, toml::to_string(&super::demo::demo_truth_sensor())?)
         .map_err(|e| anyhow::anyhow!("{}: cannot write: {e}", sensor.display()))?;
     let dir = scratch.join("calibration-set");
-    let sensor_arg = sensor.to_string_lossy();
-    let args = ["--sensor", &sensor_arg, "--points", "800", "--annuli", "12", "--fov-deg", "70", "--seed", "1"];
+    let d = &super::demo::DEMO_SET;
+    let (sensor_arg, points, annuli, fov, seed) = (
+        sensor.to_string_lossy(),
+        d.points.to_string(),
+        d.annuli.to_string(),
+        d.fov_deg.to_string(),
+        d.seed.to_string(),
+    );
+    let args = ["--sensor", &sensor_arg, "--points", &points, "--annuli", &annuli, "--fov-deg", &fov, "--seed", &seed];
     render_set(&dir, &args, "the demo's calibration set (no --calibration-set)", report)?;
     Ok(dir)
 }

@@ -65,13 +65,13 @@ pub fn run(args: &DemoArgs, force: bool) -> Result<()> {
     let dir = root.join("calibration-set");
     let args = RenderArgs {
         sensor: Some(truth_file),
-        points: Some(800),
-        annuli: Some(12),
-        fov_deg: Some(70.0),
+        points: Some(DEMO_SET.points),
+        annuli: Some(DEMO_SET.annuli),
+        fov_deg: Some(DEMO_SET.fov_deg),
         sun: None,
         platform: None,
         repeats: 1,
-        seed: 1,
+        seed: DEMO_SET.seed,
         first_id: 0,
         noise: OnOff::On,
         optics_only: false,
@@ -84,6 +84,19 @@ pub fn run(args: &DemoArgs, force: bool) -> Result<()> {
     say!("  rendered an 800-point calibration set of a manufactured sensor into {}", dir.display());
     demo_estimate_and_calibrate(&dir, &root, &truth, &engine)
 }
+
+/// How the demo renders its calibration set of [`demo_truth_sensor`] (and `bench numpy` the same
+/// set when it is given none).
+pub struct DemoSet {
+    pub points: usize,
+    pub annuli: usize,
+    /// Full field of view \[deg\].
+    pub fov_deg: f64,
+    pub seed: u64,
+}
+
+/// The demo's calibration set: 800 field points on 12 annuli over the 70 deg field, seed 1.
+pub const DEMO_SET: DemoSet = DemoSet { points: 800, annuli: 12, fov_deg: 70.0, seed: 1 };
 
 /// The nominal sensor with manufacturing deviations (what the demo calibrates back, and what
 /// `bench numpy` renders its calibration set of when it is given none).
