@@ -37,6 +37,9 @@ const fn tri(i: usize, j: usize) -> usize {
     i * NP - i * (i + 1) / 2 + j
 }
 
+/// The columns of each family in `theta`: its two amplitudes and its position, ascending.
+const FAMILY_COLUMNS: [[usize; 3]; 2] = [[0, 1, 4], [2, 3, 5]];
+
 /// One pixel slot of a block: lane `l` holds the `j`-th usable pixel of frame `l`.
 #[derive(Debug, Clone, Copy)]
 struct Slot {
@@ -155,10 +158,10 @@ impl Block<'_> {
         let rows = self.rows_at(theta);
         let mut sys = System::ZERO;
         for s in self.slots.iter_mut() {
-            let (model, row) = rows.row(s);
+            let (model, row, seen) = rows.row(s);
             let w = rows.weight(model, V::from(s.valid));
             (s.m, s.w) = (model, w);
-            sys.add(w, V::from(s.y) - model, &row);
+            sys.add(w, V::from(s.y) - model, &row, seen);
         }
         sys
     }
@@ -174,13 +177,13 @@ impl Block<'_> {
         let mut change = V::splat(0.0);
         let mut sys = System::ZERO;
         for s in self.slots.iter_mut() {
-            let (model, row) = rows.row(s);
+            let (model, row, seen) = rows.row(s);
             let y = V::from(s.y);
             let dm = model - s.m;
             change += s.w * dm * (dm - V::splat(2.0) * (y - s.m));
             let w = rows.weight(model, V::from(s.valid));
             (s.m_trial, s.w_trial) = (model, w);
-            sys.add(w, y - model, &row);
+            sys.add(w, y - model, &row, seen);
         }
         (change, sys)
     }
@@ -214,22 +217,30 @@ impl Block<'_> {
 impl System {
     const ZERO: System = System { a: [F32x8::ZERO; NT], g: [F32x8::ZERO; NP], cost: F32x8::ZERO };
 
-    /// One slot's weighted row and residual added. A slot sees one or two of the four peaks: the
-    /// columns that are 0 in every lane add exactly 0 (weights are finite), so only the others
-    /// are accumulated.
+    /// One slot's weighted row and residual added. A slot sees one family (rarely both, where
+    /// an x and a y peak lie close): the columns of a family it does not see are 0 in every lane
+    /// and add exactly 0 (weights are finite), so only the seen families' blocks of `JᵀWJ` and
+    /// their cross block are accumulated, each entry from the same products in the same order.
+    /// A column of a seen family that is 0 in every lane adds `±0` to a sum that is never `-0`
+    /// (it starts at `+0`): the same bits as leaving it out.
     #[inline(always)]
-    fn add(&mut self, w: V, r: V, row: &[V; NP]) {
+    fn add(&mut self, w: V, r: V, row: &[V; NP], seen: [bool; 2]) {
         self.cost += w * r * r;
-        let nz = row.iter().enumerate().fold(0u32, |m, (i, v)| m | (v.any_nonzero() as u32) << i);
-        for i in 0..NP {
-            if nz & (1 << i) == 0 {
-                continue;
-            }
-            let wi = w * row[i];
-            self.g[i] += wi * r;
-            for j in i..NP {
-                if nz & (1 << j) != 0 {
+        for (f, _) in seen.iter().enumerate().filter(|(_, &s)| s) {
+            let cols = FAMILY_COLUMNS[f];
+            for (k, &i) in cols.iter().enumerate() {
+                let wi = w * row[i];
+                self.g[i] += wi * r;
+                for &j in &cols[k..] {
                     self.a[tri(i, j)] += wi * row[j];
+                }
+            }
+        }
+        if seen[0] && seen[1] {
+            for i in FAMILY_COLUMNS[0] {
+                for j in FAMILY_COLUMNS[1] {
+                    let (lo, hi) = (i.min(j), i.max(j));
+                    self.a[tri(lo, hi)] += w * row[lo] * row[hi];
                 }
             }
         }
@@ -275,14 +286,16 @@ impl Rows {
         m
     }
 
-    /// Model value and Jacobian row of one slot (eq 2.18–2.26).
+    /// Model value and Jacobian row of one slot (eq 2.18–2.26), and which families it sees (not
+    /// [`family_beyond`]): the other's columns are 0 in every lane.
     #[inline(always)]
-    fn row(&self, s: &Slot) -> (V, [V; NP]) {
+    fn row(&self, s: &Slot) -> (V, [V; NP], [bool; 2]) {
         let t = [V::from(s.t[0]), V::from(s.t[1])];
         let (fam, a, own) = (&self.fam, &self.a, &self.own);
         let mut model = V::splat(0.0);
         let mut g = [V::splat(0.0); 4];
         let mut row = [V::splat(0.0); NP];
+        let mut seen = [false; 2];
         for i in 0..2 {
             let e1 = t[i] - fam[i].d;
             let e2 = e1 - self.spacing[i];
@@ -291,6 +304,7 @@ impl Rows {
             if family_beyond(q1, q2) {
                 continue;
             }
+            seen[i] = true;
             let (g1, g2) = (gauss(q1), gauss(q2));
             let one = V::splat(1.0);
             let dg1 = g1 * e1 * fam[i].inv_s2 * (one + e1 * fam[i].rel_slope);
@@ -305,7 +319,7 @@ impl Rows {
         for j in 0..4 {
             row[j] = own[j] * g[j] + (V::splat(1.0) - own[j ^ 1]) * g[j ^ 1];
         }
-        (model, row)
+        (model, row, seen)
     }
 
     /// Inverse-variance weight of a model value (1 unweighted), 0 on padding.

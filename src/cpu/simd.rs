@@ -134,14 +134,6 @@ impl F32x8 {
         self.0.iter().fold(TRUE, |m, v| m & v.to_bits()) == TRUE
     }
 
-    /// Whether any lane is not ±0 (a NaN counts as not 0).
-    #[inline(always)]
-    pub fn any_nonzero(self) -> bool {
-        // Some bit but the sign's set: an `and` and an OR-reduction (the two comparisons this
-        // replaced compiled to eight instructions a call, the lanes fit's busiest test).
-        self.abs().any()
-    }
-
     /// Bit `i` set where lane `i` of a mask is (SSE's `movmskps`).
     #[inline(always)]
     pub fn bitmask(self) -> u32 {
@@ -434,25 +426,5 @@ mod tests {
         assert_eq!(a.is_finite().blend(F32x8::splat(1.0), F32x8::ZERO).to_array()[3], 0.0);
         assert_eq!(a.max(b).to_array()[..4], [3.0, 3.0, 3.0, 3.0]);
         assert_eq!(F32x8::splat(-2.5).abs().to_array()[0], 2.5);
-    }
-
-    /// `any_nonzero` against its definition lane by lane: signed zeros are zero; a NaN, an
-    /// infinity, the least subnormal of either sign and ordinary values are not; one such lane
-    /// among zeros is enough, in every position.
-    #[test]
-    fn any_nonzero_is_some_lane_not_zero() {
-        let odd = [f32::NAN, -f32::NAN, f32::INFINITY, f32::NEG_INFINITY, 1e-45, -1e-45, 1.0, -3.5, f32::MAX];
-        for pos in 0..LANES {
-            for signs in [0u32, 0xAA, 0xFF] {
-                let zeros: [f32; LANES] = std::array::from_fn(|l| if signs >> l & 1 == 1 { -0.0 } else { 0.0 });
-                assert!(!F32x8::from(zeros).any_nonzero(), "zeros {signs:#x}");
-                for &v in &odd {
-                    let mut lanes = zeros;
-                    lanes[pos] = v;
-                    let want = lanes.iter().any(|&x| !(x == 0.0));
-                    assert_eq!(F32x8::from(lanes).any_nonzero(), want, "{v} in lane {pos}");
-                }
-            }
-        }
     }
 }
