@@ -97,8 +97,8 @@ def test_bench_numpy_makes_its_own_sets(cli, tmp_path):
     assert "rendering the demo's calibration set (no --calibration-set)" in p.stdout, p.stdout
     assert "bench numpy: 300 frames of" in p.stdout, p.stdout
     rows = {m[1].strip(): float(m[2]) for m in re.finditer(r"^  (\S.*?)\s+suncal .*?([\d.]+)x", p.stdout, re.M)}
-    want = {"nlsq (lanes)", "nlsq (scalar)", "centroid", "linear-phase", "calibrate (vector)", "calibrate (no report)",
-            "calibrate (lean)"}
+    want = {"nlsq (lanes)", "nlsq (lanes), no truth", "nlsq (scalar)", "centroid", "centroid, no truth", "linear-phase",
+            "linear-phase, no truth", "calibrate (vector)", "calibrate (no report)", "calibrate (lean)"}
     assert set(rows) == want, p.stdout
     assert all(r > 0 for r in rows.values()), rows
     assert "(800 frames," in p.stdout, p.stdout

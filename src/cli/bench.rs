@@ -606,9 +606,11 @@ fn bench_numpy_calibrate(args: &BenchArgs, set: &std::path::Path) -> Result<Stri
 }
 
 /// `bench numpy`: each estimator as a whole `suncal estimate` process of this binary and as a
-/// whole process of the numpy script on the same dataset, the fastest of a few ([`best_of`]), in
-/// one run; the ratios are numpy time over suncal time. The script is given the dataset's layout
-/// and noise model.
+/// whole process of the numpy script on the same dataset, the fastest of a few ([`best_of_each`]),
+/// in one run; the ratios are numpy time over suncal time. The script is given the dataset's
+/// layout and noise model. Where the dataset has a truth.csv, each lanes row has a twin on the
+/// same frames without it ([`no_truth_view`]): suncal then reads what the script reads, and
+/// writes no angular errors, which the script does not compute.
 fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, report: &mut Report<'_>) -> Result<()> {
     use crate::detect::Layout;
     use crate::estimate::{dataset_options, width_model::WidthModel, Algorithm};
@@ -644,64 +646,107 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, rep
         rayon::current_num_threads()
     );
     let _ = writeln!(report, "  numpy script arguments: {}", layout_args.join(" "));
-    let result = (|| -> Result<()> {
-        let runs: [(&str, &str, &str); 4] = [
-            ("nlsq", "nlsq", "lanes"),
-            ("nlsq", "nlsq", "scalar"),
-            ("centroid", "centroid", "lanes"),
-            ("linear-phase", "linear-phase", "lanes"),
-        ];
-        for (alg, np_alg, cpu) in runs {
-            let (out, np_out) = (tmp.join("est.csv"), tmp.join("np.csv"));
-            let (ours, theirs) = best_of_pair(
-                Side {
-                    fresh: &[&out],
-                    run: &mut || {
-                        timed(
-                            std::process::Command::new(&exe)
-                                .args([
-                                    "--force",
-                                    "estimate",
-                                    "--backend",
-                                    "cpu",
-                                    "--algorithm",
-                                    alg,
-                                    "--nlsq-cpu",
-                                    cpu,
-                                ])
-                                .arg("--dataset")
-                                .arg(ds)
-                                .arg("--out")
-                                .arg(&out),
-                        )
-                    },
-                },
-                Side {
-                    fresh: &[&np_out],
-                    run: &mut || {
-                        timed(
-                            std::process::Command::new(python)
-                                .arg(script)
-                                .arg(ds)
-                                .args(["--algorithm", np_alg])
-                                .args(&layout_args)
-                                .arg("--out")
-                                .arg(&np_out),
-                        )
-                    },
-                },
-            )?;
-            let what = if alg == "nlsq" { format!("nlsq ({cpu})") } else { alg.to_string() };
-            let _ = writeln!(report, "{}", numpy_row(&what, n, ours, theirs));
+    // numpy_ref.py reads no truth.csv and computes no errors: the same frames and manifest
+    // without it give the rows that do what numpy does (where the dataset has a truth).
+    let bare = match ds.join("truth.csv").exists() {
+        true => Some(no_truth_view(ds, &tmp.join("no-truth"))?),
+        false => None,
+    };
+    let runs: [(&str, &str, &str); 4] = [
+        ("nlsq", "nlsq", "lanes"),
+        ("nlsq", "nlsq", "scalar"),
+        ("centroid", "centroid", "lanes"),
+        ("linear-phase", "linear-phase", "lanes"),
+    ];
+    for (alg, np_alg, cpu) in runs {
+        let (out, out_bare, np_out) = (tmp.join("est.csv"), tmp.join("est-no-truth.csv"), tmp.join("np.csv"));
+        let ours = |dataset: &std::path::Path, out: &std::path::Path| {
+            let mut cmd = std::process::Command::new(&exe);
+            cmd.args(["--force", "estimate", "--backend", "cpu", "--algorithm", alg, "--nlsq-cpu", cpu])
+                .arg("--dataset")
+                .arg(dataset)
+                .arg("--out")
+                .arg(out);
+            move || timed(&mut cmd)
+        };
+        let mut theirs = || {
+            timed(
+                std::process::Command::new(python)
+                    .arg(script)
+                    .arg(ds)
+                    .args(["--algorithm", np_alg])
+                    .args(&layout_args)
+                    .arg("--out")
+                    .arg(&np_out),
+            )
+        };
+        let what = if alg == "nlsq" { format!("nlsq ({cpu})") } else { alg.to_string() };
+        let mut with_truth = ours(ds, &out);
+        // The scalar row is the reference the lanes are measured against; it needs no twin.
+        match bare.as_deref().filter(|_| cpu == "lanes") {
+            Some(bare) => {
+                let mut without = ours(bare, &out_bare);
+                let best = best_of_each(&mut [
+                    Side { fresh: &[&out], run: &mut with_truth },
+                    Side { fresh: &[&out_bare], run: &mut without },
+                    Side { fresh: &[&np_out], run: &mut theirs },
+                ])?;
+                let _ = writeln!(report, "{}", numpy_row(&what, n, best[0], best[2]));
+                let _ = writeln!(
+                    report,
+                    "{}   (no truth.csv: as numpy)",
+                    numpy_row(&format!("{what}, no truth"), n, best[1], best[2])
+                );
+            }
+            None => {
+                let (o, t) = best_of_pair(
+                    Side { fresh: &[&out], run: &mut with_truth },
+                    Side { fresh: &[&np_out], run: &mut theirs },
+                )?;
+                let _ = writeln!(report, "{}", numpy_row(&what, n, o, t));
+            }
         }
-        Ok(())
-    })();
-    result
+    }
+    Ok(())
+}
+
+/// `dir`: the dataset `ds` without its truth.csv (its frames.npy and manifest.json linked, not
+/// copied), for the estimator rows that read what numpy_ref.py reads.
+fn no_truth_view(ds: &std::path::Path, dir: &std::path::Path) -> Result<std::path::PathBuf> {
+    std::fs::create_dir_all(dir).map_err(|e| anyhow::anyhow!("{}: cannot create: {e}", dir.display()))?;
+    for name in ["frames.npy", "manifest.json"] {
+        let (from, to) = (ds.join(name), dir.join(name));
+        if !from.exists() {
+            continue;
+        }
+        let from = std::fs::canonicalize(&from).map_err(|e| anyhow::anyhow!("{}: {e}", from.display()))?;
+        #[cfg(unix)]
+        let linked = std::os::unix::fs::symlink(&from, &to);
+        #[cfg(not(unix))]
+        let linked = std::fs::copy(&from, &to).map(|_| ());
+        linked.map_err(|e| anyhow::anyhow!("{}: cannot link {}: {e}", to.display(), from.display()))?;
+    }
+    Ok(dir.to_path_buf())
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The view has the dataset's frames and manifest, byte for byte, and no truth.csv.
+    #[test]
+    fn the_no_truth_view_holds_the_frames_and_manifest_only() {
+        let dir = tempfile::tempdir().unwrap();
+        let ds = dir.path().join("set");
+        std::fs::create_dir(&ds).unwrap();
+        for (name, text) in [("frames.npy", "frames"), ("manifest.json", "{}"), ("truth.csv", "id\n")] {
+            std::fs::write(ds.join(name), text).unwrap();
+        }
+        let view = no_truth_view(&ds, &dir.path().join("view")).unwrap();
+        assert_eq!(std::fs::read(view.join("frames.npy")).unwrap(), b"frames");
+        assert_eq!(std::fs::read(view.join("manifest.json")).unwrap(), b"{}");
+        assert!(!view.join("truth.csv").exists());
+    }
 
     /// Runs the policy takes for runs of a given length, each starting without the last one's
     /// outputs, and the sides taking turns.
