@@ -138,12 +138,19 @@ fn bench(args: &BenchArgs, n: usize, report: &mut Report<'_>) -> Result<()> {
         BenchTarget::Calibrate => super::bench_calibrate::bench_calibrate(n, report),
         BenchTarget::Numpy => {
             check_numpy_inputs(args)?;
-            // Sets the run makes itself (when not given) live here until the bench ends.
-            let made = Scratch::new("sets")?;
+            // Sets the run makes itself (when not given) live here until the bench ends; made
+            // only when one is.
+            let mut made: Option<Scratch> = None;
+            let mut sets = || -> Result<std::path::PathBuf> {
+                if made.is_none() {
+                    made = Some(Scratch::new("sets")?);
+                }
+                Ok(made.as_ref().map(|m| m.0.clone()).unwrap_or_default())
+            };
             if args.parts.contains(&NumpyPart::Estimate) {
                 let ds = match &args.dataset {
                     Some(ds) => ds.clone(),
-                    None => usual_set(&made.0, n, report)?,
+                    None => usual_set(&sets()?, n, report)?,
                 };
                 bench_numpy(&ds, &args.numpy, &args.python, report)?;
             } else {
@@ -159,7 +166,7 @@ fn bench(args: &BenchArgs, n: usize, report: &mut Report<'_>) -> Result<()> {
             if args.parts.contains(&NumpyPart::Calibrate) {
                 let set = match &args.calibration_set {
                     Some(set) => set.clone(),
-                    None => demo_calibration_set(&made.0, report)?,
+                    None => demo_calibration_set(&sets()?, report)?,
                 };
                 let _ = write!(report, "{}", bench_numpy_calibrate(args, &set)?);
             }
