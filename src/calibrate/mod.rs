@@ -115,14 +115,24 @@ impl<'a> StateModel<'a> {
         angle_errors_on(Isa::current(), self, lanes, first, miss, out)
     }
 
-    /// [`StateModel::angle_errors_into`] of every observation of `lanes` over the pool, in tasks
-    /// of [`COST_CHUNK`] (as a cost evaluation runs them; from a pool thread, so that the tasks are
-    /// a join rather than a wake-up of the pool).
+    /// [`StateModel::angle_errors_into`] of every observation of `lanes` over the pool (as a
+    /// cost evaluation runs them; from a pool thread, so that the tasks are a join rather than a
+    /// wake-up of the pool). The calling thread starts on its part at once, but a task it hands
+    /// over starts only once an idle worker has taken it, so the caller's part is its even share
+    /// plus [`HEAD_START`] observations ([`caller_share`]); the rest goes out in tasks of
+    /// [`COST_CHUNK`]. Every error is computed alone, so the split changes no bit.
     pub fn angle_errors_pooled(&self, lanes: &ObservationLanes, miss: f64, out: &mut [f64]) {
         use rayon::prelude::*;
-        out.par_chunks_mut(COST_CHUNK)
-            .enumerate()
-            .for_each(|(c, out)| self.angle_errors_into(lanes, c * COST_CHUNK, miss, out));
+        let split = caller_share(out.len(), rayon::current_num_threads());
+        let (mine, rest) = out.split_at_mut(split);
+        rayon::join(
+            || self.angle_errors_into(lanes, 0, miss, mine),
+            || {
+                rest.par_chunks_mut(COST_CHUNK)
+                    .enumerate()
+                    .for_each(|(c, out)| self.angle_errors_into(lanes, split + c * COST_CHUNK, miss, out))
+            },
+        );
     }
 
     /// [`StateModel::angle_errors_into`]'s loop: the inverse model
@@ -302,6 +312,24 @@ pub const GROUP: usize = 16;
 /// Observations per parallel task of [`StateModel::angle_errors_pooled`] (a few tasks per thread
 /// for a typical set; a multiple of the lanes' group).
 pub const COST_CHUNK: usize = 12 * GROUP;
+
+/// Observations of a cost evaluation the calling thread takes beyond its even share
+/// ([`StateModel::angle_errors_pooled`]): about the time an idle worker takes to start on a task
+/// handed over, worth some 100-200 observations on a 2-vCPU VM (BENCHMARKS.md, twenty-fourth round).
+pub const HEAD_START: usize = 10 * GROUP;
+
+/// The observations `0..` [`caller_share`]`(n, threads)` of `n` the calling thread evaluates
+/// itself: its share of `n` and of [`HEAD_START`] for each other thread, in whole groups, or all
+/// `n` where that share reaches them (on one thread, always).
+pub fn caller_share(n: usize, threads: usize) -> usize {
+    let threads = threads.max(1);
+    let share = (n + HEAD_START * (threads - 1)) / threads;
+    if share >= n {
+        n
+    } else {
+        share / GROUP * GROUP
+    }
+}
 
 /// Groups per block of [`StateModel::angle_errors_into`]'s loop.
 const BLOCK: usize = 4;
@@ -498,6 +526,45 @@ mod tests {
         }
         assert!(worst <= 2.0, "worst {worst} ulp");
         assert!(misses > 100, "{misses} misses: the test must reach the scalar path");
+    }
+
+    /// The pooled cost evaluation gives the errors of one thread's pass bit for bit, on pools of
+    /// one to three threads, whatever the caller's part ([`caller_share`]).
+    #[test]
+    fn pooled_angle_errors_equal_one_pass() {
+        let (state, obs) = mixed_observations();
+        let model = state.model();
+        let lanes = ObservationLanes::new(&obs);
+        let mut want = vec![0.0; obs.len()];
+        model.angle_errors_into(&lanes, 0, 0.5, &mut want);
+        for threads in 1..=3 {
+            let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+            let mut got = vec![f64::NAN; obs.len()];
+            pool.install(|| model.angle_errors_pooled(&lanes, 0.5, &mut got));
+            assert!(got.iter().zip(&want).all(|(a, b)| a.to_bits() == b.to_bits()), "{threads} threads");
+        }
+    }
+
+    /// The caller's part: whole groups, never more than there are, all of them on one thread,
+    /// its even share plus the head start where there is room, and the rest for the others.
+    #[test]
+    fn the_caller_takes_its_share_and_a_head_start() {
+        assert_eq!(caller_share(800, 2), 480); // (800 + 160) / 2
+        assert_eq!(caller_share(800, 1), 800);
+        assert_eq!(caller_share(7, 1), 7);
+        assert_eq!(caller_share(7, 2), 7); // fewer than the head start: the caller takes all
+        assert_eq!(caller_share(100, 2), 100); // (100 + 160) / 2 reaches 100: none handed over
+        assert_eq!(caller_share(400, 2), 272); // (400 + 160) / 2 = 280, 17 whole groups
+        assert_eq!(caller_share(800, 4), 320); // (800 + 3 * 160) / 4
+        for n in [0, 1, 15, 16, 17, 100, 161, 800, 10_000] {
+            for threads in 1..=16 {
+                let k = caller_share(n, threads);
+                assert!(k <= n && (k % GROUP == 0 || k == n), "{n} on {threads}: {k}");
+                assert!(threads > 1 || k == n, "{n} on one thread: {k}");
+                let even = n / threads / GROUP * GROUP;
+                assert!(k >= even.min(n), "{n} on {threads}: {k} below the even share {even}");
+            }
+        }
     }
 
     /// The residuals' lanes give `residual`'s bits on both instruction sets ([`mixed_observations`],

@@ -5,7 +5,8 @@
 
 use crate::bench::{best_of, spiral, Report, REPEATS};
 use crate::calibrate::{
-    angle_errors_on, residuals_on, CalState, Observation, ObservationLanes, StateModel, Truth, COST_CHUNK, GROUP,
+    angle_errors_on, caller_share, residuals_on, CalState, Observation, ObservationLanes, StateModel, Truth,
+    COST_CHUNK, GROUP,
 };
 use crate::cpu::simd::Isa;
 use crate::Sensor;
@@ -108,7 +109,8 @@ pub fn bench_calibrate(n: usize, report: &mut Report<'_>) {
             black_box(&got);
         }
     });
-    row(report, &format!("cpu f64 lanes, pool ({threads} threads, {COST_CHUNK} a task)"), n, t, scalar);
+    let mine = caller_share(n, threads);
+    row(report, &format!("cpu f64 lanes, pool ({threads} threads, caller {mine})"), n, t, scalar);
     let _ = writeln!(report, "  lanes against the scalar loop: worst {worst:.1} ulp");
     bench_residuals(&model, &obs, &lanes, report);
 }
