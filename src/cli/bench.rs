@@ -142,10 +142,11 @@ fn bench(args: &BenchArgs, n: usize, report: &mut Report<'_>) -> Result<()> {
             // only when one is.
             let mut made: Option<Scratch> = None;
             let mut sets = || -> Result<std::path::PathBuf> {
-                if made.is_none() {
-                    made = Some(Scratch::new("sets")?);
-                }
-                Ok(made.as_ref().map(|m| m.0.clone()).unwrap_or_default())
+                let scratch = match &mut made {
+                    Some(scratch) => scratch,
+                    none => none.insert(Scratch::new("sets")?),
+                };
+                Ok(scratch.0.clone())
             };
             if args.parts.contains(&NumpyPart::Estimate) {
                 let ds = match &args.dataset {
