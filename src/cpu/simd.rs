@@ -137,6 +137,20 @@ impl F32x8 {
     /// Bit `i` set where lane `i` of a mask is (SSE's `movmskps`).
     #[inline(always)]
     pub fn bitmask(self) -> u32 {
+        // The compiler does not see a sign-bit gather in the loop below (it shifts and ORs each
+        // lane, a dozen instructions on AVX2); `movmskps` on each half is two, on every x86-64.
+        #[cfg(target_arch = "x86_64")]
+        {
+            use std::arch::x86_64::{_mm_loadu_ps, _mm_movemask_ps};
+            // SAFETY: SSE is in x86-64's baseline; the loads read the eight lanes of `self`.
+            let (lo, hi) = unsafe {
+                let p = self.0.as_ptr();
+                (_mm_movemask_ps(_mm_loadu_ps(p)), _mm_movemask_ps(_mm_loadu_ps(p.add(4))))
+            };
+            #[allow(clippy::needless_return)]
+            return (lo | hi << 4) as u32;
+        }
+        #[allow(unreachable_code)]
         let mut m = 0;
         for i in 0..LANES {
             m |= (self.0[i].to_bits() >> 31) << i;
@@ -426,5 +440,17 @@ mod tests {
         assert_eq!(a.is_finite().blend(F32x8::splat(1.0), F32x8::ZERO).to_array()[3], 0.0);
         assert_eq!(a.max(b).to_array()[..4], [3.0, 3.0, 3.0, 3.0]);
         assert_eq!(F32x8::splat(-2.5).abs().to_array()[0], 2.5);
+    }
+
+    /// `bitmask` gathers the sign bits in lane order, for every pattern of set lanes and for
+    /// lanes that are not masks (only the sign bit counts: -0.0 and NaNs with it set).
+    #[test]
+    fn bitmask_is_the_lanes_sign_bits_in_order() {
+        for bits in 0..256u32 {
+            let lanes = F32x8::from_fn(|l| if bits >> l & 1 == 1 { f32::from_bits(TRUE) } else { 0.0 });
+            assert_eq!(lanes.bitmask(), bits);
+            let odd = F32x8::from_fn(|l| if bits >> l & 1 == 1 { [-0.0, -1.0, -f32::NAN][l % 3] } else { 1.0 });
+            assert_eq!(odd.bitmask(), bits);
+        }
     }
 }
