@@ -660,13 +660,10 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, rep
         true => Some(no_truth_view(ds, &tmp.join("no-truth"))?),
         false => None,
     };
-    let runs: [(&str, &str, &str); 4] = [
-        ("nlsq", "nlsq", "lanes"),
-        ("nlsq", "nlsq", "scalar"),
-        ("centroid", "centroid", "lanes"),
-        ("linear-phase", "linear-phase", "lanes"),
-    ];
-    for (alg, np_alg, cpu) in runs {
+    // The algorithm (as both tools name it) and suncal's CPU path.
+    let runs: [(&str, &str); 4] =
+        [("nlsq", "lanes"), ("nlsq", "scalar"), ("centroid", "lanes"), ("linear-phase", "lanes")];
+    for (alg, cpu) in runs {
         let (out, out_bare, np_out) = (tmp.join("est.csv"), tmp.join("est-no-truth.csv"), tmp.join("np.csv"));
         let ours = |dataset: &std::path::Path, out: &std::path::Path| {
             let mut cmd = std::process::Command::new(&exe);
@@ -682,7 +679,7 @@ fn bench_numpy(ds: &std::path::Path, script: &std::path::Path, python: &str, rep
                 std::process::Command::new(python)
                     .arg(script)
                     .arg(ds)
-                    .args(["--algorithm", np_alg])
+                    .args(["--algorithm", alg])
                     .args(&layout_args)
                     .arg("--out")
                     .arg(&np_out),
