@@ -137,8 +137,8 @@ impl F32x8 {
     /// Bit `i` set where lane `i` of a mask is (SSE's `movmskps`).
     #[inline(always)]
     pub fn bitmask(self) -> u32 {
-        // The compiler does not see a sign-bit gather in the loop below (it shifts and ORs each
-        // lane, a dozen instructions on AVX2); `movmskps` on each half is two, on every x86-64.
+        // The lane loop (kept for other targets) compiles to a dozen shifts and ORs on AVX2: the
+        // compiler does not see the sign-bit gather. `movmskps` on each half is two instructions.
         #[cfg(target_arch = "x86_64")]
         {
             use std::arch::x86_64::{_mm_loadu_ps, _mm_movemask_ps};
@@ -147,15 +147,16 @@ impl F32x8 {
                 let p = self.0.as_ptr();
                 (_mm_movemask_ps(_mm_loadu_ps(p)), _mm_movemask_ps(_mm_loadu_ps(p.add(4))))
             };
-            #[allow(clippy::needless_return)]
-            return (lo | hi << 4) as u32;
+            (lo | hi << 4) as u32
         }
-        #[allow(unreachable_code)]
-        let mut m = 0;
-        for i in 0..LANES {
-            m |= (self.0[i].to_bits() >> 31) << i;
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let mut m = 0;
+            for i in 0..LANES {
+                m |= (self.0[i].to_bits() >> 31) << i;
+            }
+            m
         }
-        m
     }
 
     /// Mask of lanes holding an integer, for lanes of magnitude below 2^22 (elsewhere: false
